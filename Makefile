@@ -1,0 +1,37 @@
+# xneuron: every target installs what it needs into .venv first.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+DEMO   := runs/demo
+export SDL_VIDEODRIVER ?= dummy
+
+.PHONY: install test demo train-driver clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	# torch first, pinned: the CPU build (a plain `torch` would pull a multi-GB CUDA build)
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[dev,box2d]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/pytest -q -ra
+
+# All five steps on metadrive-like with the bundled policy, small sizes. Rerunning is a cache hit.
+demo: $(STAMP)
+	$(BIN)/xneuron rollout --env metadrive-like --policy metadrive-like --episodes 4 --steps 120 --seed 0 --store $(DEMO)
+	$(BIN)/xneuron intervene --store $(DEMO) --window 1 --repeats 4
+	$(BIN)/xneuron interpret --store $(DEMO) --top 8
+	$(BIN)/xneuron locate --store $(DEMO) --target examples/targets/turn_left.yaml --top 5
+	$(BIN)/xneuron edit --store $(DEMO) --target examples/targets/turn_left.yaml
+
+# Reproduces the bundled driving policy (docs/policies.md has the measured figures).
+train-driver: $(STAMP)
+	$(BIN)/python -m xneuron_cli.training.driver --steps 300000 --seed 0 --out xneuron_cli/policies/data/metadrive-like.zip
+
+clean:
+	rm -rf $(DEMO) .pytest_cache

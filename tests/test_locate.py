@@ -1,0 +1,68 @@
+"""Eq. 5 and the preference matching against hand-computed values; bad targets."""
+
+import numpy as np
+import pytest
+
+from xneuron_cli.config import Target, load_target
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.locate import distances, rank, target_vector
+
+ATTRS = ["speed", "yaw_rate", "steering"]
+
+
+def test_distance_to_the_normalised_target():
+    pref = np.array([[0.0, 0.5, 0.5], [0.0, 1.0, 0.0], [-0.5, 0.5, 0.0]])
+    target = np.array([0.0, 2.0, 2.0])  # normalised: [0, .5, .5]
+    np.testing.assert_allclose(distances(pref, target), [0.0, 0.25 + 0.25, 0.25 + 0.0 + 0.25])
+
+
+def test_rank_keeps_only_eq5_candidates_nearest_first():
+    impact = np.array([5.0, 0.5, 5.0, 5.0])
+    factor = np.array([0.9, 0.9, 0.05, 0.8])
+    dist = np.array([0.3, 0.0, 0.0, 0.1])
+    # neuron 1 fails I_n > 1, neuron 2 fails P_n > 0.1
+    np.testing.assert_array_equal(rank(impact, factor, dist, alpha=1.0, beta=0.1), [3, 0])
+
+
+def test_target_vector_fills_unnamed_attributes_with_zero():
+    t = Target(name="turn_left", delta={"yaw_rate": 0.2})
+    np.testing.assert_array_equal(target_vector(t, ATTRS, "metadrive-like"), [0.0, 0.2, 0.0])
+
+
+@pytest.mark.parametrize(
+    "target, message",
+    [
+        (Target(name="x", delta={"yaw": 1.0}), "unknown attribute 'yaw'"),
+        (Target(name="x", env="gym:Ant-v4", delta={"speed": 1.0}), "is for env gym:Ant-v4"),
+        (Target(name="x", delta={"speed": 0.0}), "no change at all"),
+    ],
+)
+def test_bad_targets_are_refused(target, message):
+    with pytest.raises(XNeuronError, match=message):
+        target_vector(target, ATTRS, "metadrive-like")
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("name: x\ndelta: {speed: 1\n", "malformed YAML at line"),
+        ("- just\n- a list\n", "must be a YAML mapping"),
+        ("name: x\n", "delta: Field required"),
+        ("name: x\ndelta: {speed: fast}\n", "delta.speed"),
+        ("name: x\ndelta: {speed: 1}\nextra: 2\n", "extra: Extra inputs"),
+    ],
+)
+def test_malformed_target_files(tmp_path, text, message):
+    path = tmp_path / "t.yaml"
+    path.write_text(text)
+    with pytest.raises(XNeuronError, match=message):
+        load_target(path)
+
+
+def test_shipped_targets_load():
+    from conftest import TARGETS
+
+    names = {p.stem for p in TARGETS.glob("*.yaml")}
+    assert {"turn_left", "turn_right", "accelerate", "decelerate"} <= names
+    for path in TARGETS.glob("*.yaml"):
+        assert load_target(path).name == path.stem

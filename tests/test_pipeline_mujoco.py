@@ -1,0 +1,180 @@
+"""The pipeline on real MuJoCo envs with the external Policy Dissection policies (small sizes)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zarr
+
+from conftest import ANT_KWARGS
+from helpers import cli
+from xneuron_cli.edit import edit
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.interpret import interpret
+from xneuron_cli.intervene import intervene
+from xneuron_cli.locate import locate
+from xneuron_cli.config import Target
+from xneuron_cli.rollout import rollout
+from xneuron_cli.session import open_from_store
+from xneuron_cli.store import Store
+
+WALKER = "gym:Walker2d-v5"
+
+
+@pytest.fixture(scope="module")
+def walker_store(tmp_path_factory, walker_npz):
+    store = Store(tmp_path_factory.mktemp("walker") / "run")
+    rollout(store, WALKER, str(walker_npz), episodes=2, steps=40, seed=3)
+    intervene(store, window=2, repeats=2, seed=5)
+    return store
+
+
+def naive_window_sum(store: Store, s: int, t0: int, neuron: int, magnitude: float, window: int) -> np.ndarray:
+    """The paper's protocol, independently: rerun episode s from reset with the intervention at t0, no snapshots."""
+    env, policy = open_from_store(store)
+    roll = store.group("rollout")
+    obs = env.reset(int(roll["episode_seeds"][s]))
+    offset = np.zeros(policy.n_neurons)
+    offset[neuron] = magnitude
+    total = np.zeros(len(env.attribute_names))
+    for t in range(t0 + window + 1):
+        action, _ = policy.act(obs, offset if t == t0 else None)
+        obs, _, _, _ = env.step(action)
+        if t >= t0:
+            total += env.attributes() - roll["attributes"][s, t]
+    env.close()
+    return total
+
+
+def test_rollout_records_what_the_issue_names(walker_store):
+    g = walker_store.group("rollout")
+    assert g["activations"].shape == (2, 40, 512) and g["attributes"].shape == (2, 40, 15)
+    assert g["observations"].shape == (2, 40, 17) and g["actions"].shape == (2, 40, 6)
+    assert g.attrs["neuron_names"][:2] == ["0:0", "0:1"] and g.attrs["neuron_names"][-1] == "1:255"
+    assert g.attrs["attribute_names"][:3] == ["vel_x", "vel_y", "vel_z"]
+    # the robot walks forward along its own x axis, and activations are tanh outputs
+    assert np.nanmean(g["attributes"][:, 10:, 0]) > 0.5
+    assert np.nanmax(np.abs(g["activations"][:])) <= 1.0
+
+
+def test_branched_delta_equals_an_independent_naive_rerun(walker_store):
+    g = walker_store.group("intervene")
+    magnitude, t0 = g.attrs["magnitude"], g["t0"][:]
+    for s, r, n in [(0, 0, 3), (1, 1, 300), (0, 1, 511)]:
+        want = naive_window_sum(walker_store, s, int(t0[s, r]), n, magnitude, window=2)
+        np.testing.assert_array_equal(g["delta"][s, r, n], want)
+
+
+def test_zero_intervention_gives_exactly_zero(tmp_path, walker_npz):
+    store = Store(tmp_path / "zero")
+    rollout(store, WALKER, str(walker_npz), episodes=1, steps=30, seed=1)
+    intervene(store, magnitude=0.0, window=3, repeats=3)
+    delta = store.group("intervene")["delta"][:]
+    assert delta.shape == (1, 3, 512, 15) and np.all(delta == 0.0)
+
+
+def test_same_seed_same_arrays_bit_for_bit(tmp_path, walker_store, walker_npz):
+    other = Store(tmp_path / "again")
+    rollout(other, WALKER, str(walker_npz), episodes=2, steps=40, seed=3)
+    intervene(other, window=2, repeats=2, seed=5)
+    for step, name in [("rollout", "activations"), ("rollout", "attributes"), ("intervene", "delta"), ("intervene", "t0")]:
+        np.testing.assert_array_equal(other.group(step)[name][:], walker_store.group(step)[name][:])
+
+
+def test_cache_hit_refusal_and_force(tmp_path, walker_npz):
+    store = Store(tmp_path / "cache")
+    assert rollout(store, WALKER, str(walker_npz), episodes=1, steps=20) == "new"
+    assert rollout(store, WALKER, str(walker_npz), episodes=1, steps=20) == "cached"
+    assert intervene(store, window=1, repeats=1) == "new"
+    assert intervene(store, window=1, repeats=1) == "cached"
+    with pytest.raises(XNeuronError, match=r"another config \(window: 1 stored, 2 now\).*--force"):
+        intervene(store, window=2, repeats=1)
+    with pytest.raises(XNeuronError, match="another config"):
+        rollout(store, WALKER, str(walker_npz), episodes=2, steps=20)
+    assert store.has("intervene")  # the refusal kept what was stored
+    assert rollout(store, WALKER, str(walker_npz), episodes=2, steps=20, force=True) == "new"
+    assert not store.has("intervene") and "intervene" not in store.root  # forced rollout dropped its dependents
+    assert store.group("rollout")["activations"].shape[0] == 2
+
+
+def test_store_refuses_unknown_format(tmp_path, walker_npz):
+    store = Store(tmp_path / "fmt")
+    store.root.attrs["xneuron_format"] = 99
+    with pytest.raises(XNeuronError, match="store format 99"):
+        Store(tmp_path / "fmt")
+
+
+def test_edit_of_one_step_equals_the_window_zero_intervention(tmp_path, walker_npz):
+    """An edit on for one step at t0 with e = i is the same experiment as intervene with w = 0."""
+    store = Store(tmp_path / "w0")
+    rollout(store, WALKER, str(walker_npz), episodes=1, steps=30, seed=2)
+    intervene(store, window=0, repeats=1)
+    g = store.group("intervene")
+    t0, magnitude = int(g["t0"][0, 0]), g.attrs["magnitude"]
+    result, _ = edit(store, neuron="1:10", value=magnitude, start=t0, duration=1, episodes=1)
+    got = np.array(list(result["achieved_change"].values()))
+    np.testing.assert_array_equal(got, g["delta"][0, 0, 256 + 10])
+
+
+def test_interrupted_intervene_resumes_to_identical_arrays(tmp_path, walker_npz):
+    args = ["--env", WALKER, "--policy", walker_npz, "--episodes", "4", "--steps", "40", "--seed", "0"]
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    for store in (full, killed):
+        cli("rollout", *args, "--store", store, check=True)
+    cli("intervene", "--store", full, "--window", "2", "--repeats", "2", check=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "xneuron_cli.cli", "intervene", "--store", str(killed), "--window", "2", "--repeats", "2"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    done_path = killed / "intervene" / "done"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if done_path.exists() and zarr.open_array(str(done_path), mode="r")[:].sum() >= 1:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finished = zarr.open_array(str(done_path), mode="r")[:]
+    assert 1 <= finished.sum() < 4, "the kill should land mid-run"
+    with pytest.raises(XNeuronError, match="incomplete; rerun"):
+        Store(killed).group("intervene")
+    again = cli("intervene", "--store", killed, "--window", "2", "--repeats", "2", check=True)
+    assert f"resuming: {int(finished.sum()) * 2 * 512} of {4 * 2 * 512}" in again.stdout
+    for name in ("delta", "t0"):
+        np.testing.assert_array_equal(Store(killed).group("intervene")[name][:], Store(full).group("intervene")[name][:])
+
+
+def test_cli_end_to_end_on_ant(tmp_path, ant_npz):
+    store = tmp_path / "ant"
+    cli("rollout", "--env", "gym:Ant-v4", "--env-kwargs", json.dumps(ANT_KWARGS), "--policy", ant_npz,
+        "--episodes", "2", "--steps", "60", "--store", store, check=True)  # fmt: skip
+    cli("intervene", "--store", store, "--window", "1", "--repeats", "2", check=True)
+    cli("interpret", "--store", store, check=True)
+    neurons = json.loads(cli("interpret", "--store", store, "--json", check=True).stdout)["neurons"]
+    assert len(neurons) == 512 and neurons[0]["impact"] >= neurons[-1]["impact"]
+    target = tmp_path / "yaw.yaml"
+    target.write_text("name: yaw_left\nenv: gym:Ant-v4\ndelta: {ang_vel_z: 0.5}\n")
+    located = json.loads(cli("locate", "--store", store, "--target", target, "--top", "3", "--json", check=True).stdout)
+    assert located["target"] == "yaw_left" and len(located["candidates"]) == 3
+    dists = [c["distance"] for c in located["candidates"]]
+    assert dists == sorted(dists) and set(located["candidates"][0]) == {"neuron", "index", "distance", "impact", "preference_factor"}
+    result = json.loads(cli("edit", "--store", store, "--target", target, "--max-iterations", "3", "--json", check=True).stdout)
+    assert result["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 3
+    assert result["estimate"] > 0 and set(result["achieved_change"]) == set(result["target_change"])
+    rerun = cli("edit", "--store", store, "--target", target, "--max-iterations", "3", check=True)
+    assert "cache hit" in rerun.stdout
+
+
+def test_bipedal_walker_branches_by_exact_replay(tmp_path, bipedal_npz):
+    store = Store(tmp_path / "biped")
+    rollout(store, "gym:BipedalWalker-v3", str(bipedal_npz), episodes=1, steps=12, seed=0)
+    intervene(store, magnitude=0.0, window=1, repeats=1)
+    assert np.all(store.group("intervene")["delta"][:] == 0.0)
+    shutil.rmtree(tmp_path / "biped")

@@ -1,0 +1,305 @@
+"""The ``xneuron`` command line: thin commands that parse flags, call the library and print.
+
+Every command's work is a plain function in its pipeline module (``xneuron_cli.rollout.rollout`` and so on);
+tests call those directly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from xneuron_cli.errors import XNeuronError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Interpret, locate and edit the neurons of a trained RL policy (the X-neuron method).",
+)
+out = Console()
+err = Console(stderr=True)
+
+StoreOpt = Annotated[Path, typer.Option("--store", help="Run store (a zarr directory).")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Replace this step (and the steps after it) if its config differs.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON for scripts.")]
+PolicyOverride = Annotated[
+    Optional[str], typer.Option("--policy", help="The rollout's policy file, if it has moved (same weights).")
+]
+
+
+class Bar:
+    """A rich progress bar whose total may be set once the work is known."""
+
+    def __init__(self, progress: Progress, description: str, total: int | None) -> None:
+        self.progress = progress
+        self.task = progress.add_task(description, total=total)
+
+    def start(self, total: int, already: int = 0) -> None:
+        self.progress.update(self.task, total=total, completed=already)
+        if already:
+            out.print(f"resuming: {already} of {total} units already done")
+
+    def __call__(self, n: int = 1) -> None:
+        self.progress.advance(self.task, n)
+
+
+@contextmanager
+def bar(description: str, total: int | None = None):
+    columns = (
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
+    )  # fmt: skip
+    with Progress(*columns, console=err, transient=False, disable=not err.is_terminal and "CI" in os.environ) as p:
+        yield Bar(p, description, total)
+
+
+def _status(step: str, status: str, store: Path) -> None:
+    if status == "cached":
+        out.print(f"{step}: cache hit, {store} already holds it with this config (use --force to recompute)")
+    elif status == "resumed":
+        out.print(f"{step}: resumed and completed in {store}")
+    else:
+        out.print(f"{step}: done, written to {store}")
+
+
+def _store(path: Path, create: bool = False):
+    from xneuron_cli.store import Store
+
+    return Store(path, create=create)
+
+
+def _print_json(value) -> None:
+    sys.stdout.write(json.dumps(value, indent=2) + "\n")
+
+
+@app.command()
+def rollout(
+    env: Annotated[str, typer.Option(help="metadrive-like or gym:<ID>, e.g. gym:Walker2d-v5.")],
+    policy: Annotated[str, typer.Option(help="Bundled name, SB3 .zip, TorchScript .pt or RLlib actor .npz.")],
+    store: StoreOpt,
+    episodes: Annotated[int, typer.Option(help="S: episodes to record.")] = 4,
+    steps: Annotated[int, typer.Option(help="T: steps per episode.")] = 200,
+    seed: Annotated[int, typer.Option(help="Seed of the episodes.")] = 0,
+    env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env, e.g. '{\"density\": 1}'.")] = None,
+    force: ForceOpt = False,
+) -> None:
+    """Record neuron activations and kinematic attributes over S episodes of T steps."""
+    from xneuron_cli.config import parse_env_kwargs
+    from xneuron_cli.rollout import rollout as run
+
+    kwargs = parse_env_kwargs(env_kwargs)
+    st = _store(store, create=True)
+    with bar("rollout (episodes)", episodes) as progress:
+        status = run(st, env, policy, episodes, steps, seed, kwargs, force, progress)
+    group = st.group("rollout")
+    lengths = group["length"][:]
+    _status("rollout", status, store)
+    out.print(
+        f"{env}: {len(lengths)} episodes, {int(lengths.min())}-{int(lengths.max())} steps, "
+        f"{len(group.attrs['neuron_names'])} neurons, {len(group.attrs['attribute_names'])} attributes"
+    )
+
+
+@app.command()
+def intervene(
+    store: StoreOpt,
+    window: Annotated[int, typer.Option(help="w: steps after t0 summed into the effect.")] = 1,
+    repeats: Annotated[int, typer.Option(help="R: moments t0 per episode.")] = 4,
+    magnitude: Annotated[Optional[float], typer.Option(help="Intervention i (default: 10 x mean |activation|).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the moments t0.")] = 0,
+    force: ForceOpt = False,
+    policy: PolicyOverride = None,
+) -> None:
+    """Perturb each neuron for one step at random moments and record how the attributes deviate."""
+    from xneuron_cli.intervene import intervene as run
+
+    st = _store(store)
+    with bar("intervene (branches)") as progress:
+        status = run(st, magnitude, window, repeats, seed, force, policy, progress, on_start=progress.start)
+    _status("intervene", status, store)
+    out.print(f"intervention i = {st.group('intervene').attrs['magnitude']:.4g}, window w = {window}, repeats R = {repeats}")
+
+
+@app.command()
+def interpret(
+    store: StoreOpt,
+    top: Annotated[int, typer.Option(help="Rows to show.")] = 10,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Compute each neuron's Impact Factor, Preference Vector and Preference Factor."""
+    from xneuron_cli.interpret import interpret as run
+    from xneuron_cli.interpret import table
+
+    st = _store(store)
+    status = run(st, force)
+    rows = table(st)
+    if as_json:
+        _print_json({"neurons": rows})
+        return
+    _status("interpret", status, store)
+    t = Table(title=f"top {min(top, len(rows))} of {len(rows)} neurons by Impact Factor")
+    for col in ("neuron", "I_n", "P_n", "preferred attribute", "share"):
+        t.add_column(col, justify="right" if col != "preferred attribute" else "left")
+    for r in rows[:top]:
+        t.add_row(r["neuron"], f"{r['impact']:.4g}", f"{r['preference_factor']:.3f}", r["preferred"], f"{r['preferred_share']:+.2f}")
+    out.print(t)
+
+
+@app.command()
+def locate(
+    store: StoreOpt,
+    target: Annotated[Path, typer.Option(help="Target YAML: name, optional env, delta per attribute.")],
+    alpha: Annotated[Optional[float], typer.Option(help="Minimum Impact Factor (default: 0.1 x max I_n).")] = None,
+    beta: Annotated[float, typer.Option(help="Minimum Preference Factor.")] = 0.1,
+    top: Annotated[int, typer.Option(help="Candidates to show.")] = 10,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Find the X-neuron whose preference best matches the target's change of attributes."""
+    from xneuron_cli.config import load_target
+    from xneuron_cli.locate import locate as run
+
+    goal = load_target(target)
+    result, status = run(_store(store), goal, alpha, beta, top, force)
+    if as_json:
+        _print_json({k: result[k] for k in ("target", "candidates")})
+        return
+    _status(f"locate {goal.name}", status, store)
+    t = Table(title=f"X-neuron candidates for {goal.name} ({result['n_candidates']} pass I_n > {result['alpha']:.4g}, P_n > {result['beta']})")
+    for col in ("rank", "neuron", "distance", "I_n", "P_n"):
+        t.add_column(col, justify="right")
+    for k, c in enumerate(result["candidates"], 1):
+        t.add_row(str(k), c["neuron"], f"{c['distance']:.4f}", f"{c['impact']:.4g}", f"{c['preference_factor']:.3f}")
+    out.print(t)
+
+
+@app.command()
+def edit(
+    store: StoreOpt,
+    target: Annotated[Optional[Path], typer.Option(help="Target YAML; the X-neuron comes from `locate`.")] = None,
+    neuron: Annotated[Optional[str], typer.Option(help="Edit this neuron (L:i) instead of the located one.")] = None,
+    value: Annotated[Optional[float], typer.Option(help="Apply this edit value as is (no search).")] = None,
+    start: Annotated[Optional[int], typer.Option(help="Step the edit starts at (default: T/4).")] = None,
+    duration: Annotated[Optional[int], typer.Option(help="Steps the edit stays on (default: 10).")] = None,
+    episodes: Annotated[Optional[int], typer.Option(help="Evaluation episodes (default: up to 4 of the rollout's).")] = None,
+    max_iterations: Annotated[int, typer.Option(help="Fine-tuning budget (closed-loop evaluations).")] = 12,
+    tolerance: Annotated[float, typer.Option(help="Stop when the achieved share of the target is within this of 1.")] = 0.1,
+    force: ForceOpt = False,
+    policy: PolicyOverride = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Estimate and fine-tune the value added to the X-neuron so that the agent does the target."""
+    from xneuron_cli.config import load_target
+    from xneuron_cli.edit import edit as run
+
+    goal = load_target(target) if target else None
+    with bar("edit (closed-loop evaluations)", max_iterations if value is None else 1) as progress:
+        result, status = run(
+            _store(store), goal, neuron, value, start, duration, episodes, max_iterations, tolerance, force, policy, progress
+        )
+    if as_json:
+        keys = ("target", "neuron", "index", "estimate", "value", "iterations", "target_change", "achieved_change")
+        _print_json({k: result[k] for k in keys})
+        return
+    _status(f"edit {result['target'] or result['neuron']}", status, store)
+    est = "none (given)" if result["estimate"] is None else f"{result['estimate']:.4g}"
+    out.print(
+        f"neuron {result['neuron']}: estimate ê = {est}, edit value e* = {result['value']:.4g} after {result['iterations']} "
+        f"iterations; edit on steps {result['start']}-{result['start'] + result['duration'] - 1} of {result['episodes']} episodes"
+    )
+    t = Table(title="mean change of attributes while the edit is on (edited - unedited)")
+    t.add_column("attribute")
+    t.add_column("target", justify="right")
+    t.add_column("achieved", justify="right")
+    for name, achieved in result["achieved_change"].items():
+        wanted = result["target_change"][name] if result["target_change"] else None
+        t.add_row(name, "" if wanted is None else f"{wanted:+.4g}", f"{achieved:+.4g}")
+    out.print(t)
+
+
+@app.command()
+def envs(
+    names: Annotated[Optional[list[str]], typer.Argument(help="Envs to describe (default: the known ones).")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """List environments and their kinematic attributes (with units)."""
+    from xneuron_cli.envs import KNOWN, make_env
+
+    rows = []
+    for spec in names or list(KNOWN):
+        env = make_env(spec, KNOWN.get(spec, {}).get("kwargs", {}))
+        rows.append({"env": spec, "kwargs": KNOWN.get(spec, {}).get("kwargs", {}), **env.describe()})
+        env.close()
+    if as_json:
+        _print_json(rows)
+        return
+    for r in rows:
+        kw = f" --env-kwargs '{json.dumps(r['kwargs'])}'" if r["kwargs"] else ""
+        attrs = ", ".join(f"{a['name']} [{a['unit']}]" if a["unit"] else a["name"] for a in r["attributes"])
+        out.print(f"[bold]{r['env']}[/bold]{kw}: obs {r['observation_size']}, act {r['action_size']}")
+        out.print(f"  attributes: {attrs}")
+
+
+@app.command()
+def policies(
+    path: Annotated[Optional[str], typer.Argument(help="A policy file or bundled name to inspect.")] = None,
+    env: Annotated[Optional[str], typer.Option(help="The env the file drives (needed for its action bounds).")] = None,
+    env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env.")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """List the bundled policies, or inspect one file: its format, layers and neuron count."""
+    from xneuron_cli.config import parse_env_kwargs
+    from xneuron_cli.policies import BUNDLED, bundled_info
+    from xneuron_cli.session import open_pair
+
+    if path is None:
+        rows = bundled_info()
+        for r in rows:
+            if r["present"]:
+                e, p = open_pair(r["env"], {}, r["name"])
+                r.update(neurons=p.n_neurons, layer_sizes=p.layer_sizes)
+                e.close()
+    else:
+        spec = env or (BUNDLED[path][1] if path in BUNDLED else None)
+        if spec is None:
+            raise XNeuronError("pass --env with the env this policy drives, e.g. --env gym:Walker2d-v5")
+        e, p = open_pair(spec, parse_env_kwargs(env_kwargs), path)
+        rows = [{"name": path, "env": spec, **p.describe(), "neurons": p.n_neurons}]
+        e.close()
+    if as_json:
+        _print_json(rows)
+        return
+    for r in rows:
+        layers = " + ".join(map(str, r.get("layer_sizes", []))) or "?"
+        out.print(f"[bold]{r['name']}[/bold] (env {r['env']}): {r.get('neurons', '?')} neurons ({layers})")
+        if r.get("description"):
+            out.print(f"  {r['description']}")
+
+
+def main() -> None:
+    """Console entry point: one-line errors, no tracebacks, non-zero exit."""
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    try:
+        app()
+    except XNeuronError as exc:
+        err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        err.print("interrupted; what was written is kept, rerun the same command to resume", soft_wrap=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,197 @@
+"""Step 5, ``edit``: the value e to add to the X-neuron's activation so that the agent does the target.
+
+The edit is on from step ``start`` for ``duration`` steps of each evaluation episode and adds e to the
+neuron's original activation at every one of those steps (it never overwrites it). Its achieved change is
+the mean over those steps and episodes of (edited - unedited) attributes, in the attributes' own units,
+which is what a target's ``delta`` asks for. The search starts from the paper's linear-response estimate
+ê = i · ||delta_target|| / I_n (docs/method.md says why) and refines e by closed-loop edited runs, branched
+from the recorded episodes' exact state at ``start``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from xneuron_cli.config import EditConfig, Target, validated
+from xneuron_cli.envs import Env
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.intervene import branch
+from xneuron_cli.locate import locate, target_vector
+from xneuron_cli.neurons import flat_index
+from xneuron_cli.policies import Policy
+from xneuron_cli.session import Progress, open_from_store, replay
+from xneuron_cli.store import Store, to_jsonable
+
+DEFAULT_DURATION = 10
+
+
+def estimate(magnitude: float, target: np.ndarray, impact_n: float) -> float:
+    """The paper's linear-response estimate ê = i · ||delta_target||_2 / I_n."""
+    return float(magnitude * np.linalg.norm(target) / impact_n)
+
+
+@dataclass
+class Evaluation:
+    value: float
+    change: np.ndarray  # (M,) mean change over the edit window and episodes
+    traces: np.ndarray  # (E, duration, M) edited attributes
+    ended: int  # evaluation episodes the env ended during the edit
+
+
+class EditRunner:
+    """Evaluates an edit value on fixed recorded episodes, branching each from its snapshot at ``start``."""
+
+    def __init__(self, env: Env, policy: Policy, rollout, episodes: list[int], start: int, duration: int, neuron: int):
+        self.env, self.policy, self.neuron, self.duration = env, policy, neuron, duration
+        self.snapshots, baselines = [], []
+        for s in episodes:
+            snaps = replay(
+                env, int(rollout["episode_seeds"][s]), rollout["actions"][s], rollout["observations"][s], start, {start}
+            )
+            self.snapshots.append(snaps[start])
+            baselines.append(rollout["attributes"][s, start : start + duration])
+        self.baselines = np.stack(baselines)
+
+    def __call__(self, value: float) -> Evaluation:
+        offset = np.zeros(self.policy.n_neurons, np.float32)
+        offset[self.neuron] = value
+        traces, ended = [], 0
+        for snap in self.snapshots:
+            trace, was_ended = branch(self.env, self.policy, snap, offset, self.duration, every_step=True)
+            ended += int(was_ended)
+            traces.append(trace)
+        traces_arr = np.stack(traces)
+        return Evaluation(value, (traces_arr - self.baselines).mean(axis=(0, 1)), traces_arr, ended)
+
+
+def share(change: np.ndarray, target: np.ndarray) -> float:
+    """The share of the target achieved along its direction: <change, target> / ||target||^2."""
+    return float(change @ target / (target @ target))
+
+
+def fine_tune(
+    evaluate: Callable[[float], Evaluation], target: np.ndarray, start_value: float, max_iterations: int, tolerance: float
+) -> list[Evaluation]:
+    """Search e on the whole real line so that the achieved change reaches the target along its direction.
+
+    From ê, each step solves share(e) = 1 on the secant through the last two evaluations (a proportional
+    step, e / share, at the first), so a closed loop that answers the other way flips the sign of e. A step
+    grows e at most fourfold; a value that achieves nothing is doubled. Stops when |share - 1| <= tolerance
+    or the budget is spent.
+    """
+    history: list[Evaluation] = []
+    value = start_value
+    for _ in range(max_iterations):
+        history.append(evaluate(value))
+        if abs(share(history[-1].change, target) - 1.0) <= tolerance:
+            break
+        value = _next_value(history, target)
+        if any(np.isclose(value, h.value, rtol=1e-6, atol=0.0) for h in history):
+            break
+    return history
+
+
+def _next_value(history: list[Evaluation], target: np.ndarray) -> float:
+    value, now = history[-1].value, share(history[-1].change, target)
+    proposal = value / now if abs(now) > 0.05 else value * 2.0
+    if len(history) >= 2:
+        before = share(history[-2].change, target)
+        if abs(now - before) > 1e-9:
+            proposal = value + (1.0 - now) * (value - history[-2].value) / (now - before)
+    limit = 4.0 * max(abs(h.value) for h in history)
+    return float(np.clip(proposal, -limit, limit))
+
+
+def _best(history: list[Evaluation], target: np.ndarray) -> Evaluation:
+    """The evaluation closest to the whole target vector, side effects included."""
+    return min(history, key=lambda ev: float(np.sum((ev.change - target) ** 2)))
+
+
+def edit(
+    store: Store,
+    target: Target | None = None,
+    neuron: str | None = None,
+    value: float | None = None,
+    start: int | None = None,
+    duration: int | None = None,
+    episodes: int | None = None,
+    max_iterations: int = 12,
+    tolerance: float = 0.1,
+    force: bool = False,
+    policy: str | None = None,
+    progress: Progress | None = None,
+) -> tuple[dict, str]:
+    """Find (or apply) an edit into ``store/edit/<name>``. Returns the result and its status."""
+    rollout = store.group("rollout")
+    names, attrs = rollout.attrs["neuron_names"], rollout.attrs["attribute_names"]
+    if target is None and (neuron is None or value is None):
+        raise XNeuronError("edit needs --target FILE, or both --neuron L:i and --value E to apply a given edit")
+    vector = target_vector(target, attrs, rollout.attrs["config"]["env"]) if target else None
+    if neuron is None:
+        located = store.root.get(f"locate/{target.name}")
+        result = located.attrs["result"] if located is not None and located.attrs.get("complete") else locate(store, target)[0]
+        neuron = result["candidates"][0]["neuron"]
+    index = flat_index(neuron, rollout.attrs["layer_sizes"])
+    steps = rollout.attrs["config"]["steps"]
+    start = steps // 4 if start is None else start
+    duration = min(DEFAULT_DURATION, steps - start) if duration is None else duration
+    if start + duration > steps:
+        raise XNeuronError(f"--start {start} + --duration {duration} runs past the {steps}-step episodes; shorten them")
+    lengths = rollout["length"][:]
+    usable = [s for s in range(len(lengths)) if lengths[s] >= start + duration]
+    wanted = min(len(lengths), 4) if episodes is None else episodes
+    if not usable:
+        raise XNeuronError(f"no recorded episode lasts {start + duration} steps; use an earlier --start or shorter --duration")
+    config = validated(
+        EditConfig, target=target.delta if target else None, neuron=neuron, value=value, start=start, duration=duration,
+        episodes=wanted, max_iterations=max_iterations, tolerance=tolerance,
+    )  # fmt: skip
+    step = f"edit/{target.name if target else 'manual-' + neuron.replace(':', '-')}"
+    upstream = store.root["intervene"].attrs["config"] if "intervene" in store.root else None
+    group, status = store.begin(step, {**config.model_dump(), "intervene": upstream}, force)
+    if status == "cached":
+        return group.attrs["result"], status
+    env, pol = open_from_store(store, policy)
+    try:
+        runner = EditRunner(env, pol, rollout, usable[:wanted], start, duration, index)
+
+        def evaluate(v: float) -> Evaluation:
+            ev = runner(v)
+            if progress:
+                progress(1)
+            return ev
+
+        guess = None
+        if value is not None:
+            history = [evaluate(value)]
+        else:
+            interp = store.group("interpret")
+            guess = estimate(store.group("intervene").attrs["magnitude"], vector, float(interp["impact"][index]))
+            history = fine_tune(evaluate, vector, guess, max_iterations, tolerance)
+        best = _best(history, vector) if vector is not None else history[0]
+        result = to_jsonable(
+            {
+                "target": target.name if target else None,
+                "neuron": neuron,
+                "index": index,
+                "estimate": guess,
+                "value": best.value,
+                "iterations": 0 if value is not None else len(history),
+                "target_change": dict(zip(attrs, vector)) if vector is not None else None,
+                "achieved_change": dict(zip(attrs, best.change)),
+                "start": start,
+                "duration": duration,
+                "episodes": len(runner.snapshots),
+                "ended_during_edit": best.ended,
+                "history": [{"value": h.value, "change": dict(zip(attrs, h.change))} for h in history],
+            }
+        )
+        store.array(group, "trace_edited", best.traces.shape, best.traces.shape, "float64", np.nan)[...] = best.traces
+        store.array(group, "trace_baseline", runner.baselines.shape, runner.baselines.shape, "float64", np.nan)[...] = runner.baselines
+        store.complete(step, result=result)
+        return result, "new"
+    finally:
+        env.close()

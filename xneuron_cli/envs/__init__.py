@@ -1,0 +1,67 @@
+"""Environment registry: ``metadrive-like`` and ``gym:<ID>`` become an xneuron :class:`Env`."""
+
+from __future__ import annotations
+
+import os
+import warnings
+from typing import Any
+
+from xneuron_cli.envs.base import Env
+from xneuron_cli.errors import XNeuronError
+
+#: Envs ``xneuron envs`` describes by default, with the kwargs they are used with.
+KNOWN: dict[str, dict[str, Any]] = {
+    "metadrive-like": {"kwargs": {}},
+    "gym:Walker2d-v5": {"kwargs": {}},
+    "gym:Ant-v4": {"kwargs": {"use_contact_forces": True}},
+    "gym:HalfCheetah-v5": {"kwargs": {}},
+    "gym:BipedalWalker-v3": {"kwargs": {}},
+}
+
+
+def make_env(spec: str, kwargs: dict[str, Any] | None = None) -> Env:
+    """Build the env named by ``spec``: ``metadrive-like`` or ``gym:<ID>`` (any gymnasium id)."""
+    kwargs = dict(kwargs or {})
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    if spec == "metadrive-like":
+        from xneuron_cli.envs.driving import make_env as make_driving
+        from xneuron_cli.envs.driving_adapter import DrivingEnv
+
+        try:
+            return DrivingEnv(make_driving(**kwargs), spec)
+        except TypeError as exc:
+            raise XNeuronError(f"bad --env-kwargs for metadrive-like: {exc}") from None
+    if spec.startswith("gym:"):
+        return _make_gym(spec, spec[4:], kwargs)
+    raise XNeuronError(f"unknown env {spec!r}; use metadrive-like or gym:<ID> (e.g. gym:Walker2d-v5); `xneuron envs` lists them")
+
+
+def _make_gym(spec: str, env_id: str, kwargs: dict[str, Any]) -> Env:
+    import gymnasium as gym
+
+    from xneuron_cli.envs.replay_env import Box2DWalkerEnv, ReplayEnv
+
+    def factory() -> Any:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return gym.make(env_id, **kwargs).unwrapped
+
+    try:
+        gym_env = factory()
+    except gym.error.Error as exc:
+        raise XNeuronError(f"cannot make gymnasium env {env_id!r}: {str(exc).splitlines()[0]}") from None
+    except (TypeError, ValueError) as exc:
+        raise XNeuronError(f"bad --env-kwargs for {env_id}: {exc}") from None
+    except ImportError as exc:
+        raise XNeuronError(f"{env_id} needs a package that is not installed: {exc}") from None
+    try:
+        if hasattr(gym_env, "model") and hasattr(gym_env, "data"):
+            from xneuron_cli.envs.mujoco_env import MujocoEnv
+
+            return MujocoEnv(gym_env, spec)
+        gym_env.close()
+        if "box2d" in type(gym_env).__module__ and "Walker" in type(gym_env).__name__:
+            return Box2DWalkerEnv(factory, spec)
+        return ReplayEnv(factory, spec)
+    except ValueError as exc:
+        raise XNeuronError(str(exc)) from None

@@ -1,0 +1,60 @@
+"""What xneuron needs from an environment: steps, kinematic attributes, and exact branching.
+
+An :class:`Env` wraps one gymnasium env. Besides ``reset``/``step`` it names the attributes it measures and
+can ``snapshot``/``restore`` its exact simulator state, which ``intervene`` and ``edit`` use to branch
+counterfactual futures from a moment of a recorded episode without re-running the episode.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+class Env:
+    """Base adapter. Subclasses set ``attribute_names``/``attribute_units`` and implement the four hooks."""
+
+    name: str
+    attribute_names: list[str]
+    attribute_units: list[str]
+
+    def __init__(self, gym_env: Any, name: str) -> None:
+        self.env = gym_env
+        self.name = name
+        space = gym_env.action_space
+        if not hasattr(space, "low") or len(space.shape) != 1:
+            raise ValueError(f"{name} has a {type(space).__name__} action space; xneuron needs a continuous Box")
+        self.action_low = np.asarray(space.low, np.float32)
+        self.action_high = np.asarray(space.high, np.float32)
+        self.observation_size = int(np.prod(gym_env.observation_space.shape))
+
+    def reset(self, seed: int) -> np.ndarray:
+        obs, _ = self.env.reset(seed=int(seed))
+        return np.asarray(obs, np.float32).ravel()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
+        """One step; ``done`` is the env's own termination (time limits are xneuron's, via ``--steps``)."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return np.asarray(obs, np.float32).ravel(), float(reward), bool(terminated or truncated), info
+
+    def attributes(self) -> np.ndarray:
+        """The kinematic attributes after the last step, float64, in ``attribute_names`` order."""
+        raise NotImplementedError
+
+    def snapshot(self) -> Any:
+        """The exact simulator state now, restorable any number of times."""
+        raise NotImplementedError
+
+    def restore(self, state: Any) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self.env.close()
+
+    def describe(self) -> dict:
+        return {
+            "attributes": [{"name": n, "unit": u} for n, u in zip(self.attribute_names, self.attribute_units)],
+            "observation_size": self.observation_size,
+            "action_size": int(self.action_low.size),
+        }

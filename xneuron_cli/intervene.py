@@ -1,0 +1,121 @@
+"""Step 2, ``intervene``: the causal effect of a one-step intervention on each neuron.
+
+For each episode s, R moments t0 are drawn (seeded). At each t0 the simulator's exact state is restored
+and, for each neuron n, the intervention i is added to h_n at t0 only; the env then runs on with the
+unedited policy and ``delta[s, r, n, m] = sum_{t=t0}^{t0+w} (â_{n,m}^t - a_m^t)`` is recorded against the
+rollout's own attributes. A zero intervention therefore gives exactly zero. Episodes are the unit of work:
+each writes its own chunk and is marked done after it, so an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from xneuron_cli.config import InterveneConfig, validated
+from xneuron_cli.envs import Env
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.policies import Policy
+from xneuron_cli.session import Progress, open_from_store, replay
+from xneuron_cli.store import Store
+
+#: The default intervention is this many times the mean |activation| of the rollout (the paper: "an order
+#: of magnitude larger than activation values").
+DEFAULT_MAGNITUDE_FACTOR = 10.0
+
+
+def draw_moments(seed: int, episode: int, length: int, window: int, repeats: int) -> np.ndarray:
+    """R sorted moments t0 in [0, length - 1 - window], distinct when the episode allows it."""
+    valid = length - window
+    rng = np.random.default_rng([seed, episode])
+    return np.sort(rng.choice(valid, size=repeats, replace=repeats > valid)).astype(np.int64)
+
+
+def branch(
+    env: Env, policy: Policy, snapshot: tuple, offset: np.ndarray | None, steps: int, every_step: bool
+) -> tuple[np.ndarray, bool]:
+    """Restore ``snapshot`` and run ``steps`` steps with ``offset`` added at the first step (or every step).
+
+    Returns the attributes ``(steps, M)`` and whether the env ended the episode; after it ends, its last
+    attributes are held (an agent that crashed stays where it crashed).
+    """
+    state, obs = snapshot
+    env.restore(state)
+    out = np.empty((steps, len(env.attribute_names)))
+    for k in range(steps):
+        action, _ = policy.act(obs, offset if (k == 0 or every_step) else None)
+        obs, _, done, _ = env.step(action)
+        out[k] = env.attributes()
+        if done:
+            out[k + 1 :] = out[k]
+            return out, True
+    return out, False
+
+
+def intervene_episode(
+    env: Env, policy: Policy, rollout, s: int, moments: np.ndarray, magnitude: float, window: int, progress: Progress | None
+) -> np.ndarray:
+    """``delta`` for one episode: ``(R, N, M)`` window sums of attribute deviations."""
+    seed = int(rollout["episode_seeds"][s])
+    actions, observations = rollout["actions"][s], rollout["observations"][s]
+    attributes = rollout["attributes"][s]
+    snapshots = replay(env, seed, actions, observations, int(moments.max()), set(moments.tolist()))
+    n = policy.n_neurons
+    delta = np.empty((len(moments), n, len(env.attribute_names)))
+    offset = np.zeros(n, np.float32)
+    for r, t0 in enumerate(moments):
+        baseline = attributes[t0 : t0 + window + 1]
+        for j in range(n):
+            offset[j] = magnitude
+            attributes_nm, _ = branch(env, policy, snapshots[int(t0)], offset, window + 1, every_step=False)
+            delta[r, j] = (attributes_nm - baseline).sum(axis=0)
+            offset[j] = 0.0
+        if progress:
+            progress(n)
+    return delta
+
+
+def intervene(
+    store: Store,
+    magnitude: float | None = None,
+    window: int = 1,
+    repeats: int = 4,
+    seed: int = 0,
+    force: bool = False,
+    policy: str | None = None,
+    progress: Progress | None = None,
+    on_start=None,
+) -> str:
+    """Fill ``store/intervene``. Returns ``"cached"``, ``"resumed"`` or ``"new"``."""
+    config = validated(InterveneConfig, magnitude=magnitude, window=window, repeats=repeats, seed=seed)
+    rollout = store.group("rollout")
+    lengths = rollout["length"][:]
+    steps = rollout.attrs["config"]["steps"]
+    if window >= steps:
+        raise XNeuronError(f"--window {window} is not shorter than the episodes ({steps} steps); use a window below {steps}")
+    usable = lengths > window
+    if not usable.any():
+        raise XNeuronError(f"every episode ends within {window} steps; use a smaller --window or longer episodes")
+    group, status = store.begin("intervene", config.model_dump(), force)
+    if status == "cached":
+        return status
+    resolved = magnitude if magnitude is not None else DEFAULT_MAGNITUDE_FACTOR * rollout.attrs["mean_abs_activation"]
+    env, pol = open_from_store(store, policy)
+    try:
+        s_count, n, m = len(lengths), pol.n_neurons, len(env.attribute_names)
+        delta = store.array(group, "delta", (s_count, repeats, n, m), (1, repeats, n, m), "float64", np.nan)
+        t0 = store.array(group, "t0", (s_count, repeats), (1, repeats), "int64", -1)
+        done = store.array(group, "done", (s_count,), (1,), "bool", False)
+        finished = done[:]
+        if on_start:
+            on_start(total=int(usable.sum()) * repeats * n, already=int((finished & usable).sum()) * repeats * n)
+        for s in range(s_count):
+            if finished[s] or not usable[s]:
+                continue
+            moments = draw_moments(seed, s, int(lengths[s]), window, repeats)
+            delta[s] = intervene_episode(env, pol, rollout, s, moments, resolved, window, progress)
+            t0[s] = moments
+            done[s] = True
+        store.complete("intervene", magnitude=float(resolved), episodes_used=int(usable.sum()))
+        return "resumed" if status == "resume" else "new"
+    finally:
+        env.close()

@@ -1,0 +1,83 @@
+"""Step 4, ``locate``: the X-neuron whose preference best matches a desired change of attributes.
+
+Candidates are {n : I_n > alpha, P_n > beta} (Eq. 5); among them the X-neuron minimises
+sum_m (P_{n,m} - t_m)^2 with t = delta_target / sum_j |delta_target_j|. Attributes the target does not
+name want no change.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from xneuron_cli.config import LocateConfig, Target, validated
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.store import Store, to_jsonable
+
+#: Default alpha, as a share of the largest Impact Factor: the paper gives no value, and I_n carries the
+#: attributes' units, so an absolute default could not fit every env.
+DEFAULT_ALPHA_SHARE = 0.1
+
+
+def target_vector(target: Target, attribute_names: list[str], env: str) -> np.ndarray:
+    """The target's desired change in the store's attribute order; unnamed attributes want 0."""
+    if target.env and target.env != env:
+        raise XNeuronError(f"target {target.name} is for env {target.env} but the store's env is {env}; use a target for {env}")
+    unknown = [a for a in target.delta if a not in attribute_names]
+    if unknown:
+        shown = ", ".join(attribute_names[:12]) + (", ..." if len(attribute_names) > 12 else "")
+        raise XNeuronError(f"target {target.name} names unknown attribute {unknown[0]!r}; {env} has: {shown}")
+    vector = np.array([target.delta.get(a, 0.0) for a in attribute_names])
+    if not np.abs(vector).sum() > 0:
+        raise XNeuronError(f"target {target.name} asks for no change at all; give at least one non-zero delta")
+    return vector
+
+
+def distances(pref: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """sum_m (P_{n,m} - t_m)^2 for every neuron, t the L1-normalised target."""
+    t = target / np.abs(target).sum()
+    return ((pref - t) ** 2).sum(axis=1)
+
+
+def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: float, beta: float) -> np.ndarray:
+    """Eq. 5 candidates, nearest first (ties broken by the smaller flat index)."""
+    candidates = np.flatnonzero((impact > alpha) & (pref_factor > beta))
+    return candidates[np.argsort(dist[candidates], kind="stable")]
+
+
+def locate(
+    store: Store, target: Target, alpha: float | None = None, beta: float = 0.1, top: int = 10, force: bool = False
+) -> tuple[dict, str]:
+    """Rank the X-neuron candidates for ``target`` into ``store/locate/<name>``. Returns the result and status."""
+    config = validated(LocateConfig, target=target.delta, alpha=alpha, beta=beta, top=top)
+    interp, rollout = store.group("interpret"), store.group("rollout")
+    names = rollout.attrs["neuron_names"]
+    vector = target_vector(target, rollout.attrs["attribute_names"], rollout.attrs["config"]["env"])
+    step = f"locate/{target.name}"
+    group, status = store.begin(step, {**config.model_dump(), "interpret": interp.attrs["config"]}, force)
+    if status == "cached":
+        return group.attrs["result"], status
+    imp, pf, pref = interp["impact"][:], interp["preference_factor"][:], interp["preference"][:]
+    alpha_used = DEFAULT_ALPHA_SHARE * float(imp.max()) if alpha is None else alpha
+    dist = distances(pref, vector)
+    ranked = rank(imp, pf, dist, alpha_used, beta)
+    if ranked.size == 0:
+        store.remove(step)
+        raise XNeuronError(
+            f"no neuron has I_n > {alpha_used:.4g} and P_n > {beta}; lower --alpha or --beta "
+            f"(the largest I_n is {imp.max():.4g}, the largest P_n {pf.max():.3g})"
+        )
+    result = {
+        "target": target.name,
+        "alpha": alpha_used,
+        "beta": beta,
+        "n_candidates": int(ranked.size),
+        "candidates": [
+            {"neuron": names[n], "index": int(n), "distance": dist[n], "impact": imp[n], "preference_factor": pf[n]}
+            for n in ranked[:top]
+        ],
+    }
+    result = to_jsonable(result)
+    store.array(group, "ranking", ranked.shape, ranked.shape, "int64", -1)[...] = ranked
+    store.array(group, "distance", dist.shape, dist.shape, "float64", np.nan)[...] = dist
+    store.complete(step, result=result, target_delta=target.delta)
+    return result, "new"

@@ -1,0 +1,38 @@
+"""Neuron naming: hidden units after their activation, named ``L:i`` and flat-indexed layer by layer.
+
+Layer ``L`` counts hidden layers from 0 (the first hidden layer of the actor); ``i`` is the unit's index
+within the layer. The flat index of ``L:i`` is ``sum(layer_sizes[:L]) + i``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from xneuron_cli.errors import XNeuronError
+
+
+def neuron_names(layer_sizes: Sequence[int]) -> list[str]:
+    """All neuron names in flat-index order."""
+    return [f"{layer}:{i}" for layer, size in enumerate(layer_sizes) for i in range(size)]
+
+
+def flat_index(name: str, layer_sizes: Sequence[int]) -> int:
+    """The flat index of neuron ``L:i``; a one-line error if the name is malformed or out of range."""
+    try:
+        layer_text, unit_text = name.split(":")
+        layer, unit = int(layer_text), int(unit_text)
+    except ValueError:
+        raise XNeuronError(f"neuron {name!r} is not of the form L:i (layer:index), e.g. 0:17") from None
+    if not 0 <= layer < len(layer_sizes) or not 0 <= unit < layer_sizes[layer]:
+        shape = ", ".join(f"layer {k}: 0..{s - 1}" for k, s in enumerate(layer_sizes))
+        raise XNeuronError(f"neuron {name!r} does not exist; this policy has {shape}")
+    return sum(layer_sizes[:layer]) + unit
+
+
+def neuron_name(index: int, layer_sizes: Sequence[int]) -> str:
+    """The ``L:i`` name of a flat index."""
+    for layer, size in enumerate(layer_sizes):
+        if index < size:
+            return f"{layer}:{index}"
+        index -= size
+    raise XNeuronError(f"neuron index out of range; this policy has {sum(layer_sizes)} neurons")

@@ -1,0 +1,78 @@
+"""Policy loading: a bundled name or a file path becomes a hooked :class:`Policy`."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.policies.base import Policy
+from xneuron_cli.policies.loaders import load_rllib_npz, load_sb3, load_torchscript
+
+DATA = Path(__file__).parent / "data"
+
+#: Bundled policies: name -> (file under policies/data, env it drives, one-line description).
+BUNDLED: dict[str, tuple[str, str, str]] = {
+    "metadrive-like": (
+        "metadrive-like.zip",
+        "metadrive-like",
+        "PPO 2x128 tanh, trained in light traffic; keeps its lane, never changes lanes on its own",
+    ),
+}
+
+
+def resolve(spec: str) -> Path:
+    """The file behind a bundled name or a path."""
+    if spec in BUNDLED:
+        return DATA / BUNDLED[spec][0]
+    path = Path(spec)
+    if not path.exists():
+        names = ", ".join(BUNDLED)
+        raise XNeuronError(f"policy {spec!r} is neither a bundled policy ({names}) nor an existing file")
+    if path.is_dir():
+        raise XNeuronError(f"policy {spec!r} is a directory; pass a .zip, .pt or .npz file")
+    return path
+
+
+def load_policy(spec: str, action_low: np.ndarray, action_high: np.ndarray) -> Policy:
+    """Load ``spec`` (bundled name, SB3 ``.zip``, TorchScript ``.pt``/``.pth``/``.ts``, or RLlib ``.npz``).
+
+    The env's action bounds are needed because npz and TorchScript files do not carry them.
+    """
+    path = resolve(spec)
+    if path.suffix == ".npz":
+        policy = load_rllib_npz(path, action_low, action_high)
+    elif zipfile.is_zipfile(path) and _is_sb3_zip(path):
+        policy = load_sb3(path, action_low, action_high)
+    elif path.suffix in (".pt", ".pth", ".ts", ".jit") or zipfile.is_zipfile(path):
+        policy = load_torchscript(path, action_low, action_high)
+    else:
+        raise XNeuronError(f"{path}: unknown policy format; use an SB3 .zip, a TorchScript .pt, or an RLlib actor .npz")
+    if spec in BUNDLED:
+        policy.source = spec
+    return policy
+
+
+def _is_sb3_zip(path: Path) -> bool:
+    with zipfile.ZipFile(path) as archive:
+        return "data" in archive.namelist() and "policy.pth" in archive.namelist()
+
+
+def bundled_info() -> list[dict]:
+    """What ``xneuron policies`` lists: name, env, description, whether the weights are present."""
+    rows = []
+    for name, (file, env, description) in BUNDLED.items():
+        meta = DATA / Path(file).with_suffix(".json").name
+        rows.append(
+            {
+                "name": name,
+                "env": env,
+                "description": description,
+                "present": (DATA / file).exists(),
+                "evaluation": json.loads(meta.read_text()).get("evaluation") if meta.exists() else None,
+            }
+        )
+    return rows

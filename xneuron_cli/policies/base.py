@@ -1,0 +1,121 @@
+"""A policy as xneuron sees it: an MLP actor whose hidden units, after their activation, are the neurons.
+
+Interventions and edits are forward hooks on the activation modules: they add an offset to the
+activation and record it, and never touch the policy's own code (as in TransformerLens / nnsight).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from xneuron_cli.neurons import neuron_names
+
+ACTIVATION_TYPES = (nn.Tanh, nn.ReLU, nn.ELU, nn.LeakyReLU, nn.GELU, nn.SiLU, nn.Sigmoid, nn.Softplus, nn.Mish)
+
+
+def hidden_activations(modules: list[nn.Module]) -> list[nn.Module]:
+    """The activation modules that feed another Linear layer (an output squash such as TD3's Tanh is not a neuron)."""
+    last_linear = max((k for k, m in enumerate(modules) if isinstance(m, nn.Linear)), default=-1)
+    return [m for k, m in enumerate(modules[:last_linear]) if isinstance(m, ACTIVATION_TYPES)]
+
+
+def file_fingerprint(path: Path) -> str:
+    """sha256 of the policy file: the store records it so a step run with other weights is refused."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+class Policy:
+    """A deterministic MLP actor with hooked hidden activations.
+
+    ``forward`` maps a float32 observation batch to the raw network action; ``postprocess`` maps that to
+    the env's action (clip or unscale to the action bounds), as the policy's own library would.
+    """
+
+    def __init__(
+        self,
+        activations: list[nn.Module],
+        forward: Callable[[torch.Tensor], torch.Tensor],
+        postprocess: Callable[[np.ndarray], np.ndarray],
+        obs_size: int,
+        act_size: int,
+        kind: str,
+        source: str,
+        fingerprint: str,
+    ) -> None:
+        # xneuron's forwards are batch-1 MLP calls: intra-op threads cost far more than they give (measured
+        # 4.1 ms vs 0.12 ms per call on 2 busy cores). XNEURON_TORCH_THREADS overrides.
+        torch.set_num_threads(int(os.environ.get("XNEURON_TORCH_THREADS", "1")))
+        self._forward = forward
+        self._postprocess = postprocess
+        self.obs_size, self.act_size = obs_size, act_size
+        self.kind, self.source, self.fingerprint = kind, source, fingerprint
+        self._offset: torch.Tensor | None = None
+        self._captured: list[torch.Tensor | None] = [None] * len(activations)
+        self._bounds: list[tuple[int, int]] = []
+        for layer, module in enumerate(activations):
+            module.register_forward_hook(self._make_hook(layer))
+        with torch.inference_mode():
+            self._forward(torch.zeros(1, obs_size))
+        sizes = [int(h.shape[-1]) for h in self._captured]  # type: ignore[union-attr]
+        starts = np.cumsum([0, *sizes])
+        self._bounds = [(int(starts[k]), int(starts[k + 1])) for k in range(len(sizes))]
+        self.layer_sizes = sizes
+        self.neuron_names = neuron_names(sizes)
+        self.n_neurons = int(starts[-1])
+
+    def _make_hook(self, layer: int) -> Callable:
+        def hook(module: nn.Module, inputs: tuple, output: torch.Tensor) -> torch.Tensor:
+            if self._offset is not None and self._bounds:
+                lo, hi = self._bounds[layer]
+                output = output + self._offset[:, lo:hi]
+            self._captured[layer] = output
+            return output
+
+        return hook
+
+    def act(self, obs: np.ndarray, offset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Actions and (possibly offset) activations for an observation batch ``(B, obs)`` or one ``(obs,)``.
+
+        ``offset`` ``(B, N)`` or ``(N,)`` is added to the activations, each row its own; ``None`` adds nothing.
+        """
+        single = np.ndim(obs) == 1
+        x = torch.as_tensor(np.atleast_2d(obs), dtype=torch.float32)
+        self._offset = None if offset is None else torch.as_tensor(np.atleast_2d(offset), dtype=torch.float32)
+        try:
+            with torch.inference_mode():
+                raw = self._forward(x)
+        finally:
+            self._offset = None
+        actions = self._postprocess(raw.numpy().astype(np.float32))
+        acts = torch.cat(self._captured, dim=1).numpy()  # type: ignore[arg-type]
+        return (actions[0], acts[0]) if single else (actions, acts)
+
+    def describe(self) -> dict:
+        """What the store records about the policy."""
+        return {
+            "source": self.source,
+            "kind": self.kind,
+            "fingerprint": self.fingerprint,
+            "obs_size": self.obs_size,
+            "act_size": self.act_size,
+            "layer_sizes": self.layer_sizes,
+        }
+
+
+def squash_to_bounds(low: np.ndarray, high: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """Map a tanh-squashed action in [-1, 1] to the env's bounds (SB3 ``unscale_action``, RLlib ``unsquash``)."""
+    low, high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+    return lambda a: (low + 0.5 * (a + 1.0) * (high - low)).astype(np.float32)
+
+
+def clip_to_bounds(low: np.ndarray, high: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """Clip an unsquashed action to the env's bounds, as SB3's ``predict`` does for Gaussian policies."""
+    low, high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+    return lambda a: np.clip(a, low, high).astype(np.float32)

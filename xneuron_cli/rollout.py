@@ -1,0 +1,111 @@
+"""Step 1, ``rollout``: run the policy for S episodes of T steps and record activations H and attributes A.
+
+At step t the policy sees observation o_t, its neurons take activations h_t, it acts u_t, and the env's
+attributes a_t are measured after that action. An episode that ends before T leaves NaN behind its length.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from xneuron_cli.config import RolloutConfig, validated
+from xneuron_cli.envs import Env
+from xneuron_cli.policies import Policy
+from xneuron_cli.session import Progress, open_pair
+from xneuron_cli.store import Store
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The env seed of episode ``episode``: independent of how many episodes are run."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+def run_episode(env: Env, policy: Policy, seed: int, steps: int) -> dict[str, np.ndarray]:
+    """One recorded episode, NaN-padded to ``steps`` if the env ends it early."""
+    m, n = len(env.attribute_names), policy.n_neurons
+    out = {
+        "observations": np.full((steps, env.observation_size), np.nan, np.float32),
+        "actions": np.full((steps, policy.act_size), np.nan, np.float32),
+        "activations": np.full((steps, n), np.nan, np.float32),
+        "attributes": np.full((steps, m), np.nan, np.float64),
+        "rewards": np.full(steps, np.nan, np.float64),
+    }
+    obs = env.reset(seed)
+    length = steps
+    for t in range(steps):
+        action, activations = policy.act(obs)
+        out["observations"][t], out["actions"][t], out["activations"][t] = obs, action, activations
+        obs, reward, done, _ = env.step(action)
+        out["attributes"][t], out["rewards"][t] = env.attributes(), reward
+        if done:
+            length = t + 1
+            break
+    out["length"] = np.int64(length)
+    return out
+
+
+def rollout(
+    store: Store,
+    env: str,
+    policy: str,
+    episodes: int,
+    steps: int,
+    seed: int = 0,
+    env_kwargs: dict | None = None,
+    force: bool = False,
+    progress: Progress | None = None,
+) -> str:
+    """Record ``episodes`` episodes into ``store/rollout``. Returns ``"cached"``, ``"resumed"`` or ``"new"``."""
+    sim, pol = open_pair(env, env_kwargs or {}, policy)
+    try:
+        config = validated(
+            RolloutConfig, env=env, env_kwargs=env_kwargs or {}, policy_fingerprint=pol.fingerprint,
+            episodes=episodes, steps=steps, seed=seed,
+        )  # fmt: skip
+        group, status = store.begin("rollout", config.model_dump(), force)
+        if status == "cached":
+            return status
+        group.attrs.update({"policy": pol.source, "policy_info": pol.describe()})
+        arrays = _arrays(store, group, sim, pol, episodes, steps)
+        done = arrays.pop("done")
+        for s in range(episodes):
+            if not done[s]:
+                record = run_episode(sim, pol, episode_seed(seed, s), steps)
+                for name, array in arrays.items():
+                    array[s] = record[name] if name != "episode_seeds" else episode_seed(seed, s)
+                done[s] = True
+            if progress:
+                progress(1)
+        acts = group["activations"][:]
+        store.complete(
+            "rollout",
+            env=env,
+            env_info=sim.describe(),
+            attribute_names=sim.attribute_names,
+            attribute_units=sim.attribute_units,
+            neuron_names=pol.neuron_names,
+            layer_sizes=pol.layer_sizes,
+            mean_abs_activation=float(np.nanmean(np.abs(acts))),
+        )
+        return "resumed" if status == "resume" else "new"
+    finally:
+        sim.close()
+
+
+def _arrays(store: Store, group, env: Env, policy: Policy, s: int, t: int) -> dict:
+    """The rollout arrays, chunked one episode per chunk so episodes are written (and resumed) independently."""
+    m, n, d, a = len(env.attribute_names), policy.n_neurons, env.observation_size, policy.act_size
+    spec = {
+        "observations": ((s, t, d), "float32", np.nan),
+        "actions": ((s, t, a), "float32", np.nan),
+        "activations": ((s, t, n), "float32", np.nan),
+        "attributes": ((s, t, m), "float64", np.nan),
+        "rewards": ((s, t), "float64", np.nan),
+        "length": ((s,), "int64", 0),
+        "episode_seeds": ((s,), "int64", 0),
+        "done": ((s,), "bool", False),
+    }
+    return {
+        name: store.array(group, name, shape, (1, *shape[1:]), dtype, fill)
+        for name, (shape, dtype, fill) in spec.items()
+    }

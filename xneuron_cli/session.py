@@ -1,0 +1,63 @@
+"""Opening the env and policy a store was made with, and checking they fit each other."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from xneuron_cli.envs import Env, make_env
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.policies import Policy, load_policy
+from xneuron_cli.store import Store
+
+#: A progress callback: called with the number of work items just finished.
+Progress = Callable[[int], None]
+
+
+def open_pair(env_spec: str, env_kwargs: dict, policy_spec: str) -> tuple[Env, Policy]:
+    """Make the env and load the policy; refuse a policy whose input size does not match the env."""
+    env = make_env(env_spec, env_kwargs)
+    policy = load_policy(policy_spec, env.action_low, env.action_high)
+    if policy.obs_size != env.observation_size:
+        env.close()
+        raise XNeuronError(
+            f"policy {policy_spec} expects {policy.obs_size} observations but {env_spec} gives {env.observation_size}; "
+            "use the env (and --env-kwargs) the policy was trained on"
+        )
+    return env, policy
+
+
+def open_from_store(store: Store, policy_spec: str | None = None) -> tuple[Env, Policy]:
+    """The env and policy of the store's rollout; ``policy_spec`` overrides a moved policy file (same weights)."""
+    rollout = store.group("rollout")
+    config = rollout.attrs["config"]
+    env, policy = open_pair(config["env"], config["env_kwargs"], policy_spec or rollout.attrs["policy"])
+    if policy.fingerprint != config["policy_fingerprint"]:
+        env.close()
+        raise XNeuronError(
+            f"policy {policy.source} has other weights than the one {store.path} was made with; "
+            "pass --policy with the original file or rerun rollout with --force"
+        )
+    return env, policy
+
+
+def replay(env: Env, seed: int, actions: np.ndarray, observations: np.ndarray, until: int, stops: set[int]) -> dict:
+    """Replay a recorded episode's actions up to step ``until``; snapshot ``(state, obs)`` at each step in ``stops``.
+
+    Each replayed observation must equal the recorded one bit for bit: that is what makes a branch from
+    the snapshot a faithful counterfactual of the recorded episode.
+    """
+    obs = env.reset(seed)
+    snapshots = {}
+    for t in range(until + 1):
+        if not np.array_equal(obs, observations[t]):
+            raise XNeuronError(
+                f"{env.name} did not replay episode seed {seed} exactly at step {t}: the env is not deterministic "
+                "given its seed, so xneuron cannot branch from it"
+            )
+        if t in stops:
+            snapshots[t] = (env.snapshot(), obs)
+        if t < until:
+            obs, _, _, _ = env.step(actions[t])
+    return snapshots
