@@ -178,3 +178,23 @@ def test_bipedal_walker_branches_by_exact_replay(tmp_path, bipedal_npz):
     intervene(store, magnitude=0.0, window=1, repeats=1)
     assert np.all(store.group("intervene")["delta"][:] == 0.0)
     shutil.rmtree(tmp_path / "biped")
+
+
+def test_walker_interpret_locate_edit(walker_store):
+    interpret(walker_store)
+    target = Target(name="speed_up", delta={"vel_x": 0.5})
+    top3, status = locate(walker_store, target, top=3)
+    top5, again = locate(walker_store, target, top=5)
+    assert (status, again) == ("new", "cached")  # --top only trims the stored ranking
+    assert top5["candidates"][:3] == top3["candidates"] and len(top5["candidates"]) == 5
+    # the winner minimises the distance over the Eq. 5 candidates, computed here independently
+    g = walker_store.group("interpret")
+    imp, pf, pref = g["impact"][:], g["preference_factor"][:], g["preference"][:]
+    ok = (imp > 0.02 * imp.max()) & (pf > 0.1)
+    want = np.zeros(pref.shape[1])
+    want[0] = 1.0
+    dist = np.where(ok, ((pref - want) ** 2).sum(axis=1), np.inf)
+    assert top3["candidates"][0]["index"] == int(np.argmin(dist))
+    result, _ = edit(walker_store, target, max_iterations=3)
+    assert result["neuron"] == top3["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 3
+    assert result["value"] in [h["value"] for h in result["history"]]

@@ -59,7 +59,7 @@ def bar(description: str, total: int | None = None):
     columns = (
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
     )  # fmt: skip
-    with Progress(*columns, console=err, transient=False, disable=not err.is_terminal and "CI" in os.environ) as p:
+    with Progress(*columns, console=err, transient=False, disable=not err.is_terminal) as p:
         yield Bar(p, description, total)
 
 
@@ -160,7 +160,7 @@ def interpret(
 def locate(
     store: StoreOpt,
     target: Annotated[Path, typer.Option(help="Target YAML: name, optional env, delta per attribute.")],
-    alpha: Annotated[Optional[float], typer.Option(help="Minimum Impact Factor (default: 0.1 x max I_n).")] = None,
+    alpha: Annotated[Optional[float], typer.Option(help="Minimum Impact Factor (default: 0.02 x max I_n).")] = None,
     beta: Annotated[float, typer.Option(help="Minimum Preference Factor.")] = 0.1,
     top: Annotated[int, typer.Option(help="Candidates to show.")] = 10,
     force: ForceOpt = False,

@@ -37,7 +37,7 @@ class InterveneConfig(_Config):
 
 class LocateConfig(_Config):
     target: dict[str, float]
-    alpha: float | None = Field(default=None, description="minimum I_n; None: 0.1 x max I_n")
+    alpha: float | None = Field(default=None, description="minimum I_n; None: 0.02 x max I_n")
     beta: float = Field(default=0.1, ge=0, le=1)
     top: int = Field(default=10, gt=0)
 

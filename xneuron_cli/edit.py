@@ -19,7 +19,7 @@ from xneuron_cli.config import EditConfig, Target, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.intervene import branch
-from xneuron_cli.locate import locate, target_vector
+from xneuron_cli.locate import locate, ranking, target_vector
 from xneuron_cli.neurons import flat_index
 from xneuron_cli.policies import Policy
 from xneuron_cli.session import Progress, open_from_store, replay
@@ -106,8 +106,13 @@ def _next_value(history: list[Evaluation], target: np.ndarray) -> float:
 
 
 def _best(history: list[Evaluation], target: np.ndarray) -> Evaluation:
-    """The evaluation closest to the whole target vector, side effects included."""
-    return min(history, key=lambda ev: float(np.sum((ev.change - target) ** 2)))
+    """The evaluation whose achieved share of the target is nearest 1: the equation the search solves.
+
+    Side effects on other attributes are reported, not traded against the target: in raw units such a
+    trade would weigh m/s^2 against rad/s, and which neuron has the fewest side effects is what ``locate``
+    already chose.
+    """
+    return min(history, key=lambda ev: abs(share(ev.change, target) - 1.0))
 
 
 def edit(
@@ -131,9 +136,8 @@ def edit(
         raise XNeuronError("edit needs --target FILE, or both --neuron L:i and --value E to apply a given edit")
     vector = target_vector(target, attrs, rollout.attrs["config"]["env"]) if target else None
     if neuron is None:
-        located = store.root.get(f"locate/{target.name}")
-        result = located.attrs["result"] if located is not None and located.attrs.get("complete") else locate(store, target)[0]
-        neuron = result["candidates"][0]["neuron"]
+        ranked = ranking(store, target.name, 1) if store.has(f"locate/{target.name}") else locate(store, target, top=1)[0]
+        neuron = ranked["candidates"][0]["neuron"]
     index = flat_index(neuron, rollout.attrs["layer_sizes"])
     steps = rollout.attrs["config"]["steps"]
     start = steps // 4 if start is None else start

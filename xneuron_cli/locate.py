@@ -14,8 +14,8 @@ from xneuron_cli.errors import XNeuronError
 from xneuron_cli.store import Store, to_jsonable
 
 #: Default alpha, as a share of the largest Impact Factor: the paper gives no value, and I_n carries the
-#: attributes' units, so an absolute default could not fit every env.
-DEFAULT_ALPHA_SHARE = 0.1
+#: attributes' units, so an absolute default could not fit every env. docs/method.md says why 0.02.
+DEFAULT_ALPHA_SHARE = 0.02
 
 
 def target_vector(target: Target, attribute_names: list[str], env: str) -> np.ndarray:
@@ -47,15 +47,23 @@ def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: f
 def locate(
     store: Store, target: Target, alpha: float | None = None, beta: float = 0.1, top: int = 10, force: bool = False
 ) -> tuple[dict, str]:
-    """Rank the X-neuron candidates for ``target`` into ``store/locate/<name>``. Returns the result and status."""
+    """Rank the X-neuron candidates for ``target`` into ``store/locate/<name>``; return the top ``top`` and status.
+
+    The whole ranking is stored, so ``top`` only decides how much of it is returned.
+    """
     config = validated(LocateConfig, target=target.delta, alpha=alpha, beta=beta, top=top)
     interp, rollout = store.group("interpret"), store.group("rollout")
-    names = rollout.attrs["neuron_names"]
     vector = target_vector(target, rollout.attrs["attribute_names"], rollout.attrs["config"]["env"])
     step = f"locate/{target.name}"
-    group, status = store.begin(step, {**config.model_dump(), "interpret": interp.attrs["config"]}, force)
-    if status == "cached":
-        return group.attrs["result"], status
+    settings = config.model_dump(exclude={"top"})
+    group, status = store.begin(step, {**settings, "interpret": interp.attrs["config"]}, force)
+    if status != "cached":
+        _rank_into(store, step, group, target, vector, alpha, beta)
+    return ranking(store, target.name, top), status
+
+
+def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarray, alpha: float | None, beta: float) -> None:
+    interp = store.group("interpret")
     imp, pf, pref = interp["impact"][:], interp["preference_factor"][:], interp["preference"][:]
     alpha_used = DEFAULT_ALPHA_SHARE * float(imp.max()) if alpha is None else alpha
     dist = distances(pref, vector)
@@ -66,18 +74,22 @@ def locate(
             f"no neuron has I_n > {alpha_used:.4g} and P_n > {beta}; lower --alpha or --beta "
             f"(the largest I_n is {imp.max():.4g}, the largest P_n {pf.max():.3g})"
         )
-    result = {
-        "target": target.name,
-        "alpha": alpha_used,
-        "beta": beta,
-        "n_candidates": int(ranked.size),
-        "candidates": [
-            {"neuron": names[n], "index": int(n), "distance": dist[n], "impact": imp[n], "preference_factor": pf[n]}
-            for n in ranked[:top]
-        ],
-    }
-    result = to_jsonable(result)
     store.array(group, "ranking", ranked.shape, ranked.shape, "int64", -1)[...] = ranked
     store.array(group, "distance", dist.shape, dist.shape, "float64", np.nan)[...] = dist
-    store.complete(step, result=result, target_delta=target.delta)
-    return result, "new"
+    store.complete(step, alpha=alpha_used, beta=beta, n_candidates=int(ranked.size), target_delta=target.delta)
+
+
+def ranking(store: Store, name: str, top: int) -> dict:
+    """The stored ranking for target ``name``, best first, as ``locate --json`` prints it."""
+    group, interp = store.group(f"locate/{name}"), store.group("interpret")
+    names = store.group("rollout").attrs["neuron_names"]
+    ranked, dist = group["ranking"][:top], group["distance"][:]
+    imp, pf = interp["impact"][:], interp["preference_factor"][:]
+    candidates = [
+        {"neuron": names[n], "index": int(n), "distance": dist[n], "impact": imp[n], "preference_factor": pf[n]}
+        for n in ranked
+    ]
+    attrs = group.attrs
+    return to_jsonable(
+        {"target": name, "alpha": attrs["alpha"], "beta": attrs["beta"], "n_candidates": attrs["n_candidates"], "candidates": candidates}
+    )

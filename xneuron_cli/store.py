@@ -53,28 +53,44 @@ class Store:
             raise XNeuronError(f"{self.path} is a non-empty directory that is not an xneuron store; pass another --store")
         if fresh and not create:
             raise XNeuronError(f"no store at {self.path}; make one with `xneuron rollout --store {self.path} ...`")
+        self._root: zarr.Group | None = None
+        if not fresh:
+            self._open()
+
+    def _open(self) -> zarr.Group:
+        """Open the store, creating it on first write: a command that fails early leaves no empty store behind."""
+        if self._root is not None:
+            return self._root
+        fresh = not (self.path / "zarr.json").exists()
         try:
-            self.root = zarr.open_group(str(self.path), mode="a", zarr_format=3)
+            self._root = zarr.open_group(str(self.path), mode="a", zarr_format=3)
         except (OSError, ValueError) as exc:
             raise XNeuronError(f"cannot open store {self.path}: {exc}") from None
         if fresh:
-            self.root.attrs.update({"xneuron_format": FORMAT_VERSION, "xneuron_version": __version__})
-        version = self.root.attrs.get("xneuron_format")
+            self._root.attrs.update({"xneuron_format": FORMAT_VERSION, "xneuron_version": __version__})
+        version = self._root.attrs.get("xneuron_format")
         if version != FORMAT_VERSION:
             raise XNeuronError(
                 f"{self.path} has store format {version!r}, this xneuron reads format {FORMAT_VERSION}; "
                 "use the xneuron version that made it or rerun the pipeline into a new store"
             )
+        return self._root
+
+    @property
+    def root(self) -> zarr.Group:
+        return self._open()
 
     def command(self, step: str) -> str:
         return COMMANDS[_top(step)].format(store=self.path)
 
     def has(self, step: str) -> bool:
+        if self._root is None and not (self.path / "zarr.json").exists():
+            return False
         return step in self.root and bool(self.root[step].attrs.get("complete"))
 
     def group(self, step: str) -> zarr.Group:
         """A complete step's group, or a one-line error saying which command makes or resumes it."""
-        if step not in self.root:
+        if not (self.path / "zarr.json").exists() or step not in self.root:
             raise XNeuronError(f"{self.path} has no {step} yet; run `{self.command(step)} ...` first")
         group = self.root[step]
         if not group.attrs.get("complete"):

@@ -1,0 +1,61 @@
+"""Bad input through the real CLI: a one-line error, a non-zero exit, no traceback, and nothing stored lost."""
+
+from __future__ import annotations
+
+import pytest
+
+from helpers import cli, tree_digest
+
+WALKER = "gym:Walker2d-v5"
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory, walker_npz):
+    path = tmp_path_factory.mktemp("bad") / "run"
+    cli("rollout", "--env", WALKER, "--policy", walker_npz, "--episodes", "1", "--steps", "20", "--store", path, check=True)
+    cli("intervene", "--store", path, "--window", "1", "--repeats", "1", check=True)
+    cli("interpret", "--store", path, check=True)
+    return path
+
+
+def cases(store, walker_npz, tmp):
+    good = ["--policy", str(walker_npz), "--episodes", "1", "--steps", "20"]
+    (tmp / "bad.yaml").write_text("name: x\ndelta: {vel_x: 1\n")
+    (tmp / "unknown.yaml").write_text("name: x\ndelta: {speed_of_light: 1}\n")
+    (tmp / "a_file").write_text("not a store")
+    return [
+        (["rollout", "--env", "gym:NoSuchEnv-v0", *good, "--store", store], "cannot make gymnasium env 'NoSuchEnv-v0'"),
+        (["rollout", "--env", "carla", *good, "--store", store], "unknown env 'carla'"),
+        (["rollout", "--env", WALKER, *good, "--env-kwargs", "{density: 2", "--store", store], "--env-kwargs is not valid JSON"),
+        (["rollout", "--env", WALKER, *good, "--env-kwargs", '{"no_such_kwarg": 1}', "--store", store], "bad --env-kwargs"),
+        (["rollout", "--env", WALKER, "--policy", "no-such-policy", "--store", store], "neither a bundled policy"),
+        (
+            ["rollout", "--env", WALKER, *good, "--env-kwargs", '{"exclude_current_positions_from_observation": false}', "--store", store],
+            "expects 17 observations but gym:Walker2d-v5 gives 18",
+        ),
+        (["rollout", "--env", "gym:Ant-v4", *good, "--store", store], "acts in 6 dimensions but the env has 8"),
+        (["rollout", "--env", WALKER, *good[:2], "--episodes", "2", "--steps", "20", "--store", store], "made with another config"),
+        (["rollout", "--env", WALKER, *good[:2], "--episodes", "0", "--store", tmp / "new"], "--episodes: Input should be greater than 0"),
+        (["rollout", "--env", WALKER, *good, "--store", tmp / "a_file"], "is a file, not a directory"),
+        (["intervene", "--store", tmp / "nothing_here"], "no store at"),
+        (["intervene", "--store", store, "--window", "20"], "--window 20 is not shorter than the episodes"),
+        (["intervene", "--store", store, "--window", "2", "--repeats", "1"], "another config (window: 1 stored, 2 now)"),
+        (["locate", "--store", store, "--target", tmp / "bad.yaml"], "malformed YAML at line 3"),
+        (["locate", "--store", store, "--target", tmp / "unknown.yaml"], "unknown attribute 'speed_of_light'"),
+        (["locate", "--store", store, "--target", tmp / "missing.yaml"], "does not exist"),
+        (["edit", "--store", store, "--neuron", "7:1", "--value", "1"], "does not exist; this policy has layer 0"),
+        (["edit", "--store", store], "edit needs --target FILE, or both --neuron"),
+    ]
+
+
+def test_each_bad_input_gets_one_line_and_changes_nothing(store, walker_npz, tmp_path):
+    for args, message in cases(store, walker_npz, tmp_path):
+        before = tree_digest(store)
+        proc = cli(*args)
+        where = f"xneuron {' '.join(map(str, args))}"
+        assert proc.returncode == 1, f"{where}: exit {proc.returncode}\n{proc.stderr}"
+        lines = [line for line in proc.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error: "), f"{where}: {proc.stderr!r}"
+        assert message in lines[0], f"{where}: {lines[0]!r} lacks {message!r}"
+        assert "Traceback" not in proc.stderr + proc.stdout
+        assert tree_digest(store) == before, f"{where} changed the store"
