@@ -31,7 +31,7 @@ demo: $(STAMP)
 
 # Reproduces the bundled driving policy (docs/policies.md has the measured figures).
 train-driver: $(STAMP)
-	$(BIN)/python -m xneuron_cli.training.driver --steps 300000 --seed 0 --out xneuron_cli/policies/data/metadrive-like.zip
+	$(BIN)/python -m xneuron_cli.training.driver --steps 500000 --seed 0 --out xneuron_cli/policies/data/metadrive-like.zip --eval-episodes 20
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

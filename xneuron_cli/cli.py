@@ -16,6 +16,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -246,9 +247,9 @@ def envs(
         return
     for r in rows:
         kw = f" --env-kwargs '{json.dumps(r['kwargs'])}'" if r["kwargs"] else ""
-        attrs = ", ".join(f"{a['name']} [{a['unit']}]" if a["unit"] else a["name"] for a in r["attributes"])
-        out.print(f"[bold]{r['env']}[/bold]{kw}: obs {r['observation_size']}, act {r['action_size']}")
-        out.print(f"  attributes: {attrs}")
+        attrs = ", ".join(f"{a['name']} ({a['unit']})" if a["unit"] else a["name"] for a in r["attributes"])
+        out.print(f"[bold]{escape(r['env'])}[/bold]{escape(kw)}: obs {r['observation_size']}, act {r['action_size']}")
+        out.print(f"  attributes: {escape(attrs)}", highlight=False)
 
 
 @app.command()
