@@ -12,8 +12,8 @@ WALKER = "gym:Walker2d-v5"
 @pytest.fixture(scope="module")
 def store(tmp_path_factory, walker_npz):
     path = tmp_path_factory.mktemp("bad") / "run"
-    cli("rollout", "--env", WALKER, "--policy", walker_npz, "--episodes", "1", "--steps", "20", "--store", path, check=True)
-    cli("intervene", "--store", path, "--window", "1", "--repeats", "1", check=True)
+    cli("rollout", "--env", WALKER, "--policy", walker_npz, "--episodes", "1", "--steps", "20", "--store", path, "--workers", "1", check=True)
+    cli("intervene", "--store", path, "--window", "1", "--repeats", "1", "--workers", "1", check=True)
     cli("interpret", "--store", path, check=True)
     return path
 
@@ -23,12 +23,14 @@ def cases(store, walker_npz, tmp):
     (tmp / "bad.yaml").write_text("name: x\ndelta: {vel_x: 1\n")
     (tmp / "unknown.yaml").write_text("name: x\ndelta: {speed_of_light: 1}\n")
     (tmp / "a_file").write_text("not a store")
+    (tmp / "junk.zip").write_bytes(b"PK\x03\x04 not really a zip")
     return [
         (["rollout", "--env", "gym:NoSuchEnv-v0", *good, "--store", store], "cannot make gymnasium env 'NoSuchEnv-v0'"),
         (["rollout", "--env", "carla", *good, "--store", store], "unknown env 'carla'"),
         (["rollout", "--env", WALKER, *good, "--env-kwargs", "{density: 2", "--store", store], "--env-kwargs is not valid JSON"),
         (["rollout", "--env", WALKER, *good, "--env-kwargs", '{"no_such_kwarg": 1}', "--store", store], "bad --env-kwargs"),
         (["rollout", "--env", WALKER, "--policy", "no-such-policy", "--store", store], "neither a bundled policy"),
+        (["rollout", "--env", WALKER, "--policy", tmp / "junk.zip", "--store", store], "unknown policy format"),
         (
             ["rollout", "--env", WALKER, *good, "--env-kwargs", '{"exclude_current_positions_from_observation": false}', "--store", store],
             "expects 17 observations but gym:Walker2d-v5 gives 18",
@@ -38,6 +40,8 @@ def cases(store, walker_npz, tmp):
         (["rollout", "--env", WALKER, *good[:2], "--episodes", "0", "--store", tmp / "new"], "--episodes: Input should be greater than 0"),
         (["rollout", "--env", WALKER, *good, "--store", tmp / "a_file"], "is a file, not a directory"),
         (["intervene", "--store", tmp / "nothing_here"], "no store at"),
+        (["intervene", "--store", store, "--repeats", "-3"], "--repeats: Input should be greater than 0"),
+        (["intervene", "--store", store, "--window", "-1"], "--window: Input should be greater than or equal to 0"),
         (["intervene", "--store", store, "--window", "20"], "--window 20 is not shorter than the episodes"),
         (["intervene", "--store", store, "--window", "2", "--repeats", "1"], "another config (window: 1 stored, 2 now)"),
         (["locate", "--store", store, "--target", tmp / "bad.yaml"], "malformed YAML at line 3"),
@@ -59,3 +63,55 @@ def test_each_bad_input_gets_one_line_and_changes_nothing(store, walker_npz, tmp
         assert message in lines[0], f"{where}: {lines[0]!r} lacks {message!r}"
         assert "Traceback" not in proc.stderr + proc.stdout
         assert tree_digest(store) == before, f"{where} changed the store"
+
+
+def _mount(*args: str) -> bool:
+    import subprocess
+
+    return subprocess.run(["mount", *args], capture_output=True).returncode == 0
+
+
+def _umount(path) -> None:
+    import subprocess
+
+    subprocess.run(["umount", str(path)], capture_output=True)
+
+
+def test_read_only_store(store, tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    if not (_mount("--bind", str(store), str(ro)) and _mount("-o", "remount,ro,bind", str(ro))):
+        _umount(ro)
+        pytest.skip("cannot make a read-only bind mount here (needs root and mount rights)")
+    try:
+        before = tree_digest(store)
+        proc = cli("intervene", "--store", ro, "--window", "2", "--repeats", "1", "--force")
+        assert proc.returncode == 1 and proc.stderr.strip() == f"error: store {ro} is read-only; pass a writable --store (or copy it elsewhere)"
+        assert tree_digest(store) == before
+    finally:
+        _umount(ro)
+
+
+def test_full_disk_is_one_line_and_keeps_what_was_stored(walker_npz, tmp_path):
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if not _mount("-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)):
+        pytest.skip("cannot mount a small tmpfs here (needs root and mount rights)")
+    try:
+        run = disk / "run"
+        cli("rollout", "--env", WALKER, "--policy", walker_npz, "--episodes", "1", "--steps", "20", "--store", run, "--workers", "1", check=True)
+        rollout_before = tree_digest(run / "rollout")
+        import os
+
+        free = os.statvfs(disk).f_bavail * os.statvfs(disk).f_frsize
+        (disk / "ballast").write_bytes(b"\0" * max(0, free - 16 * 1024))  # leave 16 KiB: less than one delta chunk
+        proc = cli("intervene", "--store", run, "--window", "1", "--repeats", "2", "--workers", "1")
+        assert proc.returncode == 1, proc.stderr
+        assert proc.stderr.strip().startswith("error: no space left on the device holding the store")
+        assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+        assert tree_digest(run / "rollout") == rollout_before
+        (disk / "ballast").unlink()
+        again = cli("intervene", "--store", run, "--window", "1", "--repeats", "2", "--workers", "1", check=True)
+        assert "intervene: " in again.stdout
+    finally:
+        _umount(disk)

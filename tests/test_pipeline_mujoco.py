@@ -127,8 +127,8 @@ def test_interrupted_intervene_resumes_to_identical_arrays(tmp_path, walker_npz)
     args = ["--env", WALKER, "--policy", walker_npz, "--episodes", "4", "--steps", "40", "--seed", "0"]
     full, killed = tmp_path / "full", tmp_path / "killed"
     for store in (full, killed):
-        cli("rollout", *args, "--store", store, check=True)
-    cli("intervene", "--store", full, "--window", "2", "--repeats", "2", check=True)
+        cli("rollout", *args, "--store", store, "--workers", "1", check=True)
+    cli("intervene", "--store", full, "--window", "2", "--repeats", "2", "--workers", "1", check=True)
     proc = subprocess.Popen(
         [sys.executable, "-m", "xneuron_cli.cli", "intervene", "--store", str(killed), "--window", "2", "--repeats", "2"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -142,11 +142,11 @@ def test_interrupted_intervene_resumes_to_identical_arrays(tmp_path, walker_npz)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     finished = zarr.open_array(str(done_path), mode="r")[:]
-    assert 1 <= finished.sum() < 4, "the kill should land mid-run"
+    assert 1 <= finished.sum() < 8, "the kill should land mid-run"
     with pytest.raises(XNeuronError, match="incomplete; rerun"):
         Store(killed).group("intervene")
     again = cli("intervene", "--store", killed, "--window", "2", "--repeats", "2", check=True)
-    assert f"resuming: {int(finished.sum()) * 2 * 512} of {4 * 2 * 512}" in again.stdout
+    assert f"resuming: {int(finished.sum())} of {4 * 2} episode-moments already done" in again.stdout
     for name in ("delta", "t0"):
         np.testing.assert_array_equal(Store(killed).group("intervene")[name][:], Store(full).group("intervene")[name][:])
 
@@ -154,8 +154,8 @@ def test_interrupted_intervene_resumes_to_identical_arrays(tmp_path, walker_npz)
 def test_cli_end_to_end_on_ant(tmp_path, ant_npz):
     store = tmp_path / "ant"
     cli("rollout", "--env", "gym:Ant-v4", "--env-kwargs", json.dumps(ANT_KWARGS), "--policy", ant_npz,
-        "--episodes", "2", "--steps", "60", "--store", store, check=True)  # fmt: skip
-    cli("intervene", "--store", store, "--window", "1", "--repeats", "2", check=True)
+        "--episodes", "2", "--steps", "60", "--store", store, "--workers", "1", check=True)  # fmt: skip
+    cli("intervene", "--store", store, "--window", "1", "--repeats", "2", "--workers", "1", check=True)
     cli("interpret", "--store", store, check=True)
     neurons = json.loads(cli("interpret", "--store", store, "--json", check=True).stdout)["neurons"]
     assert len(neurons) == 512 and neurons[0]["impact"] >= neurons[-1]["impact"]

@@ -34,6 +34,12 @@ err = Console(stderr=True)
 StoreOpt = Annotated[Path, typer.Option("--store", help="Run store (a zarr directory).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace this step (and the steps after it) if its config differs.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON for scripts.")]
+WorkersOpt = Annotated[
+    Optional[int], typer.Option("--workers", help="Local worker processes (default: the number of cores).", min=1)
+]
+SchedulerOpt = Annotated[
+    Optional[str], typer.Option("--scheduler", help="Run the work units on a Dask scheduler, e.g. tcp://127.0.0.1:8786.")
+]
 PolicyOverride = Annotated[
     Optional[str], typer.Option("--policy", help="The rollout's policy file, if it has moved (same weights).")
 ]
@@ -42,26 +48,26 @@ PolicyOverride = Annotated[
 class Bar:
     """A rich progress bar whose total may be set once the work is known."""
 
-    def __init__(self, progress: Progress, description: str, total: int | None) -> None:
-        self.progress = progress
+    def __init__(self, progress: Progress, description: str, total: int | None, unit: str) -> None:
+        self.progress, self.unit = progress, unit
         self.task = progress.add_task(description, total=total)
 
     def start(self, total: int, already: int = 0) -> None:
         self.progress.update(self.task, total=total, completed=already)
         if already:
-            out.print(f"resuming: {already} of {total} units already done")
+            out.print(f"resuming: {already} of {total} {self.unit} already done")
 
     def __call__(self, n: int = 1) -> None:
         self.progress.advance(self.task, n)
 
 
 @contextmanager
-def bar(description: str, total: int | None = None):
+def bar(description: str, total: int | None = None, unit: str = "units"):
     columns = (
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
     )  # fmt: skip
     with Progress(*columns, console=err, transient=False, disable=not err.is_terminal) as p:
-        yield Bar(p, description, total)
+        yield Bar(p, description, total, unit)
 
 
 def _status(step: str, status: str, store: Path) -> None:
@@ -79,6 +85,11 @@ def _store(path: Path, create: bool = False):
     return Store(path, create=create)
 
 
+def _notes(store) -> None:
+    for note in store.notes:
+        out.print(f"note: {note}")
+
+
 def _print_json(value) -> None:
     sys.stdout.write(json.dumps(value, indent=2) + "\n")
 
@@ -93,15 +104,22 @@ def rollout(
     seed: Annotated[int, typer.Option(help="Seed of the episodes.")] = 0,
     env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env, e.g. '{\"density\": 1}'.")] = None,
     force: ForceOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
 ) -> None:
     """Record neuron activations and kinematic attributes over S episodes of T steps."""
     from xneuron_cli.config import parse_env_kwargs
+    from xneuron_cli.parallel import default_workers
     from xneuron_cli.rollout import rollout as run
 
     kwargs = parse_env_kwargs(env_kwargs)
     st = _store(store, create=True)
-    with bar("rollout (episodes)", episodes) as progress:
-        status = run(st, env, policy, episodes, steps, seed, kwargs, force, progress)
+    with bar("rollout (episodes)", episodes, unit="episodes") as progress:
+        status = run(
+            st, env, policy, episodes, steps, seed, kwargs, force, progress,
+            workers or default_workers(), scheduler, on_start=progress.start,
+        )  # fmt: skip
+    _notes(st)
     group = st.group("rollout")
     lengths = group["length"][:]
     _status("rollout", status, store)
@@ -120,13 +138,20 @@ def intervene(
     seed: Annotated[int, typer.Option(help="Seed of the moments t0.")] = 0,
     force: ForceOpt = False,
     policy: PolicyOverride = None,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
 ) -> None:
     """Perturb each neuron for one step at random moments and record how the attributes deviate."""
     from xneuron_cli.intervene import intervene as run
+    from xneuron_cli.parallel import default_workers
 
     st = _store(store)
-    with bar("intervene (branches)") as progress:
-        status = run(st, magnitude, window, repeats, seed, force, policy, progress, on_start=progress.start)
+    with bar("intervene (episode-moments)", unit="episode-moments") as progress:
+        status = run(
+            st, magnitude, window, repeats, seed, force, policy, progress, progress.start,
+            workers or default_workers(), scheduler,
+        )  # fmt: skip
+    _notes(st)
     _status("intervene", status, store)
     out.print(f"intervention i = {st.group('intervene').attrs['magnitude']:.4g}, window w = {window}, repeats R = {repeats}")
 
@@ -296,6 +321,17 @@ def main() -> None:
         app()
     except XNeuronError as exc:
         err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except OSError as exc:
+        from xneuron_cli.store import disk_full
+
+        if not disk_full(exc):
+            raise
+        err.print(
+            "error: no space left on the device holding the store; free space or use another --store, "
+            "then rerun the same command to resume (what was written is kept)",
+            markup=False, highlight=False, soft_wrap=True,
+        )  # fmt: skip
         sys.exit(1)
     except KeyboardInterrupt:
         err.print("interrupted; what was written is kept, rerun the same command to resume", soft_wrap=True)

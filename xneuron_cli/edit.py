@@ -155,26 +155,16 @@ def edit(
     )  # fmt: skip
     step = f"edit/{target.name if target else 'manual-' + neuron.replace(':', '-')}"
     upstream = store.root["intervene"].attrs["config"] if "intervene" in store.root else None
-    group, status = store.begin(step, {**config.model_dump(), "intervene": upstream}, force)
-    if status == "cached":
-        return group.attrs["result"], status
-    env, pol = open_from_store(store, policy)
-    try:
-        runner = EditRunner(env, pol, rollout, usable[:wanted], start, duration, index)
-
-        def evaluate(v: float) -> Evaluation:
-            ev = runner(v)
-            if progress:
-                progress(1)
-            return ev
-
-        guess = None
-        if value is not None:
-            history = [evaluate(value)]
-        else:
-            interp = store.group("interpret")
-            guess = estimate(store.group("intervene").attrs["magnitude"], vector, float(interp["impact"][index]))
-            history = fine_tune(evaluate, vector, guess, max_iterations, tolerance)
+    with store.writing(step):
+        group, status = store.begin(step, {**config.model_dump(), "intervene": upstream}, force)
+        if status == "cached":
+            return group.attrs["result"], status
+        env, pol = open_from_store(store, policy)
+        try:
+            runner = EditRunner(env, pol, rollout, usable[:wanted], start, duration, index)
+            history, guess = _search(store, runner, vector, index, value, max_iterations, tolerance, progress)
+        finally:
+            env.close()
         best = _best(history, vector) if vector is not None else history[0]
         result = to_jsonable(
             {
@@ -196,6 +186,21 @@ def edit(
         store.array(group, "trace_edited", best.traces.shape, best.traces.shape, "float64", np.nan)[...] = best.traces
         store.array(group, "trace_baseline", runner.baselines.shape, runner.baselines.shape, "float64", np.nan)[...] = runner.baselines
         store.complete(step, result=result)
-        return result, "new"
-    finally:
-        env.close()
+    return result, "new"
+
+
+def _search(
+    store: Store, runner: EditRunner, vector, index: int, value, max_iterations: int, tolerance: float, progress
+) -> tuple[list[Evaluation], float | None]:
+    """Evaluate a given value, or estimate ê and fine-tune from it. Returns the history and ê."""
+
+    def evaluate(v: float) -> Evaluation:
+        ev = runner(v)
+        if progress:
+            progress(1)
+        return ev
+
+    if value is not None:
+        return [evaluate(value)], None
+    guess = estimate(store.group("intervene").attrs["magnitude"], vector, float(store.group("interpret")["impact"][index]))
+    return fine_tune(evaluate, vector, guess, max_iterations, tolerance), guess

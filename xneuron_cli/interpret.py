@@ -43,14 +43,15 @@ def preference_factor(pref: np.ndarray) -> np.ndarray:
 def interpret(store: Store, force: bool = False) -> str:
     """Fill ``store/interpret`` from ``store/intervene``. Returns ``"cached"`` or ``"new"``."""
     source = store.group("intervene")
-    group, status = store.begin("interpret", {"intervene": source.attrs["config"]}, force)
-    if status == "cached":
-        return status
-    e = effect(source["delta"][:])
-    p = preference(e)
-    for name, values in {"effect": e, "impact": impact(e), "preference": p, "preference_factor": preference_factor(p)}.items():
-        store.array(group, name, values.shape, values.shape, "float64", np.nan)[...] = values
-    store.complete("interpret")
+    with store.writing("interpret"):
+        group, status = store.begin("interpret", {"intervene": source.attrs["config"]}, force)
+        if status == "cached":
+            return status
+        e = effect(source["delta"][:])
+        p = preference(e)
+        for name, values in {"effect": e, "impact": impact(e), "preference": p, "preference_factor": preference_factor(p)}.items():
+            store.array(group, name, values.shape, values.shape, "float64", np.nan)[...] = values
+        store.complete("interpret")
     return "new"
 
 

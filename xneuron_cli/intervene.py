@@ -14,6 +14,7 @@ import numpy as np
 from xneuron_cli.config import InterveneConfig, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
+from xneuron_cli.parallel import cached, run_units
 from xneuron_cli.policies import Policy
 from xneuron_cli.session import Progress, open_from_store, replay
 from xneuron_cli.store import Store
@@ -51,27 +52,37 @@ def branch(
     return out, False
 
 
-def intervene_episode(
-    env: Env, policy: Policy, rollout, s: int, moments: np.ndarray, magnitude: float, window: int, progress: Progress | None
-) -> np.ndarray:
-    """``delta`` for one episode: ``(R, N, M)`` window sums of attribute deviations."""
+def intervene_moment(env: Env, policy: Policy, rollout, s: int, t0: int, magnitude: float, window: int) -> np.ndarray:
+    """``delta[s, r]`` for one moment: the ``(N, M)`` window sums of attribute deviations, one branch per neuron."""
     seed = int(rollout["episode_seeds"][s])
-    actions, observations = rollout["actions"][s], rollout["observations"][s]
-    attributes = rollout["attributes"][s]
-    snapshots = replay(env, seed, actions, observations, int(moments.max()), set(moments.tolist()))
+    snapshot = replay(env, seed, rollout["actions"][s], rollout["observations"][s], t0, {t0})[t0]
+    baseline = rollout["attributes"][s, t0 : t0 + window + 1]
     n = policy.n_neurons
-    delta = np.empty((len(moments), n, len(env.attribute_names)))
+    delta = np.empty((n, len(env.attribute_names)))
     offset = np.zeros(n, np.float32)
-    for r, t0 in enumerate(moments):
-        baseline = attributes[t0 : t0 + window + 1]
-        for j in range(n):
-            offset[j] = magnitude
-            attributes_nm, _ = branch(env, policy, snapshots[int(t0)], offset, window + 1, every_step=False)
-            delta[r, j] = (attributes_nm - baseline).sum(axis=0)
-            offset[j] = 0.0
-        if progress:
-            progress(n)
+    for j in range(n):
+        offset[j] = magnitude
+        attributes_nm, _ = branch(env, policy, snapshot, offset, window + 1, every_step=False)
+        delta[j] = (attributes_nm - baseline).sum(axis=0)
+        offset[j] = 0.0
     return delta
+
+
+def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
+    """Intervene at moment r of episode s and write ``delta[s, r]`` and ``t0[s, r]`` (runs in any process)."""
+    s, r = unit
+    store = Store(store_path, create=False)
+    rollout, group = store.root["rollout"], store.root["intervene"]
+    config = group.attrs["config"]
+    window, repeats = config["window"], config["repeats"]
+    length = int(rollout["length"][s])
+    t0 = int(draw_moments(config["seed"], s, length, window, repeats)[r])
+    env, pol = cached(("intervene", store_path, rollout.attrs["config"]["policy_fingerprint"]), lambda: open_from_store(store))
+    group["delta"][s, r] = intervene_moment(env, pol, rollout, s, t0, group.attrs["magnitude"], window)
+    group["t0"][s, r] = t0
+    Store.sync(group["delta"], (s, r))
+    Store.sync(group["t0"], (s, r))
+    return unit
 
 
 def intervene(
@@ -84,8 +95,14 @@ def intervene(
     policy: str | None = None,
     progress: Progress | None = None,
     on_start=None,
+    workers: int = 1,
+    scheduler: str | None = None,
 ) -> str:
-    """Fill ``store/intervene``. Returns ``"cached"``, ``"resumed"`` or ``"new"``."""
+    """Fill ``store/intervene``. Returns ``"cached"``, ``"resumed"`` or ``"new"``.
+
+    The work units are (episode, moment) pairs, run here, in ``workers`` local processes or on a Dask
+    ``scheduler``; each writes its own chunks, so the arrays are the same bit for bit wherever they ran.
+    """
     config = validated(InterveneConfig, magnitude=magnitude, window=window, repeats=repeats, seed=seed)
     rollout = store.group("rollout")
     lengths = rollout["length"][:]
@@ -95,27 +112,27 @@ def intervene(
     usable = lengths > window
     if not usable.any():
         raise XNeuronError(f"every episode ends within {window} steps; use a smaller --window or longer episodes")
-    group, status = store.begin("intervene", config.model_dump(), force)
-    if status == "cached":
-        return status
-    resolved = magnitude if magnitude is not None else DEFAULT_MAGNITUDE_FACTOR * rollout.attrs["mean_abs_activation"]
-    env, pol = open_from_store(store, policy)
-    try:
-        s_count, n, m = len(lengths), pol.n_neurons, len(env.attribute_names)
-        delta = store.array(group, "delta", (s_count, repeats, n, m), (1, repeats, n, m), "float64", np.nan)
-        t0 = store.array(group, "t0", (s_count, repeats), (1, repeats), "int64", -1)
-        done = store.array(group, "done", (s_count,), (1,), "bool", False)
+    env, pol = open_from_store(store, policy)  # fail early on a moved or changed policy
+    env.close()
+    with store.writing("intervene"):
+        group, status = store.begin("intervene", config.model_dump(), force)
+        if status == "cached":
+            return status
+        resolved = magnitude if magnitude is not None else DEFAULT_MAGNITUDE_FACTOR * rollout.attrs["mean_abs_activation"]
+        group.attrs.update({"magnitude": float(resolved)})
+        s_count, n, m = len(lengths), pol.n_neurons, len(rollout.attrs["attribute_names"])
+        store.array(group, "delta", (s_count, repeats, n, m), (1, 1, n, m), "float64", np.nan)
+        store.array(group, "t0", (s_count, repeats), (1, 1), "int64", -1)
+        done = store.array(group, "done", (s_count, repeats), (1, 1), "bool", False)
         finished = done[:]
+        units = [(s, r) for s in range(s_count) if usable[s] for r in range(repeats)]
+        todo = [u for u in units if not finished[u]]
         if on_start:
-            on_start(total=int(usable.sum()) * repeats * n, already=int((finished & usable).sum()) * repeats * n)
-        for s in range(s_count):
-            if finished[s] or not usable[s]:
-                continue
-            moments = draw_moments(seed, s, int(lengths[s]), window, repeats)
-            delta[s] = intervene_episode(env, pol, rollout, s, moments, resolved, window, progress)
-            t0[s] = moments
-            done[s] = True
+            on_start(total=len(units), already=len(units) - len(todo))
+        for s, r in run_units(intervene_unit, str(store.path), todo, workers, scheduler):
+            done[s, r] = True
+            Store.sync(done, (s, r))
+            if progress:
+                progress(1)
         store.complete("intervene", magnitude=float(resolved), episodes_used=int(usable.sum()))
-        return "resumed" if status == "resume" else "new"
-    finally:
-        env.close()
+    return "resumed" if status == "resume" else "new"

@@ -56,9 +56,10 @@ def locate(
     vector = target_vector(target, rollout.attrs["attribute_names"], rollout.attrs["config"]["env"])
     step = f"locate/{target.name}"
     settings = config.model_dump(exclude={"top"})
-    group, status = store.begin(step, {**settings, "interpret": interp.attrs["config"]}, force)
-    if status != "cached":
-        _rank_into(store, step, group, target, vector, alpha, beta)
+    with store.writing(step):
+        group, status = store.begin(step, {**settings, "interpret": interp.attrs["config"]}, force)
+        if status != "cached":
+            _rank_into(store, step, group, target, vector, alpha, beta)
     return ranking(store, target.name, top), status
 
 

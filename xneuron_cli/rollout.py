@@ -11,6 +11,7 @@ import numpy as np
 from xneuron_cli.config import RolloutConfig, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.policies import Policy
+from xneuron_cli.parallel import cached, run_units
 from xneuron_cli.session import Progress, open_pair
 from xneuron_cli.store import Store
 
@@ -54,42 +55,70 @@ def rollout(
     env_kwargs: dict | None = None,
     force: bool = False,
     progress: Progress | None = None,
+    workers: int = 1,
+    scheduler: str | None = None,
+    on_start=None,
 ) -> str:
-    """Record ``episodes`` episodes into ``store/rollout``. Returns ``"cached"``, ``"resumed"`` or ``"new"``."""
+    """Record ``episodes`` episodes into ``store/rollout``. Returns ``"cached"``, ``"resumed"`` or ``"new"``.
+
+    Episodes are the work units: ``workers`` local processes or a Dask ``scheduler`` run them, each
+    writing its own chunks; the arrays are the same bit for bit wherever they ran.
+    """
     sim, pol = open_pair(env, env_kwargs or {}, policy)
-    try:
-        config = validated(
-            RolloutConfig, env=env, env_kwargs=env_kwargs or {}, policy_fingerprint=pol.fingerprint,
-            episodes=episodes, steps=steps, seed=seed,
-        )  # fmt: skip
+    config = validated(
+        RolloutConfig, env=env, env_kwargs=env_kwargs or {}, policy_fingerprint=pol.fingerprint,
+        episodes=episodes, steps=steps, seed=seed,
+    )  # fmt: skip
+    with store.writing("rollout"):
         group, status = store.begin("rollout", config.model_dump(), force)
         if status == "cached":
+            sim.close()
             return status
-        group.attrs.update({"policy": pol.source, "policy_info": pol.describe()})
+        group.attrs.update(
+            {
+                "policy": pol.source, "policy_info": pol.describe(), "env": env, "env_info": sim.describe(),
+                "attribute_names": sim.attribute_names, "attribute_units": sim.attribute_units,
+                "neuron_names": pol.neuron_names, "layer_sizes": pol.layer_sizes,
+            }
+        )  # fmt: skip
         arrays = _arrays(store, group, sim, pol, episodes, steps)
-        done = arrays.pop("done")
-        for s in range(episodes):
-            if not done[s]:
-                record = run_episode(sim, pol, episode_seed(seed, s), steps)
-                for name, array in arrays.items():
-                    array[s] = record[name] if name != "episode_seeds" else episode_seed(seed, s)
-                done[s] = True
+        sim.close()
+        done = arrays["done"]
+        finished = done[:]
+        if on_start:
+            on_start(total=episodes, already=int(finished.sum()))
+        todo = [s for s in range(episodes) if not finished[s]]
+        for s in run_units(rollout_unit, str(store.path), todo, workers, scheduler):
+            done[s] = True
+            Store.sync(done, (s,))
             if progress:
                 progress(1)
-        acts = group["activations"][:]
-        store.complete(
-            "rollout",
-            env=env,
-            env_info=sim.describe(),
-            attribute_names=sim.attribute_names,
-            attribute_units=sim.attribute_units,
-            neuron_names=pol.neuron_names,
-            layer_sizes=pol.layer_sizes,
-            mean_abs_activation=float(np.nanmean(np.abs(acts))),
-        )
-        return "resumed" if status == "resume" else "new"
-    finally:
-        sim.close()
+        store.complete("rollout", mean_abs_activation=_mean_abs(group["activations"]))
+    return "resumed" if status == "resume" else "new"
+
+
+def rollout_unit(store_path: str, s: int) -> int:
+    """Record episode ``s`` into its own chunks (runs in any process that sees the store)."""
+    store = Store(store_path, create=False)
+    group = store.root["rollout"]
+    config = group.attrs["config"]
+    sim, pol = cached(("rollout", store_path, config["policy_fingerprint"]), lambda: open_pair(config["env"], config["env_kwargs"], group.attrs["policy"]))
+    record = run_episode(sim, pol, episode_seed(config["seed"], s), config["steps"])
+    record["episode_seeds"] = np.int64(episode_seed(config["seed"], s))
+    for name, value in record.items():
+        group[name][s] = value
+        Store.sync(group[name], (s,))
+    return s
+
+
+def _mean_abs(activations) -> float:
+    """mean |h| over all episodes, steps and neurons, one episode in memory at a time."""
+    total, count = 0.0, 0
+    for s in range(activations.shape[0]):
+        h = np.abs(activations[s])
+        total += float(np.nansum(h, dtype=np.float64))
+        count += int(np.count_nonzero(~np.isnan(h)))
+    return total / count
 
 
 def _arrays(store: Store, group, env: Env, policy: Policy, s: int, t: int) -> dict:

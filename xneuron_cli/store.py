@@ -8,6 +8,13 @@ refused unless forced, and forcing replaces that step and every step after it.
 from __future__ import annotations
 
 import datetime as dt
+import errno
+import fcntl
+import json
+import os
+import socket
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +61,8 @@ class Store:
         if fresh and not create:
             raise XNeuronError(f"no store at {self.path}; make one with `xneuron rollout --store {self.path} ...`")
         self._root: zarr.Group | None = None
+        self.notes: list[str] = []
+        self._held: set[str] = set()
         if not fresh:
             self._open()
 
@@ -79,6 +88,82 @@ class Store:
     @property
     def root(self) -> zarr.Group:
         return self._open()
+
+    # -- writers ---------------------------------------------------------------------------------------
+
+    def _lock_path(self, step: str) -> Path:
+        return self.path / ".locks" / f"{step.replace('/', '__')}.lock"
+
+    @contextmanager
+    def writing(self, step: str) -> Iterator[None]:
+        """Hold ``step``'s write lock: a second writer is refused with the holder named.
+
+        An flock is released by the kernel when its holder dies, so a lock left by a killed process is
+        simply taken over; the note says whose it was.
+        """
+        self.path.mkdir(parents=True, exist_ok=True)
+        if not os.access(self.path, os.W_OK):
+            raise XNeuronError(f"store {self.path} is read-only; pass a writable --store (or copy it elsewhere)")
+        lock_path = self._lock_path(step)
+        lock_path.parent.mkdir(exist_ok=True)
+        handle = open(lock_path, "a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = _holder(handle.read())
+            handle.close()
+            raise XNeuronError(
+                f"{step} in {self.path} is being written by pid {holder.get('pid', '?')} on {holder.get('host', '?')} "
+                f"since {holder.get('since', '?')}; wait for it to finish or stop it"
+            ) from None
+        handle.seek(0)
+        previous = _holder(handle.read())
+        if previous.get("pid") and previous.get("pid") != os.getpid():
+            self.notes.append(f"took over the {step} lock left by pid {previous['pid']} on {previous.get('host')}, which no longer runs")
+        handle.seek(0)
+        handle.truncate()
+        handle.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": _now()}))
+        handle.flush()
+        self._held.add(step)
+        try:
+            yield
+        finally:
+            self._held.discard(step)
+            handle.seek(0)
+            handle.truncate()
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            handle.close()
+
+    def _assert_not_written(self, step: str) -> None:
+        """Refuse to delete a step another process is writing."""
+        lock_path = self._lock_path(step)
+        if step in self._held or not lock_path.exists():
+            return
+        with open(lock_path, "a+") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(handle, fcntl.LOCK_UN)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = _holder(handle.read())
+                raise XNeuronError(
+                    f"cannot replace {step} in {self.path}: pid {holder.get('pid', '?')} on {holder.get('host', '?')} "
+                    "is writing it; wait for it to finish"
+                ) from None
+
+    @staticmethod
+    def sync(array: zarr.Array, index: tuple[int, ...]) -> None:
+        """fsync the chunk holding ``array[index]`` (chunks are one unit each) so a done mark never outruns its data."""
+        chunk = [str(i // c) for i, c in zip(index, array.chunks)] + ["0"] * (array.ndim - len(index))
+        path = Path(array.store_path.store.root) / array.path / "c" / Path(*chunk)
+        for target in (path, path.parent):
+            if target.exists():
+                fd = os.open(target, os.O_RDONLY)
+                try:
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
 
     def command(self, step: str) -> str:
         return COMMANDS[_top(step)].format(store=self.path)
@@ -120,7 +205,10 @@ class Store:
 
     def remove(self, step: str) -> None:
         """Delete ``step`` and everything made from it."""
-        for name in [*dependents(step), step]:
+        names = [*dependents(step), step]
+        for name in names:
+            self._assert_not_written(name)
+        for name in names:
             if name in self.root:
                 del self.root[name]
 
@@ -134,6 +222,23 @@ class Store:
     def targets(self, step: str) -> list[str]:
         """Target names that have a ``locate`` or ``edit`` result."""
         return sorted(self.root[step].group_keys()) if step in self.root else []
+
+
+def _holder(text: str) -> dict:
+    try:
+        value = json.loads(text) if text.strip() else {}
+    except json.JSONDecodeError:
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Whether an error (or its cause) is the disk running out of space."""
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _now() -> str:

@@ -51,8 +51,8 @@ def load_policy(spec: str, action_low: np.ndarray, action_high: np.ndarray) -> P
         policy = load_torchscript(path, action_low, action_high)
     else:
         raise XNeuronError(f"{path}: unknown policy format; use an SB3 .zip, a TorchScript .pt, or an RLlib actor .npz")
-    if spec in BUNDLED:
-        policy.source = spec
+    # a bundled name stays a name; a file is recorded by absolute path so workers elsewhere find it
+    policy.source = spec if spec in BUNDLED else str(path.resolve())
     return policy
 
 

@@ -1,0 +1,70 @@
+"""Where work units run: in this process, in K local processes, or on a Dask distributed scheduler.
+
+A unit (a rollout episode, an intervene episode-moment) is a top-level function of ``(store_path, unit)``
+that opens the store itself, computes its result and writes it to its own zarr chunks, so units never
+share a chunk and can run anywhere that sees the store's files. The caller marks each unit done as it
+finishes; a unit's result depends only on the store and the unit, so where it ran never changes the
+arrays.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Hashable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import Any
+
+from xneuron_cli.errors import XNeuronError
+
+Unit = Hashable
+#: Per-process cache of opened (env, policy) pairs, so a worker opens them once for many units.
+_OPENED: dict[Any, Any] = {}
+
+
+def cached(key: Any, make: Callable[[], Any]) -> Any:
+    """``make()`` once per process and key (envs and policies are costly to build, cheap to reuse)."""
+    if key not in _OPENED:
+        _OPENED[key] = make()
+    return _OPENED[key]
+
+
+def default_workers() -> int:
+    return os.cpu_count() or 1
+
+
+def run_units(
+    fn: Callable[[str, Any], Any], store_path: str, units: Iterable[Unit], workers: int = 1, scheduler: str | None = None
+) -> Iterator[Any]:
+    """Run ``fn(store_path, unit)`` for every unit; yield each unit as it finishes (in completion order)."""
+    units = list(units)
+    if not units:
+        return
+    if scheduler:
+        yield from _on_dask(fn, store_path, units, scheduler)
+    elif workers > 1 and len(units) > 1:
+        context = multiprocessing.get_context("spawn")  # no fork: torch and MuJoCo state must not be inherited
+        with ProcessPoolExecutor(min(workers, len(units)), mp_context=context) as pool:
+            futures = [pool.submit(fn, store_path, unit) for unit in units]
+            for future in as_completed(futures):
+                yield future.result()
+    else:
+        for unit in units:
+            yield fn(store_path, unit)
+
+
+def _on_dask(fn: Callable, store_path: str, units: list, scheduler: str) -> Iterator[Any]:
+    try:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise XNeuronError("--scheduler needs the `distributed` package; pip install distributed") from None
+    try:
+        client = Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError) as exc:
+        raise XNeuronError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); start it with `dask scheduler` or drop --scheduler") from None
+    with client:
+        # retries: a unit whose worker died is run again elsewhere; it rewrites the same chunks, bit for bit
+        futures = [client.submit(fn, store_path, unit, pure=False, retries=3) for unit in units]
+        for future in dask_completed(futures):
+            yield future.result()
