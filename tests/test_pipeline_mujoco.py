@@ -198,3 +198,16 @@ def test_walker_interpret_locate_edit(walker_store):
     result, _ = edit(walker_store, target, max_iterations=3)
     assert result["neuron"] == top3["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 3
     assert result["value"] in [h["value"] for h in result["history"]]
+
+
+def test_a_moved_policy_file_is_named_and_can_be_passed_again(tmp_path, walker_npz):
+    original = tmp_path / "walker.npz"
+    shutil.copy(walker_npz, original)
+    store = Store(tmp_path / "moved")
+    rollout(store, WALKER, str(original), episodes=1, steps=12)
+    moved = tmp_path / "elsewhere.npz"
+    original.rename(moved)
+    with pytest.raises(XNeuronError, match=f"made with, {original}, is gone; pass --policy"):
+        intervene(store, window=1, repeats=1)
+    assert intervene(store, window=1, repeats=1, policy=str(moved), workers=2) == "new"
+    assert store.has("intervene")

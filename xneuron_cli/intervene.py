@@ -14,7 +14,7 @@ import numpy as np
 from xneuron_cli.config import InterveneConfig, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.parallel import cached, run_units
+from xneuron_cli.parallel import open_cached, run_units
 from xneuron_cli.policies import Policy
 from xneuron_cli.session import Progress, open_from_store, replay
 from xneuron_cli.store import Store
@@ -77,7 +77,8 @@ def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
     window, repeats = config["window"], config["repeats"]
     length = int(rollout["length"][s])
     t0 = int(draw_moments(config["seed"], s, length, window, repeats)[r])
-    env, pol = cached(("intervene", store_path, rollout.attrs["config"]["policy_fingerprint"]), lambda: open_from_store(store))
+    made = rollout.attrs["config"]
+    env, pol = open_cached(made["env"], made["env_kwargs"], group.attrs["policy_path"], made["policy_fingerprint"])
     group["delta"][s, r] = intervene_moment(env, pol, rollout, s, t0, group.attrs["magnitude"], window)
     group["t0"][s, r] = t0
     Store.sync(group["delta"], (s, r))
@@ -119,7 +120,8 @@ def intervene(
         if status == "cached":
             return status
         resolved = magnitude if magnitude is not None else DEFAULT_MAGNITUDE_FACTOR * rollout.attrs["mean_abs_activation"]
-        group.attrs.update({"magnitude": float(resolved)})
+        # units open the policy from here: the rollout's own path, or the --policy given for a moved file
+        group.attrs.update({"magnitude": float(resolved), "policy_path": pol.source})
         s_count, n, m = len(lengths), pol.n_neurons, len(rollout.attrs["attribute_names"])
         store.array(group, "delta", (s_count, repeats, n, m), (1, 1, n, m), "float64", np.nan)
         store.array(group, "t0", (s_count, repeats), (1, 1), "int64", -1)

@@ -9,6 +9,7 @@ arrays.
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 from collections.abc import Callable, Hashable, Iterable, Iterator
@@ -27,6 +28,14 @@ def cached(key: Any, make: Callable[[], Any]) -> Any:
     if key not in _OPENED:
         _OPENED[key] = make()
     return _OPENED[key]
+
+
+def open_cached(env: str, env_kwargs: dict, policy: str, fingerprint: str) -> tuple[Any, Any]:
+    """The (env, policy) pair for these settings, opened once per process."""
+    from xneuron_cli.session import open_pair
+
+    key = (env, json.dumps(env_kwargs, sort_keys=True), policy, fingerprint)
+    return cached(key, lambda: open_pair(env, env_kwargs, policy))
 
 
 def default_workers() -> int:

@@ -11,7 +11,7 @@ import numpy as np
 from xneuron_cli.config import RolloutConfig, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.policies import Policy
-from xneuron_cli.parallel import cached, run_units
+from xneuron_cli.parallel import open_cached, run_units
 from xneuron_cli.session import Progress, open_pair
 from xneuron_cli.store import Store
 
@@ -102,7 +102,7 @@ def rollout_unit(store_path: str, s: int) -> int:
     store = Store(store_path, create=False)
     group = store.root["rollout"]
     config = group.attrs["config"]
-    sim, pol = cached(("rollout", store_path, config["policy_fingerprint"]), lambda: open_pair(config["env"], config["env_kwargs"], group.attrs["policy"]))
+    sim, pol = open_cached(config["env"], config["env_kwargs"], group.attrs["policy"], config["policy_fingerprint"])
     record = run_episode(sim, pol, episode_seed(config["seed"], s), config["steps"])
     record["episode_seeds"] = np.int64(episode_seed(config["seed"], s))
     for name, value in record.items():

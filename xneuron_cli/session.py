@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 from xneuron_cli.envs import Env, make_env
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.policies import Policy, load_policy
+from xneuron_cli.policies import BUNDLED, Policy, load_policy
 from xneuron_cli.store import Store
 
 #: A progress callback: called with the number of work items just finished.
@@ -32,7 +33,10 @@ def open_from_store(store: Store, policy_spec: str | None = None) -> tuple[Env, 
     """The env and policy of the store's rollout; ``policy_spec`` overrides a moved policy file (same weights)."""
     rollout = store.group("rollout")
     config = rollout.attrs["config"]
-    env, policy = open_pair(config["env"], config["env_kwargs"], policy_spec or rollout.attrs["policy"])
+    recorded = rollout.attrs["policy"]
+    if policy_spec is None and recorded not in BUNDLED and not Path(recorded).exists():
+        raise XNeuronError(f"the policy {store.path} was made with, {recorded}, is gone; pass --policy with that file (same weights)")
+    env, policy = open_pair(config["env"], config["env_kwargs"], policy_spec or recorded)
     if policy.fingerprint != config["policy_fingerprint"]:
         env.close()
         raise XNeuronError(
