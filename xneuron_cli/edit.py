@@ -26,6 +26,8 @@ from xneuron_cli.session import Progress, open_from_store, replay
 from xneuron_cli.store import Store, to_jsonable
 
 DEFAULT_DURATION = 10
+#: Steps of context kept before and after the edit window for plots: 2 x duration, at least 10, at most 30.
+CONTEXT_MIN, CONTEXT_MAX = 10, 30
 
 
 def estimate(magnitude: float, target: np.ndarray, impact_n: float) -> float:
@@ -46,6 +48,7 @@ class EditRunner:
 
     def __init__(self, env: Env, policy: Policy, rollout, episodes: list[int], start: int, duration: int, neuron: int):
         self.env, self.policy, self.neuron, self.duration = env, policy, neuron, duration
+        self.rollout, self.episodes, self.start = rollout, episodes, start
         self.snapshots, baselines = [], []
         for s in episodes:
             snaps = replay(
@@ -55,9 +58,13 @@ class EditRunner:
             baselines.append(rollout["attributes"][s, start : start + duration])
         self.baselines = np.stack(baselines)
 
-    def __call__(self, value: float) -> Evaluation:
+    def _offset(self, value: float) -> np.ndarray:
         offset = np.zeros(self.policy.n_neurons, np.float32)
         offset[self.neuron] = value
+        return offset
+
+    def __call__(self, value: float) -> Evaluation:
+        offset = self._offset(value)
         traces, ended = [], 0
         for snap in self.snapshots:
             trace, was_ended = branch(self.env, self.policy, snap, offset, self.duration, every_step=True)
@@ -65,6 +72,25 @@ class EditRunner:
             traces.append(trace)
         traces_arr = np.stack(traces)
         return Evaluation(value, (traces_arr - self.baselines).mean(axis=(0, 1)), traces_arr, ended)
+
+    def context(self, value: float) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """Edited and unedited attributes from ``before`` steps ahead of the edit to ``after`` steps past it.
+
+        Before the edit both are the recording; after it the edited branch runs on unedited, so a plot shows
+        how the agent got back. The unedited after-part is the recording too: a branch with no edit
+        replays it exactly. Returns ``(edited, baseline, before, after)``, arrays ``(E, before+D+after, M)``.
+        """
+        steps = self.rollout["attributes"].shape[1]
+        context = int(np.clip(2 * self.duration, CONTEXT_MIN, CONTEXT_MAX))
+        before, after = min(self.start, context), min(steps - self.start - self.duration, context)
+        lo, hi = self.start - before, self.start + self.duration + after
+        offset, edited, baseline = self._offset(value), [], []
+        for s, snap in zip(self.episodes, self.snapshots):
+            recorded = self.rollout["attributes"][s, lo:hi]
+            trace, _ = branch(self.env, self.policy, snap, offset, self.duration + after, True, self.duration)
+            edited.append(np.concatenate([recorded[:before], trace]))
+            baseline.append(recorded)
+        return np.stack(edited), np.stack(baseline), before, after
 
 
 def share(change: np.ndarray, target: np.ndarray) -> float:
@@ -176,6 +202,7 @@ def edit(
             guess = estimate(store.group("intervene").attrs["magnitude"], vector, float(interp["impact"][index]))
             history = fine_tune(evaluate, vector, guess, max_iterations, tolerance)
         best = _best(history, vector) if vector is not None else history[0]
+        edited, baseline, before, after = runner.context(best.value)
         result = to_jsonable(
             {
                 "target": target.name if target else None,
@@ -191,10 +218,13 @@ def edit(
                 "episodes": len(runner.snapshots),
                 "ended_during_edit": best.ended,
                 "history": [{"value": h.value, "change": dict(zip(attrs, h.change))} for h in history],
+                "context": {"before": before, "after": after},
             }
         )
         store.array(group, "trace_edited", best.traces.shape, best.traces.shape, "float64", np.nan)[...] = best.traces
         store.array(group, "trace_baseline", runner.baselines.shape, runner.baselines.shape, "float64", np.nan)[...] = runner.baselines
+        for name, values in (("context_edited", edited), ("context_baseline", baseline)):
+            store.array(group, name, values.shape, values.shape, "float64", np.nan)[...] = values
         store.complete(step, result=result)
         return result, "new"
     finally:

@@ -31,18 +31,26 @@ def draw_moments(seed: int, episode: int, length: int, window: int, repeats: int
 
 
 def branch(
-    env: Env, policy: Policy, snapshot: tuple, offset: np.ndarray | None, steps: int, every_step: bool
+    env: Env,
+    policy: Policy,
+    snapshot: tuple,
+    offset: np.ndarray | None,
+    steps: int,
+    every_step: bool,
+    edit_steps: int | None = None,
 ) -> tuple[np.ndarray, bool]:
     """Restore ``snapshot`` and run ``steps`` steps with ``offset`` added at the first step (or every step).
 
-    Returns the attributes ``(steps, M)`` and whether the env ended the episode; after it ends, its last
+    With ``edit_steps``, the offset is on for the first ``edit_steps`` steps only and the policy runs
+    unedited after them (an edit's after-context). Returns the attributes ``(steps, M)`` and whether the env ended the episode; after it ends, its last
     attributes are held (an agent that crashed stays where it crashed).
     """
     state, obs = snapshot
     env.restore(state)
     out = np.empty((steps, len(env.attribute_names)))
     for k in range(steps):
-        action, _ = policy.act(obs, offset if (k == 0 or every_step) else None)
+        on = (k == 0 or every_step) and (edit_steps is None or k < edit_steps)
+        action, _ = policy.act(obs, offset if on else None)
         obs, _, done, _ = env.step(action)
         out[k] = env.attributes()
         if done:
