@@ -34,6 +34,10 @@ err = Console(stderr=True)
 StoreOpt = Annotated[Path, typer.Option("--store", help="Run store (a zarr directory).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace this step (and the steps after it) if its config differs.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON for scripts.")]
+PlotDirOpt = Annotated[
+    Optional[Path], typer.Option("--plot", help="Write radar charts of the top neurons and a heat map (PNG) into DIR.")
+]
+VideoOpt = Annotated[Optional[Path], typer.Option("--video", help="Write an mp4 of the episode to FILE.mp4.")]
 PolicyOverride = Annotated[
     Optional[str], typer.Option("--policy", help="The rollout's policy file, if it has moved (same weights).")
 ]
@@ -93,6 +97,7 @@ def rollout(
     seed: Annotated[int, typer.Option(help="Seed of the episodes.")] = 0,
     env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env, e.g. '{\"density\": 1}'.")] = None,
     force: ForceOpt = False,
+    video: VideoOpt = None,
 ) -> None:
     """Record neuron activations and kinematic attributes over S episodes of T steps."""
     from xneuron_cli.config import parse_env_kwargs
@@ -109,6 +114,10 @@ def rollout(
         f"{env}: {len(lengths)} episodes, {int(lengths.min())}-{int(lengths.max())} steps, "
         f"{len(group.attrs['neuron_names'])} neurons, {len(group.attrs['attribute_names'])} attributes"
     )
+    if video is not None:
+        from xneuron_cli.video import rollout_video
+
+        out.print(f"wrote {rollout_video(st, video)} (episode 0)", highlight=False)
 
 
 @app.command()
@@ -137,6 +146,7 @@ def interpret(
     top: Annotated[int, typer.Option(help="Rows to show.")] = 10,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
+    plot: PlotDirOpt = None,
 ) -> None:
     """Compute each neuron's Impact Factor, Preference Vector and Preference Factor."""
     from xneuron_cli.interpret import interpret as run
@@ -145,6 +155,11 @@ def interpret(
     st = _store(store)
     status = run(st, force)
     rows = table(st)
+    if plot is not None:
+        from xneuron_cli.plots import interpret_plots
+
+        paths = interpret_plots(st, plot, top)
+        err.print(f"wrote {len(paths)} PNGs to {plot}", highlight=False)
     if as_json:
         _print_json({"neurons": rows})
         return
@@ -199,6 +214,8 @@ def edit(
     force: ForceOpt = False,
     policy: PolicyOverride = None,
     as_json: JsonOpt = False,
+    plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the attributes over time, edited vs not (PNG).")] = None,
+    video: VideoOpt = None,
 ) -> None:
     """Estimate and fine-tune the value added to the X-neuron so that the agent does the target."""
     from xneuron_cli.config import load_target
@@ -209,6 +226,7 @@ def edit(
         result, status = run(
             _store(store), goal, neuron, value, start, duration, episodes, max_iterations, tolerance, force, policy, progress
         )
+    _edit_outputs(_store(store), result, plot, video, policy)
     if as_json:
         keys = ("target", "neuron", "index", "estimate", "value", "iterations", "target_change", "achieved_change")
         _print_json({k: result[k] for k in keys})
@@ -227,6 +245,19 @@ def edit(
         wanted = result["target_change"][name] if result["target_change"] else None
         t.add_row(name, "" if wanted is None else f"{wanted:+.4g}", f"{achieved:+.4g}")
     out.print(t)
+
+
+def _edit_outputs(st, result: dict, plot: Path | None, video: Path | None, policy: str | None) -> None:
+    """The edit's PNG and mp4, if asked for; messages go to stderr so ``--json`` stays parseable."""
+    step = f"edit/{result['target'] or 'manual-' + result['neuron'].replace(':', '-')}"
+    if plot is not None:
+        from xneuron_cli.plots import edit_plot
+
+        err.print(f"wrote {edit_plot(st, step, plot)}", highlight=False)
+    if video is not None:
+        from xneuron_cli.video import edit_video
+
+        err.print(f"wrote {edit_video(st, step, video, policy)}", highlight=False)
 
 
 @app.command()

@@ -1,0 +1,199 @@
+"""mp4 videos of a recorded episode and of an edit, rendered off-screen (highway-env, MuJoCo via OSMesa/EGL).
+
+Videos are made after the fact, from the store, in an env of their own opened with ``render_mode="rgb_array"``:
+the episode is replayed from its seed and recorded actions, and ``session.replay`` checks each observation
+bit for bit against the recording. So rendering can never change what the pipeline records, and a replay
+that rendering disturbed would fail loudly instead of showing another episode. The mp4 is written by the
+ffmpeg binary that ships inside the ``imageio-ffmpeg`` wheel.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+
+from xneuron_cli.envs import Env
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.policies import Policy
+from xneuron_cli.session import open_pair, replay
+from xneuron_cli.store import Store
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+EDIT_COLOUR, OFF_COLOUR = (200, 30, 30), (60, 60, 60)
+
+
+def open_rendering(store: Store, policy_spec: str | None = None) -> tuple[Env, Policy]:
+    """The store's env, rendering to arrays, and its policy (the fingerprint is checked as in the pipeline)."""
+    rollout = store.group("rollout")
+    config = rollout.attrs["config"]
+    env, policy = open_pair(config["env"], {**config["env_kwargs"], "render_mode": "rgb_array"}, policy_spec or rollout.attrs["policy"])
+    if policy.fingerprint != config["policy_fingerprint"]:
+        env.close()
+        raise XNeuronError(f"policy {policy.source} has other weights than the one {store.path} was made with; pass --policy")
+    return env, policy
+
+
+def frame(env: Env) -> np.ndarray:
+    """The current picture of the env as (H, W, 3) uint8."""
+    try:
+        image = env.env.render()
+    except Exception as exc:  # noqa: BLE001 -- GL back ends fail with many types; the message is what helps
+        hint = " (MuJoCo needs MUJOCO_GL=osmesa and `apt-get install libosmesa6`, or MUJOCO_GL=egl)" if "gym:" in env.name else ""
+        raise XNeuronError(f"cannot render {env.name}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}{hint}") from None
+    if image is None:
+        raise XNeuronError(f"{env.name} rendered nothing; it does not support render_mode='rgb_array'")
+    return np.ascontiguousarray(np.asarray(image, np.uint8)[..., :3])
+
+
+def caption(image: np.ndarray, lines: list[str], colour: tuple[int, int, int]) -> np.ndarray:
+    """``image`` with ``lines`` written in a box at its top left (white text on ``colour``)."""
+    pil = Image.fromarray(image)
+    draw = ImageDraw.Draw(pil)
+    size = max(12, min(20, image.shape[0] // 12))
+    font = ImageFont.load_default(size=size)
+    text = "\n".join(lines)
+    box = draw.multiline_textbbox((6, 4), text, font=font, spacing=2)
+    draw.rectangle((box[0] - 4, box[1] - 3, box[2] + 4, box[3] + 3), fill=colour)
+    draw.multiline_text((6, 4), text, fill=(255, 255, 255), font=font, spacing=2)
+    return np.asarray(pil)
+
+
+def fps(env: Env) -> int:
+    """Real time where the env's step allows it, within 5-30 frames per second."""
+    inner = env.env
+    dt = getattr(inner, "dt", None) or 1.0 / float(getattr(inner, "config", {}).get("policy_frequency", 10))
+    return int(np.clip(round(1.0 / dt), 5, 30))
+
+
+def write_mp4(frames: list[np.ndarray], path: str | Path, rate: int) -> Path:
+    """H.264 mp4 of ``frames`` (padded to even sizes, which yuv420p needs)."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    if not frames:
+        raise XNeuronError("no frames to write: the episode has no steps")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    pad = ((0, h % 2), (0, w % 2), (0, 0))
+    try:
+        with imageio.get_writer(path, fps=rate, codec="libx264", macro_block_size=2, quality=7) as writer:
+            for f in frames:
+                writer.append_data(np.pad(f, pad))
+    except OSError as exc:
+        raise XNeuronError(f"cannot write {path}: {exc}") from None
+    return path
+
+
+def rollout_frames(env: Env, seed: int, actions: np.ndarray, observations: np.ndarray, length: int) -> list[np.ndarray]:
+    """Frames of a recorded episode replayed exactly: the start and after each of its ``length`` steps."""
+    frames = []
+    obs = env.reset(seed)
+    for t in range(length):
+        if not np.array_equal(obs, observations[t]):
+            raise XNeuronError(f"{env.name} did not replay episode seed {seed} exactly at step {t} while rendering")
+        frames.append(caption(frame(env), [f"{env.name}  step {t}"], OFF_COLOUR))
+        obs, _, _, _ = env.step(actions[t])
+    frames.append(caption(frame(env), [f"{env.name}  step {length}"], OFF_COLOUR))
+    return frames
+
+
+def rollout_video(store: Store, path: str | Path, episode: int = 0, policy: str | None = None) -> Path:
+    """mp4 of recorded episode ``episode`` of the store's rollout."""
+    rollout = store.group("rollout")
+    env, _ = open_rendering(store, policy)
+    try:
+        frames = rollout_frames(
+            env, int(rollout["episode_seeds"][episode]), rollout["actions"][episode], rollout["observations"][episode],
+            int(rollout["length"][episode]),
+        )  # fmt: skip
+        return write_mp4(frames, path, fps(env))
+    finally:
+        env.close()
+
+
+def _stack(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Two frames side by side, or one above the other for wide frames (a road strip), a white line between."""
+    axis = 0 if a.shape[1] > a.shape[0] else 1
+    line = np.full((4, a.shape[1], 3) if axis == 0 else (a.shape[0], 4, 3), 255, np.uint8)
+    return np.concatenate([a, line, b], axis=axis)
+
+
+def edit_frames(store: Store, step: str, env: Env, policy: Policy) -> tuple[list[np.ndarray], np.ndarray]:
+    """Frames of the edit's first evaluation episode, unedited beside edited, and the edited attributes.
+
+    The first ``before`` steps are the recording (shared); then the edited branch runs with the edit on for
+    ``duration`` steps and off for ``after``, while the unedited side replays the recording. Returns the
+    frames and the edited branch's attributes (duration + after, M), which equal the stored context.
+    """
+    rollout, result = store.group("rollout"), store.group(step).attrs["result"]
+    start, duration = result["start"], result["duration"]
+    context = result.get("context", {"before": 0, "after": 0})
+    before, after = context["before"], context["after"]
+    s = _first_episode(rollout, start + duration)
+    seed, actions, observations = int(rollout["episode_seeds"][s]), rollout["actions"][s], rollout["observations"][s]
+    snap = replay(env, seed, actions, observations, start - before, {start - before})[start - before]
+    frames = []
+    env.restore(snap[0])
+    obs = snap[1]
+    for t in range(start - before, start):
+        shot = caption(frame(env), [f"step {t}", "edit off"], OFF_COLOUR)
+        frames.append(_stack(shot, shot))
+        obs, _, _, _ = env.step(actions[t])
+    snapshot_at_start = (env.snapshot(), obs)
+    label = f"{result['target'] or 'manual'}: neuron {result['neuron']} + {result['value']:.3g}"
+    edited, attrs = _branch_frames(env, policy, snapshot_at_start, result, start, duration + after, label)
+    unedited = _replay_frames(env, snapshot_at_start, actions, start, duration + after, int(rollout["length"][s]))
+    for e, u in zip(edited, unedited):
+        frames.append(_stack(u, e))
+    return frames, attrs
+
+
+def _first_episode(rollout, needed: int) -> int:
+    """The first recorded episode long enough for the edit window: the edit's first evaluation episode."""
+    lengths = rollout["length"][:]
+    return int(np.flatnonzero(lengths >= needed)[0])
+
+
+def _branch_frames(
+    env: Env, policy: Policy, snapshot: tuple, result: dict, start: int, steps: int, label: str
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """The edited branch: edit on for ``duration`` steps, then off; captioned frames and attributes."""
+    env.restore(snapshot[0])
+    obs = snapshot[1]
+    offset = np.zeros(policy.n_neurons, np.float32)
+    offset[result["index"]] = result["value"]
+    frames, attrs, done = [], [], False
+    for k in range(steps):
+        on = k < result["duration"]
+        lines = [f"step {start + k}  edited", f"EDIT ON  {label}" if on else "edit off"]
+        frames.append(caption(frame(env), lines, EDIT_COLOUR if on else OFF_COLOUR))
+        if not done:
+            action, _ = policy.act(obs, offset if on else None)
+            obs, _, done, _ = env.step(action)
+        attrs.append(env.attributes())
+    return frames, np.array(attrs)
+
+
+def _replay_frames(env: Env, snapshot: tuple, actions: np.ndarray, start: int, steps: int, length: int) -> list[np.ndarray]:
+    """The unedited side: the recorded actions from ``start``, holding the last picture once the episode ended."""
+    env.restore(snapshot[0])
+    frames = []
+    for k in range(steps):
+        frames.append(caption(frame(env), [f"step {start + k}  unedited", "edit off"], OFF_COLOUR))
+        if start + k < length:
+            env.step(actions[start + k])
+    return frames
+
+
+def edit_video(store: Store, step: str, path: str | Path, policy: str | None = None) -> Path:
+    """mp4 of an edit (``edit/<name>``): the recording and the edited branch, the active edit captioned."""
+    env, pol = open_rendering(store, policy)
+    try:
+        frames, _ = edit_frames(store, step, env, pol)
+        return write_mp4(frames, path, fps(env))
+    finally:
+        env.close()
