@@ -261,6 +261,19 @@ def _edit_outputs(st, result: dict, plot: Path | None, video: Path | None, polic
 
 
 @app.command()
+def report(
+    store: Annotated[Path, typer.Argument(help="Run store (a zarr directory).")],
+    out_file: Annotated[Path, typer.Option("--out", help="The HTML file to write.")] = Path("report.html"),
+    top: Annotated[int, typer.Option(help="Radar charts of this many neurons by Impact Factor.")] = 8,
+) -> None:
+    """Write one self-contained HTML report: summary, sortable neuron table, radar charts, locate and edit results."""
+    from xneuron_cli.report import write_report
+
+    path = write_report(_store(store), out_file, top)
+    out.print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB); open it in a browser, it needs no network", highlight=False)
+
+
+@app.command()
 def envs(
     names: Annotated[Optional[list[str]], typer.Argument(help="Envs to describe (default: the known ones).")] = None,
     as_json: JsonOpt = False,

@@ -9,7 +9,6 @@ ffmpeg binary that ships inside the ``imageio-ffmpeg`` wheel.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,6 @@ from xneuron_cli.policies import Policy
 from xneuron_cli.session import open_pair, replay
 from xneuron_cli.store import Store
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 EDIT_COLOUR, OFF_COLOUR = (200, 30, 30), (60, 60, 60)
 
