@@ -64,6 +64,10 @@ document.querySelectorAll("#neurons th.sortable").forEach(th => th.addEventListe
 }));
 const wanted = /^#sort=([a-z_]+?)(-desc)?$/.exec(location.hash);
 if (wanted) sortTable(wanted[1], Boolean(wanted[2]));
+window.addEventListener("load", () => {
+  // Figures that failed to decode, for a reader of the DOM (the test) to see: 0 in a good report.
+  document.body.dataset.brokenImages = Array.from(document.images).filter(i => !i.naturalWidth).length;
+});
 """
 
 #: The neuron table's columns: (data key, header, type, how to show a row's value).

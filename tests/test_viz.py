@@ -1,0 +1,190 @@
+"""Pictures: radar charts, heat map, edit traces, mp4 videos and the HTML report, checked as a person would.
+
+A small metadrive-like store is built once; the report is opened in headless Chromium (Debian's
+``chromium``), which must log nothing to the console and show a non-blank page.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+from PIL import Image
+
+from conftest import TARGETS
+from helpers import cli
+from xneuron_cli.config import load_target
+from xneuron_cli.edit import edit
+from xneuron_cli.interpret import interpret
+from xneuron_cli.intervene import intervene
+from xneuron_cli.locate import locate
+from xneuron_cli.plots import edit_plot, interpret_plots, radar
+from xneuron_cli.report import write_report
+from xneuron_cli.rollout import rollout
+from xneuron_cli.store import Store
+from xneuron_cli.video import edit_frames, open_rendering, rollout_video
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ROLLOUT_ARRAYS = ("observations", "actions", "activations", "attributes", "rewards", "length", "episode_seeds")
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory) -> Store:
+    store = Store(tmp_path_factory.mktemp("viz") / "run")
+    rollout(store, "metadrive-like", "metadrive-like", episodes=2, steps=50, seed=0)
+    intervene(store, window=1, repeats=2)
+    interpret(store)
+    target = load_target(TARGETS / "turn_left.yaml")
+    locate(store, target)
+    edit(store, target, start=12, duration=6, max_iterations=3)
+    return store
+
+
+def assert_picture(path: Path, min_size: tuple[int, int]) -> np.ndarray:
+    """The PNG exists, is at least ``min_size`` pixels and is not one flat colour."""
+    image = np.asarray(Image.open(path).convert("RGB"), np.float64)
+    assert image.shape[1] >= min_size[0] and image.shape[0] >= min_size[1], image.shape
+    assert image.std() > 10.0, f"{path} is (nearly) blank"
+    return image
+
+
+def test_interpret_plots_write_radars_of_the_top_neurons_and_a_heat_map(drive, tmp_path):
+    paths = interpret_plots(drive, tmp_path / "plots", top=3)
+    names = [p.name for p in paths]
+    assert len(paths) == 4 and names[-1] == "heatmap.png" and names[0].startswith("radar_01_")
+    for p in paths[:3]:
+        assert_picture(p, (600, 550))
+    assert_picture(paths[-1], (500, 500))
+
+
+def test_radar_labels_of_17_attributes_stay_inside_and_apart():
+    attrs = [f"attribute_{k}" for k in range(9)] + [f"qpos.joint_{k}" for k in range(8)]
+    pref = np.linspace(-1, 1, 17) / np.abs(np.linspace(-1, 1, 17)).sum()
+    fig = radar(pref, attrs, "17 attributes")
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    boxes = [label.get_window_extent(renderer) for label in fig.axes[0].get_xticklabels()]
+    inside = fig.bbox
+    for b in boxes:
+        assert b.x0 >= inside.x0 and b.x1 <= inside.x1 and b.y0 >= inside.y0 and b.y1 <= inside.y1
+    overlaps = [(i, j) for i in range(17) for j in range(i + 1, 17) if boxes[i].overlaps(boxes[j])]
+    assert not overlaps, f"labels overlap: {overlaps}"
+
+
+def test_edit_keeps_context_that_agrees_with_its_window(drive):
+    group = drive.group("edit/turn_left")
+    before = group.attrs["result"]["context"]["before"]
+    edited, baseline = group["context_edited"][:], group["context_baseline"][:]
+    d = group["trace_edited"].shape[1]
+    assert before == 12 and edited.shape[1] == before + d + group.attrs["result"]["context"]["after"]
+    # the window is the very edit evaluated, bit for bit; before it both are the recording
+    assert np.array_equal(edited[:, before : before + d], group["trace_edited"][:])
+    assert np.array_equal(baseline[:, before : before + d], group["trace_baseline"][:])
+    assert np.array_equal(edited[:, :before], baseline[:, :before])
+
+
+def test_edit_plot_and_cli_json_keys_unchanged(drive, tmp_path):
+    png = tmp_path / "edit.png"
+    proc = cli("edit", "--store", drive.path, "--target", TARGETS / "turn_left.yaml", "--start", 12, "--duration", 6,
+               "--max-iterations", 3, "--json", "--plot", png, check=True)  # fmt: skip
+    keys = ["target", "neuron", "index", "estimate", "value", "iterations", "target_change", "achieved_change"]
+    assert list(json.loads(proc.stdout)) == keys
+    assert_picture(png, (1000, 500))
+    assert_picture(edit_plot(drive, "edit/turn_left", tmp_path / "again.png"), (1000, 500))
+
+
+def test_rollout_video_leaves_the_recorded_arrays_bit_identical(drive, tmp_path):
+    plain, filmed = Store(tmp_path / "plain"), tmp_path / "filmed"
+    rollout(plain, "metadrive-like", "metadrive-like", episodes=1, steps=20, seed=4)
+    video = tmp_path / "rollout.mp4"
+    cli("rollout", "--env", "metadrive-like", "--policy", "metadrive-like", "--episodes", 1, "--steps", 20, "--seed", 4,
+        "--store", filmed, "--video", video, check=True)  # fmt: skip
+    a, b = plain.group("rollout"), Store(filmed).group("rollout")
+    for name in ROLLOUT_ARRAYS:
+        assert a[name][:].tobytes() == b[name][:].tobytes(), name
+    frames = imageio.mimread(video)
+    assert len(frames) == 21 and frames[0].shape == (200, 800, 3)
+    assert np.asarray(frames[10], np.float64).std() > 5.0
+
+
+def test_edit_video_replays_the_stored_edit_exactly(drive, tmp_path):
+    env, policy = open_rendering(drive)
+    try:
+        frames, attrs = edit_frames(drive, "edit/turn_left", env, policy)
+    finally:
+        env.close()
+    group = drive.group("edit/turn_left")
+    context = group.attrs["result"]["context"]
+    assert len(frames) == context["before"] + 6 + context["after"]
+    # rendering while the edit runs changes nothing: the branch equals the stored edited trace bit for bit
+    assert np.array_equal(attrs, group["context_edited"][0, context["before"] :])
+    assert frames[0].shape == (404, 800, 3)  # unedited above edited, a white line between
+    on, off = frames[context["before"] + 1], frames[0]
+    assert (on[204:230, :60] == [200, 30, 30]).all(axis=-1).any(), "the active edit is captioned in red"
+    assert not (off[204:230, :60] == [200, 30, 30]).all(axis=-1).any()
+
+
+def test_mujoco_video_renders_off_screen(tmp_path, walker_npz):
+    store = Store(tmp_path / "walker")
+    rollout(store, "gym:Walker2d-v5", str(walker_npz), episodes=1, steps=8, seed=0)
+    frames = imageio.mimread(rollout_video(store, tmp_path / "walker.mp4"))
+    assert len(frames) == 9 and frames[0].shape == (480, 480, 3)
+    assert np.asarray(frames[4], np.float64).std() > 10.0
+
+
+def chromium(url: str, *flags: str, tmp: Path) -> subprocess.CompletedProcess:
+    if not Path(CHROMIUM).exists():
+        pytest.skip("chromium is absent (apt-get install chromium; .ci/run installs it)")
+    args = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync",
+            f"--user-data-dir={tmp}", "--enable-logging=stderr", "--v=0", *flags, url]  # fmt: skip
+    return subprocess.run(args, capture_output=True, text=True, timeout=120)
+
+
+def console_messages(stderr: str) -> list[str]:
+    """What the page wrote to the console (errors, uncaught exceptions): the report writes nothing there."""
+    return re.findall(r":CONSOLE[^\]]*\] (.*)", stderr)
+
+
+@pytest.fixture(scope="module")
+def report(drive, tmp_path_factory) -> Path:
+    return write_report(drive, tmp_path_factory.mktemp("report") / "report.html", top=4)
+
+
+def test_report_is_self_contained_with_one_row_per_neuron(drive, report):
+    text = report.read_text()
+    assert not re.search(r"(src|href)=\"(https?:)?//", text), "the report must load nothing from the network"
+    assert text.count("data:image/png;base64,") == 4 + 1 + 1 + 1  # radars, heat map, X-neuron radar, edit plot
+    n = len(drive.group("rollout").attrs["neuron_names"])
+    assert len(re.findall(r"<tr data-rank=", text)) == n
+
+
+def _rows(dom: str, key: str) -> list[float]:
+    return [float(v) for v in re.findall(rf'<tr [^>]*data-{key}="([^"]+)"', dom)]
+
+
+def test_report_sorts_in_chromium_without_console_errors(report, tmp_path):
+    proc = chromium(report.as_uri() + "#sort=preference_factor-desc", "--dump-dom", tmp=tmp_path / "a")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert not console_messages(proc.stderr), console_messages(proc.stderr)
+    assert 'data-broken-images="0"' in proc.stdout
+    assert 'data-sorted-by="preference_factor-desc"' in proc.stdout
+    factors = _rows(proc.stdout, "preference-factor")
+    assert len(factors) > 10 and factors == sorted(factors, reverse=True)
+    proc = chromium(report.as_uri() + "#sort=impact", "--dump-dom", tmp=tmp_path / "b")
+    impacts = _rows(proc.stdout, "impact")
+    assert impacts == sorted(impacts) and impacts != sorted(impacts, reverse=True)
+
+
+def test_report_screenshot_is_not_blank(report, tmp_path):
+    shot = tmp_path / "report.png"
+    proc = chromium(report.as_uri(), "--window-size=1280,2000", f"--screenshot={shot}", "--hide-scrollbars", tmp=tmp_path / "c")
+    assert proc.returncode == 0 and not console_messages(proc.stderr), proc.stderr[-2000:]
+    image = assert_picture(shot, (1280, 2000))
+    assert (image.std(axis=2) > 30).mean() > 0.01, "the page shows almost no colour: the charts are missing"
