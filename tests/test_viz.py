@@ -7,6 +7,7 @@ A small metadrive-like store is built once; the report is opened in headless Chr
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -140,7 +141,10 @@ def test_mujoco_video_renders_off_screen(tmp_path, walker_npz):
 
 def chromium(url: str, *flags: str, tmp: Path) -> subprocess.CompletedProcess:
     if not Path(CHROMIUM).exists():
-        pytest.skip("chromium is absent (apt-get install chromium; .ci/run installs it)")
+        reason = "chromium is absent (apt-get install chromium; .ci/run installs it)"
+        if os.environ.get("XNEURON_REQUIRE_CHROMIUM") == "1":
+            pytest.fail(reason + " and XNEURON_REQUIRE_CHROMIUM=1")
+        pytest.skip(reason)
     args = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
             "--disable-background-networking", "--disable-component-update", "--disable-sync",
             f"--user-data-dir={tmp}", "--enable-logging=stderr", "--v=0", *flags, url]  # fmt: skip
