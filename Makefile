@@ -28,6 +28,7 @@ demo: $(STAMP)
 	$(BIN)/xneuron interpret --store $(DEMO) --top 8
 	$(BIN)/xneuron locate --store $(DEMO) --target examples/targets/turn_left.yaml --top 5
 	$(BIN)/xneuron edit --store $(DEMO) --target examples/targets/turn_left.yaml
+	$(BIN)/xneuron report $(DEMO) --out runs/demo-report.html
 
 # Reproduces the bundled driving policy (docs/policies.md has the measured figures).
 train-driver: $(STAMP)

@@ -16,10 +16,10 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 import pytest
-from PIL import Image
-
 from conftest import TARGETS
 from helpers import cli
+from PIL import Image
+
 from xneuron_cli.config import load_target
 from xneuron_cli.edit import edit
 from xneuron_cli.interpret import interpret
@@ -148,7 +148,7 @@ def chromium(url: str, *flags: str, tmp: Path) -> subprocess.CompletedProcess:
     args = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
             "--disable-background-networking", "--disable-component-update", "--disable-sync",
             f"--user-data-dir={tmp}", "--enable-logging=stderr", "--v=0", *flags, url]  # fmt: skip
-    return subprocess.run(args, capture_output=True, text=True, timeout=120)
+    return subprocess.run(args, check=False, capture_output=True, text=True, timeout=120)
 
 
 def console_messages(stderr: str) -> list[str]:
@@ -192,3 +192,12 @@ def test_report_screenshot_is_not_blank(report, tmp_path):
     assert proc.returncode == 0 and not console_messages(proc.stderr), proc.stderr[-2000:]
     image = assert_picture(shot, (1280, 2000))
     assert (image.std(axis=2) > 30).mean() > 0.01, "the page shows almost no colour: the charts are missing"
+
+
+def test_report_cli_writes_the_file_and_refuses_a_missing_store(drive, tmp_path):
+    out = tmp_path / "sub" / "r.html"
+    proc = cli("report", drive.path, "--out", out, "--top", 2, check=True)
+    assert out.exists() and out.read_text().count("<tr data-rank=") == len(drive.group("rollout").attrs["neuron_names"])
+    assert "wrote" in proc.stdout
+    proc = cli("report", tmp_path / "nothing", "--out", tmp_path / "x.html")
+    assert proc.returncode == 1 and proc.stderr.startswith("error: no store at") and "Traceback" not in proc.stderr

@@ -14,12 +14,12 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.figure import Figure
 
-from xneuron_cli.errors import XNeuronError  # noqa: E402
-from xneuron_cli.store import Store  # noqa: E402
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.store import Store
 
 POSITIVE, NEGATIVE, TARGET = "#1f77b4", "#d62728", "#7b3fa0"
 EDITED, BASELINE = "#d62728", "#555555"

@@ -20,7 +20,6 @@ from xneuron_cli.policies import Policy
 from xneuron_cli.session import open_pair, replay
 from xneuron_cli.store import Store
 
-
 EDIT_COLOUR, OFF_COLOUR = (200, 30, 30), (60, 60, 60)
 
 
