@@ -10,12 +10,12 @@ import json
 import os
 import re
 import shutil
-import subprocess
 from pathlib import Path
 
 import imageio.v2 as imageio
 import numpy as np
 import pytest
+from cdp import Browser
 from conftest import TARGETS
 from helpers import cli
 from PIL import Image
@@ -139,21 +139,13 @@ def test_mujoco_video_renders_off_screen(tmp_path, walker_npz):
     assert np.asarray(frames[4], np.float64).std() > 10.0
 
 
-def chromium(url: str, *flags: str, tmp: Path) -> subprocess.CompletedProcess:
+def chromium() -> str:
     if not Path(CHROMIUM).exists():
         reason = "chromium is absent (apt-get install chromium; .ci/run installs it)"
         if os.environ.get("XNEURON_REQUIRE_CHROMIUM") == "1":
             pytest.fail(reason + " and XNEURON_REQUIRE_CHROMIUM=1")
         pytest.skip(reason)
-    args = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync",
-            f"--user-data-dir={tmp}", "--enable-logging=stderr", "--v=0", *flags, url]  # fmt: skip
-    return subprocess.run(args, check=False, capture_output=True, text=True, timeout=120)
-
-
-def console_messages(stderr: str) -> list[str]:
-    """What the page wrote to the console (errors, uncaught exceptions): the report writes nothing there."""
-    return re.findall(r":CONSOLE[^\]]*\] (.*)", stderr)
+    return CHROMIUM
 
 
 @pytest.fixture(scope="module")
@@ -169,29 +161,46 @@ def test_report_is_self_contained_with_one_row_per_neuron(drive, report):
     assert len(re.findall(r"<tr data-rank=", text)) == n
 
 
-def _rows(dom: str, key: str) -> list[float]:
-    return [float(v) for v in re.findall(rf'<tr [^>]*data-{key}="([^"]+)"', dom)]
+COLUMN = "Array.from(document.querySelectorAll('#neurons tbody tr')).map(r => parseFloat(r.dataset.{}))"
 
 
-def test_report_sorts_in_chromium_without_console_errors(report, tmp_path):
-    proc = chromium(report.as_uri() + "#sort=preference_factor-desc", "--dump-dom", tmp=tmp_path / "a")
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert not console_messages(proc.stderr), console_messages(proc.stderr)
-    assert 'data-broken-images="0"' in proc.stdout
-    assert 'data-sorted-by="preference_factor-desc"' in proc.stdout
-    factors = _rows(proc.stdout, "preference-factor")
-    assert len(factors) > 10 and factors == sorted(factors, reverse=True)
-    proc = chromium(report.as_uri() + "#sort=impact", "--dump-dom", tmp=tmp_path / "b")
-    impacts = _rows(proc.stdout, "impact")
-    assert impacts == sorted(impacts) and impacts != sorted(impacts, reverse=True)
+def test_report_in_chromium_sorts_on_click_shows_pictures_and_logs_nothing(drive, report, tmp_path):
+    with Browser(chromium(), tmp_path / "profile") as page:
+        page.open(report.as_uri())
+        assert page.js("document.images.length") == 7
+        assert page.js("Array.from(document.images).filter(i => !i.naturalWidth).length") == 0, "a figure did not decode"
+        impacts = page.js(COLUMN.format("impact"))
+        assert len(impacts) == len(drive.group("rollout").attrs["neuron_names"]) and impacts == sorted(impacts, reverse=True)
+        page.js("document.querySelector('th[data-key=preference_factor]').click()")
+        factors = page.js(COLUMN.format("preferenceFactor"))
+        assert factors == sorted(factors, reverse=True)
+        page.js("document.querySelector('th[data-key=preference_factor]').click()")  # again: reversed
+        assert page.js(COLUMN.format("preferenceFactor")) == sorted(factors)
+        page.js("document.querySelector('th[data-key=impact]').click()")
+        assert page.js(COLUMN.format("impact")) == sorted(impacts, reverse=True)
+        shot = page.screenshot(Path(os.environ.get("XNEURON_SHOT_DIR", tmp_path)) / "report.png")
+        assert not page.problems, page.problems
+    image = assert_picture(shot, (1280, 1000))
+    drawn = (np.abs(image - image[5, 5]).max(axis=2) > 40).mean()  # pixels unlike the page background
+    coloured = (image.std(axis=2) > 30).mean()  # the charts' blue and red, not the black text
+    assert drawn > 0.02 and coloured > 0.003, f"the page is nearly empty: {drawn:.3f} drawn, {coloured:.4f} coloured"
 
 
-def test_report_screenshot_is_not_blank(report, tmp_path):
-    shot = tmp_path / "report.png"
-    proc = chromium(report.as_uri(), "--window-size=1280,2000", f"--screenshot={shot}", "--hide-scrollbars", tmp=tmp_path / "c")
-    assert proc.returncode == 0 and not console_messages(proc.stderr), proc.stderr[-2000:]
-    image = assert_picture(shot, (1280, 2000))
-    assert (image.std(axis=2) > 30).mean() > 0.01, "the page shows almost no colour: the charts are missing"
+def test_report_sorts_on_load_from_the_address(report, tmp_path):
+    with Browser(chromium(), tmp_path / "profile") as page:
+        page.open(report.as_uri() + "#sort=impact")
+        impacts = page.js(COLUMN.format("impact"))
+        assert impacts == sorted(impacts) and impacts != sorted(impacts, reverse=True)
+        assert not page.problems, page.problems
+
+
+def test_the_browser_check_sees_console_errors(tmp_path):
+    bad = tmp_path / "bad.html"
+    bad.write_text("<html><body><script>console.error('boom'); missing();</script></body></html>")
+    with Browser(chromium(), tmp_path / "profile") as page:
+        page.open(bad.as_uri())
+        problems = page.problems
+    assert any("boom" in p for p in problems) and any("missing" in p for p in problems), problems
 
 
 def test_report_cli_writes_the_file_and_refuses_a_missing_store(drive, tmp_path):
