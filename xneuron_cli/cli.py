@@ -37,7 +37,10 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON 
 PlotDirOpt = Annotated[
     Optional[Path], typer.Option("--plot", help="Write radar charts of the top neurons and a heat map (PNG) into DIR.")
 ]
-VideoOpt = Annotated[Optional[Path], typer.Option("--video", help="Write an mp4 of the episode to FILE.mp4.")]
+VideoOpt = Annotated[
+    Optional[Path],
+    typer.Option("--video", help="Write an mp4 to FILE.mp4: rollout's episode 0, or edit's first episode with and without the edit."),
+]
 PolicyOverride = Annotated[
     Optional[str], typer.Option("--policy", help="The rollout's policy file, if it has moved (same weights).")
 ]

@@ -165,10 +165,11 @@ def edit_figure(traces: dict, attributes: list[str], units: list[str]) -> Figure
         if k >= m:
             ax.set_visible(False)
             continue
-        for key, color, label in (("baseline", BASELINE, "unedited"), ("edited", EDITED, "edited")):
+        # edited first and thick, unedited over it and thinner: both stay visible where they agree
+        for key, color, label, lw in (("edited", EDITED, "edited", 2.2), ("baseline", BASELINE, "unedited", 1.2)):
             data = traces[key][..., k]
             ax.plot(steps, data.T, color=color, lw=0.6, alpha=0.25)
-            ax.plot(steps, _nanmean(data), color=color, lw=1.8, label=label)
+            ax.plot(steps, _nanmean(data), color=color, lw=lw, label=label)
         ax.axvspan(lo, hi, color="#f2c14e", alpha=0.3, lw=0)
         ax.set_title(f"{attributes[k]}" + (f" ({units[k]})" if units[k] else ""), fontsize=9.5)
         ax.tick_params(labelsize=8)
@@ -181,10 +182,14 @@ def edit_figure(traces: dict, attributes: list[str], units: list[str]) -> Figure
     fig.legend(handles, labels, loc="upper right", ncol=3, fontsize=9, frameon=False)
     who = result["target"] or "manual edit"
     fig.suptitle(f"{who}: neuron {result['neuron']} + {result['value']:.3g} on steps {result['start']}-"
-                 f"{result['start'] + result['duration'] - 1}, mean of {result['episodes']} episodes", x=0.02,
+                 f"{result['start'] + result['duration'] - 1}, mean of {_episodes(result['episodes'])}", x=0.02,
                  ha="left", fontsize=11)  # fmt: skip
-    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.4 / fig.get_figheight()))
     return fig
+
+
+def _episodes(n: int) -> str:
+    return f"{n} episode" + ("" if n == 1 else "s")
 
 
 def _nanmean(data: np.ndarray) -> np.ndarray:
