@@ -40,6 +40,13 @@ WorkersOpt = Annotated[
 SchedulerOpt = Annotated[
     Optional[str], typer.Option("--scheduler", help="Run the work units on a Dask scheduler, e.g. tcp://127.0.0.1:8786.")
 ]
+PlotDirOpt = Annotated[
+    Optional[Path], typer.Option("--plot", help="Write radar charts of the top neurons and a heat map (PNG) into DIR.")
+]
+VideoOpt = Annotated[
+    Optional[Path],
+    typer.Option("--video", help="Write an mp4 to FILE.mp4: rollout's episode 0, or edit's first episode with and without the edit."),
+]
 PolicyOverride = Annotated[
     Optional[str], typer.Option("--policy", help="The rollout's policy file, if it has moved (same weights).")
 ]
@@ -106,6 +113,7 @@ def rollout(
     force: ForceOpt = False,
     workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
+    video: VideoOpt = None,
 ) -> None:
     """Record neuron activations and kinematic attributes over S episodes of T steps."""
     from xneuron_cli.config import parse_env_kwargs
@@ -127,6 +135,10 @@ def rollout(
         f"{env}: {len(lengths)} episodes, {int(lengths.min())}-{int(lengths.max())} steps, "
         f"{len(group.attrs['neuron_names'])} neurons, {len(group.attrs['attribute_names'])} attributes"
     )
+    if video is not None:
+        from xneuron_cli.video import rollout_video
+
+        out.print(f"wrote {rollout_video(st, video)} (episode 0)", highlight=False)
 
 
 @app.command()
@@ -162,6 +174,7 @@ def interpret(
     top: Annotated[int, typer.Option(help="Rows to show.")] = 10,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
+    plot: PlotDirOpt = None,
 ) -> None:
     """Compute each neuron's Impact Factor, Preference Vector and Preference Factor."""
     from xneuron_cli.interpret import interpret as run
@@ -170,6 +183,11 @@ def interpret(
     st = _store(store)
     status = run(st, force)
     rows = table(st)
+    if plot is not None:
+        from xneuron_cli.plots import interpret_plots
+
+        paths = interpret_plots(st, plot, top)
+        err.print(f"wrote {len(paths)} PNGs to {plot}", highlight=False)
     if as_json:
         _print_json({"neurons": rows})
         return
@@ -224,6 +242,8 @@ def edit(
     force: ForceOpt = False,
     policy: PolicyOverride = None,
     as_json: JsonOpt = False,
+    plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the attributes over time, edited vs not (PNG).")] = None,
+    video: VideoOpt = None,
 ) -> None:
     """Estimate and fine-tune the value added to the X-neuron so that the agent does the target."""
     from xneuron_cli.config import load_target
@@ -234,6 +254,7 @@ def edit(
         result, status = run(
             _store(store), goal, neuron, value, start, duration, episodes, max_iterations, tolerance, force, policy, progress
         )
+    _edit_outputs(_store(store), result, plot, video, policy)
     if as_json:
         keys = ("target", "neuron", "index", "estimate", "value", "iterations", "target_change", "achieved_change")
         _print_json({k: result[k] for k in keys})
@@ -252,6 +273,32 @@ def edit(
         wanted = result["target_change"][name] if result["target_change"] else None
         t.add_row(name, "" if wanted is None else f"{wanted:+.4g}", f"{achieved:+.4g}")
     out.print(t)
+
+
+def _edit_outputs(st, result: dict, plot: Path | None, video: Path | None, policy: str | None) -> None:
+    """The edit's PNG and mp4, if asked for; messages go to stderr so ``--json`` stays parseable."""
+    step = f"edit/{result['target'] or 'manual-' + result['neuron'].replace(':', '-')}"
+    if plot is not None:
+        from xneuron_cli.plots import edit_plot
+
+        err.print(f"wrote {edit_plot(st, step, plot)}", highlight=False)
+    if video is not None:
+        from xneuron_cli.video import edit_video
+
+        err.print(f"wrote {edit_video(st, step, video, policy)}", highlight=False)
+
+
+@app.command()
+def report(
+    store: Annotated[Path, typer.Argument(help="Run store (a zarr directory).")],
+    out_file: Annotated[Path, typer.Option("--out", help="The HTML file to write.")] = Path("report.html"),
+    top: Annotated[int, typer.Option(help="Radar charts of this many neurons by Impact Factor.")] = 8,
+) -> None:
+    """Write one self-contained HTML report: summary, sortable neuron table, radar charts, locate and edit results."""
+    from xneuron_cli.report import write_report
+
+    path = write_report(_store(store), out_file, top)
+    out.print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB); open it in a browser, it needs no network", highlight=False)
 
 
 @app.command()
