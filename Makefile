@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 DEMO   := runs/demo
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: install test demo train-driver clean
+.PHONY: install test demo train-driver train-halfcheetah train-walker2d train-ant clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,19 @@ demo: $(STAMP)
 # Reproduces the bundled driving policy (docs/policies.md has the measured figures).
 train-driver: $(STAMP)
 	$(BIN)/python -m xneuron_cli.training.driver --steps 500000 --seed 0 --out xneuron_cli/policies/data/metadrive-like.zip --eval-episodes 20
+
+# The locomotion zoo (docs/policies.md has the measured figures and which quality targets are met).
+# Each writes the best actor by evaluation return to policies/data as it trains; Ctrl-C (or SIGTERM) stops
+# it cleanly, evaluating the best one and keeping a full checkpoint that `--resume` continues from.
+TRAIN := $(BIN)/xneuron train --algo sac --steps 1000000 --seed 0 --eval-every 10000 --eval-episodes 5
+train-halfcheetah: $(STAMP)
+	$(TRAIN) --env gym:HalfCheetah-v5 --out xneuron_cli/policies/data/halfcheetah-forward.zip --checkpoints runs/checkpoints/halfcheetah
+
+train-walker2d: $(STAMP)
+	$(TRAIN) --env gym:Walker2d-v5 --out xneuron_cli/policies/data/walker2d-forward.zip --checkpoints runs/checkpoints/walker2d
+
+train-ant: $(STAMP)
+	$(TRAIN) --env gym:Ant-v5 --out xneuron_cli/policies/data/ant-forward.zip --checkpoints runs/checkpoints/ant
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

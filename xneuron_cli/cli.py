@@ -288,6 +288,43 @@ def policies(
             out.print(f"  {r['description']}")
 
 
+@app.command()
+def train(
+    env: Annotated[str, typer.Option(help="gymnasium MuJoCo env with a Box action, e.g. gym:HalfCheetah-v5.")],
+    algo: Annotated[str, typer.Option(help="ppo or sac (stable-baselines3).")],
+    steps: Annotated[int, typer.Option(help="Environment steps to train for.")],
+    out_file: Annotated[Path, typer.Option("--out", help="Where to write the best policy (.zip, loads with --policy FILE).")],
+    seed: Annotated[int, typer.Option(help="Seed: the same seed and settings give the same weights.")] = 0,
+    env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env.")] = None,
+    eval_every: Annotated[int, typer.Option(help="Evaluate (deterministic action, fixed seeds) every N steps.")] = 10_000,
+    eval_episodes: Annotated[int, typer.Option(help="Episodes per periodic evaluation (seeds 1000, 1001, ...).")] = 5,
+    checkpoints: Annotated[Optional[Path], typer.Option(help="Full last model + replay buffer (default <out>.checkpoints).")] = None,
+    resume: Annotated[Optional[Path], typer.Option(help="Continue from the checkpoints dir of an earlier run.")] = None,
+) -> None:
+    """Train a locomotion policy (2x256 tanh MLP) with stable-baselines3; keep the best one by evaluation return."""
+    from xneuron_cli.config import parse_env_kwargs
+    from xneuron_cli.training.locomotion import train as run
+
+    def line(row: dict) -> None:
+        mark = "  new best, saved" if row["best"] else ""
+        out.print(
+            f"eval @ {row['steps']:>8} steps ({row['wall_seconds']:.0f} s): return {row['mean_return']:.1f} ± {row['std_return']:.1f}, "
+            f"distance x {row['mean_distance_x']:.1f} m, falls {row['falls']}/{len(row['seeds'])}{mark}",
+            highlight=False,
+            soft_wrap=True,
+        )
+
+    command = "xneuron train " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""
+    with bar(f"train {algo} on {env} (steps)", steps) as progress:
+        report = run(env, algo, steps, out_file, seed, parse_env_kwargs(env_kwargs), eval_every, eval_episodes,
+                     checkpoints, resume, on_step=progress, on_eval=line, command=command)  # fmt: skip
+    best = report["best"]
+    out.print(
+        f"train: done, best policy (return {best['mean_return']:.1f} at {best['steps']} steps) written to "
+        f"{out_file.with_suffix('.zip')}; {report['steps_per_second']:.0f} steps/s; full checkpoint in {report['checkpoints']}"
+    )
+
+
 def main() -> None:
     """Console entry point: one-line errors, no tracebacks, non-zero exit."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")

@@ -14,6 +14,7 @@ KNOWN: dict[str, dict[str, Any]] = {
     "metadrive-like": {"kwargs": {}},
     "gym:Walker2d-v5": {"kwargs": {}},
     "gym:Ant-v4": {"kwargs": {"use_contact_forces": True}},
+    "gym:Ant-v5": {"kwargs": {}},
     "gym:HalfCheetah-v5": {"kwargs": {}},
     "gym:BipedalWalker-v3": {"kwargs": {}},
 }

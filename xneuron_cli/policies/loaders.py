@@ -41,7 +41,7 @@ def load_sb3(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         lr_schedule=lambda _: 0.0,
         **data.get("policy_kwargs", {}),
     )
-    sb3.load_state_dict(params["policy"])
+    _load_actor_weights(sb3, params["policy"], path)
     sb3.set_training_mode(False)
     modules = _sb3_actor_modules(sb3, path)
     space = data["action_space"]
@@ -58,6 +58,19 @@ def load_sb3(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         source=str(path),
         fingerprint=file_fingerprint(path),
     )
+
+
+#: State-dict keys the deterministic actor never reads; an actor-only zip (``xneuron train``) omits them.
+_NOT_ACTOR = ("critic.", "critic_target.", "value_net.", "mlp_extractor.value_net.", "log_std")
+
+
+def _load_actor_weights(sb3: nn.Module, state: dict, path: Path) -> None:
+    """Load a full SB3 state dict, or an actor-only one: missing critic/value weights are fine, actor ones not."""
+    result = sb3.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith(_NOT_ACTOR)]
+    if missing or result.unexpected_keys:
+        bad = (missing or result.unexpected_keys)[0]
+        raise XNeuronError(f"{path}: its weights do not fit its own policy class ({bad!r}); save it again with model.save()")
 
 
 def _sb3_actor_modules(sb3: nn.Module, path: Path) -> list[nn.Module]:

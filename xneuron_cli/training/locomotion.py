@@ -1,0 +1,285 @@
+"""Train locomotion policies (SB3 PPO or SAC) on gymnasium MuJoCo envs: the library behind ``xneuron train``.
+
+Why a module of its own: the bundled zoo (``ant-forward``, ``walker2d-forward``, ``halfcheetah-forward``) is
+reproduced by ``make train-*``, and tests call :func:`train` directly on short runs.
+
+- Deterministic given the seed: one env (DummyVecEnv), torch single-threaded, seeded SB3.
+- Periodic evaluation with the deterministic action on fixed seeds (``EVAL_SEED0 + k``); the best policy by
+  mean evaluation return is written to ``out`` (actor only, small) every time it improves.
+- At the end the full model (critics, optimisers) and the replay buffer go to ``checkpoints``, so a longer
+  run can continue from them (``--resume``).
+- Evaluation goes through xneuron's own env adapter and policy loader, so the figures are those of the
+  policy exactly as the pipeline runs it.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import signal
+import threading
+import time
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from xneuron_cli.errors import XNeuronError
+
+ALGOS = ("ppo", "sac")
+EVAL_SEED0 = 1000
+EPISODE_STEPS = 1000
+#: Keys of an SB3 policy state dict the deterministic actor never reads: dropped from the bundled zips.
+CRITIC_PREFIXES = ("critic.", "critic_target.", "value_net.", "mlp_extractor.value_net.", "log_std")
+
+#: Called with the number of environment steps just done.
+StepCallback = Callable[[int], None]
+#: Called with one evaluation's figures (``steps``, ``mean_return``, ``std_return``, ``best``...).
+EvalCallback = Callable[[dict], None]
+
+
+def env_id(spec: str) -> str:
+    """``gym:Ant-v5`` or ``Ant-v5`` -> ``Ant-v5``."""
+    return spec[4:] if spec.startswith("gym:") else spec
+
+
+def check_inputs(env: str, algo: str, steps: int, env_kwargs: dict[str, Any]) -> None:
+    """Refuse bad input before any work, with one-line messages: unknown env/algo, steps <= 0, no Box action."""
+    import gymnasium as gym
+
+    if algo not in ALGOS:
+        raise XNeuronError(f"unknown --algo {algo!r}; use one of {', '.join(ALGOS)}")
+    if steps <= 0:
+        raise XNeuronError(f"--steps must be > 0 (got {steps})")
+    try:
+        probe = gym.make(env_id(env), **env_kwargs)
+    except gym.error.Error as exc:
+        raise XNeuronError(f"cannot make gymnasium env {env_id(env)!r}: {str(exc).splitlines()[0]}") from None
+    except (TypeError, ValueError) as exc:
+        raise XNeuronError(f"bad --env-kwargs for {env_id(env)}: {exc}") from None
+    except ImportError as exc:
+        raise XNeuronError(f"{env_id(env)} needs a package that is not installed: {exc}") from None
+    space = probe.action_space
+    probe.close()
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise XNeuronError(f"{env_id(env)} has a {type(space).__name__} action space; xneuron train needs a continuous Box")
+
+
+def build_model(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int) -> Any:
+    """SB3 model with 2x256 tanh hidden layers (the actor xneuron hooks); standard MuJoCo hyperparameters."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    torch.set_num_threads(1)
+    venv = DummyVecEnv([lambda: Monitor(gym.make(env_id(env), **env_kwargs))])
+    if algo == "sac":
+        kwargs = {"net_arch": [256, 256], "activation_fn": torch.nn.Tanh}
+        # the buffer is sized to the run: a saved checkpoint of a short run stays small
+        return SAC("MlpPolicy", venv, buffer_size=min(1_000_000, steps), learning_starts=min(10_000, max(100, steps // 10)), policy_kwargs=kwargs,
+                   seed=seed, device="cpu", verbose=0)  # fmt: skip
+    kwargs = {"net_arch": {"pi": [256, 256], "vf": [256, 256]}, "activation_fn": torch.nn.Tanh, "log_std_init": -1.0}
+    return PPO("MlpPolicy", venv, n_steps=min(2048, max(64, steps)), batch_size=64, n_epochs=10, learning_rate=3e-4,
+               gae_lambda=0.95, gamma=0.99, policy_kwargs=kwargs, seed=seed, device="cpu", verbose=0)  # fmt: skip
+
+
+def save_actor(model: Any, path: Path) -> None:
+    """An SB3 zip with only what the deterministic actor needs (no critics, optimisers or log-std).
+
+    ``load_policy`` loads it (it rebuilds the policy class and loads the actor weights); SB3's own
+    ``SAC.load`` needs the full checkpoint instead, which :func:`train` keeps under its checkpoints dir.
+    """
+    from stable_baselines3.common.save_util import data_to_json
+
+    data = {k: v for k, v in model.__dict__.items() if k in ("policy_class", "policy_kwargs", "observation_space", "action_space")}
+    data["policy_kwargs"] = model.policy_kwargs
+    state = {k: v for k, v in model.policy.state_dict().items() if not k.startswith(CRITIC_PREFIXES)}
+    buffer = io.BytesIO()
+    import torch
+
+    torch.save(state, buffer)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("data", data_to_json(data))
+        archive.writestr("policy.pth", buffer.getvalue())
+        archive.writestr("_xneuron", json.dumps({"actor_only": True}))
+
+
+def episode(act: Callable[[np.ndarray], np.ndarray], env: Any, seed: int, max_steps: int = EPISODE_STEPS) -> dict:
+    """One deterministic episode on an xneuron Env: return, distance along x, steps, fall (termination)."""
+    obs = env.reset(seed)
+    x0 = float(env.env.data.qpos[0])
+    total, steps, done = 0.0, 0, False
+    while steps < max_steps and not done:
+        obs, reward, done, _ = env.step(act(obs))
+        total += reward
+        steps += 1
+    return {"return": total, "distance_x": float(env.env.data.qpos[0]) - x0, "steps": steps, "fell": bool(done)}
+
+
+def summarise(episodes: list[dict], seeds: list[int]) -> dict:
+    returns = np.array([e["return"] for e in episodes])
+    distances = np.array([e["distance_x"] for e in episodes])
+    return {
+        "seeds": seeds,
+        "episode_steps": EPISODE_STEPS,
+        "mean_return": round(float(returns.mean()), 1),
+        "std_return": round(float(returns.std()), 1),
+        "mean_distance_x": round(float(distances.mean()), 2),
+        "std_distance_x": round(float(distances.std()), 2),
+        "falls": int(sum(e["fell"] for e in episodes)),
+        "returns": [round(float(r), 1) for r in returns],
+    }
+
+
+def evaluate(policy: str, env: str, env_kwargs: dict[str, Any] | None = None, episodes: int = 10) -> dict:
+    """Evaluate a policy file (or bundled name) exactly as the pipeline loads it, over seeds 1000..1000+E-1."""
+    from xneuron_cli.session import open_pair
+
+    xenv, pol = open_pair("gym:" + env_id(env), env_kwargs or {}, policy)
+    seeds = list(range(EVAL_SEED0, EVAL_SEED0 + episodes))
+    try:
+        return summarise([episode(lambda o: pol.act(o)[0], xenv, s) for s in seeds], seeds)
+    finally:
+        xenv.close()
+
+
+def _evaluate_model(model: Any, xenv: Any, episodes: int) -> dict:
+    seeds = list(range(EVAL_SEED0, EVAL_SEED0 + episodes))
+    return summarise([episode(lambda o: model.predict(o, deterministic=True)[0], xenv, s) for s in seeds], seeds)
+
+
+def _callback(model_out: Path, xenv: Any, eval_every: int, eval_episodes: int, on_step: StepCallback | None,
+              on_eval: EvalCallback | None, history: list[dict], start: float) -> Any:  # fmt: skip
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Periodic(BaseCallback):
+        """Advances the bar; every ``eval_every`` steps evaluates and keeps the best actor in ``model_out``."""
+
+        def _on_step(self) -> bool:
+            if on_step:
+                on_step(1)
+            if self.num_timesteps % eval_every == 0:
+                self.evaluate_now()
+            return True
+
+        def evaluate_now(self) -> None:
+            result = _evaluate_model(self.model, xenv, eval_episodes)
+            best = not history or result["mean_return"] > max(h["mean_return"] for h in history)
+            row = {"steps": int(self.num_timesteps), "wall_seconds": round(time.perf_counter() - start, 1), **result, "best": best}
+            history.append(row)
+            if best:
+                save_actor(self.model, model_out)
+            if on_eval:
+                on_eval(row)
+
+    return Periodic()
+
+
+def train(
+    env: str,
+    algo: str,
+    steps: int,
+    out: Path,
+    seed: int = 0,
+    env_kwargs: dict[str, Any] | None = None,
+    eval_every: int = 10_000,
+    eval_episodes: int = 5,
+    checkpoints: Path | None = None,
+    resume: Path | None = None,
+    on_step: StepCallback | None = None,
+    on_eval: EvalCallback | None = None,
+    command: str = "",
+    final_episodes: int = 10,
+) -> dict:
+    """Train, evaluate every ``eval_every`` steps (and at the end), keep the best actor in ``out``; return the report.
+
+    ``out`` gets the best actor by mean evaluation return; ``out``'s ``.json`` the report; ``checkpoints``
+    (default ``<out>.checkpoints/``) the full last model and replay buffer for ``resume``. The report's
+    ``evaluation`` measures the saved best actor, loaded as the pipeline loads it, over ``final_episodes`` seeds.
+    """
+    env_kwargs = dict(env_kwargs or {})
+    check_inputs(env, algo, steps, env_kwargs)
+    if eval_every <= 0 or eval_episodes <= 0:
+        raise XNeuronError("--eval-every and --eval-episodes must be > 0")
+    out = Path(out).with_suffix(".zip")
+    checkpoints = Path(checkpoints) if checkpoints else out.with_suffix(".checkpoints")
+    model = _load_or_build(algo, env, env_kwargs, seed, steps, resume)
+    from xneuron_cli.envs import make_env
+
+    xenv = make_env("gym:" + env_id(env), env_kwargs)
+    history = _previous_evaluations(out) if resume is not None else []
+    start = time.perf_counter()
+    callback = _callback(out, xenv, eval_every, eval_episodes, on_step, on_eval, history, start)
+    previous = signal.signal(signal.SIGTERM, _interrupt) if threading.current_thread() is threading.main_thread() else None
+    interrupted = False
+    try:
+        model.learn(total_timesteps=steps, callback=callback, progress_bar=False, reset_num_timesteps=resume is None)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: keep what was learnt, checkpoint and report it
+        interrupted = True
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    if not history or history[-1]["steps"] != model.num_timesteps:
+        callback.evaluate_now()
+    train_seconds = time.perf_counter() - start
+    xenv.close()
+    _save_checkpoint(model, checkpoints)
+    final = evaluate(str(out), env, env_kwargs, episodes=final_episodes)
+    report = {
+        "command": command,
+        "env": "gym:" + env_id(env),
+        "env_kwargs": env_kwargs,
+        "algo": algo,
+        "steps": int(model.num_timesteps),
+        "seed": seed,
+        "hidden": "2x256 tanh",
+        "train_wall_seconds": round(train_seconds, 1),
+        "interrupted": interrupted,
+        "steps_per_second": round(model.num_timesteps / train_seconds, 1),
+        "best": max(history, key=lambda h: h["mean_return"]),
+        "evaluation": final,
+        "evaluations": history,
+        "zip_bytes": out.stat().st_size,
+        "checkpoints": str(checkpoints),
+    }
+    out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def _previous_evaluations(out: Path) -> list[dict]:
+    """The evaluations an earlier run recorded beside ``out``, so a resumed run only replaces a better actor."""
+    report = out.with_suffix(".json")
+    return json.loads(report.read_text()).get("evaluations", []) if report.exists() else []
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _load_or_build(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int, resume: Path | None) -> Any:
+    """A fresh model, or the full checkpoint (and replay buffer) a previous run left in ``resume``."""
+    if resume is None:
+        return build_model(algo, env, env_kwargs, seed, steps)
+    from stable_baselines3 import PPO, SAC
+
+    model_file = Path(resume) / "last.zip"
+    if not model_file.exists():
+        raise XNeuronError(f"--resume {resume}: no last.zip there; pass the checkpoints dir a previous train wrote")
+    fresh = build_model(algo, env, env_kwargs, seed, steps)
+    model = (SAC if algo == "sac" else PPO).load(str(model_file), env=fresh.get_env(), device="cpu")
+    buffer = Path(resume) / "replay_buffer.pkl"
+    if algo == "sac" and buffer.exists():
+        model.load_replay_buffer(str(buffer))
+    return model
+
+
+def _save_checkpoint(model: Any, checkpoints: Path) -> None:
+    checkpoints.mkdir(parents=True, exist_ok=True)
+    model.save(str(checkpoints / "last.zip"))
+    if hasattr(model, "replay_buffer"):
+        model.save_replay_buffer(str(checkpoints / "replay_buffer.pkl"))
