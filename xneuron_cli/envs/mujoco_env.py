@@ -62,7 +62,9 @@ class MujocoEnv(Env):
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, self.root, self._velocity, 1)
+        # XBODY is the body's own frame; BODY would be its principal-inertia frame, which MuJoCo rotates for
+        # bodies such as HalfCheetah's torso (a capsule along x), making vel_x read 0 while it runs.
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, self.root, self._velocity, 1)
         roll, pitch = roll_pitch(d.xquat[self.root])
         qpos = [d.qpos[m.jnt_qposadr[j]] for j in self.joints]
         return np.array([*self._velocity[3:], *self._velocity[:3], d.xpos[self.root][2], roll, pitch, *qpos])

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import signal
 import threading
 import time
@@ -93,20 +94,20 @@ def save_actor(model: Any, path: Path) -> None:
     ``load_policy`` loads it (it rebuilds the policy class and loads the actor weights); SB3's own
     ``SAC.load`` needs the full checkpoint instead, which :func:`train` keeps under its checkpoints dir.
     """
+    import torch
     from stable_baselines3.common.save_util import data_to_json
 
-    data = {k: v for k, v in model.__dict__.items() if k in ("policy_class", "policy_kwargs", "observation_space", "action_space")}
-    data["policy_kwargs"] = model.policy_kwargs
+    data = {k: getattr(model, k) for k in ("policy_class", "policy_kwargs", "observation_space", "action_space")}
     state = {k: v for k, v in model.policy.state_dict().items() if not k.startswith(CRITIC_PREFIXES)}
     buffer = io.BytesIO()
-    import torch
-
     torch.save(state, buffer)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+    partial = path.with_name(path.name + ".partial")  # written whole, then renamed: a kill never leaves half a zip
+    with zipfile.ZipFile(partial, "w", compression=zipfile.ZIP_DEFLATED) as archive:
         archive.writestr("data", data_to_json(data))
         archive.writestr("policy.pth", buffer.getvalue())
         archive.writestr("_xneuron", json.dumps({"actor_only": True}))
+    os.replace(partial, path)
 
 
 def episode(act: Callable[[np.ndarray], np.ndarray], env: Any, seed: int, max_steps: int = EPISODE_STEPS) -> dict:
@@ -283,3 +284,35 @@ def _save_checkpoint(model: Any, checkpoints: Path) -> None:
     model.save(str(checkpoints / "last.zip"))
     if hasattr(model, "replay_buffer"):
         model.save_replay_buffer(str(checkpoints / "replay_buffer.pkl"))
+
+
+def measure(policy: Path, env: str, env_kwargs: dict[str, Any] | None = None, note: str = "") -> dict:
+    """Measure a policy file over 10 seeds and record it in the ``.json`` beside it (keeping what a run wrote there).
+
+    For a checkpoint taken while its training still runs: the training writes the report only when it ends.
+    """
+    report_path = Path(policy).with_suffix(".json")
+    report = json.loads(report_path.read_text()) if report_path.exists() else {"env": "gym:" + env_id(env)}
+    report["evaluation"] = evaluate(str(policy), env, env_kwargs)
+    report["zip_bytes"] = Path(policy).stat().st_size
+    if note:
+        report["note"] = note
+    report_path.write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m xneuron_cli.training.locomotion --measure FILE --env ENV [--note TEXT]``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m xneuron_cli.training.locomotion", description=measure.__doc__.splitlines()[0])
+    parser.add_argument("--measure", type=Path, required=True, help="policy .zip to measure")
+    parser.add_argument("--env", required=True, help="e.g. gym:Ant-v5")
+    parser.add_argument("--note", default="", help="recorded in the report, e.g. which run and step it is from")
+    args = parser.parse_args(argv)
+    print(json.dumps(measure(args.measure, args.env, note=args.note)["evaluation"], indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
