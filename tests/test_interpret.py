@@ -33,3 +33,13 @@ def test_impact_preference_and_factor_by_hand():
 def test_preference_factor_is_zero_when_all_attributes_share_equally():
     p = preference(np.array([[1.0, -1.0, 1.0, -1.0]]))
     assert preference_factor(p)[0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_attribute_scale_is_the_rollout_std_and_one_for_constant_attributes():
+    from xneuron_cli.interpret import attribute_scale
+
+    attrs = np.array([[[1.0, 5.0, 2.0], [3.0, 5.0, np.nan]]])  # (S=1, T=2, M=3)
+    np.testing.assert_array_equal(attribute_scale(attrs, "none"), [1.0, 1.0, 1.0])
+    np.testing.assert_allclose(attribute_scale(attrs, "std"), [1.0, 1.0, 1.0])  # std 1; constant -> 1; one value -> 0 -> 1
+    attrs[0, :, 0] = [0.0, 4.0]
+    assert attribute_scale(attrs, "std")[0] == 2.0

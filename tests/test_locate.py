@@ -66,3 +66,12 @@ def test_shipped_targets_load():
     assert {"turn_left", "turn_right", "accelerate", "decelerate"} <= names
     for path in TARGETS.glob("*.yaml"):
         assert load_target(path).name == path.stem
+
+
+def test_signed_matching_uses_the_negated_target_when_nearer():
+    from xneuron_cli.locate import signed_distances
+
+    pref = np.array([[0.0, -0.5, -0.5], [0.0, 0.5, 0.5], [1.0, 0.0, 0.0]])
+    dist, sign = signed_distances(pref, np.array([0.0, 1.0, 1.0]))
+    np.testing.assert_allclose(dist, [0.0, 0.0, 1.0 + 0.25 + 0.25])
+    np.testing.assert_array_equal(sign, [-1, 1, 1])

@@ -211,3 +211,27 @@ def test_a_moved_policy_file_is_named_and_can_be_passed_again(tmp_path, walker_n
         intervene(store, window=1, repeats=1)
     assert intervene(store, window=1, repeats=1, policy=str(moved), workers=2) == "new"
     assert store.has("intervene")
+
+
+def test_normalized_and_signed_locate(tmp_path, walker_npz):
+    store = Store(tmp_path / "norm")
+    rollout(store, WALKER, str(walker_npz), episodes=1, steps=30, seed=6)
+    intervene(store, window=1, repeats=2, normalize="std")
+    interpret(store)
+    attrs = store.group("rollout")["attributes"][:]
+    std = np.nanstd(attrs.reshape(-1, attrs.shape[-1]), axis=0)
+    scaled = store.group("intervene")["delta"][:] / np.where(std > 0, std, 1.0)
+    effect = scaled.reshape(-1, *scaled.shape[2:]).mean(axis=0)
+    want = effect / np.abs(effect).sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(store.group("interpret")["preference"][:], want, rtol=1e-12)
+    # a target that is exactly the negation of a strong neuron's preference (targets are in raw units)
+    g, names = store.group("interpret"), store.group("rollout").attrs["attribute_names"]
+    n = int(np.argmax(g["impact"][:] * (g["preference_factor"][:] > 0.1)))
+    negated = Target(name="negated", delta=dict(zip(names, (-g["preference"][n] * g["scale"][:]).tolist())))
+    plain, _ = locate(store, negated)
+    signed, _ = locate(store, Target(name="negated_signed", delta=negated.delta), signed=True)
+    best = signed["candidates"][0]
+    assert (best["index"], best["sign"]) == (n, -1) and best["distance"] == pytest.approx(0.0, abs=1e-12)
+    assert plain["candidates"][0]["distance"] >= best["distance"] and "sign" not in plain["candidates"][0]
+    result, _ = edit(store, Target(name="negated_signed", delta=negated.delta), max_iterations=1)
+    assert result["neuron"] == best["neuron"] and result["estimate"] < 0

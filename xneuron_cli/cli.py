@@ -148,6 +148,9 @@ def intervene(
     repeats: Annotated[int, typer.Option(help="R: moments t0 per episode.")] = 4,
     magnitude: Annotated[Optional[float], typer.Option(help="Intervention i (default: 10 x mean |activation|).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the moments t0.")] = 0,
+    normalize: Annotated[
+        str, typer.Option(help="Attribute units for Eq. 1: none (raw) or std (each attribute's rollout std).")
+    ] = "none",
     force: ForceOpt = False,
     policy: PolicyOverride = None,
     workers: WorkersOpt = None,
@@ -161,7 +164,7 @@ def intervene(
     with bar("intervene (episode-moments)", unit="episode-moments") as progress:
         status = run(
             st, magnitude, window, repeats, seed, force, policy, progress, progress.start,
-            workers or default_workers(), scheduler,
+            workers or default_workers(), scheduler, normalize,
         )  # fmt: skip
     _notes(st)
     _status("intervene", status, store)
@@ -207,6 +210,7 @@ def locate(
     alpha: Annotated[Optional[float], typer.Option(help="Minimum Impact Factor (default: 0.02 x max I_n).")] = None,
     beta: Annotated[float, typer.Option(help="Minimum Preference Factor.")] = 0.1,
     top: Annotated[int, typer.Option(help="Candidates to show.")] = 10,
+    signed: Annotated[bool, typer.Option("--signed", help="Also match the negated target (edited with a negative value).")] = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -215,7 +219,7 @@ def locate(
     from xneuron_cli.locate import locate as run
 
     goal = load_target(target)
-    result, status = run(_store(store), goal, alpha, beta, top, force)
+    result, status = run(_store(store), goal, alpha, beta, top, force, signed)
     if as_json:
         _print_json({k: result[k] for k in ("target", "candidates")})
         return

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -33,6 +33,7 @@ class InterveneConfig(_Config):
     window: int = Field(default=1, ge=0)
     repeats: int = Field(default=4, gt=0)
     seed: int = Field(default=0, ge=0)
+    normalize: Literal["none", "std"] = Field(default="none", description="std: attributes in rollout std units")
 
 
 class LocateConfig(_Config):
@@ -40,6 +41,7 @@ class LocateConfig(_Config):
     alpha: float | None = Field(default=None, description="minimum I_n; None: 0.02 x max I_n")
     beta: float = Field(default=0.1, ge=0, le=1)
     top: int = Field(default=10, gt=0)
+    signed: bool = False
 
 
 class EditConfig(_Config):

@@ -161,9 +161,10 @@ def edit(
     if target is None and (neuron is None or value is None):
         raise XNeuronError("edit needs --target FILE, or both --neuron L:i and --value E to apply a given edit")
     vector = target_vector(target, attrs, rollout.attrs["config"]["env"]) if target else None
+    sign = 1
     if neuron is None:
         ranked = ranking(store, target.name, 1) if store.has(f"locate/{target.name}") else locate(store, target, top=1)[0]
-        neuron = ranked["candidates"][0]["neuron"]
+        neuron, sign = ranked["candidates"][0]["neuron"], ranked["candidates"][0].get("sign", 1)
     index = flat_index(neuron, rollout.attrs["layer_sizes"])
     steps = rollout.attrs["config"]["steps"]
     start = steps // 4 if start is None else start
@@ -188,7 +189,7 @@ def edit(
         env, pol = open_from_store(store, policy)
         try:
             runner = EditRunner(env, pol, rollout, usable[:wanted], start, duration, index)
-            history, guess = _search(store, runner, vector, index, value, max_iterations, tolerance, progress)
+            history, guess = _search(store, runner, vector, index, value, max_iterations, tolerance, progress, sign)
             best = _best(history, vector) if vector is not None else history[0]
             edited, baseline, before, after = runner.context(best.value)
         finally:
@@ -220,9 +221,12 @@ def edit(
 
 
 def _search(
-    store: Store, runner: EditRunner, vector, index: int, value, max_iterations: int, tolerance: float, progress
+    store: Store, runner: EditRunner, vector, index: int, value, max_iterations: int, tolerance: float, progress, sign: int = 1
 ) -> tuple[list[Evaluation], float | None]:
-    """Evaluate a given value, or estimate ê and fine-tune from it. Returns the history and ê."""
+    """Evaluate a given value, or estimate ê (negative for a neuron matched to the negated target) and fine-tune.
+
+    ê is computed in the units interpret used: the target divided by the attribute scale.
+    """
 
     def evaluate(v: float) -> Evaluation:
         ev = runner(v)
@@ -232,5 +236,7 @@ def _search(
 
     if value is not None:
         return [evaluate(value)], None
-    guess = estimate(store.group("intervene").attrs["magnitude"], vector, float(store.group("interpret")["impact"][index]))
+    interp = store.group("interpret")
+    scaled = vector / interp["scale"][:]
+    guess = sign * estimate(store.group("intervene").attrs["magnitude"], scaled, float(interp["impact"][index]))
     return fine_tune(evaluate, vector, guess, max_iterations, tolerance), guess

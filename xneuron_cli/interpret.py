@@ -40,6 +40,18 @@ def preference_factor(pref: np.ndarray) -> np.ndarray:
     return np.where(a.sum(axis=1) > 0, factor, 0.0)
 
 
+def attribute_scale(attributes: np.ndarray, how: str) -> np.ndarray:
+    """Per-attribute units for Eq. 1: 1 (raw), or the rollout's standard deviation (``std``).
+
+    An attribute that never varied in the rollout keeps unit 1 rather than dividing by zero.
+    """
+    m = attributes.shape[-1]
+    if how == "none":
+        return np.ones(m)
+    std = np.nanstd(attributes.reshape(-1, m), axis=0)
+    return np.where(std > 0, std, 1.0)
+
+
 def interpret(store: Store, force: bool = False) -> str:
     """Fill ``store/interpret`` from ``store/intervene``. Returns ``"cached"`` or ``"new"``."""
     source = store.group("intervene")
@@ -47,9 +59,11 @@ def interpret(store: Store, force: bool = False) -> str:
         group, status = store.begin("interpret", {"intervene": source.attrs["config"]}, force)
         if status == "cached":
             return status
-        e = effect(source["delta"][:])
+        scale = attribute_scale(store.group("rollout")["attributes"][:], source.attrs["config"].get("normalize", "none"))
+        e = effect(source["delta"][:] / scale)
         p = preference(e)
-        for name, values in {"effect": e, "impact": impact(e), "preference": p, "preference_factor": preference_factor(p)}.items():
+        arrays = {"effect": e, "impact": impact(e), "preference": p, "preference_factor": preference_factor(p), "scale": scale}
+        for name, values in arrays.items():
             store.array(group, name, values.shape, values.shape, "float64", np.nan)[...] = values
         store.complete("interpret")
     return "new"

@@ -106,13 +106,14 @@ def intervene(
     on_start=None,
     workers: int = 1,
     scheduler: str | None = None,
+    normalize: str = "none",
 ) -> str:
     """Fill ``store/intervene``. Returns ``"cached"``, ``"resumed"`` or ``"new"``.
 
     The work units are (episode, moment) pairs, run here, in ``workers`` local processes or on a Dask
     ``scheduler``; each writes its own chunks, so the arrays are the same bit for bit wherever they ran.
     """
-    config = validated(InterveneConfig, magnitude=magnitude, window=window, repeats=repeats, seed=seed)
+    config = validated(InterveneConfig, magnitude=magnitude, window=window, repeats=repeats, seed=seed, normalize=normalize)
     rollout = store.group("rollout")
     lengths = rollout["length"][:]
     steps = rollout.attrs["config"]["steps"]

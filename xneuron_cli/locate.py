@@ -38,6 +38,12 @@ def distances(pref: np.ndarray, target: np.ndarray) -> np.ndarray:
     return ((pref - t) ** 2).sum(axis=1)
 
 
+def signed_distances(pref: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distances to the target and to its negative; a neuron nearer the negative is used with a negative edit."""
+    plus, minus = distances(pref, target), distances(pref, -target)
+    return np.minimum(plus, minus), np.where(minus < plus, -1, 1).astype(np.int8)
+
+
 def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: float, beta: float) -> np.ndarray:
     """Eq. 5 candidates, nearest first (ties broken by the smaller flat index)."""
     candidates = np.flatnonzero((impact > alpha) & (pref_factor > beta))
@@ -45,13 +51,20 @@ def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: f
 
 
 def locate(
-    store: Store, target: Target, alpha: float | None = None, beta: float = 0.1, top: int = 10, force: bool = False
+    store: Store,
+    target: Target,
+    alpha: float | None = None,
+    beta: float = 0.1,
+    top: int = 10,
+    force: bool = False,
+    signed: bool = False,
 ) -> tuple[dict, str]:
     """Rank the X-neuron candidates for ``target`` into ``store/locate/<name>``; return the top ``top`` and status.
 
-    The whole ranking is stored, so ``top`` only decides how much of it is returned.
+    The whole ranking is stored, so ``top`` only decides how much of it is returned. ``signed`` also
+    matches each neuron's preference against the negated target (the neuron is then edited negatively).
     """
-    config = validated(LocateConfig, target=target.delta, alpha=alpha, beta=beta, top=top)
+    config = validated(LocateConfig, target=target.delta, alpha=alpha, beta=beta, top=top, signed=signed)
     interp, rollout = store.group("interpret"), store.group("rollout")
     vector = target_vector(target, rollout.attrs["attribute_names"], rollout.attrs["config"]["env"])
     step = f"locate/{target.name}"
@@ -59,15 +72,18 @@ def locate(
     with store.writing(step):
         group, status = store.begin(step, {**settings, "interpret": interp.attrs["config"]}, force)
         if status != "cached":
-            _rank_into(store, step, group, target, vector, alpha, beta)
+            _rank_into(store, step, group, target, vector / interp["scale"][:], alpha, beta, signed)
     return ranking(store, target.name, top), status
 
 
-def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarray, alpha: float | None, beta: float) -> None:
+def _rank_into(
+    store: Store, step: str, group, target: Target, vector: np.ndarray, alpha: float | None, beta: float, signed: bool
+) -> None:
+    """``vector`` is the target in the units interpret used (raw, or rollout std)."""
     interp = store.group("interpret")
     imp, pf, pref = interp["impact"][:], interp["preference_factor"][:], interp["preference"][:]
     alpha_used = DEFAULT_ALPHA_SHARE * float(imp.max()) if alpha is None else alpha
-    dist = distances(pref, vector)
+    dist, sign = signed_distances(pref, vector) if signed else (distances(pref, vector), np.ones(len(pref), np.int8))
     ranked = rank(imp, pf, dist, alpha_used, beta)
     if ranked.size == 0:
         store.remove(step)
@@ -77,7 +93,8 @@ def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarra
         )
     store.array(group, "ranking", ranked.shape, ranked.shape, "int64", -1)[...] = ranked
     store.array(group, "distance", dist.shape, dist.shape, "float64", np.nan)[...] = dist
-    store.complete(step, alpha=alpha_used, beta=beta, n_candidates=int(ranked.size), target_delta=target.delta)
+    store.array(group, "sign", sign.shape, sign.shape, "int8", 1)[...] = sign
+    store.complete(step, alpha=alpha_used, beta=beta, signed=signed, n_candidates=int(ranked.size), target_delta=target.delta)
 
 
 def ranking(store: Store, name: str, top: int) -> dict:
@@ -86,11 +103,13 @@ def ranking(store: Store, name: str, top: int) -> dict:
     names = store.group("rollout").attrs["neuron_names"]
     ranked, dist = group["ranking"][:top], group["distance"][:]
     imp, pf = interp["impact"][:], interp["preference_factor"][:]
+    attrs = group.attrs
+    sign = group["sign"][:]
     candidates = [
         {"neuron": names[n], "index": int(n), "distance": dist[n], "impact": imp[n], "preference_factor": pf[n]}
+        | ({"sign": int(sign[n])} if attrs.get("signed") else {})
         for n in ranked
     ]
-    attrs = group.attrs
     return to_jsonable(
         {"target": name, "alpha": attrs["alpha"], "beta": attrs["beta"], "n_candidates": attrs["n_candidates"], "candidates": candidates}
     )
