@@ -75,3 +75,22 @@ def test_signed_matching_uses_the_negated_target_when_nearer():
     dist, sign = signed_distances(pref, np.array([0.0, 1.0, 1.0]))
     np.testing.assert_allclose(dist, [0.0, 0.0, 1.0 + 0.25 + 0.25])
     np.testing.assert_array_equal(sign, [-1, 1, 1])
+
+
+def test_small_nnls_and_greedy_set_by_hand():
+    from xneuron_cli.locate import select_set, small_nnls
+
+    rows = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
+    coef, residual = small_nnls(rows[[0, 1]], np.array([2.0, 3.0, 0.0]), signed=False)
+    np.testing.assert_allclose(coef, [2.0, 3.0])
+    assert residual == pytest.approx(0.0, abs=1e-12)
+    # greedy: row 2 alone fits best (c = 2.5, residual sqrt(0.5)); adding row 1 (c = [2, 1]) fits exactly,
+    # while adding row 0 would need a negative coefficient
+    chosen, coef, residual = select_set(rows, np.array([0, 1, 2]), np.array([2.0, 3.0, 0.0]), k=3, signed=False)
+    assert chosen == [2, 1]
+    np.testing.assert_allclose(coef, [2.0, 1.0])
+    assert residual == pytest.approx(0.0, abs=1e-12)
+    # a target only reachable with a negative edit: none unsigned, -1 signed
+    assert select_set(rows[:1], np.array([0]), np.array([-1.0, 0.0, 0.0]), k=1, signed=False)[0] == []
+    chosen, coef, _ = select_set(rows[:1], np.array([0]), np.array([-1.0, 0.0, 0.0]), k=1, signed=True)
+    assert chosen == [0] and coef[0] == pytest.approx(-1.0)

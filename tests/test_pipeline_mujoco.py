@@ -235,3 +235,16 @@ def test_normalized_and_signed_locate(tmp_path, walker_npz):
     assert plain["candidates"][0]["distance"] >= best["distance"] and "sign" not in plain["candidates"][0]
     result, _ = edit(store, Target(name="negated_signed", delta=negated.delta), max_iterations=1)
     assert result["neuron"] == best["neuron"] and result["estimate"] < 0
+
+
+def test_a_located_set_is_edited_together(walker_store):
+    interpret(walker_store)
+    target = Target(name="speed_up_set", delta={"vel_x": 0.5})
+    located, _ = locate(walker_store, target, neurons=2)
+    members = located["set"]["neurons"]
+    assert 1 <= len(members) <= 2 and all(m["coefficient"] > 0 for m in members)
+    result, _ = edit(walker_store, target, max_iterations=2)
+    assert result["neuron"] == ",".join(m["neuron"] for m in members) and result["estimate"] == 1.0
+    magnitude = walker_store.group("intervene").attrs["magnitude"]
+    want = {m["neuron"]: result["value"] * magnitude * m["coefficient"] for m in members}
+    assert result["edits"] == pytest.approx(want)

@@ -211,6 +211,7 @@ def locate(
     beta: Annotated[float, typer.Option(help="Minimum Preference Factor.")] = 0.1,
     top: Annotated[int, typer.Option(help="Candidates to show.")] = 10,
     signed: Annotated[bool, typer.Option("--signed", help="Also match the negated target (edited with a negative value).")] = False,
+    neurons: Annotated[int, typer.Option("--neurons", help="Also find a set of up to K (<= 4) neurons edited together.")] = 1,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -219,9 +220,9 @@ def locate(
     from xneuron_cli.locate import locate as run
 
     goal = load_target(target)
-    result, status = run(_store(store), goal, alpha, beta, top, force, signed)
+    result, status = run(_store(store), goal, alpha, beta, top, force, signed, neurons)
     if as_json:
-        _print_json({k: result[k] for k in ("target", "candidates")})
+        _print_json({k: result[k] for k in ("target", "candidates", "set") if k in result})
         return
     _status(f"locate {goal.name}", status, store)
     t = Table(title=f"X-neuron candidates for {goal.name} ({result['n_candidates']} pass I_n > {result['alpha']:.4g}, P_n > {result['beta']})")
@@ -230,6 +231,10 @@ def locate(
     for k, c in enumerate(result["candidates"], 1):
         t.add_row(str(k), c["neuron"], f"{c['distance']:.4f}", f"{c['impact']:.4g}", f"{c['preference_factor']:.3f}")
     out.print(t)
+    if "set" in result:
+        members = ", ".join(f"{m['neuron']} x {m['coefficient']:.3g}" for m in result["set"]["neurons"])
+        out.print(f"set edited together (coefficients c_n = e_n / i): {members}; "
+                  f"relative residual {result['set']['relative_residual']:.3f}")  # fmt: skip
 
 
 @app.command()

@@ -42,6 +42,7 @@ class LocateConfig(_Config):
     beta: float = Field(default=0.1, ge=0, le=1)
     top: int = Field(default=10, gt=0)
     signed: bool = False
+    neurons: int = Field(default=1, ge=1, le=4)
 
 
 class EditConfig(_Config):

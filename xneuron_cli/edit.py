@@ -18,6 +18,7 @@ import numpy as np
 from xneuron_cli.config import EditConfig, Target, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
+from xneuron_cli.interpret import scale_of
 from xneuron_cli.intervene import branch
 from xneuron_cli.locate import locate, ranking, target_vector
 from xneuron_cli.neurons import flat_index
@@ -46,8 +47,9 @@ class Evaluation:
 class EditRunner:
     """Evaluates an edit value on fixed recorded episodes, branching each from its snapshot at ``start``."""
 
-    def __init__(self, env: Env, policy: Policy, rollout, episodes: list[int], start: int, duration: int, neuron: int):
-        self.env, self.policy, self.neuron, self.duration = env, policy, neuron, duration
+    def __init__(self, env: Env, policy: Policy, rollout, episodes: list[int], start: int, duration: int, direction: np.ndarray):
+        """``direction`` (N,): the offset per unit of edit value (one-hot for one neuron, ê_n for a set)."""
+        self.env, self.policy, self.direction, self.duration = env, policy, np.asarray(direction, np.float64), duration
         self.rollout, self.episodes, self.start = rollout, episodes, start
         self.snapshots, baselines = [], []
         for s in episodes:
@@ -59,9 +61,7 @@ class EditRunner:
         self.baselines = np.stack(baselines)
 
     def _offset(self, value: float) -> np.ndarray:
-        offset = np.zeros(self.policy.n_neurons, np.float32)
-        offset[self.neuron] = value
-        return offset
+        return (self.direction * value).astype(np.float32)
 
     def __call__(self, value: float) -> Evaluation:
         offset = self._offset(value)
@@ -161,11 +161,20 @@ def edit(
     if target is None and (neuron is None or value is None):
         raise XNeuronError("edit needs --target FILE, or both --neuron L:i and --value E to apply a given edit")
     vector = target_vector(target, attrs, rollout.attrs["config"]["env"]) if target else None
-    sign = 1
+    sign, located_set = 1, None
     if neuron is None:
         ranked = ranking(store, target.name, 1) if store.has(f"locate/{target.name}") else locate(store, target, top=1)[0]
         neuron, sign = ranked["candidates"][0]["neuron"], ranked["candidates"][0].get("sign", 1)
+        located_set = ranked.get("set")
     index = flat_index(neuron, rollout.attrs["layer_sizes"])
+    direction = np.zeros(len(names))
+    direction[index] = 1.0
+    if located_set and located_set["neurons"]:
+        magnitude = store.group("intervene").attrs["magnitude"]
+        direction[index] = 0.0
+        for member in located_set["neurons"]:
+            direction[member["index"]] = magnitude * member["coefficient"]  # ê_n = i c_n: the set's linear estimate
+        neuron, index = ",".join(m["neuron"] for m in located_set["neurons"]), located_set["neurons"][0]["index"]
     steps = rollout.attrs["config"]["steps"]
     start = steps // 4 if start is None else start
     duration = min(DEFAULT_DURATION, steps - start) if duration is None else duration
@@ -188,8 +197,11 @@ def edit(
             return group.attrs["result"], status
         env, pol = open_from_store(store, policy)
         try:
-            runner = EditRunner(env, pol, rollout, usable[:wanted], start, duration, index)
-            history, guess = _search(store, runner, vector, index, value, max_iterations, tolerance, progress, sign)
+            runner = EditRunner(env, pol, rollout, usable[:wanted], start, duration, direction)
+            if located_set and located_set["neurons"]:
+                history, guess = _search_scale(runner, vector, max_iterations, tolerance, progress)
+            else:
+                history, guess = _search(store, runner, vector, index, value, max_iterations, tolerance, progress, sign)
             best = _best(history, vector) if vector is not None else history[0]
             edited, baseline, before, after = runner.context(best.value)
         finally:
@@ -209,6 +221,7 @@ def edit(
                 "episodes": len(runner.snapshots),
                 "ended_during_edit": best.ended,
                 "history": [{"value": h.value, "change": dict(zip(attrs, h.change))} for h in history],
+                "edits": {names[n]: best.value * float(direction[n]) for n in np.flatnonzero(direction)},
                 "context": {"before": before, "after": after},
             }
         )
@@ -220,13 +233,8 @@ def edit(
     return result, "new"
 
 
-def _search(
-    store: Store, runner: EditRunner, vector, index: int, value, max_iterations: int, tolerance: float, progress, sign: int = 1
-) -> tuple[list[Evaluation], float | None]:
-    """Evaluate a given value, or estimate ê (negative for a neuron matched to the negated target) and fine-tune.
-
-    ê is computed in the units interpret used: the target divided by the attribute scale.
-    """
+def _counted(runner: EditRunner, progress) -> Callable[[float], Evaluation]:
+    """The runner, advancing the progress bar once per closed-loop evaluation."""
 
     def evaluate(v: float) -> Evaluation:
         ev = runner(v)
@@ -234,9 +242,25 @@ def _search(
             progress(1)
         return ev
 
+    return evaluate
+
+
+def _search_scale(runner: EditRunner, vector, max_iterations: int, tolerance: float, progress) -> tuple[list[Evaluation], float]:
+    """A located set is edited together: its linear estimates ê_n scaled by one common factor, from 1."""
+    return fine_tune(_counted(runner, progress), vector, 1.0, max_iterations, tolerance), 1.0
+
+
+def _search(
+    store: Store, runner: EditRunner, vector, index: int, value, max_iterations: int, tolerance: float, progress, sign: int = 1
+) -> tuple[list[Evaluation], float | None]:
+    """Evaluate a given value, or estimate ê (negative for a neuron matched to the negated target) and fine-tune.
+
+    ê is computed in the units interpret used: the target divided by the attribute scale.
+    """
+    evaluate = _counted(runner, progress)
     if value is not None:
         return [evaluate(value)], None
     interp = store.group("interpret")
-    scaled = vector / interp["scale"][:]
+    scaled = vector / scale_of(store)
     guess = sign * estimate(store.group("intervene").attrs["magnitude"], scaled, float(interp["impact"][index]))
     return fine_tune(evaluate, vector, guess, max_iterations, tolerance), guess

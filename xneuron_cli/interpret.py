@@ -52,6 +52,12 @@ def attribute_scale(attributes: np.ndarray, how: str) -> np.ndarray:
     return np.where(std > 0, std, 1.0)
 
 
+def scale_of(store: Store) -> np.ndarray:
+    """The attribute units interpret used (stores made before ``--normalize`` existed are raw: ones)."""
+    group = store.group("interpret")
+    return group["scale"][:] if "scale" in group else np.ones(len(store.group("rollout").attrs["attribute_names"]))
+
+
 def interpret(store: Store, force: bool = False) -> str:
     """Fill ``store/interpret`` from ``store/intervene``. Returns ``"cached"`` or ``"new"``."""
     source = store.group("intervene")

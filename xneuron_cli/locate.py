@@ -11,6 +11,7 @@ import numpy as np
 
 from xneuron_cli.config import LocateConfig, Target, validated
 from xneuron_cli.errors import XNeuronError
+from xneuron_cli.interpret import scale_of
 from xneuron_cli.store import Store, to_jsonable
 
 #: Default alpha, as a share of the largest Impact Factor: the paper gives no value, and I_n carries the
@@ -44,6 +45,56 @@ def signed_distances(pref: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, 
     return np.minimum(plus, minus), np.where(minus < plus, -1, 1).astype(np.int8)
 
 
+#: Candidates (nearest single-neuron matches first) searched for a multi-neuron set.
+SET_POOL = 64
+
+
+def small_nnls(rows: np.ndarray, target: np.ndarray, signed: bool) -> tuple[np.ndarray, float]:
+    """``coef`` minimising ||coef @ rows - target|| with coef >= 0 (any sign if ``signed``).
+
+    Exact for the few rows a set has (at most 4): every support is solved by least squares and the
+    best feasible one kept.
+    """
+    k = len(rows)
+    best, best_residual = np.zeros(k), float(np.linalg.norm(target))
+    for mask in range(1, 2**k):
+        support = [j for j in range(k) if mask >> j & 1]
+        x, *_ = np.linalg.lstsq(rows[support].T, target, rcond=None)
+        if not signed and (x < 0).any():
+            continue
+        residual = float(np.linalg.norm(x @ rows[support] - target))
+        if residual < best_residual - 1e-15:
+            best, best_residual = np.zeros(k), residual
+            best[support] = x
+    return best, best_residual
+
+
+def select_set(effect: np.ndarray, pool: np.ndarray, target: np.ndarray, k: int, signed: bool) -> tuple[list[int], np.ndarray, float]:
+    """Greedy forward selection of up to ``k`` neurons whose combined effect best fits ``target``.
+
+    Under the linear response an edit e_n held on every step moves the attributes by about
+    (e_n / i) I_{n,.}, so ``target ~ sum_n c_n I_{n,.}`` with c_n = e_n / i; each step adds the neuron
+    that lowers the (non-negative) least-squares residual most, and stops when none does.
+    """
+    chosen: list[int] = []
+    coef, residual = np.zeros(0), float(np.linalg.norm(target))
+    for _ in range(k):
+        trials = []
+        for n in pool:
+            if n in chosen:
+                continue
+            c, r = small_nnls(effect[[*chosen, n]], target, signed)
+            if c[-1] != 0:
+                trials.append((r, int(n), c))
+        if not trials:
+            break
+        r, n, c = min(trials, key=lambda t: (t[0], t[1]))
+        if chosen and r >= residual - 1e-12:
+            break
+        chosen, coef, residual = [*chosen, n], c, r
+    return chosen, coef, residual
+
+
 def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: float, beta: float) -> np.ndarray:
     """Eq. 5 candidates, nearest first (ties broken by the smaller flat index)."""
     candidates = np.flatnonzero((impact > alpha) & (pref_factor > beta))
@@ -58,13 +109,15 @@ def locate(
     top: int = 10,
     force: bool = False,
     signed: bool = False,
+    neurons: int = 1,
 ) -> tuple[dict, str]:
     """Rank the X-neuron candidates for ``target`` into ``store/locate/<name>``; return the top ``top`` and status.
 
     The whole ranking is stored, so ``top`` only decides how much of it is returned. ``signed`` also
     matches each neuron's preference against the negated target (the neuron is then edited negatively).
+    ``neurons`` > 1 also finds the set of up to that many neurons whose combined effect fits the target.
     """
-    config = validated(LocateConfig, target=target.delta, alpha=alpha, beta=beta, top=top, signed=signed)
+    config = validated(LocateConfig, target=target.delta, alpha=alpha, beta=beta, top=top, signed=signed, neurons=neurons)
     interp, rollout = store.group("interpret"), store.group("rollout")
     vector = target_vector(target, rollout.attrs["attribute_names"], rollout.attrs["config"]["env"])
     step = f"locate/{target.name}"
@@ -72,12 +125,20 @@ def locate(
     with store.writing(step):
         group, status = store.begin(step, {**settings, "interpret": interp.attrs["config"]}, force)
         if status != "cached":
-            _rank_into(store, step, group, target, vector / interp["scale"][:], alpha, beta, signed)
+            _rank_into(store, step, group, target, vector / scale_of(store), alpha, beta, signed, neurons)
     return ranking(store, target.name, top), status
 
 
 def _rank_into(
-    store: Store, step: str, group, target: Target, vector: np.ndarray, alpha: float | None, beta: float, signed: bool
+    store: Store,
+    step: str,
+    group,
+    target: Target,
+    vector: np.ndarray,
+    alpha: float | None,
+    beta: float,
+    signed: bool,
+    neurons: int,
 ) -> None:
     """``vector`` is the target in the units interpret used (raw, or rollout std)."""
     interp = store.group("interpret")
@@ -94,7 +155,13 @@ def _rank_into(
     store.array(group, "ranking", ranked.shape, ranked.shape, "int64", -1)[...] = ranked
     store.array(group, "distance", dist.shape, dist.shape, "float64", np.nan)[...] = dist
     store.array(group, "sign", sign.shape, sign.shape, "int8", 1)[...] = sign
-    store.complete(step, alpha=alpha_used, beta=beta, signed=signed, n_candidates=int(ranked.size), target_delta=target.delta)
+    extra = {}
+    if neurons > 1:
+        chosen, coef, residual = select_set(interp["effect"][:], ranked[:SET_POOL], vector, neurons, signed)
+        extra = {"set": {"index": chosen, "coefficient": coef.tolist(), "residual": residual / float(np.linalg.norm(vector))}}
+    store.complete(
+        step, alpha=alpha_used, beta=beta, signed=signed, n_candidates=int(ranked.size), target_delta=target.delta, **extra
+    )
 
 
 def ranking(store: Store, name: str, top: int) -> dict:
@@ -110,6 +177,11 @@ def ranking(store: Store, name: str, top: int) -> dict:
         | ({"sign": int(sign[n])} if attrs.get("signed") else {})
         for n in ranked
     ]
-    return to_jsonable(
-        {"target": name, "alpha": attrs["alpha"], "beta": attrs["beta"], "n_candidates": attrs["n_candidates"], "candidates": candidates}
-    )
+    result = {"target": name, "alpha": attrs["alpha"], "beta": attrs["beta"], "n_candidates": attrs["n_candidates"], "candidates": candidates}
+    if attrs.get("set"):
+        chosen = attrs["set"]
+        result["set"] = {
+            "neurons": [{"neuron": names[n], "index": n, "coefficient": c} for n, c in zip(chosen["index"], chosen["coefficient"])],
+            "relative_residual": chosen["residual"],
+        }
+    return to_jsonable(result)
