@@ -112,3 +112,17 @@ def test_unreadable_files_get_one_line_errors(tmp_path, content, suffix, message
 def test_unknown_policy_name():
     with pytest.raises(XNeuronError, match="neither a bundled policy"):
         load_policy("no-such-policy", -np.ones(2), np.ones(2))
+
+
+def test_overwrite_replaces_the_activation_and_nan_keeps_it(walker_npz):
+    policy = load_policy(str(walker_npz), -np.ones(6), np.ones(6))
+    obs = np.random.default_rng(5).normal(size=17)
+    a0, plain = policy.act(obs)
+    written = np.full(512, np.nan)
+    written[20] = 0.75
+    a1, edited = policy.act(obs, overwrite=written)
+    assert edited[20] == pytest.approx(0.75) and plain[20] != pytest.approx(0.75)
+    np.testing.assert_array_equal(np.delete(edited[:256], 20), np.delete(plain[:256], 20))
+    assert not np.allclose(edited[256:], plain[256:]) and not np.allclose(a0, a1)
+    a2, _ = policy.act(obs, overwrite=np.full(512, np.nan))
+    np.testing.assert_array_equal(a2, a0)

@@ -311,6 +311,29 @@ def report(
 
 
 @app.command()
+def dissect(
+    store: StoreOpt,
+    window: Annotated[int, typer.Option(help="STFT window (steps).", min=4)] = 32,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """The Policy Dissection baseline: match each attribute to the neuron with the nearest spectrum."""
+    from xneuron_cli.dissect import dissect as run
+
+    result, status = run(_store(store), window, force)
+    if as_json:
+        _print_json(result)
+        return
+    _status("dissect", status, store)
+    t = Table(title=f"Policy Dissection: nearest neuron per attribute (STFT window {result['window']})")
+    for col in ("attribute", "neuron", "distance", "sign"):
+        t.add_column(col, justify="left" if col == "attribute" else "right")
+    for r in result["matches"]:
+        t.add_row(r["attribute"], r["neuron"], f"{r['distance']:.4f}", f"{r['sign']:+d}")
+    out.print(t)
+
+
+@app.command()
 def envs(
     names: Annotated[Optional[list[str]], typer.Argument(help="Envs to describe (default: the known ones).")] = None,
     as_json: JsonOpt = False,

@@ -27,7 +27,7 @@ from xneuron_cli.errors import XNeuronError
 FORMAT_VERSION = 1
 PIPELINE = ("rollout", "intervene", "interpret", "locate", "edit")
 #: The command that (re)makes each step, for messages that tell the user what to run.
-COMMANDS = {step: f"xneuron {step} --store {{store}}" for step in PIPELINE}
+COMMANDS = {step: f"xneuron {step} --store {{store}}" for step in (*PIPELINE, "dissect")}
 
 
 def _top(step: str) -> str:
@@ -39,7 +39,8 @@ def dependents(step: str) -> list[str]:
     top = _top(step)
     if top == "locate":
         return [f"edit/{step.split('/', 1)[1]}"]
-    return list(PIPELINE[PIPELINE.index(top) + 1 :]) if top in PIPELINE else []
+    after = list(PIPELINE[PIPELINE.index(top) + 1 :]) if top in PIPELINE else []
+    return [*after, "dissect"] if top == "rollout" else after
 
 
 def _diff(stored: dict, wanted: dict) -> str:

@@ -57,6 +57,7 @@ class Policy:
         self.obs_size, self.act_size = obs_size, act_size
         self.kind, self.source, self.fingerprint = kind, source, fingerprint
         self._offset: torch.Tensor | None = None
+        self._overwrite: torch.Tensor | None = None
         self._captured: list[torch.Tensor | None] = [None] * len(activations)
         self._bounds: list[tuple[int, int]] = []
         for layer, module in enumerate(activations):
@@ -72,27 +73,35 @@ class Policy:
 
     def _make_hook(self, layer: int) -> Callable:
         def hook(module: nn.Module, inputs: tuple, output: torch.Tensor) -> torch.Tensor:
-            if self._offset is not None and self._bounds:
+            if self._bounds and (self._offset is not None or self._overwrite is not None):
                 lo, hi = self._bounds[layer]
-                output = output + self._offset[:, lo:hi]
+                if self._offset is not None:
+                    output = output + self._offset[:, lo:hi]
+                if self._overwrite is not None:
+                    written = self._overwrite[:, lo:hi]
+                    output = torch.where(torch.isnan(written), output, written)
             self._captured[layer] = output
             return output
 
         return hook
 
-    def act(self, obs: np.ndarray, offset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Actions and (possibly offset) activations for an observation batch ``(B, obs)`` or one ``(obs,)``.
+    def act(
+        self, obs: np.ndarray, offset: np.ndarray | None = None, overwrite: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Actions and (possibly edited) activations for an observation batch ``(B, obs)`` or one ``(obs,)``.
 
-        ``offset`` ``(B, N)`` or ``(N,)`` is added to the activations, each row its own; ``None`` adds nothing.
+        ``offset`` ``(B, N)`` or ``(N,)`` is added to the activations, each row its own (X-neuron's edit);
+        ``overwrite`` replaces them where it is not NaN (Policy Dissection's edit). ``None`` changes nothing.
         """
         single = np.ndim(obs) == 1
         x = torch.as_tensor(np.atleast_2d(obs), dtype=torch.float32)
-        self._offset = None if offset is None else torch.as_tensor(np.atleast_2d(offset), dtype=torch.float32)
+        as_rows = lambda v: None if v is None else torch.as_tensor(np.atleast_2d(v), dtype=torch.float32)  # noqa: E731
+        self._offset, self._overwrite = as_rows(offset), as_rows(overwrite)
         try:
             with torch.inference_mode():
                 raw = self._forward(x)
         finally:
-            self._offset = None
+            self._offset = self._overwrite = None
         actions = self._postprocess(raw.numpy().astype(np.float32))
         acts = torch.cat(self._captured, dim=1).numpy()  # type: ignore[arg-type]
         return (actions[0], acts[0]) if single else (actions, acts)

@@ -1,0 +1,49 @@
+"""The Policy Dissection baseline: spectra of known signals, and an independent per-pair distance."""
+
+import numpy as np
+import pytest
+
+from xneuron_cli.dissect import spectra, stft
+
+
+def test_stft_of_a_sinusoid_peaks_at_its_bin():
+    t = np.arange(128)
+    spec = np.abs(stft(np.sin(2 * np.pi * t / 8), 32))  # period 8 in a window of 32: bin 4
+    assert spec.shape == (7, 17) and np.all(np.argmax(spec, axis=1) == 4)
+
+
+def test_matching_and_sign_on_signals_with_known_spectra():
+    t = np.arange(160)
+    fast, slow = np.sin(2 * np.pi * t / 8), np.sin(2 * np.pi * t / 32)
+    rng = np.random.default_rng(0)
+    acts = np.stack([fast, -fast, slow, rng.normal(size=t.size)], axis=1)[None]  # (S=1, T, N=4)
+    attrs = np.stack([3.0 * fast + 1.0, 0.1 * slow], axis=1)[None]  # (S=1, T, M=2): other units and offsets
+    dist, sign, dominant = spectra(acts, attrs, 32)
+    assert list(dominant) == [4, 1]
+    assert dist[0, 0] == pytest.approx(0.0, abs=1e-9) and dist[1, 0] == pytest.approx(0.0, abs=1e-9)
+    assert dist[2, 1] == pytest.approx(0.0, abs=1e-9) and dist[3, 0] > 0.1
+    assert (sign[0, 0], sign[1, 0], sign[2, 1]) == (1, -1, 1)
+
+
+def test_distance_equals_a_direct_loop(tmp_path, walker_npz):
+    from xneuron_cli.dissect import dissect
+    from xneuron_cli.rollout import rollout
+    from xneuron_cli.store import Store
+
+    store = Store(tmp_path / "d")
+    rollout(store, "gym:Walker2d-v5", str(walker_npz), episodes=2, steps=64, seed=1)
+    result, status = dissect(store)
+    assert status == "new" and len(result["matches"]) == 15
+    roll = store.group("rollout")
+    h, a = roll["activations"][:].astype(np.float64), roll["attributes"][:]
+    z = lambda x: (x - x.mean()) / (x.std() if x.std() > 0 else 1.0)  # noqa: E731
+    for n, m in [(0, 0), (300, 5), (511, 14)]:
+        total, count = 0.0, 0
+        for s in range(2):
+            sh, sa = np.abs(stft(z(h[s, :, n]), 32)), np.abs(stft(z(a[s, :, m]), 32))
+            total += ((sh - sa) ** 2).sum()
+            count += sh.size
+        assert store.group("dissect")["distance"][n, m] == pytest.approx(np.sqrt(total / count), rel=1e-9)
+    assert dissect(store)[1] == "cached"
+    rollout(store, "gym:Walker2d-v5", str(walker_npz), episodes=1, steps=64, seed=1, force=True)
+    assert "dissect" not in store.root  # a forced rollout drops what was made from it
