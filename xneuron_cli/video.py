@@ -90,12 +90,17 @@ def rollout_frames(env: Env, seed: int, actions: np.ndarray, observations: np.nd
     frames = []
     obs = env.reset(seed)
     for t in range(length):
-        if not np.array_equal(obs, observations[t]):
-            raise XNeuronError(f"{env.name} did not replay episode seed {seed} exactly at step {t} while rendering")
+        _check(env, obs, observations, t)
         frames.append(caption(frame(env), [f"{env.name}  step {t}"], OFF_COLOUR))
         obs, _, _, _ = env.step(actions[t])
     frames.append(caption(frame(env), [f"{env.name}  step {length}"], OFF_COLOUR))
     return frames
+
+
+def _check(env: Env, obs: np.ndarray, observations: np.ndarray, t: int) -> None:
+    """Refuse to film anything but the recorded episode: the observation at step ``t`` must be the recorded one."""
+    if t < len(observations) and not np.array_equal(obs, observations[t]) and not np.isnan(observations[t]).all():
+        raise XNeuronError(f"{env.name} did not replay the recorded episode exactly at step {t} while rendering")
 
 
 def rollout_video(store: Store, path: str | Path, episode: int = 0, policy: str | None = None) -> Path:
@@ -140,10 +145,11 @@ def edit_frames(store: Store, step: str, env: Env, policy: Policy) -> tuple[list
         shot = caption(frame(env), [f"step {t}", "edit off"], OFF_COLOUR)
         frames.append(_stack(shot, shot))
         obs, _, _, _ = env.step(actions[t])
+        _check(env, obs, observations, t + 1)
     snapshot_at_start = (env.snapshot(), obs)
     label = f"{result['target'] or 'manual'}: neuron {result['neuron']} + {result['value']:.3g}"
     edited, attrs = _branch_frames(env, policy, snapshot_at_start, result, start, duration + after, label)
-    unedited = _replay_frames(env, snapshot_at_start, actions, start, duration + after, int(rollout["length"][s]))
+    unedited = _replay_frames(env, snapshot_at_start, actions, observations, start, duration + after, int(rollout["length"][s]))
     for e, u in zip(edited, unedited):
         frames.append(_stack(u, e))
     return frames, attrs
@@ -175,14 +181,17 @@ def _branch_frames(
     return frames, np.array(attrs)
 
 
-def _replay_frames(env: Env, snapshot: tuple, actions: np.ndarray, start: int, steps: int, length: int) -> list[np.ndarray]:
+def _replay_frames(
+    env: Env, snapshot: tuple, actions: np.ndarray, observations: np.ndarray, start: int, steps: int, length: int
+) -> list[np.ndarray]:
     """The unedited side: the recorded actions from ``start``, holding the last picture once the episode ended."""
     env.restore(snapshot[0])
     frames = []
     for k in range(steps):
         frames.append(caption(frame(env), [f"step {start + k}  unedited", "edit off"], OFF_COLOUR))
         if start + k < length:
-            env.step(actions[start + k])
+            obs, _, _, _ = env.step(actions[start + k])
+            _check(env, obs, observations, start + k + 1)
     return frames
 
 
