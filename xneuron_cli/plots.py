@@ -110,7 +110,7 @@ def heatmap(effect: np.ndarray, impact: np.ndarray, neurons: list[str], attribut
     image = ax.imshow(scaled, aspect="auto", cmap="RdBu_r", vmin=-1, vmax=1, interpolation="nearest")
     ax.set_xticks(range(m))
     ax.set_xticklabels([f"{a}\n±{s:.2g} {u}".rstrip() for a, s, u in zip(attributes, scale, units)],
-                       rotation=60, ha="right", rotation_mode="anchor", fontsize=_label_size(m) - 1)  # fmt: skip
+                       rotation=60, ha="right", rotation_mode="anchor", fontsize=9)  # fmt: skip
     every = max(1, int(np.ceil(n / 40)))
     ticks = np.arange(0, n, every)
     ax.set_yticks(ticks)
