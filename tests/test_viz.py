@@ -90,14 +90,8 @@ def test_edit_keeps_context_that_agrees_with_its_window(drive):
     assert np.array_equal(edited[:, :before], baseline[:, :before])
 
 
-def test_edit_plot_and_cli_json_keys_unchanged(drive, tmp_path):
-    png = tmp_path / "edit.png"
-    proc = cli("edit", "--store", drive.path, "--target", TARGETS / "turn_left.yaml", "--start", 12, "--duration", 6,
-               "--max-iterations", 3, "--json", "--plot", png, check=True)  # fmt: skip
-    keys = ["target", "neuron", "index", "estimate", "value", "iterations", "target_change", "achieved_change"]
-    assert list(json.loads(proc.stdout)) == keys
-    assert_picture(png, (1000, 500))
-    assert_picture(edit_plot(drive, "edit/turn_left", tmp_path / "again.png"), (1000, 500))
+def test_edit_plot_of_the_stored_edit(drive, tmp_path):
+    assert_picture(edit_plot(drive, "edit/turn_left", tmp_path / "edit.png"), (1000, 500))
 
 
 def test_rollout_video_leaves_the_recorded_arrays_bit_identical(drive, tmp_path):
@@ -129,6 +123,24 @@ def test_edit_video_replays_the_stored_edit_exactly(drive, tmp_path):
     on, off = frames[context["before"] + 1], frames[0]
     assert (on[204:230, :60] == [200, 30, 30]).all(axis=-1).any(), "the active edit is captioned in red"
     assert not (off[204:230, :60] == [200, 30, 30]).all(axis=-1).any()
+
+
+def test_edit_cli_video_and_plot_leave_the_edit_bit_identical_and_json_unchanged(drive, tmp_path):
+    plain = Store(shutil.copytree(drive.path, tmp_path / "plain"))
+    filmed = Store(shutil.copytree(drive.path, tmp_path / "filmed"))
+    edit(plain, None, neuron="0:3", value=2.0, start=12, duration=6)
+    video, png = tmp_path / "edit.mp4", tmp_path / "edit.png"
+    proc = cli("edit", "--store", filmed.path, "--neuron", "0:3", "--value", 2.0, "--start", 12, "--duration", 6,
+               "--json", "--plot", png, "--video", video, check=True)  # fmt: skip
+    keys = ["target", "neuron", "index", "estimate", "value", "iterations", "target_change", "achieved_change"]
+    assert list(json.loads(proc.stdout)) == keys
+    a, b = plain.group("edit/manual-0-3"), filmed.group("edit/manual-0-3")
+    for name in ("trace_edited", "trace_baseline", "context_edited", "context_baseline"):
+        assert a[name][:].tobytes() == b[name][:].tobytes(), name
+    assert a.attrs["result"] == b.attrs["result"]
+    context = a.attrs["result"]["context"]
+    assert len(imageio.mimread(video)) == context["before"] + 6 + context["after"]
+    assert_picture(png, (1000, 500))
 
 
 def test_mujoco_video_renders_off_screen(tmp_path, walker_npz):
@@ -205,7 +217,7 @@ def test_the_browser_check_sees_console_errors(tmp_path):
 
 def test_report_cli_writes_the_file_and_refuses_a_missing_store(drive, tmp_path):
     out = tmp_path / "sub" / "r.html"
-    proc = cli("report", drive.path, "--out", out, "--top", 2, check=True)
+    proc = cli("report", drive.path, "--out", out, "--top", 1, check=True)
     assert out.exists() and out.read_text().count("<tr data-rank=") == len(drive.group("rollout").attrs["neuron_names"])
     assert "wrote" in proc.stdout
     proc = cli("report", tmp_path / "nothing", "--out", tmp_path / "x.html")
