@@ -21,6 +21,21 @@ BUNDLED: dict[str, tuple[str, str, str]] = {
         "metadrive-like",
         "PPO 2x128 tanh, trained in light traffic; keeps its lane, never changes lanes on its own",
     ),
+    "halfcheetah-forward": (
+        "halfcheetah-forward.zip",
+        "gym:HalfCheetah-v5",
+        "SAC 2x256 tanh (actor only), default HalfCheetah-v5 reward: runs forward (make train-halfcheetah)",
+    ),
+    "walker2d-forward": (
+        "walker2d-forward.zip",
+        "gym:Walker2d-v5",
+        "SAC 2x256 tanh (actor only), default Walker2d-v5 reward: walks forward (make train-walker2d)",
+    ),
+    "ant-forward": (
+        "ant-forward.zip",
+        "gym:Ant-v5",
+        "SAC 2x256 tanh (actor only), default Ant-v5 reward (forward speed, no turning reward): walks straight",
+    ),
 }
 
 
