@@ -92,3 +92,16 @@ def test_bad_train_input_gets_one_line(tmp_path, args, message):
     assert proc.returncode == 1 and len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
     assert message in lines[0] and "Traceback" not in proc.stderr
     assert not (tmp_path / "p.zip").exists()
+
+
+def test_resume_continues_from_the_checkpoint(runs, tmp_path):
+    import shutil
+
+    src, _ = runs["a"]
+    for suffix in (".zip", ".json"):
+        shutil.copy(src.with_suffix(suffix), tmp_path / f"a{suffix}")
+    shutil.copytree(src.with_suffix(".checkpoints"), tmp_path / "a.checkpoints")
+    report = train(CHEETAH, "sac", 150, tmp_path / "a.zip", seed=3, resume=tmp_path / "a.checkpoints", **SHORT)
+    assert report["steps"] == 450 and [e["steps"] for e in report["evaluations"]] == [150, 300, 450]
+    best = max(report["evaluations"], key=lambda e: e["mean_return"])
+    assert report["best"] == best and report["evaluation"]["returns"][0] == best["returns"][0]
