@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from conftest import TARGETS
 from helpers import cli
+
 from xneuron_cli.config import load_target
 from xneuron_cli.edit import edit
 from xneuron_cli.interpret import interpret

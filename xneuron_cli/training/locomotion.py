@@ -43,7 +43,7 @@ EvalCallback = Callable[[dict], None]
 
 def env_id(spec: str) -> str:
     """``gym:Ant-v5`` or ``Ant-v5`` -> ``Ant-v5``."""
-    return spec[4:] if spec.startswith("gym:") else spec
+    return spec.removeprefix("gym:")
 
 
 def check_inputs(env: str, algo: str, steps: int, env_kwargs: dict[str, Any]) -> None:
@@ -214,23 +214,14 @@ def train(
 
     xenv = make_env("gym:" + env_id(env), env_kwargs)
     history = _previous_evaluations(out) if resume is not None else []
-    start = time.perf_counter()
+    first_step, start = int(model.num_timesteps), time.perf_counter()
     callback = _callback(out, xenv, eval_every, eval_episodes, on_step, on_eval, history, start)
-    previous = signal.signal(signal.SIGTERM, _interrupt) if threading.current_thread() is threading.main_thread() else None
-    interrupted = False
-    try:
-        model.learn(total_timesteps=steps, callback=callback, progress_bar=False, reset_num_timesteps=resume is None)
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: keep what was learnt, checkpoint and report it
-        interrupted = True
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+    interrupted = _learn(model, steps, callback, resume is not None)
     if not history or history[-1]["steps"] != model.num_timesteps:
         callback.evaluate_now()
-    train_seconds = time.perf_counter() - start
+    seconds = time.perf_counter() - start
     xenv.close()
     _save_checkpoint(model, checkpoints)
-    final = evaluate(str(out), env, env_kwargs, episodes=final_episodes)
     report = {
         "command": command,
         "env": "gym:" + env_id(env),
@@ -239,17 +230,31 @@ def train(
         "steps": int(model.num_timesteps),
         "seed": seed,
         "hidden": "2x256 tanh",
-        "train_wall_seconds": round(train_seconds, 1),
+        "train_wall_seconds": round(seconds, 1),
         "interrupted": interrupted,
-        "steps_per_second": round(model.num_timesteps / train_seconds, 1),
+        "steps_per_second": round((model.num_timesteps - first_step) / seconds, 1),
         "best": max(history, key=lambda h: h["mean_return"]),
-        "evaluation": final,
+        "evaluation": evaluate(str(out), env, env_kwargs, episodes=final_episodes),
         "evaluations": history,
         "zip_bytes": out.stat().st_size,
         "checkpoints": str(checkpoints),
     }
     out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
     return report
+
+
+def _learn(model: Any, steps: int, callback: Any, resumed: bool) -> bool:
+    """``model.learn``; Ctrl-C or SIGTERM end it early (returns True) so the run still checkpoints and reports."""
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if main else None
+    try:
+        model.learn(total_timesteps=steps, callback=callback, progress_bar=False, reset_num_timesteps=not resumed)
+    except KeyboardInterrupt:
+        return True
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    return False
 
 
 def _previous_evaluations(out: Path) -> list[dict]:
