@@ -313,6 +313,69 @@ def policies(
             out.print(f"  {r['description']}")
 
 
+def _split(values: list[str] | None) -> list[str]:
+    """Values given as repeated flags, trailing words or comma lists, in order."""
+    return [v for value in values or [] for v in value.split(",") if v]
+
+
+@app.command()
+def commands(
+    store: StoreOpt,
+    out_file: Annotated[Path, typer.Option("--out", help="The commands YAML to write.")],
+    from_edits: Annotated[
+        Optional[list[str]], typer.Option("--from-edits", help="Edits of the store to make commands of (edit/<NAME>).")
+    ] = None,
+    names: Annotated[Optional[list[str]], typer.Argument(help="More edit names, e.g. --from-edits turn_left turn_right.")] = None,
+    keys: Annotated[
+        Optional[list[str]], typer.Option("--keys", help="NAME=KEY (pygame key names), e.g. --keys jump=j,flip=f.")
+    ] = None,
+) -> None:
+    """Write a commands file for `xneuron play` from the located and fine-tuned edits in a store."""
+    from xneuron_cli.control import commands_from_store, save_commands
+
+    pairs = {}
+    for item in _split(keys):
+        name, sep, key = item.partition("=")
+        if not sep or not name or not key:
+            raise XNeuronError(f"--keys {item!r} is not NAME=KEY, e.g. --keys turn_left=a")
+        pairs[name] = key
+    made = commands_from_store(_store(store), _split(from_edits) + _split(names), pairs)
+    save_commands(made, out_file)
+    out.print(f"commands: wrote {len(made.commands)} to {out_file}")
+    for name, c in made.commands.items():
+        edits = ", ".join(f"{e.neuron} += {e.value:.4g}" for e in c.edits)
+        out.print(escape(f"  [{c.key}] {name}: {edits}, hold {c.hold} steps"), highlight=False)
+
+
+@app.command()
+def play(
+    policy: Annotated[str, typer.Option(help="The policy the commands were made for (bundled name or file).")],
+    commands_file: Annotated[Path, typer.Option("--commands", help="Commands YAML (`xneuron commands` writes one).")],
+    env: Annotated[Optional[str], typer.Option(help="metadrive-like or gym:<ID> (default: the commands file's env).")] = None,
+    env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed: episode e is reset like rollout's episode e.", min=0)] = 0,
+    steps: Annotated[int, typer.Option(help="T: steps per episode (then the next one starts).", min=1)] = 800,
+    script: Annotated[Optional[Path], typer.Option(help="Play this timed command list, no window (docs/play.md).")] = None,
+    record: Annotated[Optional[Path], typer.Option(help="Run record JSON (default: beside the commands' store).")] = None,
+    fps: Annotated[Optional[float], typer.Option(help="Window steps per second (default: real time; 0: as fast as possible).", min=0)] = None,
+) -> None:
+    """Drive the policy with commands: keys in a live window, or a timed --script headless."""
+    from xneuron_cli.config import parse_env_kwargs
+    from xneuron_cli.control import load_commands
+    from xneuron_cli.play import Setup, play_live, play_script
+
+    spec = env or load_commands(commands_file).env
+    if spec is None:
+        raise XNeuronError(f"{commands_file} names no env; pass --env, e.g. --env metadrive-like")
+    setup = Setup(spec, parse_env_kwargs(env_kwargs), policy, commands_file, seed, steps, script)
+    rec, rec_path, traces_path = play_script(setup, record) if script else play_live(setup, fps, record)
+    played = sum(e["steps"] for e in rec["episodes"])
+    out.print(
+        f"play: {played} steps in {len(rec['episodes'])} episode(s), {rec['human_involvement']} commands given; "
+        f"record {rec_path}, traces {traces_path}"
+    )
+
+
 def main() -> None:
     """Console entry point: one-line errors, no tracebacks, non-zero exit."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")

@@ -1,0 +1,254 @@
+"""Behavioural commands: named neuron edits a human (or a script) switches on, and an agent that applies them.
+
+A command is what the paper's human-AI shared control gives the agent (Fig. 4: "turn left" from step 50
+to 60): one or several neuron edits ``L:i += e`` that stay on for the command's hold time. A commands file
+keeps them, each with the key that triggers it; :func:`commands_from_store` writes one from the edits that
+``locate`` and ``edit`` found. :class:`CommandedAgent` is the policy with a switchable command on top: the
+live player, the scripted player and any Python caller drive the agent through it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from xneuron_cli.config import one_line
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.neurons import flat_index
+from xneuron_cli.policies import Policy
+
+DEFAULT_HOLD = 10
+#: Keys the player keeps for itself: reset, quit.
+RESERVED_KEYS = ("r", "q", "escape")
+#: Keys ``xneuron commands`` gives the four driving commands; other commands get "1", "2", ...
+DEFAULT_KEYS = {"turn_left": "left", "turn_right": "right", "accelerate": "up", "decelerate": "down"}
+
+_NAME = r"^[A-Za-z0-9_.-]+$"
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class NeuronEdit(_Model):
+    neuron: str = Field(pattern=r"^\d+:\d+$", description="L:i")
+    value: float
+
+
+class Command(_Model):
+    key: str = Field(min_length=1, description="a pygame key name: left, up, a, 1, space, ...")
+    edits: list[NeuronEdit] = Field(min_length=1)
+    hold: int = Field(default=DEFAULT_HOLD, gt=0, description="steps the command stays on after its key")
+    description: str | None = None
+
+    @field_validator("key")
+    @classmethod
+    def _known_key(cls, key: str) -> str:
+        key = key.lower()
+        if key in RESERVED_KEYS:
+            raise ValueError(f"key {key!r} is reserved (r resets, q and escape quit); pick another")
+        key_code(key)
+        return key
+
+
+class CommandsFile(_Model):
+    """A commands file. ``env`` and ``policy_fingerprint`` (when given) refuse use with another env or weights."""
+
+    env: str | None = None
+    policy_fingerprint: str | None = None
+    store: str | None = Field(default=None, description="the store the edits came from (records go beside it)")
+    commands: dict[str, Command] = Field(min_length=1)
+
+    @field_validator("commands")
+    @classmethod
+    def _names(cls, commands: dict[str, Command]) -> dict[str, Command]:
+        for name in commands:
+            if not re.match(_NAME, name):
+                raise ValueError(f"command name {name!r} may use only letters, digits, _ . -")
+        return commands
+
+    @model_validator(mode="after")
+    def _distinct_keys(self) -> "CommandsFile":
+        seen: dict[str, str] = {}
+        for name, command in self.commands.items():
+            if command.key in seen:
+                raise ValueError(f"commands {seen[command.key]} and {name} both use key {command.key!r}")
+            seen[command.key] = name
+        return self
+
+
+def key_code(name: str) -> int:
+    """The pygame key code of a key name; a ValueError (for pydantic) naming the key if pygame knows none."""
+    import os
+    import warnings
+
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    import pygame
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "pygame.init() has not been called": key names need no display
+            return int(pygame.key.key_code(name))
+    except ValueError:
+        raise ValueError(f"unknown key {name!r}; use a pygame key name such as left, up, a, 1, space") from None
+
+
+def read_yaml(path: Path, what: str, example: str) -> object:
+    """A YAML file's content, with one-line errors for a missing or malformed file."""
+    if not path.is_file():
+        raise XNeuronError(f"{what} {path} does not exist; {example}")
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark else ""
+        raise XNeuronError(f"{path} is malformed YAML{where}: {getattr(exc, 'problem', exc)}; fix the file") from None
+
+
+def load_commands(path: str | Path) -> CommandsFile:
+    """Read and validate a commands file (docs/play.md)."""
+    path = Path(path)
+    raw = read_yaml(path, "commands file", "write one with `xneuron commands --store STORE --from-edits NAME ...`")
+    if not isinstance(raw, dict):
+        raise XNeuronError(f"{path} must be a YAML mapping with a `commands:` mapping; see docs/play.md")
+    try:
+        return CommandsFile(**raw)
+    except ValidationError as exc:
+        raise XNeuronError(f"{path}: {one_line(exc)}") from None
+
+
+def save_commands(commands: CommandsFile, path: str | Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(commands.model_dump(exclude_none=True), sort_keys=False))
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def assign_keys(names: Sequence[str], keys: dict[str, str]) -> dict[str, str]:
+    """Keys for ``names``: the given ones, then :data:`DEFAULT_KEYS`, then the free digits 1-9, 0."""
+    unknown = sorted(set(keys) - set(names))
+    if unknown:
+        raise XNeuronError(f"--keys names {', '.join(unknown)}, which is not among --from-edits; drop it or add the edit")
+    chosen = {n: keys[n] for n in names if n in keys}
+    for n in names:
+        if n not in chosen and DEFAULT_KEYS.get(n) not in chosen.values() and n in DEFAULT_KEYS:
+            chosen[n] = DEFAULT_KEYS[n]
+    digits = [d for d in "1234567890" if d not in chosen.values()]
+    for n in names:
+        if n not in chosen:
+            if not digits:
+                raise XNeuronError("more than 10 commands need keys; give them with --keys NAME=KEY")
+            chosen[n] = digits.pop(0)
+    return chosen
+
+
+def commands_from_store(store, names: Sequence[str], keys: dict[str, str] | None = None) -> CommandsFile:
+    """A commands file from the fine-tuned edits ``edit/<name>`` in ``store``: one single-neuron command each.
+
+    The hold is the edit's own duration: that is the window its value was tuned for.
+    """
+    if not names:
+        raise XNeuronError("name at least one edit with --from-edits, e.g. --from-edits turn_left turn_right")
+    rollout = store.group("rollout")
+    assigned = assign_keys(names, keys or {})
+    commands = {}
+    for name in names:
+        if not store.has(f"edit/{name}"):
+            raise XNeuronError(
+                f"{store.path} has no finished edit {name!r}; make it with "
+                f"`xneuron edit --store {store.path} --target examples/targets/{name}.yaml`"
+            )
+        result = store.group(f"edit/{name}").attrs["result"]
+        commands[name] = {
+            "key": assigned[name],
+            "edits": [{"neuron": result["neuron"], "value": result["value"]}],
+            "hold": result["duration"],
+            "description": f"edit/{name} of {Path(store.path).name}: {result['neuron']} += {result['value']:.4g}",
+        }
+    try:
+        return CommandsFile(
+            env=rollout.attrs["config"]["env"],
+            policy_fingerprint=rollout.attrs["config"]["policy_fingerprint"],
+            store=str(Path(store.path).resolve()),
+            commands=commands,
+        )
+    except ValidationError as exc:
+        raise XNeuronError(f"--keys: {one_line(exc)}") from None
+
+
+def check_fits(commands: CommandsFile, source: str, env_spec: str, policy: Policy) -> None:
+    """Refuse commands made for another env or other weights, and neurons the policy does not have."""
+    if commands.env is not None and commands.env != env_spec:
+        raise XNeuronError(f"{source} was made for env {commands.env}, not {env_spec}; pass --env {commands.env}")
+    if commands.policy_fingerprint is not None and commands.policy_fingerprint != policy.fingerprint:
+        raise XNeuronError(
+            f"{source} was made for other policy weights than {policy.source}; pass the policy its store was made with"
+        )
+    for name, command in commands.commands.items():
+        for e in command.edits:
+            try:
+                flat_index(e.neuron, policy.layer_sizes)
+            except XNeuronError as exc:
+                raise XNeuronError(f"{source}: command {name}: {exc}") from None
+
+
+class CommandedAgent:
+    """A policy plus one switchable command: ``act`` adds the active command's edits to the activations.
+
+    One command is on at a time; triggering another replaces it. A command triggered before ``act`` at
+    step t is on from step t for its hold (or the given number of steps), as the paper's left-turn
+    instruction is on from step 50 to 60.
+    """
+
+    def __init__(self, policy: Policy, commands: CommandsFile) -> None:
+        self.policy, self.commands = policy, commands
+        self.names = list(commands.commands)
+        #: Every neuron any command edits, in first-use order: the columns of :attr:`last_edits`.
+        self.neurons = list(dict.fromkeys(e.neuron for c in commands.commands.values() for e in c.edits))
+        self.offsets = {name: self._offset(c) for name, c in commands.commands.items()}
+        self.active: str | None = None
+        self.remaining = 0
+        #: The command applied by the last ``act`` and its edit value per neuron of :attr:`neurons`.
+        self.applied: str | None = None
+        self.last_edits = np.zeros(len(self.neurons), np.float32)
+
+    def _offset(self, command: Command) -> np.ndarray:
+        offset = np.zeros(self.policy.n_neurons, np.float32)
+        for e in command.edits:
+            offset[flat_index(e.neuron, self.policy.layer_sizes)] += np.float32(e.value)
+        return offset
+
+    def trigger(self, name: str, steps: int | None = None) -> None:
+        """Switch command ``name`` on for ``steps`` (default: its hold) from the next ``act``."""
+        if name not in self.offsets:
+            raise XNeuronError(f"unknown command {name!r}; the commands are {', '.join(self.names)}")
+        self.active, self.remaining = name, int(steps if steps is not None else self.commands.commands[name].hold)
+
+    def cancel(self) -> None:
+        self.active, self.remaining = None, 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The action for ``obs`` with the active command's edits added; counts its hold down by one step."""
+        name = self.active
+        action, _ = self.policy.act(obs, self.offsets[name] if name else None)
+        self.applied, self.last_edits = name, self._edits_of(name)
+        self.remaining -= 1
+        if self.remaining <= 0:
+            self.cancel()
+        return action
+
+    def _edits_of(self, name: str | None) -> np.ndarray:
+        values = np.zeros(len(self.neurons), np.float32)
+        if name:
+            for e in self.commands.commands[name].edits:
+                values[self.neurons.index(e.neuron)] += np.float32(e.value)
+        return values
