@@ -13,6 +13,7 @@ import hashlib
 import re
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
@@ -21,7 +22,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from xneuron_cli.config import one_line
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.neurons import flat_index
-from xneuron_cli.policies import Policy
+
+if TYPE_CHECKING:  # torch is heavy: `xneuron commands` needs no policy
+    from xneuron_cli.policies import Policy
 
 DEFAULT_HOLD = 10
 #: Keys the player keeps for itself: reset, quit.
@@ -74,7 +77,7 @@ class CommandsFile(_Model):
         return commands
 
     @model_validator(mode="after")
-    def _distinct_keys(self) -> "CommandsFile":
+    def _distinct_keys(self) -> CommandsFile:
         seen: dict[str, str] = {}
         for name, command in self.commands.items():
             if command.key in seen:

@@ -9,12 +9,13 @@ Every command given is logged with its step and wall time in a run record; their
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import os
 import time
 import zipfile
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from xneuron_cli.rollout import episode_seed
 from xneuron_cli.session import open_pair
 
 RECORD_FORMAT = 1
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # highway-env imports pygame: no banner on stdout
 
 
 # ----------------------------------------------------------------------------------------------- scripts
@@ -41,7 +43,7 @@ class ScriptEntry(BaseModel):
     end: int | None = None
 
     @model_validator(mode="after")
-    def _ordered(self) -> "ScriptEntry":
+    def _ordered(self) -> ScriptEntry:
         if self.end is not None and self.end <= self.start:
             raise ValueError(f"end {self.end} is not after start {self.start}")
         return self
@@ -68,7 +70,7 @@ def load_script(path: str | Path, commands: CommandsFile, steps: int) -> list[tu
             raise XNeuronError(f"{path}: entry {k + 1} starts at step {entry.start} but the play has {steps} steps; raise --steps")
         entries.append((entry.command, entry.start, end))
     entries.sort(key=lambda e: e[1])
-    for (a, a0, a1), (b, b0, _) in zip(entries, entries[1:]):
+    for (a, a0, a1), (b, b0, _) in itertools.pairwise(entries):
         if b0 < a1:
             raise XNeuronError(f"{path}: {b} at step {b0} starts before {a} (steps {a0}-{a1 - 1}) ends; one command is on at a time")
     return entries
@@ -124,7 +126,7 @@ class Game:
                 "episode": self.current.episode,
                 "step": self.current.steps,
                 "hold": self.agent.remaining,
-                "wall_time": datetime.fromtimestamp(now, timezone.utc).isoformat(timespec="milliseconds"),
+                "wall_time": datetime.fromtimestamp(now, UTC).isoformat(timespec="milliseconds"),
                 "elapsed_s": round(now - self.started, 3),
             }
         )
@@ -214,8 +216,8 @@ def record(game: Game, setup: Setup, mode: str, policy: Policy, traces_path: Pat
         "script_sha256": file_sha256(setup.script_path) if setup.script_path else None,
         "seed": setup.seed,
         "steps": setup.steps,
-        "started": datetime.fromtimestamp(game.started, timezone.utc).isoformat(timespec="seconds"),
-        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "started": datetime.fromtimestamp(game.started, UTC).isoformat(timespec="seconds"),
+        "finished": datetime.now(UTC).isoformat(timespec="seconds"),
         "human_involvement": len(game.log),
         "episodes": [vars(e) for e in game.episodes],
         "commands_given": game.log,
@@ -226,7 +228,7 @@ def record(game: Game, setup: Setup, mode: str, policy: Policy, traces_path: Pat
 def record_paths(record_path: Path | None, commands: CommandsFile) -> tuple[Path, Path]:
     """The record and traces files: ``--record`` (traces beside it as .npz), else beside the commands' store."""
     if record_path is None:
-        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         folder = Path(f"{commands.store}.plays") if commands.store else Path("plays")
         record_path = folder / f"play-{stamp}.json"
         k = 1
@@ -306,7 +308,6 @@ class LivePlayer:
     """
 
     def __init__(self, setup: Setup, fps: float | None = None, record_path: Path | None = None) -> None:
-        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
         import pygame
 
         self.pg, self.setup = pygame, setup
@@ -316,7 +317,8 @@ class LivePlayer:
         self.keys = {c.key: name for name, c in self.commands.commands.items()}
         self.fps = real_time_fps(self.env) if fps is None else fps
         self.running = True
-        pygame.init()
+        pygame.display.init()  # display and font only: pygame.init() would also open (absent) audio devices
+        pygame.font.init()
         frame = self.frame()
         self.panel = PANEL_LINE * (3 + -(-len(self.env.attribute_names) // 3))
         self.screen = pygame.display.set_mode((frame.shape[1], frame.shape[0] + self.panel))
