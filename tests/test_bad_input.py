@@ -24,6 +24,14 @@ def cases(store, walker_npz, tmp):
     (tmp / "unknown.yaml").write_text("name: x\ndelta: {speed_of_light: 1}\n")
     (tmp / "a_file").write_text("not a store")
     (tmp / "junk.zip").write_bytes(b"PK\x03\x04 not really a zip")
+    lean = "commands:\n  lean:\n    key: l\n    edits: [{neuron: '%s', value: 1.0}]\n"
+    (tmp / "cmds.yaml").write_text(lean % "0:3")
+    (tmp / "no_neuron.yaml").write_text(lean % "7:1")
+    (tmp / "reserved.yaml").write_text((lean % "0:3").replace("key: l", "key: r"))
+    (tmp / "broken.yaml").write_text("commands:\n  lean: {key: l, edits: [\n")
+    (tmp / "script.yaml").write_text("- {command: jump, start: 5}\n")
+    (tmp / "ok_script.yaml").write_text("- {command: lean, start: 5}\n")
+    play = ["play", "--env", WALKER, "--policy", str(walker_npz), "--steps", "10", "--record", tmp / "rec.json"]
     return [
         (["rollout", "--env", "gym:NoSuchEnv-v0", *good, "--store", store], "cannot make gymnasium env 'NoSuchEnv-v0'"),
         (["rollout", "--env", "carla", *good, "--store", store], "unknown env 'carla'"),
@@ -49,6 +57,12 @@ def cases(store, walker_npz, tmp):
         (["locate", "--store", store, "--target", tmp / "missing.yaml"], "does not exist"),
         (["edit", "--store", store, "--neuron", "7:1", "--value", "1"], "does not exist; this policy has layer 0"),
         (["edit", "--store", store], "edit needs --target FILE, or both --neuron"),
+        (["commands", "--store", store, "--from-edits", "turn_left", "--out", tmp / "c.yaml"], "has no finished edit 'turn_left'; make it with `xneuron edit"),
+        (["commands", "--store", store, "--from-edits", "x", "--keys", "x", "--out", tmp / "c.yaml"], "--keys 'x' is not NAME=KEY"),
+        ([*play, "--commands", tmp / "no_neuron.yaml", "--script", tmp / "ok_script.yaml"], "command lean: neuron '7:1' does not exist; this policy has layer 0"),
+        ([*play, "--commands", tmp / "broken.yaml", "--script", tmp / "ok_script.yaml"], "broken.yaml is malformed YAML at line"),
+        ([*play, "--commands", tmp / "reserved.yaml", "--script", tmp / "ok_script.yaml"], "key 'r' is reserved"),
+        ([*play, "--commands", tmp / "cmds.yaml", "--script", tmp / "script.yaml"], "entry 1: unknown command 'jump'; the commands file has lean"),
     ]
 
 
