@@ -144,7 +144,13 @@ def test_scripted_play_on_walker(walker_npz, tmp_path):
         "  lean:\n    key: l\n    hold: 10\n    edits:\n      - {neuron: '0:3', value: 3.0}\n      - {neuron: '1:7', value: -2.0}\n"
     )
     lean = [{"command": "lean", "start": 20}]  # on for its hold: steps 20-29
-    on_rec, on, on_path = play(commands, tmp_path, "on", lean, "gym:Walker2d-v5", str(walker_npz), 40)
+    proc = cli(
+        "play", "--policy", walker_npz, "--commands", commands, "--script", script(tmp_path, "on", lean),
+        "--steps", 40, "--record", tmp_path / "on.json", check=True,
+    )  # fmt: skip
+    assert "40 steps in 1 episode(s), 1 commands given" in proc.stdout  # --env comes from the commands file
+    on_path = tmp_path / "on.npz"
+    on_rec, on = json.loads((tmp_path / "on.json").read_text()), dict(np.load(on_path))
     _, _, again_path = play(commands, tmp_path, "again", lean, "gym:Walker2d-v5", str(walker_npz), 40)
     _, off, _ = play(commands, tmp_path, "off", [], "gym:Walker2d-v5", str(walker_npz), 40)
     assert on_path.read_bytes() == again_path.read_bytes()

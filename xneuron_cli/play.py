@@ -289,6 +289,7 @@ def play_script(setup: Setup, record_path: Path | None = None) -> tuple[dict, Pa
 
 # ------------------------------------------------------------------------------------------------- live
 PANEL_LINE = 18  # overlay line height, px
+CELL_WIDTH = 240  # px per "name value unit" cell of the attribute lines
 
 
 def real_time_fps(env: Env) -> float:
@@ -320,7 +321,8 @@ class LivePlayer:
         pygame.display.init()  # display and font only: pygame.init() would also open (absent) audio devices
         pygame.font.init()
         frame = self.frame()
-        self.panel = PANEL_LINE * (3 + -(-len(self.env.attribute_names) // 3))
+        self.per_line = max(1, frame.shape[1] // CELL_WIDTH)
+        self.panel = PANEL_LINE * (3 + -(-len(self.env.attribute_names) // self.per_line))
         self.screen = pygame.display.set_mode((frame.shape[1], frame.shape[0] + self.panel))
         pygame.display.set_caption(f"xneuron play: {setup.env_spec}")
         self.font = pygame.font.Font(None, 20)
@@ -377,7 +379,7 @@ class LivePlayer:
         pg.display.flip()
 
     def overlay(self) -> list[str]:
-        """The panel's lines: the active command, the keys, then the current attributes three to a line."""
+        """The panel's lines: the active command, the keys, then the current attributes as many to a line as fit."""
         g, agent = self.game, self.game.agent
         active = f"{agent.active} ({agent.remaining} steps left)" if agent.active else "none"
         lines = [
@@ -387,7 +389,8 @@ class LivePlayer:
         cells = [
             f"{n} {v:+.3f} {u}".rstrip() for n, v, u in zip(self.env.attribute_names, g.attributes, self.env.attribute_units)
         ]
-        lines += ["    ".join(cells[k : k + 3]) for k in range(0, len(cells), 3)]
+        n = self.per_line
+        lines += ["    ".join(cells[k : k + n]) for k in range(0, len(cells), n)]
         return lines
 
     def close(self) -> dict:
@@ -400,9 +403,12 @@ class LivePlayer:
             self.env.close()
 
     def run(self) -> dict:
+        """Play until the player quits (Ctrl-C too); the record is written either way."""
         try:
             while self.tick():
                 pass
+        except KeyboardInterrupt:
+            pass
         finally:
             rec = self.close()
         return rec
