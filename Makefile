@@ -28,10 +28,12 @@ demo: $(STAMP)
 	$(BIN)/xneuron interpret --store $(DEMO) --top 8
 	$(BIN)/xneuron locate --store $(DEMO) --target examples/targets/turn_left.yaml --top 5
 	$(BIN)/xneuron edit --store $(DEMO) --target examples/targets/turn_left.yaml
+	$(BIN)/xneuron commands --store $(DEMO) --from-edits turn_left --out $(DEMO).commands.yaml
+	$(BIN)/xneuron play --policy metadrive-like --commands $(DEMO).commands.yaml --script examples/scripts/left-50-60.yaml --steps 100 --record $(DEMO).plays/left-50-60.json
 
 # Reproduces the bundled driving policy (docs/policies.md has the measured figures).
 train-driver: $(STAMP)
 	$(BIN)/python -m xneuron_cli.training.driver --steps 500000 --seed 0 --out xneuron_cli/policies/data/metadrive-like.zip --eval-episodes 20
 
 clean:
-	rm -rf $(DEMO) .pytest_cache
+	rm -rf $(DEMO) $(DEMO).commands.yaml $(DEMO).plays .pytest_cache
