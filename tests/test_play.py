@@ -159,3 +159,31 @@ def test_scripted_play_on_walker(walker_npz, tmp_path):
     assert np.array_equal(on["command"] == 0, (np.arange(40) >= 20) & (np.arange(40) < 30))
     assert np.array_equal(on["edits"][25], np.float32([3.0, -2.0])) and list(on["edit_neurons"]) == ["0:3", "1:7"]
     assert on_rec["human_involvement"] == 1 and on_rec["episodes"][0]["steps"] == 40
+
+
+COMMANDS = "commands:\n  a: {key: left, edits: [{neuron: '0:1', value: 1}]}\n  b: {key: %s, edits: [{neuron: '0:2', value: -1}], hold: 5}\n"
+
+
+@pytest.mark.parametrize(
+    "commands, entries, message",
+    [
+        (COMMANDS % "left", None, "commands a and b both use key 'left'"),
+        (COMMANDS % "nokey", None, "unknown key 'nokey'"),
+        (COMMANDS % "q", None, "key 'q' is reserved"),
+        ((COMMANDS % "up").replace("'0:2'", "'0-2'"), None, "commands.b.edits.0.neuron: neuron '0-2' is not of the form L:i"),
+        ("commands: {}\n", None, "commands: Dictionary should have at least 1 item"),
+        (COMMANDS % "up", [{"command": "a", "start": 10}, {"command": "b", "start": 15}], "b at step 15 starts before a (steps 10-19) ends"),
+        (COMMANDS % "up", [{"command": "a", "start": 80}], "entry 1 starts at step 80 but the play has 70 steps"),
+        (COMMANDS % "up", [{"command": "a", "start": 10, "end": 10}], "entry 1: end 10 is not after start 10"),
+        (COMMANDS % "up", [{"command": "a", "begin": 10}], "entry 1: start: Field required"),
+    ],
+)
+def test_bad_commands_and_scripts_are_one_line_errors(tmp_path, commands, entries, message):
+    from xneuron_cli.errors import XNeuronError
+    from xneuron_cli.play import load_script
+
+    (tmp_path / "c.yaml").write_text(commands)
+    with pytest.raises(XNeuronError) as err:
+        loaded = load_commands(tmp_path / "c.yaml")
+        load_script(script(tmp_path, "s", entries), loaded, 70)
+    assert message in str(err.value) and "\n" not in str(err.value)

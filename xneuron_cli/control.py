@@ -40,8 +40,15 @@ class _Model(BaseModel):
 
 
 class NeuronEdit(_Model):
-    neuron: str = Field(pattern=r"^\d+:\d+$", description="L:i")
+    neuron: str = Field(description="L:i")
     value: float
+
+    @field_validator("neuron")
+    @classmethod
+    def _form(cls, neuron: str) -> str:
+        if not re.fullmatch(r"\d+:\d+", neuron):
+            raise ValueError(f"neuron {neuron!r} is not of the form L:i (layer:index), e.g. 0:17")
+        return neuron
 
 
 class Command(_Model):
@@ -102,6 +109,12 @@ def key_code(name: str) -> int:
         raise ValueError(f"unknown key {name!r}; use a pygame key name such as left, up, a, 1, space") from None
 
 
+def message(exc: ValidationError) -> str:
+    """pydantic's first error on one line as ``field: message``, without its "Value error, " prefix."""
+    text = one_line(exc).replace("Value error, ", "")
+    return text.removeprefix("value: ") if not exc.errors()[0]["loc"] else text
+
+
 def read_yaml(path: Path, what: str, example: str) -> object:
     """A YAML file's content, with one-line errors for a missing or malformed file."""
     if not path.is_file():
@@ -123,7 +136,7 @@ def load_commands(path: str | Path) -> CommandsFile:
     try:
         return CommandsFile(**raw)
     except ValidationError as exc:
-        raise XNeuronError(f"{path}: {one_line(exc)}") from None
+        raise XNeuronError(f"{path}: {message(exc)}") from None
 
 
 def save_commands(commands: CommandsFile, path: str | Path) -> None:
@@ -164,11 +177,13 @@ def commands_from_store(store, names: Sequence[str], keys: dict[str, str] | None
     rollout = store.group("rollout")
     assigned = assign_keys(names, keys or {})
     commands = {}
+    names = list(dict.fromkeys(names))
     for name in names:
         if not store.has(f"edit/{name}"):
+            example = Path("examples/targets") / f"{name}.yaml"
+            target = example if example.is_file() else f"TARGET.yaml (a target file with name: {name})"
             raise XNeuronError(
-                f"{store.path} has no finished edit {name!r}; make it with "
-                f"`xneuron edit --store {store.path} --target examples/targets/{name}.yaml`"
+                f"{store.path} has no finished edit {name!r}; make it with `xneuron edit --store {store.path} --target {target}`"
             )
         result = store.group(f"edit/{name}").attrs["result"]
         commands[name] = {
@@ -185,7 +200,7 @@ def commands_from_store(store, names: Sequence[str], keys: dict[str, str] | None
             commands=commands,
         )
     except ValidationError as exc:
-        raise XNeuronError(f"--keys: {one_line(exc)}") from None
+        raise XNeuronError(f"--keys: {message(exc)}") from None
 
 
 def check_fits(commands: CommandsFile, source: str, env_spec: str, policy: Policy) -> None:

@@ -21,8 +21,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from xneuron_cli.config import one_line
-from xneuron_cli.control import CommandedAgent, CommandsFile, check_fits, file_sha256, load_commands, read_yaml
+from xneuron_cli.control import CommandedAgent, CommandsFile, check_fits, file_sha256, load_commands, message, read_yaml
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.policies import Policy
@@ -60,7 +59,7 @@ def load_script(path: str | Path, commands: CommandsFile, steps: int) -> list[tu
         try:
             entry = ScriptEntry(**item) if isinstance(item, dict) else ScriptEntry.model_validate(item)
         except ValidationError as exc:
-            raise XNeuronError(f"{path}: entry {k + 1}: {one_line(exc)}") from None
+            raise XNeuronError(f"{path}: entry {k + 1}: {message(exc)}") from None
         if entry.command not in commands.commands:
             raise XNeuronError(
                 f"{path}: entry {k + 1}: unknown command {entry.command!r}; the commands file has {', '.join(commands.commands)}"
