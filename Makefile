@@ -29,6 +29,8 @@ demo: $(STAMP)
 	$(BIN)/xneuron locate --store $(DEMO) --target examples/targets/turn_left.yaml --top 5
 	$(BIN)/xneuron edit --store $(DEMO) --target examples/targets/turn_left.yaml
 	$(BIN)/xneuron report $(DEMO) --out runs/demo-report.html
+	$(BIN)/xneuron commands --store $(DEMO) --from-edits turn_left --out $(DEMO).commands.yaml
+	$(BIN)/xneuron play --policy metadrive-like --commands $(DEMO).commands.yaml --script examples/scripts/left-50-60.yaml --steps 100 --record $(DEMO).plays/left-50-60.json
 
 # Reproduces the bundled driving policy (docs/policies.md has the measured figures).
 train-driver: $(STAMP)
@@ -48,4 +50,4 @@ train-ant: $(STAMP)
 	$(TRAIN) --env gym:Ant-v5 --out xneuron_cli/policies/data/ant-forward.zip --checkpoints runs/checkpoints/ant
 
 clean:
-	rm -rf $(DEMO) .pytest_cache
+	rm -rf $(DEMO) $(DEMO).commands.yaml $(DEMO).plays .pytest_cache
