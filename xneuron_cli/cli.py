@@ -426,6 +426,9 @@ def train(
     out.print(
         f"train: done, best policy (return {best['mean_return']:.1f} at {best['steps']} steps) written to "
         f"{out_file.with_suffix('.zip')}; {report['steps_per_second']:.0f} steps/s; full checkpoint in {report['checkpoints']}"
+    )
+
+
 def _split(values: list[str] | None) -> list[str]:
     """Values given as repeated flags, trailing words or comma lists, in order."""
     return [v for value in values or [] for v in value.split(",") if v]
