@@ -253,8 +253,7 @@ def open_play(setup: Setup, render: bool) -> tuple[Env, Policy, CommandsFile, Co
     """The env (rendering if asked), the policy and the checked commands."""
     commands = load_commands(setup.commands_path)
     kwargs = dict(setup.env_kwargs)
-    if render:
-        os.environ.setdefault("MUJOCO_GL", "egl")
+    if render:  # the GL back end is chosen once, in xneuron_cli/__init__.py (MUJOCO_GL)
         kwargs.setdefault("render_mode", "rgb_array")
     env, policy = open_pair(setup.env_spec, kwargs, setup.policy_spec)
     try:
