@@ -72,17 +72,22 @@ def one_line(exc: ValidationError) -> str:
     return f"{where}: {err['msg']}"
 
 
-def load_target(path: str | Path) -> Target:
-    """Read and validate a target YAML file, with one-line errors for every way it can be wrong."""
-    path = Path(path)
+def read_yaml(path: Path, what: str, hint: str) -> object:
+    """A YAML file's content, with one-line errors for a missing or malformed file (every YAML xneuron reads)."""
     if not path.is_file():
-        raise XNeuronError(f"target file {path} does not exist; see examples/targets/ for the format")
+        raise XNeuronError(f"{what} {path} does not exist; {hint}")
     try:
-        raw = yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark else ""
         raise XNeuronError(f"{path} is malformed YAML{where}: {getattr(exc, 'problem', exc)}; fix the file") from None
+
+
+def load_target(path: str | Path) -> Target:
+    """Read and validate a target YAML file, with one-line errors for every way it can be wrong."""
+    path = Path(path)
+    raw = read_yaml(path, "target file", "see examples/targets/ for the format")
     if not isinstance(raw, dict):
         raise XNeuronError(f"{path} must be a YAML mapping with name and delta; see examples/targets/")
     try:

@@ -19,7 +19,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from xneuron_cli.config import one_line
+from xneuron_cli.config import one_line, read_yaml
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.neurons import flat_index
 
@@ -113,18 +113,6 @@ def message(exc: ValidationError) -> str:
     """pydantic's first error on one line as ``field: message``, without its "Value error, " prefix."""
     text = one_line(exc).replace("Value error, ", "")
     return text.removeprefix("value: ") if not exc.errors()[0]["loc"] else text
-
-
-def read_yaml(path: Path, what: str, example: str) -> object:
-    """A YAML file's content, with one-line errors for a missing or malformed file."""
-    if not path.is_file():
-        raise XNeuronError(f"{what} {path} does not exist; {example}")
-    try:
-        return yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark else ""
-        raise XNeuronError(f"{path} is malformed YAML{where}: {getattr(exc, 'problem', exc)}; fix the file") from None
 
 
 def load_commands(path: str | Path) -> CommandsFile:

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from xneuron_cli.control import CommandedAgent, CommandsFile, check_fits, file_sha256, load_commands, message, read_yaml
+from xneuron_cli.config import read_yaml
+from xneuron_cli.control import CommandedAgent, CommandsFile, check_fits, file_sha256, load_commands, message
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.policies import Policy
