@@ -63,3 +63,24 @@ def test_the_example_runs():
     proc = subprocess.run([sys.executable, str(ROOT / "examples" / "commanded_env.py")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "step  55  command turn_left" in proc.stdout and "step  60  command -" in proc.stdout
+
+
+def test_scripted_play_video_changes_nothing_it_records(tmp_path):
+    import imageio.v2 as imageio
+
+    from conftest import ROOT
+    from helpers import cli
+    from xneuron_cli.control import save_commands
+
+    commands = tmp_path / "commands.yaml"
+    save_commands(COMMANDS, commands)
+    script = ROOT / "examples" / "scripts" / "left-50-60.yaml"
+    args = ["play", "--env", "metadrive-like", "--policy", "metadrive-like", "--commands", commands, "--script", script, "--steps", "64"]
+    cli(*args, "--record", tmp_path / "plain.json", check=True)
+    shown = cli(*args, "--record", tmp_path / "filmed.json", "--video", tmp_path / "play.mp4", check=True)
+    assert "wrote" in shown.stdout and (tmp_path / "play.mp4").stat().st_size > 10_000
+    assert (tmp_path / "plain.npz").read_bytes() == (tmp_path / "filmed.npz").read_bytes()
+    with imageio.get_reader(tmp_path / "play.mp4") as reader:
+        assert reader.count_frames() == 64
+    refused = cli("play", "--env", "metadrive-like", "--policy", "metadrive-like", "--commands", commands, "--video", tmp_path / "x.mp4")
+    assert refused.returncode == 1 and refused.stderr.strip() == "error: --video needs --script (a live play is already on screen)"

@@ -474,6 +474,7 @@ def play(
     script: Annotated[Optional[Path], typer.Option(help="Play this timed command list, no window (docs/play.md).")] = None,
     record: Annotated[Optional[Path], typer.Option(help="Run record JSON (default: beside the commands' store).")] = None,
     fps: Annotated[Optional[float], typer.Option(help="Window steps per second (default: real time; 0: as fast as possible).", min=0)] = None,
+    video: Annotated[Optional[Path], typer.Option("--video", help="With --script: also write the play as FILE.mp4.")] = None,
 ) -> None:
     """Drive the policy with commands: keys in a live window, or a timed --script headless."""
     from xneuron_cli.config import parse_env_kwargs
@@ -483,8 +484,14 @@ def play(
     spec = env or load_commands(commands_file).env
     if spec is None:
         raise XNeuronError(f"{commands_file} names no env; pass --env, e.g. --env metadrive-like")
+    if video is not None and script is None:
+        raise XNeuronError("--video needs --script (a live play is already on screen)")
     setup = Setup(spec, parse_env_kwargs(env_kwargs), policy, commands_file, seed, steps, script)
     rec, rec_path, traces_path = play_script(setup, record) if script else play_live(setup, fps, record)
+    if video is not None:
+        from xneuron_cli.video import play_video
+
+        out.print(f"wrote {play_video(rec, traces_path, video)}", highlight=False)
     played = sum(e["steps"] for e in rec["episodes"])
     out.print(
         f"play: {played} steps in {len(rec['episodes'])} episode(s), {rec['human_involvement']} commands given; "

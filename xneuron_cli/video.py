@@ -203,3 +203,32 @@ def edit_video(store: Store, step: str, path: str | Path, policy: str | None = N
         return write_mp4(frames, path, fps(env))
     finally:
         env.close()
+
+
+def play_video(record: dict, traces_path: str | Path, path: str | Path) -> Path:
+    """A play replayed off-screen from its record and traces, the command on at each step captioned.
+
+    Each replayed step's attributes must equal the traced ones bit for bit, so the video shows the play
+    that was recorded, and rendering cannot have changed it.
+    """
+    arrays = np.load(traces_path)
+    env, _ = open_pair(record["env"], {**record["env_kwargs"], "render_mode": "rgb_array"}, record["policy"])
+    names, neurons = [str(n) for n in arrays["command_names"]], [str(n) for n in arrays["edit_neurons"]]
+    frames = []
+    try:
+        for episode in record["episodes"]:
+            env.reset(int(episode["seed"]))
+            for row in np.flatnonzero(arrays["episode"] == episode["episode"]):
+                command = int(arrays["command"][row])
+                step = f"{env.name}  episode {episode['episode']}  step {int(arrays['step'][row])}"
+                if command >= 0:
+                    edits = ", ".join(f"{n} + {v:.3g}" for n, v in zip(neurons, arrays["edits"][row]) if v)
+                    frames.append(caption(frame(env), [step, f"COMMAND {names[command]}: {edits}"], EDIT_COLOUR))
+                else:
+                    frames.append(caption(frame(env), [step, "no command"], OFF_COLOUR))
+                env.step(arrays["actions"][row])
+                if not np.array_equal(env.attributes(), arrays["attributes"][row]):
+                    raise XNeuronError(f"replaying the play for its video diverged at row {row}; the env is not deterministic")
+        return write_mp4(frames, path, fps(env))
+    finally:
+        env.close()
