@@ -505,6 +505,10 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     try:
         app()
+    except SystemExit as exc:
+        if exc.code == 130:  # typer's exit on Ctrl-C, which it leaves silent
+            err.print("interrupted; what was written is kept, rerun the same command to resume", soft_wrap=True)
+        raise
     except XNeuronError as exc:
         err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(1)
@@ -519,9 +523,6 @@ def main() -> None:
             markup=False, highlight=False, soft_wrap=True,
         )  # fmt: skip
         sys.exit(1)
-    except KeyboardInterrupt:
-        err.print("interrupted; what was written is kept, rerun the same command to resume", soft_wrap=True)
-        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Hashable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
@@ -53,13 +54,21 @@ def run_units(
         yield from _on_dask(fn, store_path, units, scheduler)
     elif workers > 1 and len(units) > 1:
         context = multiprocessing.get_context("spawn")  # no fork: torch and MuJoCo state must not be inherited
-        with ProcessPoolExecutor(min(workers, len(units)), mp_context=context) as pool:
+        pool = ProcessPoolExecutor(min(workers, len(units)), mp_context=context, initializer=_ignore_interrupts)
+        try:
             futures = [pool.submit(fn, store_path, unit) for unit in units]
             for future in as_completed(futures):
                 yield future.result()
+        finally:  # on an error or Ctrl-C: drop the queued units, let the running ones finish their chunk
+            pool.shutdown(wait=True, cancel_futures=True)
     else:
         for unit in units:
             yield fn(store_path, unit)
+
+
+def _ignore_interrupts() -> None:
+    """Workers leave Ctrl-C to the command, which stops them and says how to resume (no worker tracebacks)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _on_dask(fn: Callable, store_path: str, units: list, scheduler: str) -> Iterator[Any]:
