@@ -141,3 +141,25 @@ def test_second_writer_is_refused_and_a_dead_writers_lock_is_taken_over(tmp_path
     taken = cli("intervene", "--store", store, "--repeats", "1", "--workers", "1", check=True)
     assert f"note: took over the intervene lock left by pid {holder.pid}" in taken.stdout
     assert Store(store).has("intervene")
+
+
+def test_ctrl_c_stops_the_workers_and_says_how_to_resume(tmp_path, walker_npz):
+    store = tmp_path / "int"
+    cli("rollout", "--env", WALKER, "--policy", walker_npz, "--episodes", "6", "--steps", "30", "--store", store, "--workers", "1", check=True)
+    run = subprocess.Popen(
+        [sys.executable, "-m", "xneuron_cli.cli", "intervene", "--store", str(store), "--repeats", "4", "--workers", "2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    done_path = store / "intervene" / "done"
+    deadline = time.time() + 180
+    while time.time() < deadline and run.poll() is None:
+        if done_path.exists() and zarr.open_array(str(done_path), mode="r")[:].sum() >= 1:
+            break
+        time.sleep(0.05)
+    run.send_signal(signal.SIGINT)
+    _, err = run.communicate(timeout=180)
+    assert run.returncode == 130
+    assert err.strip() == "interrupted; what was written is kept, rerun the same command to resume"  # no worker tracebacks
+    assert zarr.open_array(str(done_path), mode="r")[:].sum() < 24
+    again = cli("intervene", "--store", store, "--repeats", "4", "--workers", "2", check=True)
+    assert "resuming: " in again.stdout and Store(store).has("intervene")
