@@ -24,3 +24,20 @@ def tree_digest(path: Path) -> dict[str, str]:
     return {
         str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(Path(path).rglob("*")) if p.is_file()
     }
+
+
+def wait_until_done(done_path: Path, at_least: int, proc: subprocess.Popen, timeout: float = 180) -> int:
+    """Poll a step's ``done`` array until ``at_least`` units are marked (or ``proc`` ends); the count seen."""
+    import time
+
+    import zarr
+
+    deadline = time.time() + timeout
+    count = 0
+    while time.time() < deadline and proc.poll() is None:
+        if done_path.exists():
+            count = int(zarr.open_array(str(done_path), mode="r")[:].sum())
+            if count >= at_least:
+                break
+        time.sleep(0.05)
+    return count

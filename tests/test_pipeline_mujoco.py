@@ -7,14 +7,13 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import zarr
 
 from conftest import ANT_KWARGS
-from helpers import cli
+from helpers import cli, wait_until_done
 from xneuron_cli.edit import edit
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.interpret import interpret
@@ -134,11 +133,7 @@ def test_interrupted_intervene_resumes_to_identical_arrays(tmp_path, walker_npz)
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     done_path = killed / "intervene" / "done"
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        if done_path.exists() and zarr.open_array(str(done_path), mode="r")[:].sum() >= 1:
-            break
-        time.sleep(0.05)
+    wait_until_done(done_path, 1, proc, timeout=120)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     finished = zarr.open_array(str(done_path), mode="r")[:]

@@ -9,13 +9,12 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import zarr
 
-from helpers import cli
+from helpers import cli, wait_until_done
 from xneuron_cli.intervene import intervene
 from xneuron_cli.rollout import rollout
 from xneuron_cli.store import Store
@@ -94,11 +93,7 @@ def test_dask_scheduler_gives_identical_arrays_and_survives_a_killed_worker(tmp_
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     done_path = store.path / "intervene" / "done"
-    deadline = time.time() + 180
-    while time.time() < deadline and run.poll() is None:
-        if done_path.exists() and zarr.open_array(str(done_path), mode="r")[:].sum() >= 1:
-            break
-        time.sleep(0.05)
+    wait_until_done(done_path, 1, run, timeout=180)
     assert zarr.open_array(str(done_path), mode="r")[:].sum() < 6, "the kill should land mid-run"
     workers[0].send_signal(signal.SIGKILL)  # one worker dies mid-run; its units go to the other
     out, err = run.communicate(timeout=300)
@@ -151,11 +146,7 @@ def test_ctrl_c_stops_the_workers_and_says_how_to_resume(tmp_path, walker_npz):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     done_path = store / "intervene" / "done"
-    deadline = time.time() + 180
-    while time.time() < deadline and run.poll() is None:
-        if done_path.exists() and zarr.open_array(str(done_path), mode="r")[:].sum() >= 1:
-            break
-        time.sleep(0.05)
+    wait_until_done(done_path, 1, run, timeout=180)
     run.send_signal(signal.SIGINT)
     _, err = run.communicate(timeout=180)
     assert run.returncode == 130

@@ -37,24 +37,29 @@ def make_env(spec: str, kwargs: dict[str, Any] | None = None) -> Env:
     raise XNeuronError(f"unknown env {spec!r}; use metadrive-like or gym:<ID> (e.g. gym:Walker2d-v5); `xneuron envs` lists them")
 
 
-def _make_gym(spec: str, env_id: str, kwargs: dict[str, Any]) -> Env:
+def make_gym(env_id: str, kwargs: dict[str, Any]) -> Any:
+    """``gymnasium.make(env_id, **kwargs)``, unwrapped, with one-line errors for an unknown id, bad kwargs or a missing package."""
     import gymnasium as gym
 
-    from xneuron_cli.envs.replay_env import Box2DWalkerEnv, ReplayEnv
-
-    def factory() -> Any:
+    try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             return gym.make(env_id, **kwargs).unwrapped
-
-    try:
-        gym_env = factory()
     except gym.error.Error as exc:
         raise XNeuronError(f"cannot make gymnasium env {env_id!r}: {str(exc).splitlines()[0]}") from None
     except (TypeError, ValueError) as exc:
         raise XNeuronError(f"bad --env-kwargs for {env_id}: {exc}") from None
     except ImportError as exc:
         raise XNeuronError(f"{env_id} needs a package that is not installed: {exc}") from None
+
+
+def _make_gym(spec: str, env_id: str, kwargs: dict[str, Any]) -> Env:
+    from xneuron_cli.envs.replay_env import Box2DWalkerEnv, ReplayEnv
+
+    def factory() -> Any:
+        return make_gym(env_id, kwargs)
+
+    gym_env = factory()
     try:
         if hasattr(gym_env, "model") and hasattr(gym_env, "data"):
             from xneuron_cli.envs.mujoco_env import MujocoEnv

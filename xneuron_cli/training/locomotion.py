@@ -54,14 +54,9 @@ def check_inputs(env: str, algo: str, steps: int, env_kwargs: dict[str, Any]) ->
         raise XNeuronError(f"unknown --algo {algo!r}; use one of {', '.join(ALGOS)}")
     if steps <= 0:
         raise XNeuronError(f"--steps must be > 0 (got {steps})")
-    try:
-        probe = gym.make(env_id(env), **env_kwargs)
-    except gym.error.Error as exc:
-        raise XNeuronError(f"cannot make gymnasium env {env_id(env)!r}: {str(exc).splitlines()[0]}") from None
-    except (TypeError, ValueError) as exc:
-        raise XNeuronError(f"bad --env-kwargs for {env_id(env)}: {exc}") from None
-    except ImportError as exc:
-        raise XNeuronError(f"{env_id(env)} needs a package that is not installed: {exc}") from None
+    from xneuron_cli.envs import make_gym
+
+    probe = make_gym(env_id(env), env_kwargs)
     space = probe.action_space
     probe.close()
     if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
