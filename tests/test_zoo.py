@@ -1,0 +1,72 @@
+"""The bundled locomotion zoo: each policy is small, reaches its documented return, and runs the whole pipeline."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import TARGETS
+
+from xneuron_cli.config import load_target
+from xneuron_cli.edit import edit
+from xneuron_cli.interpret import interpret
+from xneuron_cli.intervene import intervene
+from xneuron_cli.locate import locate
+from xneuron_cli.policies import BUNDLED, DATA
+from xneuron_cli.rollout import rollout
+from xneuron_cli.store import Store
+from xneuron_cli.training.locomotion import EVAL_SEED0, evaluate
+
+ZOO = ["halfcheetah-forward", "walker2d-forward", "ant-forward"]
+#: A bundled policy's return on seed 1000 must match the documented one to within this share (it is
+#: deterministic on one machine; the slack is for other CPUs' floating point in MuJoCo and torch).
+RETURN_TOLERANCE = 0.02
+
+
+def documented(name: str) -> dict:
+    return json.loads((DATA / BUNDLED[name][0]).with_suffix(".json").read_text())["evaluation"]
+
+
+@pytest.mark.parametrize("name", ZOO)
+def test_bundled_policy_is_small_and_reaches_its_documented_return(name):
+    file, env, _ = BUNDLED[name]
+    assert (DATA / file).stat().st_size < 2_000_000
+    doc = documented(name)
+    assert doc["seeds"][0] == EVAL_SEED0 and len(doc["seeds"]) == 10
+    got = evaluate(name, env, episodes=1)
+    assert got["returns"][0] == pytest.approx(doc["returns"][0], rel=RETURN_TOLERANCE, abs=5.0)
+    if doc["mean_distance_x"] > 10:  # documented as walking forward: it does so on this seed too
+        assert got["mean_distance_x"] > 0
+
+
+@pytest.mark.parametrize("name, target", [("halfcheetah-forward", "speed_up"), ("walker2d-forward", "stop"),
+                                          ("ant-forward", "locomotion_turn_left")])  # fmt: skip
+def test_bundled_policy_runs_through_the_pipeline(tmp_path, name, target):
+    store = Store(tmp_path / name)
+    rollout(store, BUNDLED[name][1], name, episodes=1, steps=50, seed=0)
+    intervene(store, window=1, repeats=2)
+    interpret(store)
+    goal = load_target(TARGETS / f"{target}.yaml")
+    located, _ = locate(store, goal, top=3)
+    result, _ = edit(store, goal, max_iterations=2)
+    roll = store.group("rollout")
+    assert roll["activations"].shape == (1, 50, 512) and np.nanmax(np.abs(roll["activations"][:])) <= 1.0
+    assert np.any(store.group("intervene")["delta"][:] != 0.0)  # perturbing the neurons moves the body
+    assert result["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 2
+    if name == "halfcheetah-forward":  # it runs along its torso's own x axis
+        assert np.nanmean(roll["attributes"][0, 10:, 0]) > 0.3
+
+
+def test_halfcheetah_forward_speed_is_read_in_the_torso_frame():
+    """vel_x is the torso's own forward speed: on a level-ish run it tracks the world x velocity, not 0."""
+    from xneuron_cli.session import open_pair
+
+    env, policy = open_pair("gym:HalfCheetah-v5", {}, "halfcheetah-forward")
+    obs, speeds, world = env.reset(0), [], []
+    for _ in range(60):
+        obs, _, _, _ = env.step(policy.act(obs)[0])
+        speeds.append(env.attributes()[0])
+        world.append(env.env.data.qvel[0])
+    env.close()
+    assert np.corrcoef(speeds, world)[0, 1] > 0.8 and np.mean(speeds) > 0.3
