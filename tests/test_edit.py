@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from xneuron_cli.edit import Evaluation, _best, estimate, fine_tune, share
+from xneuron_cli.edit import Evaluation, best_of, estimate, fine_tune, share
 
 
 def test_estimate_is_i_times_target_norm_over_impact():
@@ -26,13 +26,13 @@ def test_linear_response_is_solved_in_two_evaluations():
 def test_a_closed_loop_that_answers_the_other_way_flips_the_sign():
     target = np.array([0.0, 2.0])
     history = fine_tune(response([0.0, -0.4]), target, start_value=1.0, max_iterations=12, tolerance=0.01)
-    assert _best(history, target).value == pytest.approx(-5.0)
+    assert best_of(history, target).value == pytest.approx(-5.0)
 
 
 def test_saturating_response_converges_within_tolerance():
     target = np.array([0.5])
     history = fine_tune(response([1.0], np.tanh), target, start_value=0.2, max_iterations=12, tolerance=0.02)
-    best = _best(history, target)
+    best = best_of(history, target)
     assert abs(share(best.change, target) - 1.0) <= 0.02
     assert best.value == pytest.approx(np.arctanh(0.5), rel=0.05)
 

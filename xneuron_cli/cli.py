@@ -334,6 +334,35 @@ def dissect(
 
 
 @app.command()
+def evaluate(
+    suite: Annotated[Path, typer.Argument(help="Suite file, e.g. examples/evaluate/metadrive-like.yaml.")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Directory for the variant stores, the results store, results.md and plots.")],
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """The paper's comparisons: locating success and fine-tuning cost of Policy Dissection and X-neuron."""
+    from xneuron_cli.evaluate import evaluate as run
+
+    with bar("evaluate", unit="steps") as progress:
+        result = run(suite, out_dir, force, progress)
+    if as_json:
+        _print_json(result)
+        return
+    table = result["locating"]
+    behaviours = list(next(iter(table.values())))
+    t = Table(title=f"{result['suite']}: locating success rate (top candidates that evoke the behaviour)")
+    t.add_column("method")
+    for b in behaviours:
+        t.add_column(b, justify="right")
+    t.add_column("mean iterations", justify="right")
+    for method, row in table.items():
+        iterations = sum(row[b]["mean_iterations"] for b in behaviours) / len(behaviours)
+        t.add_row(method, *(f"{row[b]['success_rate']:.2f}" for b in behaviours), f"{iterations:.2f}")
+    out.print(t)
+    out.print(f"results: {out_dir / 'results.md'} (tables and plots), store {out_dir / 'results'}")
+
+
+@app.command()
 def envs(
     names: Annotated[Optional[list[str]], typer.Argument(help="Envs to describe (default: the known ones).")] = None,
     as_json: JsonOpt = False,

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from xneuron_cli.errors import XNeuronError
 
@@ -56,20 +56,111 @@ class EditConfig(_Config):
     tolerance: float = Field(default=0.1, gt=0)
 
 
+class Criterion(_Config):
+    """One test of an edited episode against its unedited twin, on one attribute (docs/evaluate.md).
+
+    ``change`` is edited minus unedited at the same step. Exactly one of the four tests is given:
+    ``reach``: the change reaches this value (in its sign's direction) at some judged step;
+    ``mean``: the mean change over the judged steps is at least this (in its sign's direction);
+    ``keep_ratio``: the edited value stays at least this fraction of the unedited one at every step;
+    ``keep_within``: |change| stays at most this at every step.
+    """
+
+    attribute: str
+    reach: float | None = None
+    mean: float | None = None
+    keep_ratio: float | None = Field(default=None, ge=0)
+    keep_within: float | None = Field(default=None, ge=0)
+
+    @model_validator(mode="after")
+    def _one_test(self) -> Criterion:
+        given = [k for k in CRITERION_TESTS if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError(f"criterion on {self.attribute} needs exactly one of {', '.join(CRITERION_TESTS)}, got {len(given) or 'none'}")
+        if given[0] in ("reach", "mean") and getattr(self, given[0]) == 0:
+            raise ValueError(f"criterion on {self.attribute}: {given[0]} must be non-zero (its sign is the direction)")
+        return self
+
+    @property
+    def test(self) -> tuple[str, float]:
+        return next((k, float(getattr(self, k))) for k in CRITERION_TESTS if getattr(self, k) is not None)
+
+
+CRITERION_TESTS = ("reach", "mean", "keep_ratio", "keep_within")
+
+
+class Success(_Config):
+    """How a target's behaviour is judged: an edited episode passes when every criterion holds over the
+    first ``steps`` steps from the edit's start and (with ``no_failure``) the agent neither crashes nor falls
+    there; an edit evokes the behaviour when at least ``episodes_share`` of its evaluation episodes pass."""
+
+    steps: int | None = Field(default=None, gt=0, description="judged steps from the edit's start; None: the edit's duration")
+    criteria: list[Criterion] = Field(min_length=1)
+    no_failure: bool = True
+    episodes_share: float = Field(default=0.75, gt=0, le=1)
+
+
 class Target(_Config):
-    """A target file: the desired change of attributes, e.g. ``examples/targets/turn_left.yaml``."""
+    """A target file: the desired change of attributes, e.g. ``examples/targets/turn_left.yaml``, and
+    optionally how success at the behaviour is judged (``success``, used by ``xneuron evaluate``)."""
 
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
     env: str | None = None
     description: str | None = None
     delta: dict[str, float] = Field(min_length=1)
+    success: Success | None = None
+
+
+class SuiteRollout(_Config):
+    episodes: int = Field(default=8, gt=0)
+    steps: int = Field(default=200, gt=1)
+    seed: int = Field(default=0, ge=0)
+
+
+class SuiteEdit(_Config):
+    """Where and how long each candidate is edited, on how many recorded episodes, with what search budget."""
+
+    start: int = Field(default=50, ge=0)
+    duration: int = Field(default=10, gt=0)
+    episodes: int = Field(default=4, gt=0)
+    max_iterations: int = Field(default=12, gt=0)
+    tolerance: float = Field(default=0.1, gt=0)
+
+
+class Method(_Config):
+    """A row of the locating table: Policy Dissection, or X-neuron with its window and matching options."""
+
+    name: str = Field(min_length=1)
+    kind: Literal["xneuron", "dissect"] = "xneuron"
+    window: int = Field(default=1, ge=0)
+    normalize: Literal["none", "std"] = "none"
+    signed: bool = False
+    neurons: int = Field(default=1, ge=1, le=4)
+
+
+class Suite(_Config):
+    """An evaluation suite file, e.g. ``examples/evaluate/metadrive-like.yaml`` (docs/evaluate.md)."""
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    env: str
+    env_kwargs: dict[str, Any] = {}
+    policy: str
+    rollout: SuiteRollout = SuiteRollout()
+    repeats: int = Field(default=4, gt=0, description="intervene moments per episode")
+    behaviours: list[str] = Field(min_length=1, description="target files with a success block, relative to the suite")
+    methods: list[Method] = Field(min_length=1)
+    top: int = Field(default=10, gt=0, description="candidates per method and behaviour")
+    edit: SuiteEdit = SuiteEdit()
+    shared_control: dict[str, Any] | None = Field(default=None, description="kwargs of shared_control.drive")
+    course: dict[str, Any] | None = Field(default=None, description="kwargs of shared_control.course")
+    paper: dict[str, dict[str, float]] | None = Field(default=None, description="the paper's success rates, by method and behaviour")
 
 
 def one_line(exc: ValidationError) -> str:
     """The first pydantic error as ``field: message``."""
     err = exc.errors()[0]
     where = ".".join(str(p) for p in err["loc"]) or "value"
-    return f"{where}: {err['msg']}"
+    return f"{where}: {err['msg'].removeprefix('Value error, ')}"
 
 
 def read_yaml(path: Path, what: str, hint: str) -> object:

@@ -94,3 +94,11 @@ def matches(store: Store) -> dict:
             ],
         }
     )
+
+
+def nearest(store: Store, attribute: int, top: int) -> tuple[np.ndarray, np.ndarray]:
+    """Policy Dissection's ``top`` neurons for one attribute, nearest spectrum first, and their signs."""
+    group = store.group("dissect")
+    dist = group["distance"][:, attribute]
+    order = np.argsort(dist, kind="stable")[:top]
+    return order, group["sign"][:, attribute][order].astype(np.int64)

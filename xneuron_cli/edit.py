@@ -131,7 +131,7 @@ def _next_value(history: list[Evaluation], target: np.ndarray) -> float:
     return float(np.clip(proposal, -limit, limit))
 
 
-def _best(history: list[Evaluation], target: np.ndarray) -> Evaluation:
+def best_of(history: list[Evaluation], target: np.ndarray) -> Evaluation:
     """The evaluation whose achieved share of the target is nearest 1: the equation the search solves.
 
     Side effects on other attributes are reported, not traded against the target: in raw units such a
@@ -199,10 +199,10 @@ def edit(
         try:
             runner = EditRunner(env, pol, rollout, usable[:wanted], start, duration, direction)
             if located_set and located_set["neurons"]:
-                history, guess = _search_scale(runner, vector, max_iterations, tolerance, progress)
+                history, guess = search_scale(runner, vector, max_iterations, tolerance, progress)
             else:
-                history, guess = _search(store, runner, vector, index, value, max_iterations, tolerance, progress, sign)
-            best = _best(history, vector) if vector is not None else history[0]
+                history, guess = search_value(store, runner, vector, index, value, max_iterations, tolerance, progress, sign)
+            best = best_of(history, vector) if vector is not None else history[0]
             edited, baseline, before, after = runner.context(best.value)
         finally:
             env.close()
@@ -245,12 +245,12 @@ def _counted(runner: EditRunner, progress) -> Callable[[float], Evaluation]:
     return evaluate
 
 
-def _search_scale(runner: EditRunner, vector, max_iterations: int, tolerance: float, progress) -> tuple[list[Evaluation], float]:
+def search_scale(runner: EditRunner, vector, max_iterations: int, tolerance: float, progress) -> tuple[list[Evaluation], float]:
     """A located set is edited together: its linear estimates ê_n scaled by one common factor, from 1."""
     return fine_tune(_counted(runner, progress), vector, 1.0, max_iterations, tolerance), 1.0
 
 
-def _search(
+def search_value(
     store: Store, runner: EditRunner, vector, index: int, value, max_iterations: int, tolerance: float, progress, sign: int = 1
 ) -> tuple[list[Evaluation], float | None]:
     """Evaluate a given value, or estimate ê (negative for a neuron matched to the negated target) and fine-tune.

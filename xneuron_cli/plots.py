@@ -204,3 +204,34 @@ def edit_plot(store: Store, step: str, path: str | Path) -> Path:
     rollout = store.group("rollout")
     fig = edit_figure(edit_traces(store, step), rollout.attrs["attribute_names"], rollout.attrs["attribute_units"])
     return _save(fig, Path(path))
+
+
+def locating_plot(methods: list[str], behaviours: list[str], table: dict, path: str | Path) -> Path:
+    """Grouped bars: each method's locating success rate per behaviour (``xneuron evaluate``)."""
+    fig, ax = plt.subplots(figsize=(1.6 + 1.5 * len(behaviours), 3.4))
+    width = 0.8 / len(methods)
+    x = np.arange(len(behaviours))
+    for k, method in enumerate(methods):
+        rates = [table[method][b]["success_rate"] for b in behaviours]
+        ax.bar(x + (k - (len(methods) - 1) / 2) * width, rates, width, label=method)
+    ax.set_xticks(x, behaviours)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("locating success rate")
+    ax.legend(fontsize=7, ncol=min(len(methods), 3), loc="lower right")
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def cost_plot(windows: list[tuple[int, str]], behaviours: list[str], table: dict, path: str | Path) -> Path:
+    """Mean fine-tuning iterations against the intervention window w, one line per behaviour (Fig. 6)."""
+    fig, ax = plt.subplots(figsize=(4.6, 3.2))
+    ws = [w for w, _ in windows]
+    for b in behaviours:
+        ax.plot(ws, [table[name][b]["mean_iterations"] for _, name in windows], marker="o", label=b)
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(ws, [str(w) for w in ws])
+    ax.set_xlabel("intervention window w (steps)")
+    ax.set_ylabel("mean search iterations")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, Path(path))

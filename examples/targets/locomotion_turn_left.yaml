@@ -5,3 +5,11 @@ name: locomotion_turn_left
 description: yaw to the left, forward speed unchanged
 delta:
   ang_vel_z: 0.5    # rad/s
+
+# Judged over the 10 steps from the edit's start (docs/evaluate.md): the yaw rate averages at least
+# 0.25 rad/s more than the unedited run's (half the target) and the body does not fall.
+success:
+  steps: 10
+  criteria:
+    - {attribute: ang_vel_z, mean: 0.25}
+  no_failure: true

@@ -36,7 +36,13 @@ class Env:
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
         """One step; ``done`` is the env's own termination (time limits are xneuron's, via ``--steps``)."""
         obs, reward, terminated, truncated, info = self.env.step(action)
+        self.terminated = bool(terminated)
         return np.asarray(obs, np.float32).ravel(), float(reward), bool(terminated or truncated), info
+
+    def failed(self, info: dict) -> bool:
+        """Whether the last step was a failure (``evaluate``'s "crashes or falls"): here the env's own
+        termination, which for gymnasium's locomotion envs means the body became unhealthy (fell)."""
+        return bool(getattr(self, "terminated", False))
 
     def attributes(self) -> np.ndarray:
         """The kinematic attributes after the last step, float64, in ``attribute_names`` order."""

@@ -20,6 +20,10 @@ class DrivingEnv(Env):
     def attributes(self) -> np.ndarray:
         return np.asarray(self.env.attributes(), np.float64)
 
+    def failed(self, info: dict) -> bool:
+        """A collision or leaving the road; reaching the destination also ends an episode but is no failure."""
+        return bool(info.get("cost", 0.0) > 0 or info.get("off_road", False))
+
     def snapshot(self) -> Any:
         return self.env.get_state()
 

@@ -1,0 +1,30 @@
+# The paper's driving comparisons on the bundled driver (`make reproduce`; docs/evaluate.md explains each key).
+name: metadrive-like
+env: metadrive-like
+policy: metadrive-like
+rollout: {episodes: 8, steps: 200, seed: 0}
+repeats: 4
+behaviours:
+  - ../targets/turn_left.yaml
+  - ../targets/turn_right.yaml
+  - ../targets/accelerate.yaml
+  - ../targets/decelerate.yaml
+methods:
+  # The paper's Table II rows
+  - {name: Policy Dissection, kind: dissect}
+  - {name: X-neuron w=1, window: 1}
+  - {name: X-neuron w=2, window: 2}
+  - {name: X-neuron w=4, window: 4}
+  - {name: X-neuron w=8, window: 8}
+  # Beyond the paper (docs/results.md): sets of K neurons, signed matching, unit-free attributes; all w = 1
+  - {name: X-neuron K=2, window: 1, neurons: 2}
+  - {name: X-neuron K=3, window: 1, neurons: 3}
+  - {name: X-neuron K=4, window: 1, neurons: 4}
+  - {name: X-neuron signed, window: 1, signed: true}
+  - {name: X-neuron std, window: 1, normalize: std}
+top: 10
+edit: {start: 50, duration: 10, episodes: 4, max_iterations: 12, tolerance: 0.1}
+# The paper's Table II (MetaDrive, its own policy), shown beside ours.
+paper:
+  Policy Dissection: {turn_left: 0.4, turn_right: 0.8, accelerate: 0.6, decelerate: 0.4}
+  X-neuron w=1: {turn_left: 1.0, turn_right: 1.0, accelerate: 1.0, decelerate: 0.9}

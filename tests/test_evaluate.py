@@ -1,0 +1,188 @@
+"""``evaluate``: behaviour criteria by hand, and a small real suite on metadrive-like checked against the stores."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from helpers import cli, tree_digest
+from xneuron_cli.config import Success, load_target
+from xneuron_cli.dissect import spectra
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.evaluate import MethodRunner, evaluate, load_suite, passes
+from xneuron_cli.session import open_from_store
+from xneuron_cli.store import Store
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGETS = ROOT / "examples" / "targets"
+NAMES = ["speed", "heading"]
+
+
+def judge(criteria: list[dict], edited, baseline, failed=None, no_failure: bool = True) -> bool:
+    success = Success(criteria=criteria, no_failure=no_failure)
+    edited, baseline = np.array(edited, float), np.array(baseline, float)
+    failed = np.zeros(len(edited), bool) if failed is None else np.array(failed)
+    return passes(edited, baseline, failed, success, NAMES)
+
+
+def test_each_criterion_against_hand_values():
+    base = [[10.0, 0.0], [10.0, 0.0], [10.0, 0.0]]
+    turned = [[9.5, 0.02], [9.0, 0.06], [8.5, 0.04]]  # heading change reaches 0.06 at step 1; speed falls to 85 %
+    assert judge([{"attribute": "heading", "reach": 0.05}], turned, base)
+    assert not judge([{"attribute": "heading", "reach": 0.07}], turned, base)
+    assert not judge([{"attribute": "heading", "reach": -0.05}], turned, base)  # the sign is the direction
+    assert judge([{"attribute": "heading", "mean": 0.04}], turned, base)  # mean change 0.04
+    assert not judge([{"attribute": "heading", "mean": 0.041}], turned, base)
+    assert judge([{"attribute": "speed", "keep_ratio": 0.85}], turned, base)
+    assert not judge([{"attribute": "speed", "keep_ratio": 0.86}], turned, base)
+    assert judge([{"attribute": "heading", "keep_within": 0.06}], turned, base)
+    assert not judge([{"attribute": "heading", "keep_within": 0.05}], turned, base)
+    assert judge([{"attribute": "speed", "mean": -1.0}], turned, base)  # slowed by 1.0 on average
+    both = [{"attribute": "heading", "reach": 0.05}, {"attribute": "speed", "keep_ratio": 0.9}]
+    assert not judge(both, turned, base)  # every criterion must hold
+
+
+def test_a_failure_fails_unless_allowed():
+    base, turned = [[10.0, 0.0]] * 2, [[10.0, 0.1]] * 2
+    criteria = [{"attribute": "heading", "reach": 0.05}]
+    assert not judge(criteria, turned, base, failed=[False, True])
+    assert judge(criteria, turned, base, failed=[False, True], no_failure=False)
+
+
+@pytest.mark.parametrize(
+    "success, message",
+    [
+        ({"criteria": [{"attribute": "speed"}]}, "needs exactly one of reach, mean, keep_ratio, keep_within, got none"),
+        ({"criteria": [{"attribute": "speed", "reach": 1, "mean": 1}]}, "got 2"),
+        ({"criteria": [{"attribute": "speed", "reach": 0}]}, "must be non-zero"),
+        ({"criteria": []}, "success.criteria"),
+        ({"criteria": [{"attribute": "speed", "reach": 1}], "episodes_share": 0}, "episodes_share"),
+    ],
+)
+def test_malformed_success_block_is_one_line(tmp_path, success, message):
+    path = tmp_path / "t.yaml"
+    path.write_text(yaml.safe_dump({"name": "t", "delta": {"speed": 1.0}, "success": success}))
+    with pytest.raises(XNeuronError, match=message) as err:
+        load_target(path)
+    assert "\n" not in str(err.value) and "Value error" not in str(err.value)
+
+
+def test_every_example_target_says_how_it_is_judged():
+    for path in sorted(TARGETS.glob("*.yaml")):
+        target = load_target(path)
+        assert target.success is not None, path.name
+        assert all(c.attribute in target.delta or c.keep_ratio is not None or c.keep_within is not None for c in target.success.criteria)
+
+
+def suite_file(tmp_path: Path, **changes) -> Path:
+    suite = {
+        "name": "small",
+        "env": "metadrive-like",
+        "policy": "metadrive-like",
+        "rollout": {"episodes": 2, "steps": 80, "seed": 0},
+        "repeats": 2,
+        "behaviours": [str(TARGETS / "turn_left.yaml"), str(TARGETS / "decelerate.yaml")],
+        "methods": [
+            {"name": "Policy Dissection", "kind": "dissect"},
+            {"name": "X-neuron w=1", "window": 1},
+            {"name": "X-neuron K=2", "window": 1, "neurons": 2},
+        ],
+        "top": 3,
+        "edit": {"start": 40, "duration": 10, "episodes": 2, "max_iterations": 6},
+        "paper": {"X-neuron w=1": {"turn_left": 1.0}},
+    } | changes
+    path = tmp_path / "suite.yaml"
+    path.write_text(yaml.safe_dump(suite))
+    return path
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory) -> tuple[Path, dict]:
+    tmp = tmp_path_factory.mktemp("evaluate")
+    out = tmp / "out"
+    return out, evaluate(suite_file(tmp), out)
+
+
+def test_small_suite_fills_every_cell(small):
+    out, result = small
+    table = result["locating"]
+    assert set(table) == {"Policy Dissection", "X-neuron w=1", "X-neuron K=2"}
+    for method, row in table.items():
+        assert set(row) == {"turn_left", "decelerate"}
+        for cell in row.values():
+            expected = 1 if method == "X-neuron K=2" else 3
+            assert len(cell["candidates"]) == expected
+            assert cell["success_rate"] == pytest.approx(np.mean([c["evoked"] for c in cell["candidates"]]))
+            assert all(1 <= c["iterations"] <= 6 for c in cell["candidates"])
+    text = (out / "results.md").read_text()
+    assert "| X-neuron w=1 |" in text and "nan" not in text and "(1.0)" in text  # the paper's figure beside ours
+    assert (out / "img" / "small-locating.png").stat().st_size > 5000
+
+
+def test_candidates_are_each_methods_own_ranking(small):
+    out, result = small
+    w1 = Store(out / "stores" / "w1", create=False)
+    ranked = w1.group("locate/turn_left")["ranking"][:3]
+    names = w1.group("rollout").attrs["neuron_names"]
+    assert [c["neurons"][0] for c in result["locating"]["X-neuron w=1"]["turn_left"]["candidates"]] == [names[j] for j in ranked]
+    # Policy Dissection: nearest spectra to yaw_rate (turn_left asks most of it in std units), recomputed here
+    pd = Store(out / "stores" / "dissect", create=False)
+    roll = pd.group("rollout")
+    dist, _, _ = spectra(roll["activations"][:], roll["attributes"][:], 32)
+    attrs = roll.attrs["attribute_names"]
+    std = np.nanstd(roll["attributes"][:].reshape(-1, len(attrs)), axis=0)
+    m = int(np.argmax([abs({"yaw_rate": 0.1, "heading": 0.05}.get(a, 0.0)) / s for a, s in zip(attrs, std)]))
+    expected = [names[j] for j in np.argsort(dist[:, m], kind="stable")[:3]]
+    assert [c["neurons"][0] for c in result["locating"]["Policy Dissection"]["turn_left"]["candidates"]] == expected
+
+
+def test_dissection_edit_overwrites_and_is_judged_as_reported(small):
+    """Rerun the reported Policy Dissection edit by hand: the activation equals the value, and the pass count matches."""
+    out, result = small
+    cand = result["locating"]["Policy Dissection"]["decelerate"]["candidates"][0]
+    store = Store(out / "stores" / "dissect", create=False)
+    roll = store.group("rollout")
+    env, policy = open_from_store(store)
+    j = roll.attrs["neuron_names"].index(cand["neurons"][0])
+    target = load_target(TARGETS / "decelerate.yaml")
+    runner = MethodRunner(env, policy, roll, [0, 1], 40, 10, np.eye(policy.n_neurons)[j])
+    runner.base = np.full(policy.n_neurons, cand["base"])
+    edited, failed = runner.run(cand["value"], 10)
+    state, obs = runner.snapshots[0]
+    env.restore(state)
+    overwrite = np.full(policy.n_neurons, np.nan, np.float32)
+    overwrite[j] = cand["base"] + cand["value"]
+    _, acts = policy.act(obs, None, overwrite)
+    assert acts[j] == np.float32(cand["base"] + cand["value"])
+    base = roll["attributes"][:2, 40:50]
+    passed = sum(passes(edited[e], base[e], failed[e], target.success, roll.attrs["attribute_names"]) for e in range(2))
+    assert passed == cand["episodes_passed"]
+    env.close()
+
+
+def test_rerun_is_a_cache_hit_and_same_seed_gives_same_results(small, tmp_path):
+    out, result = small
+    before = tree_digest(out / "results")
+    assert evaluate(suite_file(out.parent), out) == result
+    assert tree_digest(out / "results") == before
+    again = evaluate(suite_file(tmp_path), tmp_path / "out")
+    assert json.dumps(again["locating"], sort_keys=True) == json.dumps(result["locating"], sort_keys=True)
+
+
+def test_suite_errors_are_one_line(tmp_path):
+    no_success = tmp_path / "plain.yaml"
+    no_success.write_text(yaml.safe_dump({"name": "plain", "delta": {"speed": 1.0}}))
+    with pytest.raises(XNeuronError, match="has no success block"):
+        load_suite(suite_file(tmp_path, behaviours=[str(no_success)]))
+    twice = [{"name": "A", "window": 1}, {"name": "A", "window": 2}]
+    with pytest.raises(XNeuronError, match="both named 'A'"):
+        load_suite(suite_file(tmp_path, methods=twice))
+    with pytest.raises(XNeuronError, match="target file .* does not exist"):
+        load_suite(suite_file(tmp_path, behaviours=["missing.yaml"]))
+    proc = cli("evaluate", suite_file(tmp_path, methods=[{"name": "A", "kind": "pca"}]), "--out", tmp_path / "o")
+    assert proc.returncode == 1 and "methods.0.kind" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "o").exists()

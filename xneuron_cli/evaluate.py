@@ -1,0 +1,353 @@
+"""Step 6, ``evaluate``: the paper's comparisons, rerun on any policy (docs/evaluate.md).
+
+A suite file names an env, a policy, a rollout, behaviours (target files with a ``success`` block) and
+methods: Policy Dissection, and X-neuron with a window w and matching options. Each method gets its own
+run store (``OUT/stores/<variant>``) made by the ordinary pipeline steps; then, for each behaviour, its
+top candidates are fine-tuned alone with the same search budget and judged by the behaviour's criteria
+on the same recorded episodes (the locating success of the paper's Table II, and its fine-tuning cost,
+Fig. 6). X-neuron's edit adds to the activation; Policy Dissection's overwrites it, as that method does.
+Results go to the store ``OUT/results``, one group per (method, behaviour), so a rerun is a cache hit and
+a killed run resumes at the next group.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pydantic import ValidationError
+
+from xneuron_cli.config import Method, Success, Suite, Target, load_target, one_line, read_yaml
+from xneuron_cli.dissect import dissect, nearest
+from xneuron_cli.edit import EditRunner, Evaluation, best_of, fine_tune, search_scale, search_value, share
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.interpret import attribute_scale, interpret
+from xneuron_cli.intervene import DEFAULT_MAGNITUDE_FACTOR, intervene
+from xneuron_cli.locate import locate, target_vector
+from xneuron_cli.rollout import rollout
+from xneuron_cli.session import Progress, open_from_store
+from xneuron_cli.store import Store, to_jsonable
+
+
+def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
+    """A suite file and its behaviours, each of which must say how success is judged."""
+    path = Path(path)
+    raw = read_yaml(path, "suite file", "see examples/evaluate/ for the format")
+    if not isinstance(raw, dict):
+        raise XNeuronError(f"{path} must be a YAML mapping with env, policy, behaviours and methods; see examples/evaluate/")
+    try:
+        suite = Suite(**raw)
+    except ValidationError as exc:
+        raise XNeuronError(f"{path}: {one_line(exc)}") from None
+    names = [m.name for m in suite.methods]
+    if len(set(names)) != len(names):
+        raise XNeuronError(f"{path}: two methods are both named {next(n for n in names if names.count(n) > 1)!r}; name each once")
+    behaviours = [load_target(path.parent / b) for b in suite.behaviours]
+    for b in behaviours:
+        if b.success is None:
+            raise XNeuronError(f"behaviour {b.name} has no success block, so evaluate cannot judge it; add one (docs/evaluate.md)")
+    return suite, behaviours
+
+
+# -- judging -------------------------------------------------------------------------------------------
+
+
+def passes(edited: np.ndarray, baseline: np.ndarray, failed: np.ndarray, success: Success, names: list[str]) -> bool:
+    """Whether one edited episode ``(steps, M)`` against its unedited twin meets every criterion."""
+    steps = len(edited)
+    if success.no_failure and failed[:steps].any():
+        return False
+    for criterion in success.criteria:
+        m = names.index(criterion.attribute)
+        change = edited[:, m] - baseline[:, m]
+        kind, value = criterion.test
+        if kind == "reach":
+            ok = (np.sign(value) * change).max() >= abs(value)
+        elif kind == "mean":
+            ok = np.sign(value) * change.mean() >= abs(value)
+        elif kind == "keep_ratio":
+            ok = (edited[:, m] >= value * baseline[:, m]).all()
+        else:
+            ok = (np.abs(change) <= value).all()
+        if not ok:
+            return False
+    return True
+
+
+def check_criteria(success: Success, names: list[str], behaviour: str) -> None:
+    unknown = [c.attribute for c in success.criteria if c.attribute not in names]
+    if unknown:
+        raise XNeuronError(f"behaviour {behaviour}: success criterion names unknown attribute {unknown[0]!r}; the env has {', '.join(names)}")
+
+
+# -- running a method's edit ---------------------------------------------------------------------------
+
+
+class MethodRunner(EditRunner):
+    """An :class:`EditRunner` that also overwrites (Policy Dissection) and records failures for judging.
+
+    With ``base`` set, value u overwrites the neuron with ``base + u`` (u = 0 is its mean activation);
+    otherwise u · direction is added, as X-neuron's edit does.
+    """
+
+    base: np.ndarray | None = None
+
+    def run(self, value: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Edited attributes ``(E, steps, M)`` with the edit on for ``duration`` steps, and failures ``(E, steps)``."""
+        offset, overwrite = None, None
+        if self.base is None:
+            offset = (self.direction * value).astype(np.float32)
+        else:
+            overwrite = np.where(self.direction != 0, self.base + value * self.direction, np.nan).astype(np.float32)
+        traces, failures = [], []
+        for state, obs in self.snapshots:
+            self.env.restore(state)
+            out, failed = np.empty((steps, len(self.env.attribute_names))), np.zeros(steps, bool)
+            for k in range(steps):
+                on = k < self.duration
+                action, _ = self.policy.act(obs, offset if on else None, overwrite if on else None)
+                obs, _, done, info = self.env.step(action)
+                out[k], failed[k] = self.env.attributes(), self.env.failed(info)
+                if done:
+                    out[k + 1 :], failed[k + 1 :] = out[k], failed[k]
+                    break
+            traces.append(out)
+            failures.append(failed)
+        return np.stack(traces), np.stack(failures)
+
+    def __call__(self, value: float) -> Evaluation:
+        traces, failures = self.run(value, self.duration)
+        return Evaluation(value, (traces - self.baselines).mean(axis=(0, 1)), traces, int(failures.any(axis=1).sum()))
+
+
+@dataclass
+class Candidate:
+    neurons: list[int]
+    direction: np.ndarray  # (N,) per unit of the searched value
+    sign: int = 1
+
+
+def _variant(method: Method) -> str:
+    if method.kind == "dissect":
+        return "dissect"
+    return f"w{method.window}" + ("-std" if method.normalize == "std" else "")
+
+
+def _located_name(behaviour: Target, method: Method) -> str:
+    suffix = (".signed" if method.signed else "") + (f".k{method.neurons}" if method.neurons > 1 else "")
+    return behaviour.name + suffix
+
+
+def prepare(suite: Suite, out: Path, progress: Progress | None = None) -> dict[str, Store]:
+    """Every variant store the methods need, made (or found cached) by the ordinary pipeline steps."""
+    stores: dict[str, Store] = {}
+    for method in suite.methods:
+        key = _variant(method)
+        if key in stores:
+            continue
+        store = Store(out / "stores" / key)
+        r = suite.rollout
+        rollout(store, suite.env, suite.policy, r.episodes, r.steps, seed=r.seed, env_kwargs=suite.env_kwargs)
+        if method.kind == "dissect":
+            dissect(store)
+        else:
+            intervene(store, window=method.window, repeats=suite.repeats, seed=r.seed, normalize=method.normalize)
+            interpret(store)
+        stores[key] = store
+        if progress:
+            progress(1)
+    return stores
+
+
+def candidates(store: Store, method: Method, behaviour: Target, top: int) -> list[Candidate]:
+    """The method's top candidates for the behaviour, each with its edit direction."""
+    roll = store.group("rollout")
+    names, n = roll.attrs["attribute_names"], len(roll.attrs["neuron_names"])
+    vector = target_vector(behaviour, names, roll.attrs["config"]["env"])
+    if method.kind == "dissect":
+        # Policy Dissection matches one attribute: the one the target asks most of, in rollout std units
+        scaled = np.abs(vector) / attribute_scale(roll["attributes"][:], "std")
+        m = int(np.argmax(scaled))
+        order, signs = nearest(store, m, top)
+        signs = signs * int(np.sign(vector[m]))
+        return [Candidate([int(j)], _one_hot(n, j), int(s)) for j, s in zip(order, signs)]
+    named = behaviour.model_copy(update={"name": _located_name(behaviour, method)})
+    ranked, _ = locate(store, named, top=top, signed=method.signed, neurons=method.neurons)
+    if method.neurons > 1:
+        members = ranked["set"]["neurons"]
+        magnitude = store.group("intervene").attrs["magnitude"]
+        direction = np.zeros(n)
+        for member in members:
+            direction[member["index"]] = magnitude * member["coefficient"]
+        return [Candidate([m["index"] for m in members], direction)]
+    return [Candidate([c["index"]], _one_hot(n, c["index"]), c.get("sign", 1)) for c in ranked["candidates"]]
+
+
+def _one_hot(n: int, j: int) -> np.ndarray:
+    v = np.zeros(n)
+    v[int(j)] = 1.0
+    return v
+
+
+def try_candidate(store: Store, runner: MethodRunner, method: Method, behaviour: Target, cand: Candidate, suite: Suite) -> dict:
+    """Fine-tune one candidate's edit value, then judge the behaviour with it on every evaluation episode."""
+    roll = store.group("rollout")
+    names = roll.attrs["attribute_names"]
+    vector = target_vector(behaviour, names, roll.attrs["config"]["env"])
+    budget = suite.edit.max_iterations, suite.edit.tolerance
+    runner.direction = cand.direction
+    if method.kind == "dissect":
+        magnitude = DEFAULT_MAGNITUDE_FACTOR * roll.attrs["mean_abs_activation"]
+        history = fine_tune(runner, vector, cand.sign * magnitude, *budget)
+    elif method.neurons > 1:
+        history, _ = search_scale(runner, vector, *budget, None)
+    else:
+        history, _ = search_value(store, runner, vector, cand.neurons[0], None, *budget, None, cand.sign)
+    best = best_of(history, vector)
+    success = behaviour.success
+    steps = success.steps or suite.edit.duration
+    edited, failed = runner.run(best.value, max(steps, suite.edit.duration))
+    start = runner.start
+    baseline = np.stack([roll["attributes"][s, start : start + steps] for s in runner.episodes])
+    passed = [passes(edited[e, :steps], baseline[e], failed[e], success, names) for e in range(len(edited))]
+    unnamed = [m for m, a in enumerate(names) if a not in behaviour.delta]
+    std = attribute_scale(roll["attributes"][:], "std")
+    side = float(np.mean(np.abs(best.change[unnamed]) / std[unnamed])) if unnamed else 0.0
+    return {
+        "neurons": [roll.attrs["neuron_names"][j] for j in cand.neurons],
+        "sign": cand.sign,
+        "value": best.value,
+        "mode": "set" if method.kind == "dissect" else "add",
+        "base": float(runner.base[cand.neurons[0]]) if runner.base is not None else None,
+        "iterations": len(history),
+        "share": share(best.change, vector),
+        "side_effect": side,
+        "episodes_passed": int(sum(passed)),
+        "evoked": bool(np.mean(passed) >= success.episodes_share),
+    }
+
+
+def evaluate_locating(
+    suite: Suite, behaviours: list[Target], stores: dict[str, Store], results: Store, force: bool = False, progress: Progress | None = None
+) -> dict[str, dict[str, dict]]:
+    """``{method: {behaviour: result}}``; each (method, behaviour) is one cached group of ``results``."""
+    table: dict[str, dict[str, dict]] = {}
+    for method in suite.methods:
+        store = stores[_variant(method)]
+        made = store.group("rollout").attrs["config"]
+        upstream = store.group("dissect" if method.kind == "dissect" else "interpret").attrs["config"]
+        for behaviour in behaviours:
+            check_criteria(behaviour.success, store.group("rollout").attrs["attribute_names"], behaviour.name)
+            step = f"locating/{method.name}/{behaviour.name}"
+            config = {
+                "method": method.model_dump(), "behaviour": behaviour.model_dump(), "edit": suite.edit.model_dump(),
+                "top": suite.top, "rollout": made, "upstream": upstream,
+            }  # fmt: skip
+            with results.writing(step):
+                _, status = results.begin(step, to_jsonable(config), force)
+                if status != "cached":
+                    result = _locate_and_try(store, method, behaviour, suite)
+                    results.complete(step, result=to_jsonable(result))
+            table.setdefault(method.name, {})[behaviour.name] = results.group(step).attrs["result"]
+            if progress:
+                progress(1)
+    return table
+
+
+def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suite) -> dict:
+    roll = store.group("rollout")
+    steps, lengths = roll.attrs["config"]["steps"], roll["length"][:]
+    e = suite.edit
+    judged = max(e.duration, behaviour.success.steps or e.duration)
+    if e.start + judged > steps:
+        raise XNeuronError(f"suite edit start {e.start} + {judged} judged steps runs past the {steps}-step episodes; shorten them")
+    usable = [s for s in range(len(lengths)) if lengths[s] >= e.start + judged][: e.episodes]
+    if not usable:
+        raise XNeuronError(f"no recorded episode lasts {e.start + judged} steps; use an earlier edit start in the suite")
+    env, policy = open_from_store(store)
+    try:
+        runner = MethodRunner(env, policy, roll, usable, e.start, e.duration, np.zeros(policy.n_neurons))
+        if method.kind == "dissect":
+            runner.base = np.nanmean(roll["activations"][:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64)
+        tried = [try_candidate(store, runner, method, behaviour, c, suite) for c in candidates(store, method, behaviour, suite.top)]
+    finally:
+        env.close()
+    return {
+        "candidates": tried,
+        "success_rate": float(np.mean([c["evoked"] for c in tried])),
+        "top1_evoked": tried[0]["evoked"],
+        "mean_iterations": float(np.mean([c["iterations"] for c in tried])),
+        "episodes": len(usable),
+    }
+
+
+# -- the whole suite -----------------------------------------------------------------------------------
+
+
+def evaluate(suite_path: str | Path, out: str | Path, force: bool = False, progress: Progress | None = None) -> dict:
+    """Run a suite into ``out`` (variant stores, the results store, ``results.md`` and PNG plots)."""
+    suite, behaviours = load_suite(suite_path)
+    out = Path(out)
+    stores = prepare(suite, out, progress)
+    results = Store(out / "results")
+    table = evaluate_locating(suite, behaviours, stores, results, force, progress)
+    summary = {"suite": suite.name, "locating": table}
+    any_store = next(iter(stores.values()))
+    roll = any_store.group("rollout")
+    summary["neurons"] = len(roll.attrs["neuron_names"])
+    images = plot_results(suite, behaviours, table, out / "img")
+    (out / "results.md").write_text(markdown(suite, behaviours, table, summary["neurons"], images, out))
+    return to_jsonable(summary)
+
+
+def _cell(result: dict, paper: float | None) -> str:
+    text = f"{result['success_rate']:.2f}"
+    return text + (f" ({paper:.1f})" if paper is not None else "")
+
+
+def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, images: list[Path], out: Path) -> str:
+    """The suite's tables as Markdown; the paper's figures, where the suite gives them, in parentheses."""
+    names = [b.name for b in behaviours]
+    r, e = suite.rollout, suite.edit
+    lines = [
+        f"## {suite.name}: locating success (Table II) and fine-tuning cost (Fig. 6)",
+        "",
+        f"`{suite.policy}` on `{suite.env}` ({neurons} neurons). Rollout: {r.episodes} episodes x {r.steps} steps, seed "
+        f"{r.seed}; {suite.repeats} intervention moments per episode. Each method's top {suite.top} candidates per behaviour "
+        f"are fine-tuned alone (at most {e.max_iterations} closed-loop evaluations, tolerance {e.tolerance}) on the same "
+        f"{e.episodes} recorded episodes, edited from step {e.start} for {e.duration} steps, and judged by the "
+        "behaviour's success criteria. Success rate: the share of candidates that evoke the behaviour"
+        + (" (the paper's figure in parentheses)." if suite.paper else "."),
+        "",
+        "| method | " + " | ".join(names) + " | mean iterations |",
+        "| --- | " + " | ".join("---:" for _ in names) + " | ---: |",
+    ]
+    for method in suite.methods:
+        row, paper = table[method.name], (suite.paper or {}).get(method.name, {})
+        iterations = np.mean([row[b]["mean_iterations"] for b in names])
+        lines.append(f"| {method.name} | " + " | ".join(_cell(row[b], paper.get(b)) for b in names) + f" | {iterations:.2f} |")
+    lines += ["", "Top-1 candidate of each method (side effect: mean |change| of the attributes the target does not name, in rollout std units):", ""]
+    lines += ["| method | behaviour | neurons | edit | iterations | share of target | side effect | episodes passed |", "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    for method in suite.methods:
+        for b in names:
+            c, episodes = table[method.name][b]["candidates"][0], table[method.name][b]["episodes"]
+            op = "=" if c["mode"] == "set" else "+="
+            value = c["value"] + (c["base"] or 0.0) if c["mode"] == "set" else c["value"]
+            lines.append(
+                f"| {method.name} | {b} | {', '.join(c['neurons'])} | {op} {value:.3g} | {c['iterations']} | {c['share']:.2f} | "
+                f"{c['side_effect']:.3f} | {c['episodes_passed']}/{episodes} |"
+            )
+    lines += [""] + [f"![{p.stem}]({p.relative_to(out).as_posix()})" for p in images] + [""]
+    return "\n".join(lines)
+
+
+def plot_results(suite: Suite, behaviours: list[Target], table: dict, out_dir: Path) -> list[Path]:
+    from xneuron_cli.plots import cost_plot, locating_plot
+
+    names = [b.name for b in behaviours]
+    paths = [locating_plot([m.name for m in suite.methods], names, table, out_dir / f"{suite.name}-locating.png")]
+    windows = [m for m in suite.methods if m.kind == "xneuron" and m.neurons == 1 and not m.signed and m.normalize == "none"]
+    if len({m.window for m in windows}) > 1:
+        paths.append(cost_plot([(m.window, m.name) for m in windows], names, table, out_dir / f"{suite.name}-cost.png"))
+    return paths
