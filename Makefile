@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 DEMO   := runs/demo
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: install test demo train-driver train-halfcheetah train-walker2d train-ant clean
+.PHONY: install test demo reproduce reproduce-smoke train-driver train-halfcheetah train-walker2d train-ant clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,16 @@ demo: $(STAMP)
 	$(BIN)/xneuron commands --store $(DEMO) --from-edits turn_left --out $(DEMO).commands.yaml
 	$(BIN)/xneuron play --policy metadrive-like --commands $(DEMO).commands.yaml --script examples/scripts/left-50-60.yaml --steps 100 --record $(DEMO).plays/left-50-60.json
 
+# The paper's comparisons (docs/evaluate.md) regenerated into docs/results.md, with plots in docs/img/results.
+# pd-sac-ant.yaml needs ../shared (the Policy Dissection policies). A rerun is a cache hit.
+SUITES := examples/evaluate/metadrive-like.yaml examples/evaluate/ant-forward.yaml examples/evaluate/pd-sac-ant.yaml
+reproduce: $(STAMP)
+	$(BIN)/xneuron evaluate $(SUITES) --out runs/reproduce --markdown docs/results.md --preamble docs/results-notes.md
+
+# The same suites at reduced sizes, as a batch: fails unless every table of every suite fills.
+reproduce-smoke: $(STAMP)
+	$(BIN)/xneuron evaluate $(SUITES) --out runs/reproduce --smoke --markdown runs/reproduce/smoke.md --check
+
 # Reproduces the bundled driving policy (docs/policies.md has the measured figures).
 train-driver: $(STAMP)
 	$(BIN)/python -m xneuron_cli.training.driver --steps 500000 --seed 0 --out xneuron_cli/policies/data/metadrive-like.zip --eval-episodes 20
@@ -50,4 +60,4 @@ train-ant: $(STAMP)
 	$(TRAIN) --env gym:Ant-v5 --out xneuron_cli/policies/data/ant-forward.zip --checkpoints runs/checkpoints/ant
 
 clean:
-	rm -rf $(DEMO) $(DEMO).commands.yaml $(DEMO).plays .pytest_cache
+	rm -rf $(DEMO) $(DEMO).commands.yaml $(DEMO).plays runs/reproduce .pytest_cache

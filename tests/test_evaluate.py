@@ -186,3 +186,20 @@ def test_suite_errors_are_one_line(tmp_path):
     proc = cli("evaluate", suite_file(tmp_path, methods=[{"name": "A", "kind": "pca"}]), "--out", tmp_path / "o")
     assert proc.returncode == 1 and "methods.0.kind" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_markdown_of_several_suites_links_copied_plots_and_check_refuses_gaps(small, tmp_path):
+    from xneuron_cli.evaluate import check_filled, write_markdown
+
+    out, result = small
+    preamble = tmp_path / "notes.md"
+    preamble.write_text("# Results\n\nNotes by hand.\n")
+    path = write_markdown([result], tmp_path / "docs" / "results.md", preamble)
+    text = path.read_text()
+    assert text.startswith("# Results") and "](img/results/small-locating.png)" in text
+    assert (tmp_path / "docs" / "img" / "results" / "small-locating.png").read_bytes() == (out / "img" / "small-locating.png").read_bytes()
+    check_filled(result)
+    gap = json.loads(json.dumps(result))
+    del gap["locating"]["X-neuron K=2"]["decelerate"]
+    with pytest.raises(XNeuronError, match="no result for X-neuron K=2 on decelerate"):
+        check_filled(gap)

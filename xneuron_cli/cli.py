@@ -335,19 +335,44 @@ def dissect(
 
 @app.command()
 def evaluate(
-    suite: Annotated[Path, typer.Argument(help="Suite file, e.g. examples/evaluate/metadrive-like.yaml.")],
-    out_dir: Annotated[Path, typer.Option("--out", help="Directory for the variant stores, the results store, results.md and plots.")],
+    suites: Annotated[list[Path], typer.Argument(help="Suite files, e.g. examples/evaluate/metadrive-like.yaml.")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Directory: one subdirectory per suite (stores, results, plots).")],
+    markdown: Annotated[
+        Optional[Path], typer.Option("--markdown", help="Also write every suite's tables into FILE (plots into img/results beside it).")
+    ] = None,
+    preamble: Annotated[Optional[Path], typer.Option(help="Text put at the top of --markdown's file.")] = None,
+    smoke: Annotated[bool, typer.Option("--smoke", help="Reduced sizes, to check quickly that every table fills.")] = False,
+    check: Annotated[bool, typer.Option("--check", help="Exit non-zero unless every table cell of every suite is filled.")] = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """The paper's comparisons: locating success and fine-tuning cost of Policy Dissection and X-neuron."""
     from xneuron_cli.evaluate import evaluate as run
+    from xneuron_cli.evaluate import check_filled, load_suite, write_markdown
 
+    if preamble is not None and not preamble.is_file():
+        raise XNeuronError(f"--preamble {preamble} does not exist; pass a Markdown file or leave it out")
+    names = [load_suite(s)[0].name for s in suites]  # every suite is checked before any runs
+    summaries = []
     with bar("evaluate", unit="steps") as progress:
-        result = run(suite, out_dir, force, progress)
+        for suite, name in zip(suites, names):
+            summaries.append(run(suite, out_dir / (name + ("-smoke" if smoke else "")), force, progress, smoke))
+    if check:
+        for summary in summaries:
+            check_filled(summary)
+    if markdown:
+        write_markdown(summaries, markdown, preamble)
     if as_json:
-        _print_json(result)
+        _print_json(summaries)
         return
+    for result in summaries:
+        _locating_table(result)
+        out.print(f"results: {Path(result['out']) / 'results.md'} (tables and plots), store {Path(result['out']) / 'results'}")
+    if markdown:
+        out.print(f"markdown: {markdown}")
+
+
+def _locating_table(result: dict) -> None:
     table = result["locating"]
     behaviours = list(next(iter(table.values())))
     t = Table(title=f"{result['suite']}: locating success rate (top candidates that evoke the behaviour)")
@@ -359,7 +384,6 @@ def evaluate(
         iterations = sum(row[b]["mean_iterations"] for b in behaviours) / len(behaviours)
         t.add_row(method, *(f"{row[b]['success_rate']:.2f}" for b in behaviours), f"{iterations:.2f}")
     out.print(t)
-    out.print(f"results: {out_dir / 'results.md'} (tables and plots), store {out_dir / 'results'}")
 
 
 @app.command()

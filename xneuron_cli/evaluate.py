@@ -285,20 +285,61 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
 # -- the whole suite -----------------------------------------------------------------------------------
 
 
-def evaluate(suite_path: str | Path, out: str | Path, force: bool = False, progress: Progress | None = None) -> dict:
-    """Run a suite into ``out`` (variant stores, the results store, ``results.md`` and PNG plots)."""
+def evaluate(
+    suite_path: str | Path, out: str | Path, force: bool = False, progress: Progress | None = None, smoke: bool = False
+) -> dict:
+    """Run a suite into ``out`` (variant stores, the results store, ``results.md`` and PNG plots).
+
+    ``smoke`` runs the same suite at the sizes of :func:`reduced`, to check quickly that every table fills.
+    """
     suite, behaviours = load_suite(suite_path)
+    if smoke:
+        suite = reduced(suite)
     out = Path(out)
     stores = prepare(suite, out, progress)
     results = Store(out / "results")
     table = evaluate_locating(suite, behaviours, stores, results, force, progress)
-    summary = {"suite": suite.name, "locating": table}
-    any_store = next(iter(stores.values()))
-    roll = any_store.group("rollout")
-    summary["neurons"] = len(roll.attrs["neuron_names"])
+    neurons = len(next(iter(stores.values())).group("rollout").attrs["neuron_names"])
     images = plot_results(suite, behaviours, table, out / "img")
-    (out / "results.md").write_text(markdown(suite, behaviours, table, summary["neurons"], images, out))
-    return to_jsonable(summary)
+    (out / "results.md").write_text(markdown(suite, behaviours, table, neurons, images, out))
+    return to_jsonable({"suite": suite.name, "neurons": neurons, "locating": table, "images": [str(p) for p in images], "out": str(out)})
+
+
+def reduced(suite: Suite) -> Suite:
+    """The suite at smoke-test sizes: 2 short episodes, 1 moment each, 2 candidates on 1 episode, 4 evaluations."""
+    steps = min(suite.rollout.steps, 100)
+    edit = suite.edit.model_copy(
+        update={"start": min(suite.edit.start, steps // 2), "episodes": 1, "max_iterations": min(suite.edit.max_iterations, 4)}
+    )
+    rollout_ = suite.rollout.model_copy(update={"episodes": min(suite.rollout.episodes, 2), "steps": steps})
+    return suite.model_copy(update={"name": suite.name + "-smoke", "rollout": rollout_, "repeats": 1, "top": min(suite.top, 2), "edit": edit})
+
+
+def check_filled(summary: dict) -> None:
+    """Refuse a summary with an empty cell: every method needs a result for every behaviour, with candidates."""
+    table = summary["locating"]
+    behaviours = set().union(*(row.keys() for row in table.values()))
+    for method, row in table.items():
+        for b in behaviours:
+            cell = row.get(b)
+            if not cell or not cell["candidates"] or not np.isfinite(cell["success_rate"]) or not np.isfinite(cell["mean_iterations"]):
+                raise XNeuronError(f"suite {summary['suite']}: the table has no result for {method} on {b}; rerun it with --force")
+
+
+def write_markdown(summaries: list[dict], path: str | Path, preamble: str | Path | None = None) -> Path:
+    """One Markdown file of several suites' sections, their plots copied to ``img/results`` beside it."""
+    path = Path(path)
+    images = path.parent / "img" / "results"
+    images.mkdir(parents=True, exist_ok=True)
+    parts = [Path(preamble).read_text().rstrip() + "\n"] if preamble else []
+    for summary in summaries:
+        section = Path(summary["out"], "results.md").read_text()
+        for image in map(Path, summary["images"]):
+            (images / image.name).write_bytes(image.read_bytes())
+            section = section.replace(f"]({image.relative_to(summary['out']).as_posix()})", f"](img/results/{image.name})")
+        parts.append(section)
+    path.write_text("\n".join(parts))
+    return path
 
 
 def _cell(result: dict, paper: float | None) -> str:
