@@ -47,3 +47,25 @@ def test_distance_equals_a_direct_loop(tmp_path, walker_npz):
     assert dissect(store)[1] == "cached"
     rollout(store, "gym:Walker2d-v5", str(walker_npz), episodes=1, steps=64, seed=1, force=True)
     assert "dissect" not in store.root  # a forced rollout drops what was made from it
+
+
+def test_episodes_of_their_own_lengths_pool_frames_and_too_short_ones_are_left_out():
+    """A walker that falls early has a short, NaN-padded episode: it must not cut the others down."""
+    from xneuron_cli.errors import XNeuronError
+
+    rng = np.random.default_rng(3)
+    acts, attrs = rng.normal(size=(3, 96, 5)), rng.normal(size=(3, 96, 2))
+    lengths = [96, 64, 20]  # the third is shorter than the window
+    for s, n in enumerate(lengths):
+        acts[s, n:], attrs[s, n:] = np.nan, np.nan
+    dist, _, _ = spectra(acts, attrs, 32)
+    z = lambda x: (x - x.mean()) / x.std()  # noqa: E731
+    for n, m in [(0, 0), (4, 1)]:
+        total, count = 0.0, 0
+        for s in range(2):
+            sh, sa = np.abs(stft(z(acts[s, : lengths[s], n]), 32)), np.abs(stft(z(attrs[s, : lengths[s], m]), 32))
+            total += ((sh - sa) ** 2).sum()
+            count += sh.size
+        assert dist[n, m] == pytest.approx(np.sqrt(total / count), rel=1e-12)
+    with pytest.raises(XNeuronError, match="shorter than the STFT window 32"):
+        spectra(acts[2:], attrs[2:], 32)

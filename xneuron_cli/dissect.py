@@ -37,31 +37,34 @@ def _standardise(x: np.ndarray) -> np.ndarray:
 def spectra(activations: np.ndarray, attributes: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Distances (N, M), signs (N, M) and dominant frequency bins (M,) over episodes ``(S, T, .)``.
 
-    Episodes are cut to their shortest length L (NaN padding) so every trace has the same frames.
+    Each episode is transformed over its own length (an agent that fell early has a shorter one, NaN
+    padded) and the frames of all episodes are pooled; episodes shorter than the window are left out.
     """
-    valid = ~np.isnan(attributes).any(axis=2)
-    length = int(valid.sum(axis=1).min())
-    h = np.stack([stft(_standardise(a[:length].astype(np.float64)), window) for a in activations])  # (S, F, K, N)
-    a = np.stack([stft(_standardise(x[:length]), window) for x in attributes])  # (S, F, K, M)
+    lengths = (~np.isnan(attributes).any(axis=2)).sum(axis=1)
+    used = [s for s in range(len(lengths)) if lengths[s] >= window]
+    if not used:
+        stft(attributes[0, : int(lengths.max())], window)  # raises the one-line "shorter than the window" error
+    h = np.concatenate([stft(_standardise(activations[s, : lengths[s]].astype(np.float64)), window) for s in used])  # (F, K, N)
+    a = np.concatenate([stft(_standardise(attributes[s, : lengths[s]]), window) for s in used])  # (F, K, M)
     mag_h, mag_a = np.abs(h), np.abs(a)
-    # ||mag_h[..., n] - mag_a[..., m]||^2 summed over episodes, frames and bins, for every (n, m) at once
-    hh = (mag_h**2).sum(axis=(0, 1, 2))
-    aa = (mag_a**2).sum(axis=(0, 1, 2))
-    cross = np.einsum("sfkn,sfkm->nm", mag_h, mag_a)
-    count = mag_h.shape[0] * mag_h.shape[1] * mag_h.shape[2]
+    # ||mag_h[..., n] - mag_a[..., m]||^2 summed over frames and bins, for every (n, m) at once
+    hh = (mag_h**2).sum(axis=(0, 1))
+    aa = (mag_a**2).sum(axis=(0, 1))
+    cross = np.einsum("fkn,fkm->nm", mag_h, mag_a)
+    count = mag_h.shape[0] * mag_h.shape[1]
     dist = np.sqrt(np.maximum(hh[:, None] + aa[None, :] - 2.0 * cross, 0.0) / count)
-    dominant = 1 + np.argmax(mag_a[:, :, 1:, :].mean(axis=(0, 1)), axis=0)  # (M,), DC left out
+    dominant = 1 + np.argmax(mag_a[:, 1:, :].mean(axis=0), axis=0)  # (M,), DC left out
     sign = _signs(h, a, dominant)
     return dist, sign, dominant
 
 
 def _signs(h: np.ndarray, a: np.ndarray, dominant: np.ndarray) -> np.ndarray:
     """+1 where the neuron is in phase with the attribute at the attribute's dominant frequency, else -1."""
-    n, m = h.shape[3], a.shape[3]
+    n, m = h.shape[2], a.shape[2]
     sign = np.ones((n, m), np.int8)
     for j in range(m):
         k = int(dominant[j])
-        cross = (h[:, :, k, :] * np.conj(a[:, :, k, j])[..., None]).sum(axis=(0, 1))  # (N,)
+        cross = (h[:, k, :] * np.conj(a[:, k, j])[:, None]).sum(axis=0)  # (N,)
         sign[:, j] = np.where(np.real(cross) >= 0, 1, -1)
     return sign
 

@@ -19,6 +19,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from xneuron_cli.config import Method, Success, Suite, Target, load_target, one_line, read_yaml
+from xneuron_cli.control import CommandsFile, assign_keys
 from xneuron_cli.dissect import dissect, nearest
 from xneuron_cli.edit import EditRunner, Evaluation, best_of, fine_tune, search_scale, search_value, share
 from xneuron_cli.errors import XNeuronError
@@ -299,20 +300,30 @@ def evaluate(
     stores = prepare(suite, out, progress)
     results = Store(out / "results")
     table = evaluate_locating(suite, behaviours, stores, results, force, progress)
+    control = {kind: evaluate_control(suite, kind, stores, table, results, force) for kind in ("shared_control", "course")}
     neurons = len(next(iter(stores.values())).group("rollout").attrs["neuron_names"])
-    images = plot_results(suite, behaviours, table, out / "img")
-    (out / "results.md").write_text(markdown(suite, behaviours, table, neurons, images, out))
-    return to_jsonable({"suite": suite.name, "neurons": neurons, "locating": table, "images": [str(p) for p in images], "out": str(out)})
+    images = plot_results(suite, behaviours, table, out / "img", control["shared_control"])
+    text = markdown(suite, behaviours, table, neurons, images, out) + control_markdown(suite, control)
+    (out / "results.md").write_text(text)
+    summary = {"suite": suite.name, "neurons": neurons, "locating": table, "images": [str(p) for p in images], "out": str(out)}
+    return to_jsonable(summary | {k: v for k, v in control.items() if v is not None})
 
 
 def reduced(suite: Suite) -> Suite:
-    """The suite at smoke-test sizes: 2 short episodes, 1 moment each, 2 candidates on 1 episode, 4 evaluations."""
+    """The suite at smoke-test sizes: 2 short episodes, 1 moment each, 2 candidates on 1 episode, 4 evaluations;
+    shared control at densities 0 and 6 and the course, 1 episode of 150 steps each."""
     steps = min(suite.rollout.steps, 100)
     edit = suite.edit.model_copy(
         update={"start": min(suite.edit.start, steps // 2), "episodes": 1, "max_iterations": min(suite.edit.max_iterations, 4)}
     )
     rollout_ = suite.rollout.model_copy(update={"episodes": min(suite.rollout.episodes, 2), "steps": steps})
-    return suite.model_copy(update={"name": suite.name + "-smoke", "rollout": rollout_, "repeats": 1, "top": min(suite.top, 2), "edit": edit})
+    control = {}
+    if suite.shared_control:
+        control["shared_control"] = suite.shared_control | {"densities": [0, 6], "episodes": 1, "max_steps": 150}
+    if suite.course:
+        control["course"] = suite.course | {"episodes": 1, "max_steps": 150}
+    sizes = {"name": suite.name + "-smoke", "rollout": rollout_, "repeats": 1, "top": min(suite.top, 2), "edit": edit}
+    return suite.model_copy(update=sizes | control)
 
 
 def check_filled(summary: dict) -> None:
@@ -373,22 +384,156 @@ def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, 
     for method in suite.methods:
         for b in names:
             c, episodes = table[method.name][b]["candidates"][0], table[method.name][b]["episodes"]
-            op = "=" if c["mode"] == "set" else "+="
-            value = c["value"] + (c["base"] or 0.0) if c["mode"] == "set" else c["value"]
             lines.append(
-                f"| {method.name} | {b} | {', '.join(c['neurons'])} | {op} {value:.3g} | {c['iterations']} | {c['share']:.2f} | "
+                f"| {method.name} | {b} | {', '.join(c['neurons'])} | {_edit_text(c)} | {c['iterations']} | {c['share']:.2f} | "
                 f"{c['side_effect']:.3f} | {c['episodes_passed']}/{episodes} |"
             )
     lines += [""] + [f"![{p.stem}]({p.relative_to(out).as_posix()})" for p in images] + [""]
     return "\n".join(lines)
 
 
-def plot_results(suite: Suite, behaviours: list[Target], table: dict, out_dir: Path) -> list[Path]:
-    from xneuron_cli.plots import cost_plot, locating_plot
+def _edit_text(candidate: dict) -> str:
+    """``= v`` for an overwrite, ``+= e`` for one neuron, ``x s`` (s times each neuron's ê_n) for a set."""
+    if candidate["mode"] == "set":
+        return f"= {candidate['value'] + candidate['base']:.3g}"
+    if len(candidate["neurons"]) > 1:
+        return f"x {candidate['value']:.3g} of ê"
+    return f"+= {candidate['value']:.3g}"
+
+
+def plot_results(suite: Suite, behaviours: list[Target], table: dict, out_dir: Path, shared: list[dict] | None = None) -> list[Path]:
+    from xneuron_cli.plots import cost_plot, locating_plot, shared_control_plot
 
     names = [b.name for b in behaviours]
     paths = [locating_plot([m.name for m in suite.methods], names, table, out_dir / f"{suite.name}-locating.png")]
     windows = [m for m in suite.methods if m.kind == "xneuron" and m.neurons == 1 and not m.signed and m.normalize == "none"]
     if len({m.window for m in windows}) > 1:
         paths.append(cost_plot([(m.window, m.name) for m in windows], names, table, out_dir / f"{suite.name}-cost.png"))
+    if shared:
+        paths.append(shared_control_plot(shared, out_dir / f"{suite.name}-shared-control.png"))
     return paths
+
+
+def _num(value: float | None, digits: int = 2) -> str:
+    return "—" if value is None else f"{value:.{digits}f}"
+
+
+def control_markdown(suite: Suite, control: dict) -> str:
+    """The shared-control (Fig. 3) and checkpoint-course (Table I) tables, where the suite has them."""
+    lines: list[str] = []
+    if control.get("shared_control"):
+        block = suite.shared_control
+        lines += [
+            f"## {suite.name}: shared control across traffic densities (Fig. 3)",
+            "",
+            f"A scripted commander (xneuron_cli/shared_control.py) stands in for the human driver and issues "
+            f"{', '.join(block['commands'])}; each method turns them into its own neuron edits (its chosen candidate per "
+            f"behaviour above: the best-ranked one that evoked it). The original policy gets no commands. "
+            f"{block.get('obstacles', 3)} obstacles per episode; "
+            f"{control['shared_control'][0]['episodes']} episodes per density, the same seeds for every method. Time to "
+            "destination is over the successful episodes only; commands issued counts command onsets per episode.",
+            "",
+            "| density | method | success rate | total cost | time to destination (s) | episode reward | commands issued |",
+            "| ---: | --- | ---: | ---: | ---: | ---: | ---: |",
+        ]
+        for r in control["shared_control"]:
+            lines.append(
+                f"| {r['density']} | {r['method']} | {r['success_rate']:.2f} | {r['total_cost']:.2f} | {_num(r['time_s'], 1)} | "
+                f"{r['reward']:.1f} | {r['commands']:.1f} |"
+            )
+        lines.append("")
+    if control.get("course"):
+        rows = control["course"]
+        lines += [
+            f"## {suite.name}: checkpoint course (Table I)",
+            "",
+            f"A scripted commander steers toward the next of {rows[0]['checkpoints_total']} checkpoints with the methods' "
+            "turn edits (xneuron_cli/shared_control.py); the original policy gets no commands. Means over "
+            f"{rows[0]['episodes']} episodes (the same seeds for every method).",
+            "",
+            "| method | checkpoints passed | success rate | distance (m) | episode reward | falls | commands issued |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        ]
+        for r in rows:
+            lines.append(
+                f"| {r['method']} | {r['checkpoints']:.1f} / {r['checkpoints_total']} | {r['success_rate']:.2f} | {r['distance']:.2f} | "
+                f"{r['reward']:.1f} | {r['falls']}/{r['episodes']} | {r['commands']:.1f} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+# -- shared control (Fig. 3) and the checkpoint course (Table I) ---------------------------------------
+
+
+def chosen(cell: dict) -> dict:
+    """The candidate a method uses for a command: its best-ranked one that evoked the behaviour, else its top one."""
+    return next((c for c in cell["candidates"] if c["evoked"]), cell["candidates"][0])
+
+
+def method_commands(suite: Suite, method: Method, store: Store, table: dict, names: dict[str, str]) -> CommandsFile:
+    """A commands file of ``method``'s edits: command name -> the behaviour whose chosen candidate it applies."""
+    roll = store.group("rollout")
+    keys = assign_keys(list(names), {})
+    commands = {}
+    for command, behaviour in names.items():
+        if behaviour not in table[method.name]:
+            raise XNeuronError(f"suite {suite.name}: command {command} names behaviour {behaviour!r}, which the suite does not evaluate")
+        c = chosen(table[method.name][behaviour])
+        commands[command] = {
+            "key": keys[command],
+            "hold": suite.edit.duration,
+            "edits": _edits(store, method, behaviour, c),
+            "description": f"{method.name}: {behaviour} ({', '.join(c['neurons'])}, {_edit_text(c)})",
+        }
+    config = roll.attrs["config"]
+    return CommandsFile(env=config["env"], policy_fingerprint=config["policy_fingerprint"], commands=commands)
+
+
+def _edits(store: Store, method: Method, behaviour: str, c: dict) -> list[dict]:
+    if c["mode"] == "set":
+        return [{"neuron": c["neurons"][0], "value": c["value"] + c["base"], "mode": "set"}]
+    if len(c["neurons"]) == 1:
+        return [{"neuron": c["neurons"][0], "value": c["value"]}]
+    located = store.group(f"locate/{behaviour}{'.signed' if method.signed else ''}.k{method.neurons}").attrs["set"]
+    magnitude = store.group("intervene").attrs["magnitude"]
+    names = store.group("rollout").attrs["neuron_names"]
+    return [{"neuron": names[j], "value": c["value"] * magnitude * k} for j, k in zip(located["index"], located["coefficient"])]
+
+
+def _control_methods(suite: Suite, block: dict, stores: dict[str, Store], table: dict) -> tuple[dict, dict]:
+    """``(methods for shared_control, the rest of the block as kwargs)``: the original policy first."""
+    kwargs = dict(block)
+    wanted, names = kwargs.pop("methods", None), kwargs.pop("commands", None)
+    if not wanted or not names:
+        raise XNeuronError(f"suite {suite.name}: shared_control and course need methods: [...] and commands: {{command: behaviour}}")
+    by_name = {m.name: m for m in suite.methods}
+    methods: dict[str, CommandsFile | None] = {"original": None}
+    for name in wanted:
+        if name not in by_name:
+            raise XNeuronError(f"suite {suite.name}: shared control names method {name!r}, which is not among the suite's methods")
+        methods[name] = method_commands(suite, by_name[name], stores[_variant(by_name[name])], table, names)
+    return methods, kwargs
+
+
+def evaluate_control(
+    suite: Suite, kind: str, stores: dict[str, Store], table: dict, results: Store, force: bool = False
+) -> list[dict] | None:
+    """Rows of ``shared_control.drive`` (kind ``shared_control``) or ``course`` (kind ``course``), cached in ``results``."""
+    from xneuron_cli import shared_control
+
+    block = getattr(suite, kind)
+    if block is None:
+        return None
+    methods, kwargs = _control_methods(suite, block, stores, table)
+    run = shared_control.drive if kind == "shared_control" else shared_control.course
+    config = {"block": block, "commands": {k: v.model_dump() if v else None for k, v in methods.items()}, "policy": suite.policy}
+    with results.writing(kind):
+        _, status = results.begin(kind, to_jsonable(config), force)
+        if status != "cached":
+            try:
+                rows = run(suite.policy, methods, **kwargs)
+            except TypeError as exc:
+                raise XNeuronError(f"suite {suite.name}: bad {kind} option: {exc}") from None
+            results.complete(kind, rows=to_jsonable(rows))
+    return results.group(kind).attrs["rows"]

@@ -235,3 +235,20 @@ def cost_plot(windows: list[tuple[int, str]], behaviours: list[str], table: dict
     ax.legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, Path(path))
+
+
+def shared_control_plot(rows: list[dict], path: str | Path) -> Path:
+    """Fig. 3: success rate, total cost and commands issued against traffic density, one line per method."""
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    panels = (("success_rate", "success rate"), ("total_cost", "total cost"), ("commands", "commands issued"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(11, 3.1))
+    for ax, (key, label) in zip(axes, panels):
+        for method in methods:
+            mine = [r for r in rows if r["method"] == method]
+            ax.plot([r["density"] for r in mine], [r[key] for r in mine], marker="o", label=method)
+        ax.set_xlabel("traffic density")
+        ax.set_ylabel(label)
+    axes[0].set_ylim(-0.05, 1.05)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, Path(path))

@@ -24,3 +24,9 @@ methods:
   - {name: X-neuron std, window: 1, normalize: std}
 top: 10
 edit: {start: 50, duration: 10, episodes: 4, max_iterations: 12, tolerance: 0.1}
+# Table I: a scripted commander steers the walker through a course with turns (xneuron_cli/shared_control.py).
+course:
+  methods: [Policy Dissection, X-neuron w=1]
+  commands: {turn_left: locomotion_turn_left, turn_right: locomotion_turn_right}
+  episodes: 10
+  seed: 7

@@ -28,3 +28,14 @@ edit: {start: 50, duration: 10, episodes: 4, max_iterations: 12, tolerance: 0.1}
 paper:
   Policy Dissection: {turn_left: 0.4, turn_right: 0.8, accelerate: 0.6, decelerate: 0.4}
   X-neuron w=1: {turn_left: 1.0, turn_right: 1.0, accelerate: 1.0, decelerate: 0.9}
+  X-neuron w=2: {turn_left: 0.9, turn_right: 0.8, accelerate: 1.0, decelerate: 0.8}
+  X-neuron w=4: {turn_left: 0.4, turn_right: 1.0, accelerate: 1.0, decelerate: 0.9}
+  X-neuron w=8: {turn_left: 0.2, turn_right: 1.0, accelerate: 0.8, decelerate: 0.5}
+# Fig. 3: a scripted commander drives with each method's edits (xneuron_cli/shared_control.py).
+shared_control:
+  methods: [Policy Dissection, X-neuron w=1]
+  commands: {turn_left: turn_left, turn_right: turn_right, accelerate: accelerate, decelerate: decelerate}
+  densities: [0, 1, 2, 3, 4, 5, 6]
+  obstacles: 3
+  episodes: 5
+  seed: 7
