@@ -1,7 +1,9 @@
 """Behavioural commands: named neuron edits a human (or a script) switches on, and an agent that applies them.
 
 A command is what the paper's human-AI shared control gives the agent (Fig. 4: "turn left" from step 50
-to 60): one or several neuron edits ``L:i += e`` that stay on for the command's hold time. A commands file
+to 60): one or several neuron edits that stay on for the command's hold time. An edit adds its value to
+the activation (``mode: add``, ``L:i += e``: the X-neuron edit) or overwrites the activation with it
+(``mode: set``, ``L:i = e``: Policy Dissection's edit), so both methods drive the agent through one format. A commands file
 keeps them, each with the key that triggers it; :func:`commands_from_store` writes one from the edits that
 ``locate`` and ``edit`` found. :class:`CommandedAgent` is the policy with a switchable command on top: the
 live player, the scripted player and any Python caller drive the agent through it.
@@ -13,7 +15,7 @@ import hashlib
 import re
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import yaml
@@ -42,6 +44,7 @@ class _Model(BaseModel):
 class NeuronEdit(_Model):
     neuron: str = Field(description="L:i")
     value: float
+    mode: Literal["add", "set"] = Field(default="add", description="add: h += value (X-neuron); set: h = value (Policy Dissection)")
 
     @field_validator("neuron")
     @classmethod
@@ -56,6 +59,15 @@ class Command(_Model):
     edits: list[NeuronEdit] = Field(min_length=1)
     hold: int = Field(default=DEFAULT_HOLD, gt=0, description="steps the command stays on after its key")
     description: str | None = None
+
+    @field_validator("edits")
+    @classmethod
+    def _one_set_per_neuron(cls, edits: list[NeuronEdit]) -> list[NeuronEdit]:
+        """A set edit decides the activation alone: a second edit of its neuron would be silently lost."""
+        for e in edits:
+            if e.mode == "set" and sum(o.neuron == e.neuron for o in edits) > 1:
+                raise ValueError(f"neuron {e.neuron} has a set edit and another edit in one command; keep one")
+        return edits
 
     @field_validator("key")
     @classmethod
@@ -207,8 +219,13 @@ def check_fits(commands: CommandsFile, source: str, env_spec: str, policy: Polic
                 raise XNeuronError(f"{source}: command {name}: {exc}") from None
 
 
+def edit_label(edit: NeuronEdit) -> str:
+    """The column label of an edit in :attr:`CommandedAgent.neurons`: ``L:i`` when added, ``L:i=`` when set."""
+    return edit.neuron if edit.mode == "add" else f"{edit.neuron}="
+
+
 class CommandedAgent:
-    """A policy plus one switchable command: ``act`` adds the active command's edits to the activations.
+    """A policy plus one switchable command: ``act`` applies the active command's edits to the activations.
 
     One command is on at a time; triggering another replaces it. A command triggered before ``act`` at
     step t is on from step t for its hold (or the given number of steps), as the paper's left-turn
@@ -218,20 +235,28 @@ class CommandedAgent:
     def __init__(self, policy: Policy, commands: CommandsFile) -> None:
         self.policy, self.commands = policy, commands
         self.names = list(commands.commands)
-        #: Every neuron any command edits, in first-use order: the columns of :attr:`last_edits`.
-        self.neurons = list(dict.fromkeys(e.neuron for c in commands.commands.values() for e in c.edits))
-        self.offsets = {name: self._offset(c) for name, c in commands.commands.items()}
+        #: Every (neuron, mode) any command edits, in first-use order (:func:`edit_label`): the columns of
+        #: :attr:`last_edits`. A neuron added by one command and set by another has two columns.
+        self.neurons = list(dict.fromkeys(edit_label(e) for c in commands.commands.values() for e in c.edits))
+        self.offsets = {name: self._vector(c, "add") for name, c in commands.commands.items()}
+        self.overwrites = {name: self._vector(c, "set") for name, c in commands.commands.items()}
         self.active: str | None = None
         self.remaining = 0
-        #: The command applied by the last ``act`` and its edit value per neuron of :attr:`neurons`.
+        #: The command applied by the last ``act`` and its edits per column of :attr:`neurons`: the value
+        #: added (0 when off) or the value written (NaN when off).
         self.applied: str | None = None
-        self.last_edits = np.zeros(len(self.neurons), np.float32)
+        self.last_edits = self._edits_of(None)
 
-    def _offset(self, command: Command) -> np.ndarray:
-        offset = np.zeros(self.policy.n_neurons, np.float32)
-        for e in command.edits:
-            offset[flat_index(e.neuron, self.policy.layer_sizes)] += np.float32(e.value)
-        return offset
+    def _vector(self, command: Command, mode: str) -> np.ndarray | None:
+        """The (N,) offset (add, 0 elsewhere) or overwrite (set, NaN elsewhere) of ``command``; None if it has none."""
+        edits = [e for e in command.edits if e.mode == mode]
+        if not edits:
+            return None
+        vector = np.full(self.policy.n_neurons, 0.0 if mode == "add" else np.nan, np.float32)
+        for e in edits:
+            k = flat_index(e.neuron, self.policy.layer_sizes)
+            vector[k] = (vector[k] if mode == "add" else 0.0) + np.float32(e.value)
+        return vector
 
     def trigger(self, name: str, steps: int | None = None) -> None:
         """Switch command ``name`` on for ``steps`` (default: its hold) from the next ``act``."""
@@ -243,9 +268,9 @@ class CommandedAgent:
         self.active, self.remaining = None, 0
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """The action for ``obs`` with the active command's edits added; counts its hold down by one step."""
+        """The action for ``obs`` with the active command's edits applied; counts its hold down by one step."""
         name = self.active
-        action, _ = self.policy.act(obs, self.offsets[name] if name else None)
+        action, _ = self.policy.act(obs, *((self.offsets[name], self.overwrites[name]) if name else (None, None)))
         self.applied, self.last_edits = name, self._edits_of(name)
         self.remaining -= 1
         if self.remaining <= 0:
@@ -253,8 +278,8 @@ class CommandedAgent:
         return action
 
     def _edits_of(self, name: str | None) -> np.ndarray:
-        values = np.zeros(len(self.neurons), np.float32)
-        if name:
-            for e in self.commands.commands[name].edits:
-                values[self.neurons.index(e.neuron)] += np.float32(e.value)
+        values = np.array([np.nan if label.endswith("=") else 0.0 for label in self.neurons], np.float32)
+        for e in self.commands.commands[name].edits if name else []:
+            k = self.neurons.index(edit_label(e))
+            values[k] = (values[k] if e.mode == "add" else 0.0) + np.float32(e.value)
         return values
