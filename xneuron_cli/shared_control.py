@@ -1,0 +1,513 @@
+"""Shared control experiments: a scripted commander stands in for the human and steers through neuron edits.
+
+The paper compares the original policy, Policy Dissection and X-neuron when a human gives behavioural
+commands (Fig. 3: driving across seven traffic densities with obstacles; Table I: a walk-forward
+quadruped through a course with turns). Here a deterministic commander plays the human, so the same
+inputs give the same rows and every method meets the same situations. A method is a
+:class:`~xneuron_cli.control.CommandsFile` (its edits add or set activations) or ``None``: the original
+policy, which gets no commands at all (0 commands issued).
+
+Driving commander (``metadrive-like``; it reads the env's road, lanes and objects directly). Each step,
+in this order:
+
+1. A lane change in progress goes on: it keeps commanding ``turn_left``/``turn_right`` until the ego's
+   centre is in the target lane (the bundled policy keeps whatever lane it is in, so a short edit only
+   drifts ~1.2 m and is steered back). It is given up after ``max_change_steps``, or when the target
+   lane stops being safe (a vehicle within ``gap_ahead``/``gap_behind``); then no new change starts for
+   ``cooldown`` steps.
+2. The ego is *blocked* when the nearest object ahead with its centre in the ego's lane is a static
+   obstacle or a vehicle slower than ``slow_speed``, within ``trigger_gap + trigger_time`` x closing
+   speed (at least ``follow_gap``: a slow leader the ego already follows). An object of the lane just
+   left that still overlaps the ego's path does not block (that would start a second change). An
+   adjacent lane is *free* when it exists, nothing is ahead in it within ``gap_ahead`` (nor nearer than
+   the current blocker plus ``better_by``), and nothing behind within ``gap_behind`` plus ``rear_time``
+   x how much faster that vehicle is. Blocked, a free lane, and moving (at least ``min_change_speed``:
+   steering moves a stopped car nowhere): start a change to it, left before right.
+3. No free lane and closing on the object ahead (in the lane or overlapping the ego's width) so fast
+   that stopping behind it needs more than ``brake_decel`` (closing^2 / 2(gap - ``stop_margin``)):
+   ``decelerate``.
+4. Nothing within ``clear_ahead`` in the lane and speed below ``low_speed``: ``accelerate``, kept on
+   until the speed is ``speed_margin`` above ``low_speed`` or the lane ahead is no longer clear.
+
+A command the method lacks is never given. "Commands issued" counts command onsets (a step whose
+command differs from the previous step's and is not none), the paper's human involvement; a closed-loop
+lane change held over many steps is one command.
+
+Course commander (a MuJoCo walker, e.g. ``gym:Ant-v5`` with ``ant-forward``): checkpoints (x, y) are
+taken in order, each reached when the torso is within ``radius`` of it. When the bearing to the next
+checkpoint differs from the body's heading (yaw of the root quaternion) by more than ``threshold`` it
+commands ``turn_left`` or ``turn_right`` (``locomotion_turn_left``/``_right`` also accepted) for the
+command's hold, then waits ``rest`` steps before deciding again (see :class:`CourseCommander`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+
+from xneuron_cli.control import DEFAULT_HOLD, CommandedAgent, CommandsFile, assign_keys, check_fits, message
+from xneuron_cli.envs import Env, make_env
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.policies import Policy, load_policy
+from xneuron_cli.rollout import episode_seed
+from xneuron_cli.store import Store
+
+DRIVE_ENV = "metadrive-like"
+COURSE_ENV = "gym:Ant-v5"
+METHODS = ("original", "Policy Dissection", "X-neuron")
+DRIVE_COMMANDS = ("turn_left", "turn_right", "accelerate", "decelerate")
+#: Course command names, each with the name ``xneuron commands --from-edits`` gives the locomotion edit.
+COURSE_ALIASES = {"turn_left": ("turn_left", "locomotion_turn_left"), "turn_right": ("turn_right", "locomotion_turn_right")}
+#: The default checkpoint course (m), sized from measurement of ant-forward: see :func:`course`.
+DEFAULT_CHECKPOINTS = ((2.0, 0.0), (3.5, -2.0), (5.5, -2.0))
+DEFAULT_RADIUS = 0.75
+#: Policy Dissection's commands: command -> (the attribute whose matched neuron it sets, the wanted direction).
+DISSECTION_DRIVE = {
+    "turn_left": ("yaw_rate", 1),
+    "turn_right": ("yaw_rate", -1),
+    "accelerate": ("acceleration", 1),
+    "decelerate": ("acceleration", -1),
+}
+DISSECTION_COURSE = {"turn_left": ("ang_vel_z", 1), "turn_right": ("ang_vel_z", -1)}
+
+
+def dissection_commands(
+    store: Store, wanted: Mapping[str, tuple[str, int]] = DISSECTION_DRIVE, stds: float = 3.0, hold: int = DEFAULT_HOLD
+) -> CommandsFile:
+    """Policy Dissection's commands from ``store/dissect``: each sets its attribute's matched neuron.
+
+    The value is the neuron's rollout mean + direction x sign x ``stds`` x its std (sign: the match's
+    phase sign), a stand-in for the searched value the baseline tunes by trial and error.
+    """
+    if not store.has("dissect"):
+        raise XNeuronError(f"{store.path} has no dissect step; run `xneuron dissect --store {store.path}` first")
+    from xneuron_cli.dissect import matches
+
+    matched = {m["attribute"]: m for m in matches(store)["matches"]}
+    rollout = store.group("rollout")
+    acts = rollout["activations"][:].reshape(-1, len(rollout.attrs["neuron_names"]))
+    acts = acts[~np.isnan(acts).any(axis=1)]
+    keys = assign_keys(list(wanted), {})
+    commands = {}
+    for name, (attribute, direction) in wanted.items():
+        if attribute not in matched:
+            raise XNeuronError(f"command {name}: {store.path} has no attribute {attribute!r}; it has {', '.join(matched)}")
+        m = matched[attribute]
+        value = float(acts[:, m["index"]].mean() + direction * m["sign"] * stds * acts[:, m["index"]].std())
+        commands[name] = {
+            "key": keys[name], "hold": hold, "edits": [{"neuron": m["neuron"], "value": value, "mode": "set"}],
+            "description": f"Policy Dissection: {attribute} neuron {m['neuron']} = mean {'+' if direction * m['sign'] > 0 else '-'} {stds:g} std",
+        }  # fmt: skip
+    config = rollout.attrs["config"]
+    try:
+        return CommandsFile(env=config["env"], policy_fingerprint=config["policy_fingerprint"], commands=commands)
+    except ValidationError as exc:
+        raise XNeuronError(message(exc)) from None
+
+
+# --------------------------------------------------------------------------------------------- driving
+@dataclass(frozen=True)
+class DriveRules:
+    """The driving commander's thresholds (m, s, m/s, m/s^2); the module docstring says how each is used."""
+
+    slow_speed: float = 18.0
+    trigger_gap: float = 15.0
+    trigger_time: float = 2.5
+    follow_gap: float = 40.0
+    gap_ahead: float = 25.0
+    gap_behind: float = 12.0
+    rear_time: float = 1.5
+    better_by: float = 10.0
+    max_change_steps: int = 40
+    min_change_speed: float = 1.0
+    cooldown: int = 20
+    brake_decel: float = 2.0
+    stop_margin: float = 5.0
+    clear_ahead: float = 80.0
+    low_speed: float = 18.0
+    speed_margin: float = 2.0
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """The nearest object ahead or behind in a lane: bumper-to-bumper gap, speed along the road, static."""
+
+    gap: float
+    speed: float
+    static: bool
+
+
+def _others(env: Any) -> list:
+    return [v for v in env.road.vehicles if v is not env.vehicle] + list(env.road.objects)
+
+
+def lane_of(env: Any, obj: Any) -> int:
+    """The lane an object's centre is in (lane 0 is the leftmost; highway-env's y points right)."""
+    return int(np.clip(round(obj.position[1] / env.config["lane_width"]), 0, env.config["lanes"] - 1))
+
+
+def neighbours(env: Any, lane: int, path: bool = False) -> tuple[Neighbour | None, Neighbour | None]:
+    """Nearest (front, rear) in ``lane``; ``path`` also counts objects ahead whose width overlaps the ego's."""
+    ego = env.vehicle
+    front: Neighbour | None = None
+    rear: Neighbour | None = None
+    for o in _others(env):
+        ds = o.position[0] - ego.position[0]
+        overlaps = path and ds >= 0 and abs(o.position[1] - ego.position[1]) < (o.WIDTH + ego.WIDTH) / 2
+        if lane_of(env, o) != lane and not overlaps:
+            continue
+        n = Neighbour(max(abs(ds) - (o.LENGTH + ego.LENGTH) / 2, 0.0), o.speed * math.cos(o.heading), o.speed < 0.5)
+        if ds >= 0 and (front is None or n.gap < front.gap):
+            front = n
+        elif ds < 0 and (rear is None or n.gap < rear.gap):
+            rear = n
+    return front, rear
+
+
+@dataclass
+class DrivingCommander:
+    """The scripted driver (module docstring): ``__call__(env)`` gives this step's command or None."""
+
+    names: Iterable[str] = DRIVE_COMMANDS
+    rules: DriveRules = field(default_factory=DriveRules)
+
+    def __post_init__(self) -> None:
+        self.names = frozenset(self.names)
+        self.reset()
+
+    def reset(self) -> None:
+        self.target: int | None = None
+        self.change_steps = 0
+        self.cooldown = 0
+        self.accelerating = False
+
+    def __call__(self, env: Any) -> str | None:
+        """``env``: the raw ``MetaDriveLikeEnv`` (``Env.env``) after the last step."""
+        self.cooldown = max(self.cooldown - 1, 0)
+        lane, speed = env.vehicle.lane_index[2], float(env.vehicle.speed)
+        if self.target is not None:
+            command = self._continue_change(env, lane, speed)
+            if command:
+                return command
+        front, _ = neighbours(env, lane)
+        free = [side for side in (-1, 1) if self._free(env, lane + side, speed, front)]
+        turns = [s for s in free if _turn(s) in self.names]
+        if turns and not self.cooldown and speed >= self.rules.min_change_speed and self._blocked(front, speed):
+            self.target, self.change_steps = lane + turns[0], 1
+            return _turn(turns[0])
+        path, _ = neighbours(env, lane, path=True)
+        if not turns and "decelerate" in self.names and self._too_close(path, speed):
+            return "decelerate"
+        return "accelerate" if self._speed_up(path, speed) else None
+
+    def _speed_up(self, front: Neighbour | None, speed: float) -> bool:
+        r = self.rules
+        clear = front is None or front.gap > r.clear_ahead
+        limit = r.low_speed + (r.speed_margin if self.accelerating else 0.0)
+        self.accelerating = "accelerate" in self.names and clear and speed < limit
+        return self.accelerating
+
+    def _continue_change(self, env: Any, lane: int, speed: float) -> str | None:
+        target = self.target
+        assert target is not None
+        if lane == target:
+            self.target = None
+            return None
+        if self.change_steps >= self.rules.max_change_steps or not self._safe(env, target, speed):
+            self.target, self.cooldown = None, self.rules.cooldown
+            return None
+        self.change_steps += 1
+        return _turn(target - lane)
+
+    def _blocked(self, front: Neighbour | None, speed: float) -> bool:
+        r = self.rules
+        if front is None or not (front.static or front.speed < r.slow_speed):
+            return False
+        return front.gap < max(r.trigger_gap + r.trigger_time * max(speed - front.speed, 0.0), r.follow_gap)
+
+    def _safe(self, env: Any, lane: int, speed: float) -> bool:
+        """Nothing in ``lane`` within the safe gap ahead, nor behind (more if it is faster than the ego)."""
+        if not 0 <= lane < env.config["lanes"]:
+            return False
+        r = self.rules
+        front, rear = neighbours(env, lane)
+        if front is not None and front.gap < r.gap_ahead:
+            return False
+        return rear is None or rear.gap >= r.gap_behind + r.rear_time * max(rear.speed - speed, 0.0)
+
+    def _free(self, env: Any, lane: int, speed: float, current: Neighbour | None) -> bool:
+        """Safe, and better than the current lane: its leader is farther than the current one by ``better_by``."""
+        if not self._safe(env, lane, speed):
+            return False
+        front, _ = neighbours(env, lane)
+        return front is None or current is None or front.gap >= current.gap + self.rules.better_by
+
+    def _too_close(self, front: Neighbour | None, speed: float) -> bool:
+        if front is None:
+            return False
+        closing = speed - front.speed
+        room = max(front.gap - self.rules.stop_margin, 0.1)
+        return closing > 0 and closing**2 / (2 * room) > self.rules.brake_decel
+
+
+def _turn(side: int) -> str:
+    return "turn_left" if side < 0 else "turn_right"
+
+
+def _policy(policy: Policy | str, env: Env) -> Policy:
+    """The policy (loaded for ``env``'s bounds if a spec), refusing one whose input does not fit the env."""
+    if isinstance(policy, str):
+        policy = load_policy(policy, env.action_low, env.action_high)
+    if policy.obs_size != env.observation_size:
+        raise XNeuronError(f"policy {policy.source} expects {policy.obs_size} observations but {env.name} gives {env.observation_size}")
+    return policy
+
+
+def _agents(policy: Policy, methods: Mapping[str, CommandsFile | None], env_spec: str) -> dict[str, CommandedAgent | None]:
+    if not methods:
+        raise XNeuronError("name at least one method, e.g. {'original': None, 'X-neuron': commands}")
+    agents: dict[str, CommandedAgent | None] = {}
+    for name, commands in methods.items():
+        if commands is not None and not isinstance(commands, CommandsFile):
+            raise XNeuronError(f"method {name!r}: give a CommandsFile (control.load_commands) or None, not {type(commands).__name__}")
+        if commands is not None:
+            check_fits(commands, f"method {name!r}", env_spec, policy)
+        agents[name] = None if commands is None else CommandedAgent(policy, commands)
+    return agents
+
+
+def _step(agent: CommandedAgent | None, policy: Policy, obs: np.ndarray, command: str | None) -> np.ndarray:
+    """The action: the plain policy's (no agent), else the agent's with ``command`` on for this one step."""
+    if agent is None:
+        return policy.act(obs)[0]
+    if command:
+        agent.trigger(command, steps=1)
+    else:
+        agent.cancel()
+    return agent.act(obs)
+
+
+@dataclass
+class _Count:
+    """Command onsets (the paper's human involvement) and steps with a command on."""
+
+    last: str | None = None
+    onsets: int = 0
+    steps: int = 0
+
+    def add(self, command: str | None) -> None:
+        self.onsets += bool(command) and command != self.last
+        self.steps += bool(command)
+        self.last = command
+
+
+def drive_episode(env: Env, policy: Policy, agent: CommandedAgent | None, seed: int, rules: DriveRules | None = None) -> dict:
+    """One episode to the env's own end (destination, off road, its ``max_steps``); the commander acts if ``agent``."""
+    commander = DrivingCommander(agent.names if agent else (), rules or DriveRules())
+    obs, count, reward, steps = env.reset(seed), _Count(), 0.0, 0
+    while True:
+        command = commander(env.env) if agent else None
+        count.add(command)
+        obs, r, done, info = env.step(_step(agent, policy, obs, command))
+        reward, steps = reward + r, steps + 1
+        if done:
+            break
+    return {
+        "seed": seed, "success": bool(info["success"]), "total_cost": float(info["total_cost"]),
+        "crashes": int(info["crashes"]), "off_road": bool(info["off_road"]), "steps": steps,
+        "time_s": steps / env.env.config["policy_frequency"], "reward": reward,
+        "commands": count.onsets, "command_steps": count.steps, "lane_changes": int(info["lane_changes"]),
+    }  # fmt: skip
+
+
+def drive(
+    policy: Policy | str,
+    methods: Mapping[str, CommandsFile | None],
+    densities: Iterable[int] = range(7),
+    obstacles: int = 3,
+    episodes: int = 3,
+    seed: int = 0,
+    max_steps: int = 800,
+    rules: DriveRules | None = None,
+) -> list[dict]:
+    """Fig. 3: one row per (density, method), every method on the same episode seeds (``episode_seed``).
+
+    Row: ``success_rate``, mean ``total_cost`` (collisions + off road), ``time_s`` the mean time to the
+    destination over the successful episodes only (None if none succeeded), mean ``reward``, mean
+    ``commands`` issued (onsets) and ``command_steps``, and each episode's figures in ``per_episode``.
+    """
+    if episodes < 1 or max_steps < 1:
+        raise XNeuronError(f"episodes and max_steps must be at least 1, got {episodes} and {max_steps}")
+    rows = []
+    for density in densities:
+        env = make_env(DRIVE_ENV, {"density": int(density), "obstacles": int(obstacles), "max_steps": int(max_steps)})
+        try:
+            pol = _policy(policy, env)
+            for method, agent in _agents(pol, methods, DRIVE_ENV).items():
+                runs = [drive_episode(env, pol, agent, episode_seed(seed, e), rules) for e in range(episodes)]
+                rows.append({"density": int(density), "method": method, **_drive_means(runs)})
+        finally:
+            env.close()
+    return rows
+
+
+def _drive_means(runs: list[dict]) -> dict:
+    times = [r["time_s"] for r in runs if r["success"]]
+    mean = lambda k: float(np.mean([r[k] for r in runs]))
+    return {
+        "episodes": len(runs), "successes": len(times), "success_rate": len(times) / len(runs),
+        "total_cost": mean("total_cost"), "time_s": float(np.mean(times)) if times else None,
+        "reward": mean("reward"), "commands": mean("commands"), "command_steps": mean("command_steps"),
+        "per_episode": runs,
+    }  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------- course
+def heading(env: Env) -> float:
+    """Yaw of the root body (rad, counter-clockwise from +x) from its free joint's quaternion (w, x, y, z)."""
+    w, x, y, z = env.env.data.qpos[3:7]
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def position(env: Env) -> np.ndarray:
+    return np.array(env.env.data.qpos[:2], np.float64)
+
+
+@dataclass
+class CourseCommander:
+    """Turn toward the next checkpoint when its bearing is off the heading by more than ``threshold`` rad.
+
+    A turn is one command for its hold (the window its edit was tuned for), then ``rest`` steps without
+    one before the next decision: held on and on, an edit drives the walker's network far from anything
+    it was tuned in, and ant-forward then stumbles instead of turning (measured).
+    """
+
+    names: dict[str, str]  # turn_left/turn_right -> the command's name in the method's file
+    threshold: float = 0.3
+    rest: int = 10
+    wait: int = 0
+
+    def want(self, xy: np.ndarray, yaw: float, target: Sequence[float]) -> str | None:
+        """The command the bearing to ``target`` asks for (None: on course)."""
+        bearing = math.atan2(target[1] - xy[1], target[0] - xy[0])
+        off = (bearing - yaw + math.pi) % (2 * math.pi) - math.pi
+        want = "turn_left" if off > self.threshold else "turn_right" if off < -self.threshold else None
+        return self.names.get(want) if want else None
+
+    def step(self, agent: CommandedAgent, xy: np.ndarray, yaw: float, target: Sequence[float]) -> None:
+        """Trigger a turn on ``agent`` if none is on, the rest after the last one is over and one is wanted."""
+        self.wait = max(self.wait - 1, 0)
+        if agent.active is not None or self.wait:
+            return
+        name = self.want(xy, yaw, target)
+        if name:
+            agent.trigger(name)
+            self.wait = agent.remaining + self.rest
+
+
+def _course_names(agent: CommandedAgent | None, method: str) -> dict[str, str]:
+    if agent is None:
+        return {}
+    names = {want: next((n for n in aliases if n in agent.names), None) for want, aliases in COURSE_ALIASES.items()}
+    if not any(names.values()):
+        raise XNeuronError(f"method {method!r} has no turn_left or turn_right command (nor locomotion_turn_left/right)")
+    return {k: v for k, v in names.items() if v}
+
+
+def course_episode(
+    env: Env,
+    policy: Policy,
+    agent: CommandedAgent | None,
+    seed: int,
+    checkpoints: Sequence[Sequence[float]],
+    radius: float,
+    max_steps: int,
+    threshold: float = 0.3,
+    method: str = "",
+    rest: int = 10,
+) -> dict:
+    """One episode: until every checkpoint is passed, the body falls (the env ends it) or ``max_steps``.
+
+    ``path`` (steps+1, 2) is the torso's xy after reset and after each step; ``reached_at`` the step
+    (index into ``path``) at which each checkpoint passed was reached.
+    """
+    commander = CourseCommander(_course_names(agent, method), threshold, rest) if agent else None
+    obs, count, reward, done = env.reset(seed), _Count(), 0.0, False
+    path, reached = [position(env)], []
+    if agent:
+        agent.cancel()
+    while len(path) <= max_steps and len(reached) < len(checkpoints):
+        if commander and agent:
+            commander.step(agent, path[-1], heading(env), checkpoints[len(reached)])
+            action = agent.act(obs)
+            count.add(agent.applied)
+        else:
+            action = policy.act(obs)[0]
+        obs, r, done, _ = env.step(action)
+        reward += r
+        path.append(position(env))
+        if np.linalg.norm(path[-1] - np.asarray(checkpoints[len(reached)], np.float64)) < radius:
+            reached.append(len(path) - 1)
+        if done:
+            break
+    xy = np.array(path)
+    return {
+        "seed": seed, "checkpoints": len(reached), "success": len(reached) == len(checkpoints),
+        "fell": bool(done), "steps": len(path) - 1, "distance": float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()),
+        "reward": reward, "commands": count.onsets, "command_steps": count.steps, "reached_at": reached, "path": xy,
+    }  # fmt: skip
+
+
+def course(
+    policy: Policy | str,
+    methods: Mapping[str, CommandsFile | None],
+    checkpoints: Sequence[Sequence[float]] = DEFAULT_CHECKPOINTS,
+    episodes: int = 10,
+    seed: int = 0,
+    max_steps: int = 1000,
+    radius: float = DEFAULT_RADIUS,
+    threshold: float = 0.3,
+    rest: int = 10,
+    env: str = COURSE_ENV,
+) -> list[dict]:
+    """Table I: one row per method over the same episode seeds.
+
+    Row: mean ``checkpoints`` passed (in order), ``success_rate`` (all passed), mean ``distance``
+    travelled (path length of the torso in the ground plane, m), mean ``reward`` (the env's), ``falls``
+    (episodes the env ended: the body fell), mean ``commands`` issued, each episode in ``per_episode``
+    (without its path).
+    """
+    if not checkpoints or any(len(c) != 2 for c in checkpoints):
+        raise XNeuronError(f"checkpoints must be a non-empty list of (x, y) pairs, got {list(checkpoints)!r}")
+    if episodes < 1 or max_steps < 1 or radius <= 0:
+        raise XNeuronError(f"episodes and max_steps must be at least 1 and radius positive, got {episodes}, {max_steps}, {radius}")
+    sim = make_env(env, {})
+    try:
+        if not hasattr(sim.env, "data"):
+            raise XNeuronError(f"the checkpoint course needs a MuJoCo walker with a free root joint, not {env}")
+        pol = _policy(policy, sim)
+        rows = []
+        for method, agent in _agents(pol, methods, env).items():
+            runs = [
+                course_episode(sim, pol, agent, episode_seed(seed, e), checkpoints, radius, max_steps, threshold, method, rest)
+                for e in range(episodes)
+            ]
+            rows.append({"method": method, **_course_means(runs, len(checkpoints))})
+        return rows
+    finally:
+        sim.close()
+
+
+def _course_means(runs: list[dict], total: int) -> dict:
+    mean = lambda k: float(np.mean([r[k] for r in runs]))
+    return {
+        "episodes": len(runs), "checkpoints_total": total, "checkpoints": mean("checkpoints"),
+        "success_rate": mean("success"), "distance": mean("distance"), "reward": mean("reward"),
+        "falls": int(sum(r["fell"] for r in runs)), "commands": mean("commands"),
+        "per_episode": [{k: v for k, v in r.items() if k != "path"} for r in runs],
+    }  # fmt: skip
