@@ -21,18 +21,21 @@ import pytest
 import torch
 
 from xneuron_cli.control import CommandedAgent, CommandsFile, load_commands
+from xneuron_cli.dissect import dissect, matches
 from xneuron_cli.envs import make_env
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.policies import load_policy
-from xneuron_cli.rollout import episode_seed
+from xneuron_cli.rollout import episode_seed, rollout
 from xneuron_cli.shared_control import (
     DEFAULT_CHECKPOINTS,
     DrivingCommander,
     course,
     course_episode,
+    dissection_commands,
     drive,
     lane_of,
 )
+from xneuron_cli.store import Store
 
 POLICY_ZIP = "xneuron_cli/policies/data/metadrive-like.zip"
 
@@ -54,6 +57,15 @@ XN_DRIVE = commands(
         "turn_right": ("0:40", 5.777, "add"),
         "accelerate": ("1:108", 18.67, "add"),
         "decelerate": ("0:19", 7.786, "add"),
+    },
+)
+PD_DRIVE = commands(  # Policy Dissection's matched neurons of the same store, set to their mean -/+ 3 std
+    "metadrive-like",
+    {
+        "turn_left": ("0:14", -0.2865, "set"),
+        "turn_right": ("0:14", 0.3647, "set"),
+        "accelerate": ("0:119", -0.1946, "set"),
+        "decelerate": ("0:119", 0.0483, "set"),
     },
 )
 XN_ANT = commands("gym:Ant-v5", {"locomotion_turn_left": ("1:49", 7.299, "add"), "locomotion_turn_right": ("1:123", 1.532, "add")})
@@ -178,6 +190,20 @@ def test_drive_rows_are_filled_and_repeat(road):
     assert drive(policy, methods, densities=[0, 6], obstacles=2, episodes=2, seed=0, max_steps=120) == rows
 
 
+def test_each_method_drives_with_its_own_edits(road):
+    """An episode with commands differs from the original's on the same seed; one without is the same."""
+    _, policy = road
+    rows = drive(policy, {"original": None, "PD": PD_DRIVE, "XN": XN_DRIVE}, densities=[2], obstacles=2, episodes=3, max_steps=60)
+    original = rows[0]["per_episode"]
+    commanded = 0
+    for row in rows[1:]:
+        for plain, ep in zip(original, row["per_episode"]):
+            assert ep["seed"] == plain["seed"]
+            assert (ep["reward"] != plain["reward"]) == (ep["commands"] > 0)
+            commanded += ep["commands"] > 0
+    assert commanded >= 2
+
+
 def test_original_is_the_plain_policy(road):
     """The original method's episode is the policy alone, step for step (no edit ever reaches it)."""
     _, policy = road
@@ -197,6 +223,24 @@ def test_drive_refuses_bad_methods(road):
         drive(policy, {"X-neuron": "runs/commands.yaml"}, densities=[0], episodes=1, max_steps=5)
     with pytest.raises(XNeuronError, match="made for env gym:Ant-v5"):
         drive(policy, {"X-neuron": XN_ANT}, densities=[0], episodes=1, max_steps=5)
+
+
+def test_dissection_commands_set_the_matched_neurons(road, tmp_path):
+    store = Store(tmp_path / "run", create=True)
+    rollout(store, "metadrive-like", "metadrive-like", episodes=2, steps=40, seed=0, workers=1)
+    with pytest.raises(XNeuronError, match="no dissect step"):
+        dissection_commands(store)
+    dissect(store, window=16)
+    cmds = dissection_commands(store, stds=2.0)
+    acts = store.group("rollout")["activations"][:].reshape(-1, road[1].n_neurons)
+    matched = {m["attribute"]: m for m in matches(store)["matches"]}
+    for name, attribute, direction in (("turn_left", "yaw_rate", 1), ("decelerate", "acceleration", -1)):
+        (edit,) = cmds.commands[name].edits
+        m = matched[attribute]
+        h = acts[:, m["index"]]
+        assert edit.mode == "set" and edit.neuron == m["neuron"]
+        assert edit.value == pytest.approx(h.mean() + direction * m["sign"] * 2.0 * h.std(), rel=1e-6)
+    assert cmds.policy_fingerprint == road[1].fingerprint and cmds.env == "metadrive-like"
 
 
 # ------------------------------------------------------------------------------------------ course
