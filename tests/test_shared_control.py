@@ -223,6 +223,8 @@ def test_drive_refuses_bad_methods(road):
         drive(policy, {"X-neuron": "runs/commands.yaml"}, densities=[0], episodes=1, max_steps=5)
     with pytest.raises(XNeuronError, match="made for env gym:Ant-v5"):
         drive(policy, {"X-neuron": XN_ANT}, densities=[0], episodes=1, max_steps=5)
+    with pytest.raises(XNeuronError, match="densities must be traffic levels 0..6"):
+        drive(policy, {"original": None}, densities=[7], episodes=1, max_steps=5)
 
 
 def test_dissection_commands_set_the_matched_neurons(road, tmp_path):
@@ -286,7 +288,8 @@ def test_default_course_is_not_passed_by_the_walker_alone(ant):
 
 def test_course_refuses_bad_input(ant):
     _, policy = ant
-    with pytest.raises(XNeuronError, match="non-empty list of"):
-        course(policy, {"original": None}, checkpoints=[], episodes=1)
+    for bad in ([], [(1.0, "x")], [(1.0, 2.0, 3.0)]):
+        with pytest.raises(XNeuronError, match="non-empty list of finite"):
+            course(policy, {"original": None}, checkpoints=bad, episodes=1)
     with pytest.raises(XNeuronError, match="no turn_left or turn_right"):
         course(policy, {"X": commands("gym:Ant-v5", {"jump": ("0:1", 1.0, "add")})}, episodes=1, max_steps=5)

@@ -341,8 +341,13 @@ def drive(
     destination over the successful episodes only (None if none succeeded), mean ``reward``, mean
     ``commands`` issued (onsets) and ``command_steps``, and each episode's figures in ``per_episode``.
     """
-    if episodes < 1 or max_steps < 1:
-        raise XNeuronError(f"episodes and max_steps must be at least 1, got {episodes} and {max_steps}")
+    from xneuron_cli.envs.driving import DENSITY_HEADWAY  # highway-env: only when driving
+
+    densities = list(densities)
+    if episodes < 1 or max_steps < 1 or obstacles < 0:
+        raise XNeuronError(f"episodes and max_steps must be at least 1 and obstacles not negative, got {episodes}, {max_steps}, {obstacles}")
+    if not densities or any(d not in range(len(DENSITY_HEADWAY)) for d in densities):
+        raise XNeuronError(f"densities must be traffic levels 0..{len(DENSITY_HEADWAY) - 1}, got {densities}")
     rows = []
     for density in densities:
         env = make_env(DRIVE_ENV, {"density": int(density), "obstacles": int(obstacles), "max_steps": int(max_steps)})
@@ -477,19 +482,26 @@ def course(
 ) -> list[dict]:
     """Table I: one row per method over the same episode seeds.
 
+    The default course (``DEFAULT_CHECKPOINTS``, radius 0.75 m): 2 m straight ahead, then 2.5 m at 53 deg
+    to the right, then 2 m at 45 deg back to the left; 6.5 m in all, about what the bundled ant-forward
+    walks in 1000 steps when it does not fall. Measured (seed 0, 10 episodes, 1000 steps): alone it
+    reaches the first checkpoint in 7 of 10 episodes and never the second (it walks straight on with a
+    slight drift to the left, and falls in 8 of 10). A better walker may need a longer course: pass
+    ``checkpoints``.
+
     Row: mean ``checkpoints`` passed (in order), ``success_rate`` (all passed), mean ``distance``
     travelled (path length of the torso in the ground plane, m), mean ``reward`` (the env's), ``falls``
     (episodes the env ended: the body fell), mean ``commands`` issued, each episode in ``per_episode``
     (without its path).
     """
-    if not checkpoints or any(len(c) != 2 for c in checkpoints):
-        raise XNeuronError(f"checkpoints must be a non-empty list of (x, y) pairs, got {list(checkpoints)!r}")
+    checkpoints = _checkpoints(checkpoints)
     if episodes < 1 or max_steps < 1 or radius <= 0:
         raise XNeuronError(f"episodes and max_steps must be at least 1 and radius positive, got {episodes}, {max_steps}, {radius}")
     sim = make_env(env, {})
     try:
-        if not hasattr(sim.env, "data"):
-            raise XNeuronError(f"the checkpoint course needs a MuJoCo walker with a free root joint, not {env}")
+        model = getattr(sim.env, "model", None)
+        if model is None or not model.njnt or int(model.jnt_type[0]) != 0:  # 0: mjJNT_FREE
+            raise XNeuronError(f"the checkpoint course needs a MuJoCo walker with a free root joint (e.g. {COURSE_ENV}), not {env}")
         pol = _policy(policy, sim)
         rows = []
         for method, agent in _agents(pol, methods, env).items():
@@ -501,6 +513,17 @@ def course(
         return rows
     finally:
         sim.close()
+
+
+def _checkpoints(checkpoints: Sequence[Sequence[float]]) -> list[tuple[float, float]]:
+    """The checkpoints as float pairs; a one-line error for anything else."""
+    try:
+        points = [(float(x), float(y)) for x, y in checkpoints]
+    except (TypeError, ValueError):
+        points = []
+    if not points or not np.all(np.isfinite(points)):
+        raise XNeuronError(f"checkpoints must be a non-empty list of finite (x, y) pairs in m, got {list(checkpoints)!r}")
+    return points
 
 
 def _course_means(runs: list[dict], total: int) -> dict:
