@@ -203,3 +203,36 @@ def test_markdown_of_several_suites_links_copied_plots_and_check_refuses_gaps(sm
     del gap["locating"]["X-neuron K=2"]["decelerate"]
     with pytest.raises(XNeuronError, match="no result for X-neuron K=2 on decelerate"):
         check_filled(gap)
+
+
+def test_shared_control_drives_with_each_methods_chosen_edits(small, tmp_path):
+    """The commands each method drives with are its chosen candidates' edits, and the drive rows fill."""
+    from xneuron_cli.evaluate import chosen, evaluate_control, method_commands
+
+    out, result = small
+    suite, _ = load_suite(suite_file(out.parent))
+    stores = {k: Store(out / "stores" / k, create=False) for k in ("dissect", "w1")}
+    names = {"turn_left": "turn_left", "decelerate": "decelerate"}
+    table = result["locating"]
+    x = method_commands(suite, suite.methods[1], stores["w1"], table, names)
+    pick = chosen(table["X-neuron w=1"]["turn_left"])
+    assert [(e.neuron, e.value, e.mode) for e in x.commands["turn_left"].edits] == [(pick["neurons"][0], pick["value"], "add")]
+    pd = method_commands(suite, suite.methods[0], stores["dissect"], table, names)
+    pick = chosen(table["Policy Dissection"]["decelerate"])
+    assert pd.commands["decelerate"].edits[0].mode == "set"
+    assert pd.commands["decelerate"].edits[0].value == pytest.approx(pick["base"] + pick["value"])
+    # a K-set's command edits every member by the common scale times its linear estimate i * c_n
+    w1 = stores["w1"]
+    located = w1.group("locate/turn_left.k2").attrs["set"]
+    k2 = method_commands(suite, suite.methods[2], w1, table, names).commands["turn_left"].edits
+    scale, magnitude = table["X-neuron K=2"]["turn_left"]["candidates"][0]["value"], w1.group("intervene").attrs["magnitude"]
+    assert [e.value for e in k2] == pytest.approx([scale * magnitude * c for c in located["coefficient"]])
+
+    block = {"methods": ["Policy Dissection", "X-neuron w=1"], "commands": names, "densities": [0], "episodes": 1, "max_steps": 40}
+    suite = suite.model_copy(update={"shared_control": block})
+    rows = evaluate_control(suite, "shared_control", stores, table, Store(tmp_path / "results"))
+    assert [r["method"] for r in rows] == ["original", "Policy Dissection", "X-neuron w=1"]
+    assert rows[0]["commands"] == 0 and all(r["episodes"] == 1 for r in rows)
+    bad = suite.model_copy(update={"shared_control": block | {"methods": ["PCA"]}})
+    with pytest.raises(XNeuronError, match="names method 'PCA'"):
+        evaluate_control(bad, "shared_control", stores, table, Store(tmp_path / "results2"))

@@ -414,6 +414,10 @@ def plot_results(suite: Suite, behaviours: list[Target], table: dict, out_dir: P
     return paths
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def _num(value: float | None, digits: int = 2) -> str:
     return "—" if value is None else f"{value:.{digits}f}"
 
@@ -430,7 +434,7 @@ def control_markdown(suite: Suite, control: dict) -> str:
             f"{', '.join(block['commands'])}; each method turns them into its own neuron edits (its chosen candidate per "
             f"behaviour above: the best-ranked one that evoked it). The original policy gets no commands. "
             f"{block.get('obstacles', 3)} obstacles per episode; "
-            f"{control['shared_control'][0]['episodes']} episodes per density, the same seeds for every method. Time to "
+            f"{_count(control['shared_control'][0]['episodes'], 'episode')} per density, the same seeds for every method. Time to "
             "destination is over the successful episodes only; commands issued counts command onsets per episode.",
             "",
             "| density | method | success rate | total cost | time to destination (s) | episode reward | commands issued |",
@@ -449,7 +453,7 @@ def control_markdown(suite: Suite, control: dict) -> str:
             "",
             f"A scripted commander steers toward the next of {rows[0]['checkpoints_total']} checkpoints with the methods' "
             "turn edits (xneuron_cli/shared_control.py); the original policy gets no commands. Means over "
-            f"{rows[0]['episodes']} episodes (the same seeds for every method).",
+            f"{_count(rows[0]['episodes'], 'episode')} (the same seeds for every method).",
             "",
             "| method | checkpoints passed | success rate | distance (m) | episode reward | falls | commands issued |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
