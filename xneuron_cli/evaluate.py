@@ -379,6 +379,21 @@ def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, 
         row, paper = table[method.name], (suite.paper or {}).get(method.name, {})
         iterations = np.mean([row[b]["mean_iterations"] for b in names])
         lines.append(f"| {method.name} | " + " | ".join(_cell(row[b], paper.get(b)) for b in names) + f" | {iterations:.2f} |")
+    lines += [
+        "",
+        "Per method, over the behaviours: the mean success rate, how many behaviours its top-1 candidate evokes, the mean "
+        "search iterations and the mean side effect of its top-1 candidates (mean |change| of the attributes the target "
+        "does not name, in rollout standard deviations):",
+        "",
+        "| method | mean success rate | top-1 evokes | mean iterations | top-1 side effect |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for method in suite.methods:
+        cells = [table[method.name][b] for b in names]
+        lines.append(
+            f"| {method.name} | {np.mean([c['success_rate'] for c in cells]):.2f} | {sum(c['top1_evoked'] for c in cells)}/{len(cells)} | "
+            f"{np.mean([c['mean_iterations'] for c in cells]):.2f} | {np.mean([c['candidates'][0]['side_effect'] for c in cells]):.2f} |"
+        )
     lines += ["", "Top-1 candidate of each method (side effect: mean |change| of the attributes the target does not name, in rollout std units):", ""]
     lines += ["| method | behaviour | neurons | edit | iterations | share of target | side effect | episodes passed |", "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
     for method in suite.methods:
