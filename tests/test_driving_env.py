@@ -169,3 +169,13 @@ def test_bundled_policy_reaches_the_destination():
 
     result = evaluate(POLICY, density=0, seeds=range(1000, 1010))
     assert result["success_rate"] >= 0.8, result
+
+
+def test_waiting_behind_an_obstacle_earns_no_speed_reward():
+    """Behind a moving leader the speed band is capped (following is fine); a static obstacle caps nothing."""
+    env = make_env(density=0, ego_lane=1, ego_speed=(0.0, 0.0))
+    env.reset(seed=0)
+    env.place_obstacle(12.0)  # closer than the 10 m following gap: the old cap made standing still score 1
+    rewards = [env.step(np.array([0.0, 0.0], dtype=np.float32))[1] for _ in range(5)]
+    assert env.attributes()[0] < 0.5  # still standing behind it
+    assert max(rewards) < 0.05  # speed score ~0: standing still is no longer rewarded as safe following

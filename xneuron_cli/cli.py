@@ -512,7 +512,7 @@ def commands(
     save_commands(made, out_file)
     out.print(f"commands: wrote {len(made.commands)} to {out_file}")
     for name, c in made.commands.items():
-        edits = ", ".join(f"{e.neuron} += {e.value:.4g}" for e in c.edits)
+        edits = ", ".join(f"{e.neuron} {'+=' if e.mode == 'add' else '='} {e.value:.4g}" for e in c.edits)
         out.print(escape(f"  [{c.key}] {name}: {edits}, hold {c.hold} steps"), highlight=False)
 
 

@@ -33,7 +33,8 @@ Reward (per step; see ``_reward``)
     speed: 1 inside the target band ``target_speed`` (20-25 m/s), falling linearly to 0 at 0 m/s and at
         band top + 10 m/s; the band is capped by a safe following speed behind the nearest object ahead
         (current lane or path sensor), leader speed + (gap - 10 m) / 1.5 s, so following slower traffic
-        earns the full speed reward and overtaking earns nothing;
+        earns the full speed reward and overtaking earns nothing; a leader slower than 0.5 m/s (a static
+        obstacle) caps nothing, so waiting behind an obstacle earns no speed reward;
     - 0.3 (lateral offset / half lane width)^2 - 0.1 (heading / 0.2 rad)^2: stay centred and straight;
     - 10 per collision onset, - 20 off road, - 5 per lane change, + 20 at the destination
     (``REWARD_WEIGHTS``). Per step it is at most 1, so a 1000 m episode at ~21 m/s returns about 490.
@@ -89,6 +90,7 @@ DENSITY_HEADWAY = (math.inf, 200.0, 120.0, 80.0, 55.0, 40.0, 30.0)
 ACTIVE_AHEAD, DORMANT_AHEAD, DROP_BEHIND = 200.0, 300.0, 150.0
 DORMANT_GAP = 15.0  # [m] front-to-front spacing of queued dormant records
 FOLLOW_GAP, FOLLOW_TIME = 10.0, 1.5  # [m], [s]: safe speed behind a leader = its speed + (gap - 10 m) / 1.5 s
+STOPPED_SPEED = 0.5  # [m/s]: a leader this slow (a static obstacle) does not cap the speed band
 REWARD_WEIGHTS = {
     "offset": 0.3,
     "heading": 0.1,
@@ -675,7 +677,8 @@ class MetaDriveLikeEnv(AbstractEnv):
         """
         lo, hi = self.config["target_speed"]
         gap, lead_speed = leader
-        safe = max(lead_speed + (gap - FOLLOW_GAP) / FOLLOW_TIME, 0.0) if gap < SENSOR_RANGE else math.inf
+        moving = gap < SENSOR_RANGE and lead_speed > STOPPED_SPEED  # waiting behind an obstacle earns nothing
+        safe = max(lead_speed + (gap - FOLLOW_GAP) / FOLLOW_TIME, 0.0) if moving else math.inf
         lo, hi = min(lo, safe), min(hi, safe)
         v = ego.speed * math.cos(ego.heading)
         if v < lo:
