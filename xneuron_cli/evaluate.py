@@ -369,7 +369,8 @@ def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, 
         f"{r.seed}; {suite.repeats} intervention moments per episode. Each method's top {suite.top} candidates per behaviour "
         f"are fine-tuned alone (at most {e.max_iterations} closed-loop evaluations, tolerance {e.tolerance}) on the same "
         f"{e.episodes} recorded episodes, edited from step {e.start} for {e.duration} steps, and judged by the "
-        "behaviour's success criteria. Success rate: the share of candidates that evoke the behaviour"
+        "behaviour's success criteria. Success rate: the share of candidates that evoke the behaviour (a K-neuron row "
+        "has one candidate, the set locate fits)"
         + (" (the paper's figure in parentheses)." if suite.paper else "."),
         "",
         "| method | " + " | ".join(names) + " | mean iterations |",

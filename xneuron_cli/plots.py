@@ -208,7 +208,7 @@ def edit_plot(store: Store, step: str, path: str | Path) -> Path:
 
 def locating_plot(methods: list[str], behaviours: list[str], table: dict, path: str | Path) -> Path:
     """Grouped bars: each method's locating success rate per behaviour (``xneuron evaluate``)."""
-    fig, ax = plt.subplots(figsize=(1.6 + 1.5 * len(behaviours), 3.4))
+    fig, ax = plt.subplots(figsize=(1.6 + 1.5 * len(behaviours), 3.4 + 0.22 * ((len(methods) + 3) // 4)))
     width = 0.8 / len(methods)
     x = np.arange(len(behaviours))
     for k, method in enumerate(methods):
@@ -217,7 +217,7 @@ def locating_plot(methods: list[str], behaviours: list[str], table: dict, path: 
     ax.set_xticks(x, behaviours)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("locating success rate")
-    ax.legend(fontsize=7, ncol=min(len(methods), 3), loc="lower right")
+    ax.legend(fontsize=7, ncol=min(len(methods), 4), loc="upper center", bbox_to_anchor=(0.5, -0.1), frameon=False)
     fig.tight_layout()
     return _save(fig, Path(path))
 
