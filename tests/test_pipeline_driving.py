@@ -12,9 +12,10 @@ from conftest import TARGETS
 from xneuron_cli.config import load_target
 from xneuron_cli.edit import edit
 from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import intervene
+from xneuron_cli.intervene import branch, branches, intervene
 from xneuron_cli.locate import locate
-from xneuron_cli.rollout import rollout
+from xneuron_cli.rollout import rollout, run_episode
+from xneuron_cli.session import open_pair, replay
 from xneuron_cli.store import Store
 
 
@@ -63,3 +64,16 @@ def test_accelerate_and_decelerate(drive):
         result, _ = edit(drive, load_target(TARGETS / f"{name}.yaml"))
         assert sign * result["achieved_change"]["acceleration"] > 0.5
         assert abs(result["achieved_change"]["yaw_rate"]) < 0.05
+
+
+def test_lockstep_equals_one_branch_at_a_time_on_highway_env():
+    """Lockstep copies of the env (restored by unpickling) give the one-branch attributes bit for bit."""
+    env, pol = open_pair("metadrive-like", {"density": 2}, "metadrive-like")
+    rec = run_episode(env, pol, 5, 30)
+    snap = replay(env, 5, rec["actions"], rec["observations"], 20, {20})[20]
+    offsets = np.zeros((32, pol.n_neurons), np.float32)
+    offsets[np.arange(32), np.arange(32) * 8] = 10 * float(np.nanmean(np.abs(rec["activations"])))
+    got = branches(env, pol, snap, offsets, 3)
+    for row, offset in enumerate(offsets):
+        np.testing.assert_array_equal(got[row], branch(env, pol, snap, offset, 3, every_step=False)[0])
+    assert np.abs(got - rec["attributes"][20:23]).max() > 0  # the interventions did something

@@ -17,11 +17,11 @@ from helpers import cli, wait_until_done
 from xneuron_cli.edit import edit
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import intervene
+from xneuron_cli.intervene import branch, branches, intervene, intervene_moment
 from xneuron_cli.locate import locate
 from xneuron_cli.config import Target
-from xneuron_cli.rollout import rollout
-from xneuron_cli.session import open_from_store
+from xneuron_cli.rollout import episode_seed, rollout, run_episode
+from xneuron_cli.session import open_from_store, open_pair, replay
 from xneuron_cli.store import Store
 
 WALKER = "gym:Walker2d-v5"
@@ -243,3 +243,41 @@ def test_a_located_set_is_edited_together(walker_store):
     magnitude = walker_store.group("intervene").attrs["magnitude"]
     want = {m["neuron"]: result["value"] * magnitude * m["coefficient"] for m in members}
     assert result["edits"] == pytest.approx(want)
+
+
+def recorded(env_spec: str, kwargs: dict, policy: str, seed: int, steps: int):
+    """One recorded episode as ``intervene_moment`` reads a rollout group (episode 0)."""
+    env, pol = open_pair(env_spec, kwargs, policy)
+    rec = run_episode(env, pol, seed, steps)
+    keys = ("actions", "observations", "attributes")
+    return env, pol, {"episode_seeds": [seed], **{k: rec[k][None] for k in keys}}, rec
+
+
+def test_lockstep_equals_one_branch_at_a_time_on_ant_with_contact_forces(ant_npz):
+    """Ant-v4's observation reads cfrc_ext (mj_rnePostConstraint): step 2's action depends on it."""
+    env, pol, roll, rec = recorded("gym:Ant-v4", ANT_KWARGS, str(ant_npz), 11, 30)
+    magnitude = 10 * float(np.nanmean(np.abs(rec["activations"])))
+    together = intervene_moment(env, pol, roll, 0, 20, magnitude, 1, lockstep=True)
+    alone = intervene_moment(env, pol, roll, 0, 20, magnitude, 1, lockstep=False)
+    assert np.abs(alone).max() > 0  # the interventions did something
+    np.testing.assert_array_equal(together, alone)
+
+
+def test_lockstep_branches_that_end_hold_and_do_not_depend_on_threads(monkeypatch):
+    """The bundled walker falls at step 205 of this episode: branches from 201 end inside the window."""
+    env, pol, roll, rec = recorded(WALKER, {}, "walker2d-forward", episode_seed(0, 1), 210)
+    assert rec["length"] == 206
+    snap = replay(env, roll["episode_seeds"][0], rec["actions"], rec["observations"], 201, {201})[201]
+    offsets = np.zeros((24, pol.n_neurons), np.float32)
+    offsets[np.arange(1, 24), np.arange(1, 24) * 21] = np.linspace(-20, 20, 23)
+    got = branches(env, pol, snap, offsets, 8)
+    ended = 0
+    for row, offset in enumerate(offsets):
+        want, was_ended = branch(env, pol, snap, offset, 8, every_step=False)
+        np.testing.assert_array_equal(got[row], want)
+        ended += was_ended
+    assert ended >= 1 and np.array_equal(got[0, 4:], np.repeat(got[0, 4:5], 4, axis=0))  # row 0 is the recording
+    for threads in ("1", "3"):
+        monkeypatch.setenv("XNEURON_THREADS", threads)
+        other, pol_other = open_pair(WALKER, {}, "walker2d-forward")
+        np.testing.assert_array_equal(branches(other, pol_other, snap, offsets, 8), got)

@@ -126,3 +126,20 @@ def test_overwrite_replaces_the_activation_and_nan_keeps_it(walker_npz):
     assert not np.allclose(edited[256:], plain[256:]) and not np.allclose(a0, a1)
     a2, _ = policy.act(obs, overwrite=np.full(512, np.nan))
     np.testing.assert_array_equal(a2, a0)
+
+
+@pytest.mark.parametrize("spec", ["metadrive-like", "halfcheetah-forward", "walker"])
+def test_by_row_batch_gives_every_row_its_batch1_result_bit_for_bit(spec, walker_npz):
+    """Lockstep branching rests on this; a plain batched forward differs in the last bits (checked too)."""
+    low, high = (-np.ones(2), np.ones(2)) if spec == "metadrive-like" else (-np.ones(6), np.ones(6))
+    policy = load_policy(str(walker_npz) if spec == "walker" else spec, low, high)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(96, policy.obs_size)).astype(np.float32)
+    offset = np.zeros((96, policy.n_neurons), np.float32)
+    offset[np.arange(96), np.arange(96)] = 3.0
+    rows = [policy.act(o, off) for o, off in zip(obs, offset)]
+    actions, activations = policy.act(obs, offset, by_row=True)
+    np.testing.assert_array_equal(actions, np.stack([a for a, _ in rows]))
+    np.testing.assert_array_equal(activations, np.stack([h for _, h in rows]))
+    plain, _ = policy.act(obs, offset)
+    assert np.abs(plain - actions).max() < 1e-4  # the same forward, up to rounding

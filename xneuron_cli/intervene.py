@@ -3,8 +3,16 @@
 For each episode s, R moments t0 are drawn (seeded). At each t0 the simulator's exact state is restored
 and, for each neuron n, the intervention i is added to h_n at t0 only; the env then runs on with the
 unedited policy and ``delta[s, r, n, m] = sum_{t=t0}^{t0+w} (â_{n,m}^t - a_m^t)`` is recorded against the
-rollout's own attributes. A zero intervention therefore gives exactly zero. Episodes are the unit of work:
-each writes its own chunk and is marked done after it, so an interrupted run resumes where it stopped.
+rollout's own attributes. A zero intervention therefore gives exactly zero on the one-branch path.
+(episode, moment) pairs are the unit of work: each writes its own chunk and is marked done after it, so an
+interrupted run resumes where it stopped.
+
+On envs that support it (MuJoCo, metadrive-like) the N branches of a moment run in lockstep: one batched
+policy forward per step for all of them, the simulator stepping them together. The forward runs ``by_row``
+(each row what a batch-1 call gives: a plain batched matmul rounds differently in the last bits, which a
+branch's contacts can amplify far beyond any useful tolerance), so lockstep gives the same ``delta`` as the
+one-branch path bit for bit, and a zero intervention gives exactly zero on both. ``lockstep=False`` keeps
+the one-branch path.
 """
 
 from __future__ import annotations
@@ -60,12 +68,42 @@ def branch(
     return out, False
 
 
-def intervene_moment(env: Env, policy: Policy, rollout, s: int, t0: int, magnitude: float, window: int) -> np.ndarray:
+def branches(env: Env, policy: Policy, snapshot: tuple, offsets: np.ndarray, steps: int) -> np.ndarray:
+    """``branch(..., every_step=False)`` for every row of ``offsets`` at once: the attributes ``(B, steps, M)``.
+
+    All branches step together: one policy forward for the live ones per step, ``env.step_many`` for the
+    physics. A branch whose env ended holds its last attributes, as in ``branch``. Each branch's result is
+    bit for bit what ``branch`` gives for it alone.
+    """
+    state, obs = snapshot
+    count = len(offsets)
+    env.restore_many(state, count)
+    observations = np.repeat(obs[None], count, axis=0)
+    out = np.empty((count, steps, len(env.attribute_names)))
+    live = np.arange(count)
+    for k in range(steps):
+        actions, _ = policy.act(observations[live], offsets[live] if k == 0 else None, by_row=True)
+        observations[live], done, out[live, k] = env.step_many(live, actions)
+        ended = live[done]
+        out[ended, k + 1 :] = out[ended, k : k + 1]
+        live = live[~done]
+        if not live.size:
+            break
+    return out
+
+
+def intervene_moment(
+    env: Env, policy: Policy, rollout, s: int, t0: int, magnitude: float, window: int, lockstep: bool = True
+) -> np.ndarray:
     """``delta[s, r]`` for one moment: the ``(N, M)`` window sums of attribute deviations, one branch per neuron."""
     seed = int(rollout["episode_seeds"][s])
     snapshot = replay(env, seed, rollout["actions"][s], rollout["observations"][s], t0, {t0})[t0]
     baseline = rollout["attributes"][s, t0 : t0 + window + 1]
     n = policy.n_neurons
+    if lockstep and env.lockstep:
+        offsets = np.zeros((n, n), np.float32)
+        np.fill_diagonal(offsets, magnitude)
+        return (branches(env, policy, snapshot, offsets, window + 1) - baseline).sum(axis=1)
     delta = np.empty((n, len(env.attribute_names)))
     offset = np.zeros(n, np.float32)
     for j in range(n):
@@ -87,7 +125,8 @@ def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
     t0 = int(draw_moments(config["seed"], s, length, window, repeats)[r])
     made = rollout.attrs["config"]
     env, pol = open_cached(made["env"], made["env_kwargs"], group.attrs["policy_path"], made["policy_fingerprint"])
-    group["delta"][s, r] = intervene_moment(env, pol, rollout, s, t0, group.attrs["magnitude"], window)
+    lockstep = group.attrs.get("lockstep", True)  # either way the same delta, bit for bit
+    group["delta"][s, r] = intervene_moment(env, pol, rollout, s, t0, group.attrs["magnitude"], window, lockstep)
     group["t0"][s, r] = t0
     Store.sync(group["delta"], (s, r))
     Store.sync(group["t0"], (s, r))
@@ -107,11 +146,14 @@ def intervene(
     workers: int = 1,
     scheduler: str | None = None,
     normalize: str = "none",
+    lockstep: bool = True,
 ) -> str:
     """Fill ``store/intervene``. Returns ``"cached"``, ``"resumed"`` or ``"new"``.
 
     The work units are (episode, moment) pairs, run here, in ``workers`` local processes or on a Dask
     ``scheduler``; each writes its own chunks, so the arrays are the same bit for bit wherever they ran.
+    ``lockstep=False`` runs one branch at a time. It is recorded in the group's attributes, not its config:
+    both paths give the same deltas bit for bit, so a rerun with the other setting is a cache hit.
     """
     config = validated(InterveneConfig, magnitude=magnitude, window=window, repeats=repeats, seed=seed, normalize=normalize)
     rollout = store.group("rollout")
@@ -130,6 +172,8 @@ def intervene(
             return status
         resolved = magnitude if magnitude is not None else DEFAULT_MAGNITUDE_FACTOR * rollout.attrs["mean_abs_activation"]
         # units open the policy from here: the rollout's own path, or the --policy given for a moved file
+        if status == "new":
+            group.attrs["lockstep"] = bool(lockstep)
         group.attrs.update({"magnitude": float(resolved), "policy_path": pol.source})
         s_count, n, m = len(lengths), pol.n_neurons, len(rollout.attrs["attribute_names"])
         store.array(group, "delta", (s_count, repeats, n, m), (1, 1, n, m), "float64", np.nan)

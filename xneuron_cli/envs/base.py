@@ -49,6 +49,21 @@ class Env:
     def restore(self, state: Any) -> None:
         raise NotImplementedError
 
+    #: Whether ``restore_many``/``step_many`` are implemented: ``intervene`` then runs the branches that
+    #: share a moment in lockstep, with one batched policy forward per step.
+    lockstep = False
+
+    def restore_many(self, state: Any, count: int) -> None:
+        """Set ``count`` branches (kept by the env, reused across calls) to ``state``."""
+        raise NotImplementedError
+
+    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step branches ``rows`` with ``actions`` (one row each): observations, ``done`` and attributes, one row each.
+
+        Each row is what ``step`` then ``attributes`` would give for that branch alone.
+        """
+        raise NotImplementedError
+
     def close(self) -> None:
         self.env.close()
 

@@ -727,8 +727,9 @@ class MetaDriveLikeEnv(AbstractEnv):
         """Deep copy of everything that evolves, RNG included; restorable any number of times."""
         return copy.deepcopy(self._state_parts())
 
-    def set_state(self, state: dict[str, Any]) -> None:
-        parts = copy.deepcopy(state)
+    def set_state(self, state: dict[str, Any], owned: bool = False) -> None:
+        """Restore ``state``; ``owned``: the caller hands it over (a fresh copy nobody else holds), so it is not copied."""
+        parts = state if owned else copy.deepcopy(state)
         self.road, self.controlled_vehicles = parts["road"], parts["controlled"]
         self._np_random = parts["rng"]
         self._ep, self._uid, self._dormant = parts["ep"], parts["uid"], parts["dormant"]

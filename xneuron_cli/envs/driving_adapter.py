@@ -1,7 +1,15 @@
-"""The ``metadrive-like`` env (see :mod:`xneuron_cli.envs.driving`) as an xneuron :class:`Env`."""
+"""The ``metadrive-like`` env (see :mod:`xneuron_cli.envs.driving`) as an xneuron :class:`Env`.
+
+Lockstep branches are deep copies of the env, made once per process and reused, each restored from the
+snapshot (one unpickled copy of it each) and stepped in turn in this process: the simulator is pure Python, so
+threads would not run it in parallel, and ``intervene --workers`` already spreads moments over processes.
+What lockstep saves here is the policy: one batched forward per step instead of one per branch.
+"""
 
 from __future__ import annotations
 
+import copy
+import pickle
 from typing import Any
 
 import numpy as np
@@ -10,12 +18,15 @@ from xneuron_cli.envs.base import Env
 
 
 class DrivingEnv(Env):
+    lockstep = True
+
     def __init__(self, gym_env: Any, name: str) -> None:
         from xneuron_cli.envs.driving import ATTRIBUTES
 
         super().__init__(gym_env, name)
         self.attribute_names = [n for n, _ in ATTRIBUTES]
         self.attribute_units = [u for _, u in ATTRIBUTES]
+        self._copies: list[Any] = []
 
     def attributes(self) -> np.ndarray:
         return np.asarray(self.env.attributes(), np.float64)
@@ -25,3 +36,20 @@ class DrivingEnv(Env):
 
     def restore(self, state: Any) -> None:
         self.env.set_state(state)
+
+    def restore_many(self, state: Any, count: int) -> None:
+        while len(self._copies) < count:
+            self._copies.append(copy.deepcopy(self.env))
+        frozen = pickle.dumps(state, pickle.HIGHEST_PROTOCOL)  # unpickling is a faster deep copy than deepcopy
+        for env in self._copies[:count]:
+            env.set_state(pickle.loads(frozen), owned=True)
+
+    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        obs = np.empty((len(rows), self.observation_size), np.float32)
+        done = np.zeros(len(rows), bool)
+        attributes = np.empty((len(rows), len(self.attribute_names)))
+        for i, row in enumerate(rows):
+            env = self._copies[row]
+            o, _, terminated, truncated, _ = env.step(actions[i])
+            obs[i], done[i], attributes[i] = np.asarray(o, np.float32).ravel(), terminated or truncated, env.attributes()
+        return obs, done, attributes

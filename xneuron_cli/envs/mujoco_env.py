@@ -6,10 +6,19 @@ actuated joint (``qpos.<joint>``). The root body is the body of the model's firs
 
 State: MuJoCo's ``mjSTATE_INTEGRATION`` (time, qpos, qvel, act, warm-start, controls, applied forces, ...),
 which makes a restored branch continue bit for bit as the original did.
+
+Lockstep branches (``restore_many``/``step_many``): one ``MjData`` per branch, kept for the life of the
+process, stepped by a few threads. Each branch is stepped by gymnasium's own ``step`` (on a shallow copy of
+the env whose ``data`` is the branch's), so observations and termination are the env's by construction;
+``mj_step`` and the attribute kinematics release the GIL, so the threads run the physics in parallel.
+Every branch only touches its own ``MjData``: the result does not depend on the number of threads.
 """
 
 from __future__ import annotations
 
+import copy
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import mujoco
@@ -20,12 +29,27 @@ from xneuron_cli.envs.base import Env
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
-def roll_pitch(quat: np.ndarray) -> tuple[float, float]:
-    """Roll (about x) and pitch (about y) of a unit quaternion (w, x, y, z), ZYX convention."""
-    w, x, y, z = quat
+def roll_pitch(quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Roll (about x) and pitch (about y) of unit quaternions (w, x, y, z) ``(..., 4)``, ZYX convention."""
+    w, x, y, z = np.moveaxis(quat, -1, 0)
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    return float(roll), float(pitch)
+    return roll, pitch
+
+
+def lockstep_threads() -> int:
+    """Threads that step lockstep branches: ``XNEURON_THREADS``, else the cores this process may use."""
+    return int(os.environ.get("XNEURON_THREADS", len(os.sched_getaffinity(0))))
+
+
+class _Kinematics:
+    """The raw per-branch quantities the attributes are made of, one row per branch (filled by any thread)."""
+
+    def __init__(self, count: int, joints: int) -> None:
+        self.velocity = np.zeros((count, 6))
+        self.quat = np.zeros((count, 4))
+        self.height = np.zeros(count)
+        self.qpos = np.zeros((count, joints))
 
 
 class MujocoEnv(Env):
@@ -43,8 +67,13 @@ class MujocoEnv(Env):
             "m/s", "m/s", "m/s", "rad/s", "rad/s", "rad/s", "m", "rad", "rad",
             *[units[int(self.model.jnt_type[j])] for j in self.joints],
         ]  # fmt: skip
-        self._velocity = np.zeros(6)
+        self._qpos_adr = np.array([self.model.jnt_qposadr[j] for j in self.joints], np.int64)
+        self._one = _Kinematics(1, len(self.joints))
         self._state = np.empty(mujoco.mj_stateSize(self.model, STATE))
+        self._datas: list[mujoco.MjData] = []
+        self._threads = lockstep_threads()
+        self._views = [copy.copy(gym_env) for _ in range(self._threads)]  # per-thread env, its data swapped per branch
+        self._pool: ThreadPoolExecutor | None = None
 
     def _actuated_joints(self) -> list[int]:
         """Hinge and slide joints driven by an actuator, in actuator order, each once."""
@@ -57,17 +86,28 @@ class MujocoEnv(Env):
         return joints
 
     def attributes(self) -> np.ndarray:
-        m, d = self.model, self.data
+        self._measure(self.data, self._one, 0)
+        return self._assemble(self._one)[0]
+
+    def _measure(self, d: mujoco.MjData, out: _Kinematics, row: int) -> None:
+        """Fill ``out[row]`` from ``d`` after a step (MuJoCo calls, which release the GIL)."""
+        m = self.model
         # Positions and velocities of bodies are derived quantities, stale after mj_step: refresh them.
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
         # XBODY is the body's own frame; BODY would be its principal-inertia frame, which MuJoCo rotates for
         # bodies such as HalfCheetah's torso (a capsule along x), making vel_x read 0 while it runs.
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, self.root, self._velocity, 1)
-        roll, pitch = roll_pitch(d.xquat[self.root])
-        qpos = [d.qpos[m.jnt_qposadr[j]] for j in self.joints]
-        return np.array([*self._velocity[3:], *self._velocity[:3], d.xpos[self.root][2], roll, pitch, *qpos])
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, self.root, out.velocity[row], 1)
+        out.quat[row] = d.xquat[self.root]
+        out.height[row] = d.xpos[self.root, 2]
+        out.qpos[row] = d.qpos[self._qpos_adr]
+
+    @staticmethod
+    def _assemble(k: _Kinematics) -> np.ndarray:
+        """The attributes ``(B, M)`` of every row at once (the same formula for one env and for B branches)."""
+        roll, pitch = roll_pitch(k.quat)
+        return np.column_stack([k.velocity[:, 3:], k.velocity[:, :3], k.height, roll, pitch, k.qpos])
 
     def snapshot(self) -> np.ndarray:
         mujoco.mj_getState(self.model, self.data, self._state, STATE)
@@ -75,3 +115,35 @@ class MujocoEnv(Env):
 
     def restore(self, state: np.ndarray) -> None:
         mujoco.mj_setState(self.model, self.data, state, STATE)
+
+    # -- lockstep branches ---------------------------------------------------------------------------------
+
+    lockstep = True
+
+    def restore_many(self, state: np.ndarray, count: int) -> None:
+        while len(self._datas) < count:
+            self._datas.append(mujoco.MjData(self.model))
+        for d in self._datas[:count]:
+            mujoco.mj_setState(self.model, d, state, STATE)
+
+    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = len(rows)
+        obs = np.empty((n, self.observation_size), np.float32)
+        done = np.zeros(n, bool)
+        kin = _Kinematics(n, len(self.joints))
+        parts = np.array_split(np.arange(n), min(self._threads, n))
+        work = [(self._views[t], part) for t, part in enumerate(parts)]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self._threads)
+        list(self._pool.map(lambda w: self._advance(*w, rows, actions, obs, done, kin), work))
+        return obs, done, self._assemble(kin)
+
+    def _advance(self, view: Any, part: np.ndarray, rows, actions, obs, done, kin: _Kinematics) -> None:
+        """Step branches ``rows[part]`` with gymnasium's own ``step`` on ``view``, then measure them."""
+        for i in part:
+            d = self._datas[rows[i]]
+            view.data = d
+            o, _, terminated, truncated, _ = view.step(actions[i])
+            obs[i] = np.asarray(o, np.float32).ravel()
+            done[i] = terminated or truncated
+            self._measure(d, kin, i)

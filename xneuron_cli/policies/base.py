@@ -48,6 +48,7 @@ class Policy:
         kind: str,
         source: str,
         fingerprint: str,
+        linears: tuple[nn.Module, ...] | list[nn.Module] = (),
     ) -> None:
         # xneuron's forwards are batch-1 MLP calls: intra-op threads cost far more than they give (measured
         # 4.1 ms vs 0.12 ms per call on 2 busy cores). XNEURON_TORCH_THREADS overrides.
@@ -60,8 +61,11 @@ class Policy:
         self._overwrite: torch.Tensor | None = None
         self._captured: list[torch.Tensor | None] = [None] * len(activations)
         self._bounds: list[tuple[int, int]] = []
+        self._by_row = False
         for layer, module in enumerate(activations):
             module.register_forward_hook(self._make_hook(layer))
+        for module in linears:
+            self._row_by_row(module)
         with torch.inference_mode():
             self._forward(torch.zeros(1, obs_size))
         sizes = [int(h.shape[-1]) for h in self._captured]  # type: ignore[union-attr]
@@ -85,23 +89,55 @@ class Policy:
 
         return hook
 
+    def _row_by_row(self, linear: nn.Module) -> None:
+        """Let ``linear`` compute each row of a batch as a batch-1 call would while ``act(..., by_row=True)`` runs.
+
+        A batched matmul rounds differently from a batch-1 one in the last bits of float32 (another BLAS
+        kernel), and a branch's physics can amplify that. ``baddbmm`` over (1, K) rows is fast and usually
+        the batch-1 kernel; whether it is, is checked once per batch size against a loop of batch-1 calls,
+        and the loop is used where it is not.
+        """
+        plain, same = linear.forward, {}  # same: batch size -> whether baddbmm gives the batch-1 rows
+
+        def rows(x: torch.Tensor) -> torch.Tensor:
+            return torch.cat([plain(row) for row in x.split(1)])
+
+        def batched(x: torch.Tensor) -> torch.Tensor:
+            weight = linear.weight.t().expand(len(x), *linear.weight.t().shape)
+            if linear.bias is None:
+                return torch.bmm(x[:, None, :], weight)[:, 0]
+            return torch.baddbmm(linear.bias.expand(len(x), 1, -1), x[:, None, :], weight)[:, 0]
+
+        def forward(x: torch.Tensor) -> torch.Tensor:
+            if not self._by_row or x.dim() != 2 or len(x) == 1:
+                return plain(x)
+            if len(x) not in same:
+                same[len(x)] = torch.equal(batched(x), rows(x))
+            return batched(x) if same[len(x)] else rows(x)
+
+        linear.forward = forward
+
     def act(
-        self, obs: np.ndarray, offset: np.ndarray | None = None, overwrite: np.ndarray | None = None
+        self, obs: np.ndarray, offset: np.ndarray | None = None, overwrite: np.ndarray | None = None, by_row: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:
         """Actions and (possibly edited) activations for an observation batch ``(B, obs)`` or one ``(obs,)``.
 
         ``offset`` ``(B, N)`` or ``(N,)`` is added to the activations, each row its own (X-neuron's edit);
         ``overwrite`` replaces them where it is not NaN (Policy Dissection's edit). ``None`` changes nothing.
+        ``by_row`` does the Linear layers' matmuls one row at a time: slower, and each row is then what a
+        batch-1 call gives, bit for bit (the rest of the forward is elementwise).
         """
         single = np.ndim(obs) == 1
         x = torch.as_tensor(np.atleast_2d(obs), dtype=torch.float32)
         as_rows = lambda v: None if v is None else torch.as_tensor(np.atleast_2d(v), dtype=torch.float32)  # noqa: E731
         self._offset, self._overwrite = as_rows(offset), as_rows(overwrite)
+        self._by_row = by_row
         try:
             with torch.inference_mode():
                 raw = self._forward(x)
         finally:
             self._offset = self._overwrite = None
+            self._by_row = False
         actions = self._postprocess(raw.numpy().astype(np.float32))
         acts = torch.cat(self._captured, dim=1).numpy()  # type: ignore[arg-type]
         return (actions[0], acts[0]) if single else (actions, acts)

@@ -57,7 +57,12 @@ def load_sb3(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         kind=f"sb3:{policy_cls.__name__}",
         source=str(path),
         fingerprint=file_fingerprint(path),
+        linears=_linears(modules),
     )
+
+
+def _linears(modules: list[nn.Module]) -> list[nn.Module]:
+    return [m for m in modules if isinstance(m, nn.Linear)]
 
 
 #: State-dict keys the deterministic actor never reads; an actor-only zip (``xneuron train``) omits them.
@@ -115,6 +120,7 @@ def load_rllib_npz(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         kind="rllib-npz",
         source=str(path),
         fingerprint=file_fingerprint(path),
+        linears=_linears(list(net)),
     )
 
 
@@ -159,4 +165,5 @@ def load_torchscript(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         kind="torchscript",
         source=str(path),
         fingerprint=file_fingerprint(path),
+        linears=_linears(layers),
     )
