@@ -1,15 +1,19 @@
-"""How fast `intervene` branches, against MuJoCo's own limit and the paper's re-run protocol.
+"""How fast `intervene` branches, against the simulator's own limit and the paper's re-run protocol.
 
     python benchmarks/bench_intervene.py --json            # gym:Ant-v4, pd_sac_ant.npz, S=4 T=200 R=4 w=1
     python benchmarks/bench_intervene.py --memory --json   # also S=20, T=1000: peak RSS of rollout + intervene
+    python benchmarks/bench_intervene.py --env metadrive-like --json   # the bundled driving policy
 
 Figures:
-- limit_steps_per_s: physics only, `mujoco.rollout` of the same model from the recorded states with zero
-  controls, the env's frame skip per env step, one thread per core.
+- limit_steps_per_s: for MuJoCo, physics only: `mujoco.rollout` of the same model from the recorded states
+  with zero controls, the env's frame skip per env step, one thread per core; measured just before and just
+  after `intervene` and averaged (the machine's load drifts). For metadrive-like (pure Python, one core per
+  process): one env's own step rate (`env.step` with recorded actions, no policy) times the worker processes.
 - xneuron_steps_per_s: branch env-steps (S R N (w+1)) per second of wall time in `intervene`.
 - naive_s_per_intervention: the paper's protocol, rerunning the episode from reset to t0 + w with one env and
   a batch-1 policy for each intervention, timed on a subset of neurons.
-- ratio_to_limit, speedup_vs_naive, xneuron_s_per_intervention, and peak RSS of this process and its children.
+- ratio_to_limit, speedup_vs_naive, xneuron_s_per_intervention, peak RSS of this process and its children,
+  and the load average when the run started and ended.
 """
 
 from __future__ import annotations
@@ -33,7 +37,8 @@ from xneuron_cli.store import Store
 
 ROOT = Path(__file__).resolve().parents[1]
 ANT = ROOT.parent / "shared" / "external-policies" / "pd_sac_ant.npz"
-ENV, KWARGS = "gym:Ant-v4", {"use_contact_forces": True}
+#: env -> (policy, env kwargs)
+SETUPS = {"gym:Ant-v4": (str(ANT), {"use_contact_forces": True}), "metadrive-like": ("metadrive-like", {})}
 
 
 def physics_limit(store: Store, steps_per_rollout: int = 20) -> float:
@@ -58,6 +63,27 @@ def physics_limit(store: Store, steps_per_rollout: int = 20) -> float:
     start = time.perf_counter()
     mj_rollout.rollout(model, datas, initial, control)
     return len(initial) * steps_per_rollout / (time.perf_counter() - start)
+
+
+def single_env_rate(store: Store) -> float:
+    """Env-steps per second of one env in this process, replaying the recorded actions (no policy)."""
+    env, _ = open_from_store(store)
+    roll = store.group("rollout")
+    seeds, lengths, actions = roll["episode_seeds"][:], roll["length"][:], roll["actions"][:]  # no zarr reads in the loop
+    count, start = 0, time.perf_counter()
+    for s in range(len(seeds)):
+        env.reset(int(seeds[s]))
+        for t in range(int(lengths[s])):
+            env.step(actions[s, t])
+            env.attributes()
+            count += 1
+    return count / (time.perf_counter() - start)
+
+
+def limit(store: Store, workers: int) -> float:
+    if store.group("rollout").attrs["config"]["env"].startswith("gym:"):
+        return physics_limit(store)
+    return single_env_rate(store) * workers
 
 
 def naive_seconds(store: Store, neurons: int) -> float:
@@ -89,54 +115,74 @@ def peak_rss_mb() -> dict[str, float]:
     }
 
 
-def bench(episodes: int, steps: int, repeats: int, window: int, workers: int, naive_neurons: int) -> dict:
+def load() -> str:
+    return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def bench(env: str, episodes: int, steps: int, repeats: int, window: int, workers: int, naive_neurons: int) -> dict:
+    policy, kwargs = SETUPS[env]
+    load_start = load()
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(Path(tmp) / "bench")
         t = time.perf_counter()
-        rollout(store, ENV, str(ANT), episodes, steps, seed=0, env_kwargs=KWARGS, workers=workers)
+        rollout(store, env, policy, episodes, steps, seed=0, env_kwargs=kwargs, workers=workers)
         rollout_s = time.perf_counter() - t
+        before = limit(store, workers)
         t = time.perf_counter()
         intervene(store, window=window, repeats=repeats, workers=workers)
         wall = time.perf_counter() - t
+        after = limit(store, workers)
         n = store.group("rollout")["activations"].shape[2]
-        interventions = episodes * repeats * n
+        interventions = int(store.group("intervene").attrs["episodes_used"]) * repeats * n
         xneuron_sps = interventions * (window + 1) / wall
-        limit = physics_limit(store)
         naive = naive_seconds(store, naive_neurons)
         per = wall / interventions
+        rate = (before + after) / 2
         return {
-            "env": ENV, "policy": ANT.name, "neurons": n, "S": episodes, "T": steps, "R": repeats, "w": window,
+            "env": env, "policy": Path(policy).name, "neurons": n, "S": episodes, "T": steps, "R": repeats, "w": window,
             "workers": workers, "rollout_s": rollout_s, "intervene_s": wall,
-            "limit_steps_per_s": limit, "xneuron_steps_per_s": xneuron_sps,
+            "limit_steps_per_s": rate, "limit_before_after": [before, after], "xneuron_steps_per_s": xneuron_sps,
             "naive_s_per_intervention": naive, "xneuron_s_per_intervention": per,
-            "ratio_to_limit": xneuron_sps / limit, "speedup_vs_naive": naive / per,
-            "peak_rss_mb": peak_rss_mb(),
+            "ratio_to_limit": xneuron_sps / rate, "speedup_vs_naive": naive / per,
+            "peak_rss_mb": peak_rss_mb(), "load_start": load_start, "load_end": load(),
         }  # fmt: skip
 
 
 def memory(workers: int) -> dict:
-    """Peak RSS of rollout + intervene at S=20, T=1000 (streamed to the store one unit at a time)."""
+    """Peak RSS of rollout + intervene at S=20, T=1000 on Ant (streamed to the store one unit at a time).
+
+    Run it in a fresh process (``--memory-only``): ``ru_maxrss`` is a high-water mark, so anything measured
+    before in the same process would count.
+    """
+    policy, kwargs = SETUPS["gym:Ant-v4"]
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(Path(tmp) / "mem")
-        rollout(store, ENV, str(ANT), 20, 1000, seed=0, env_kwargs=KWARGS, workers=workers)
+        t = time.perf_counter()
+        rollout(store, "gym:Ant-v4", policy, 20, 1000, seed=0, env_kwargs=kwargs, workers=workers)
         intervene(store, window=1, repeats=1, workers=workers)
-        return {"S": 20, "T": 1000, "R": 1, "w": 1, "workers": workers, "peak_rss_mb": peak_rss_mb()}
+        return {"S": 20, "T": 1000, "R": 1, "w": 1, "workers": workers, "seconds": time.perf_counter() - t,
+                "peak_rss_mb": peak_rss_mb(), "load_end": load()}  # fmt: skip
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true")
-    parser.add_argument("--memory", action="store_true", help="also measure S=20, T=1000")
+    parser.add_argument("--env", choices=sorted(SETUPS), default="gym:Ant-v4")
+    parser.add_argument("--memory", action="store_true", help="also measure S=20, T=1000 on Ant")
+    parser.add_argument("--memory-only", action="store_true", help="only the S=20, T=1000 measurement")
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=4)
     parser.add_argument("--window", type=int, default=1)
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--workers", type=int, default=1, help="intervene's own lockstep threads use all cores already")
     parser.add_argument("--naive-neurons", type=int, default=4)
     args = parser.parse_args()
-    result = bench(args.episodes, args.steps, args.repeats, args.window, args.workers, args.naive_neurons)
-    if args.memory:
-        result["memory"] = memory(args.workers)
+    if args.memory_only:
+        result = {"memory": memory(args.workers)}
+    else:
+        result = bench(args.env, args.episodes, args.steps, args.repeats, args.window, args.workers, args.naive_neurons)
+        if args.memory:
+            result["memory"] = memory(args.workers)
     print(json.dumps(result, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
 
 

@@ -17,6 +17,8 @@ the one-branch path.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from xneuron_cli.config import InterveneConfig, validated
@@ -92,12 +94,28 @@ def branches(env: Env, policy: Policy, snapshot: tuple, offsets: np.ndarray, ste
     return out
 
 
+#: Per process: the latest moment snapshot of each (store, rollout config, episode), so the next (later)
+#: moment of that episode replays from it rather than from reset (moments are sorted and run in order).
+_LATEST: dict[tuple, tuple[int, tuple]] = {}
+
+
+def moment_snapshot(env: Env, rollout, s: int, t0: int, key: tuple | None = None) -> tuple:
+    """``(state, obs)`` at step ``t0`` of episode ``s``, replayed from ``key``'s latest earlier snapshot if any."""
+    seed = int(rollout["episode_seeds"][s])
+    start = _LATEST.get(key) if key else None
+    if start is not None and start[0] > t0:
+        start = None
+    snapshot = replay(env, seed, rollout["actions"][s], rollout["observations"][s], t0, {t0}, start)[t0]
+    if key:
+        _LATEST[key] = (t0, snapshot)
+    return snapshot
+
+
 def intervene_moment(
-    env: Env, policy: Policy, rollout, s: int, t0: int, magnitude: float, window: int, lockstep: bool = True
+    env: Env, policy: Policy, rollout, s: int, t0: int, magnitude: float, window: int, lockstep: bool = True, key: tuple | None = None
 ) -> np.ndarray:
     """``delta[s, r]`` for one moment: the ``(N, M)`` window sums of attribute deviations, one branch per neuron."""
-    seed = int(rollout["episode_seeds"][s])
-    snapshot = replay(env, seed, rollout["actions"][s], rollout["observations"][s], t0, {t0})[t0]
+    snapshot = moment_snapshot(env, rollout, s, t0, key)
     baseline = rollout["attributes"][s, t0 : t0 + window + 1]
     n = policy.n_neurons
     if lockstep and env.lockstep:
@@ -126,7 +144,8 @@ def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
     made = rollout.attrs["config"]
     env, pol = open_cached(made["env"], made["env_kwargs"], group.attrs["policy_path"], made["policy_fingerprint"])
     lockstep = group.attrs.get("lockstep", True)  # either way the same delta, bit for bit
-    group["delta"][s, r] = intervene_moment(env, pol, rollout, s, t0, group.attrs["magnitude"], window, lockstep)
+    key = (store_path, env.name, json.dumps(made, sort_keys=True), s)
+    group["delta"][s, r] = intervene_moment(env, pol, rollout, s, t0, group.attrs["magnitude"], window, lockstep, key)
     group["t0"][s, r] = t0
     Store.sync(group["delta"], (s, r))
     Store.sync(group["t0"], (s, r))

@@ -54,7 +54,9 @@ def run_units(
         yield from _on_dask(fn, store_path, units, scheduler)
     elif workers > 1 and len(units) > 1:
         context = multiprocessing.get_context("spawn")  # no fork: torch and MuJoCo state must not be inherited
-        pool = ProcessPoolExecutor(min(workers, len(units)), mp_context=context, initializer=_ignore_interrupts)
+        count = min(workers, len(units))
+        threads = max(1, default_workers() // count)
+        pool = ProcessPoolExecutor(count, mp_context=context, initializer=_init_worker, initargs=(threads,))
         try:
             futures = [pool.submit(fn, store_path, unit) for unit in units]
             for future in as_completed(futures):
@@ -66,9 +68,14 @@ def run_units(
             yield fn(store_path, unit)
 
 
-def _ignore_interrupts() -> None:
-    """Workers leave Ctrl-C to the command, which stops them and says how to resume (no worker tracebacks)."""
+def _init_worker(threads: int) -> None:
+    """Workers leave Ctrl-C to the command, which stops them and says how to resume (no worker tracebacks).
+
+    Each worker gets its share of the cores for lockstep branch threads (``XNEURON_THREADS``, unless set):
+    K processes with all cores each would oversubscribe them.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.environ.setdefault("XNEURON_THREADS", str(threads))
 
 
 def _on_dask(fn: Callable, store_path: str, units: list, scheduler: str) -> Iterator[Any]:

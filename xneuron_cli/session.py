@@ -46,15 +46,23 @@ def open_from_store(store: Store, policy_spec: str | None = None) -> tuple[Env, 
     return env, policy
 
 
-def replay(env: Env, seed: int, actions: np.ndarray, observations: np.ndarray, until: int, stops: set[int]) -> dict:
+def replay(
+    env: Env, seed: int, actions: np.ndarray, observations: np.ndarray, until: int, stops: set[int], start: tuple | None = None
+) -> dict:
     """Replay a recorded episode's actions up to step ``until``; snapshot ``(state, obs)`` at each step in ``stops``.
 
     Each replayed observation must equal the recorded one bit for bit: that is what makes a branch from
-    the snapshot a faithful counterfactual of the recorded episode.
+    the snapshot a faithful counterfactual of the recorded episode. ``start`` ``(t, (state, obs))``, an
+    earlier snapshot of this episode, replays from step t instead of from reset.
     """
-    obs = env.reset(seed)
+    first, obs = 0, None
+    if start is None:
+        obs = env.reset(seed)
+    else:
+        first, (state, obs) = start
+        env.restore(state)
     snapshots = {}
-    for t in range(until + 1):
+    for t in range(first, until + 1):
         if not np.array_equal(obs, observations[t]):
             raise XNeuronError(
                 f"{env.name} did not replay episode seed {seed} exactly at step {t}: the env is not deterministic "

@@ -8,16 +8,22 @@ State: MuJoCo's ``mjSTATE_INTEGRATION`` (time, qpos, qvel, act, warm-start, cont
 which makes a restored branch continue bit for bit as the original did.
 
 Lockstep branches (``restore_many``/``step_many``): one ``MjData`` per branch, kept for the life of the
-process, stepped by a few threads. Each branch is stepped by gymnasium's own ``step`` (on a shallow copy of
-the env whose ``data`` is the branch's), so observations and termination are the env's by construction;
-``mj_step`` and the attribute kinematics release the GIL, so the threads run the physics in parallel.
-Every branch only touches its own ``MjData``: the result does not depend on the number of threads.
+process, stepped by a few threads, each on a shallow copy of the gymnasium env whose ``data`` is swapped to
+the branch's. The env's own methods do the work: ``_step_mujoco_simulation`` (ctrl, ``mj_step`` x frame
+skip, ``mj_rnePostConstraint``), ``_get_obs`` and its termination rule (``terminated``, or v5's ``is_healthy``
+and ``_terminate_when_unhealthy``), so observations and termination are the env's by construction; the
+rest of gymnasium's ``step`` (reward terms, info dict) costs more Python than the physics leaves room for
+under the GIL (measured 130 us of 510 us per Ant step). An env whose termination rule is not one of these
+runs gymnasium's whole ``step``. ``mj_step`` and the attribute kinematics release the GIL, so the threads
+run the physics in parallel; every branch only touches its own ``MjData``, so the result does not depend
+on the number of threads.
 """
 
 from __future__ import annotations
 
 import copy
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -35,6 +41,22 @@ def roll_pitch(quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
     return roll, pitch
+
+
+#: gymnasium MuJoCo envs whose ``step`` never terminates (no termination rule to call).
+NEVER_TERMINATE = ("HalfCheetahEnv", "SwimmerEnv")
+
+
+def termination_rule(gym_env: Any) -> Callable[[Any], bool] | None:
+    """How ``gym_env.step`` decides ``terminated``, as a function of the env, or None if it is not known."""
+    cls = type(gym_env)
+    if isinstance(getattr(cls, "terminated", None), property):  # v4 envs
+        return lambda env: bool(env.terminated)
+    if isinstance(getattr(cls, "is_healthy", None), property) and hasattr(gym_env, "_terminate_when_unhealthy"):
+        return lambda env: bool((not env.is_healthy) and env._terminate_when_unhealthy)  # v5 envs
+    if cls.__name__ in NEVER_TERMINATE:
+        return lambda env: False
+    return None
 
 
 def lockstep_threads() -> int:
@@ -74,6 +96,7 @@ class MujocoEnv(Env):
         self._threads = lockstep_threads()
         self._views = [copy.copy(gym_env) for _ in range(self._threads)]  # per-thread env, its data swapped per branch
         self._pool: ThreadPoolExecutor | None = None
+        self._terminated = termination_rule(gym_env)
 
     def _actuated_joints(self) -> list[int]:
         """Hinge and slide joints driven by an actuator, in actuator order, each once."""
@@ -139,11 +162,14 @@ class MujocoEnv(Env):
         return obs, done, self._assemble(kin)
 
     def _advance(self, view: Any, part: np.ndarray, rows, actions, obs, done, kin: _Kinematics) -> None:
-        """Step branches ``rows[part]`` with gymnasium's own ``step`` on ``view``, then measure them."""
+        """Step branches ``rows[part]`` with the env's own methods on ``view``, then measure them."""
         for i in part:
             d = self._datas[rows[i]]
             view.data = d
-            o, _, terminated, truncated, _ = view.step(actions[i])
-            obs[i] = np.asarray(o, np.float32).ravel()
-            done[i] = terminated or truncated
+            if self._terminated is None:
+                o, _, terminated, truncated, _ = view.step(actions[i])
+                obs[i], done[i] = np.asarray(o, np.float32).ravel(), terminated or truncated
+            else:
+                view.do_simulation(actions[i], view.frame_skip)
+                obs[i], done[i] = np.asarray(view._get_obs(), np.float32).ravel(), self._terminated(view)
             self._measure(d, kin, i)
