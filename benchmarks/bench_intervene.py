@@ -19,8 +19,10 @@ Figures:
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import os
+import pstats
 import resource
 import tempfile
 import time
@@ -119,7 +121,35 @@ def load() -> str:
     return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def bench(env: str, episodes: int, steps: int, repeats: int, window: int, workers: int, naive_neurons: int) -> dict:
+#: Where intervene's wall time goes, by function (cumulative seconds under cProfile, workers=1 only).
+PARTS = {
+    "branch physics, obs, attributes (step_many)": ("envs", "step_many"),
+    "policy forwards (by row)": ("policies/base.py", "act"),
+    "restore branches (restore_many)": ("envs", "restore_many"),
+    "replay to t0 (moment_snapshot)": ("intervene.py", "moment_snapshot"),
+    "store writes + fsync (Store.sync)": ("store.py", "sync"),
+}
+
+
+def profile_intervene(store: Store, window: int, repeats: int, workers: int) -> dict | None:
+    """Rerun intervene (forced) under cProfile and say where its time goes (profiling slows it a little)."""
+    if workers != 1:
+        return None
+    profiler = cProfile.Profile()
+    start = time.perf_counter()
+    profiler.runcall(intervene, store, window=window, repeats=repeats, workers=1, force=True)
+    total = time.perf_counter() - start
+    stats = pstats.Stats(profiler).stats  # (file, line, name) -> (calls, prim, tottime, cumtime, callers)
+    parts = {
+        label: sum(v[3] for (f, _, name), v in stats.items() if name == fn and f"xneuron_cli/{where}" in f)
+        for label, (where, fn) in PARTS.items()
+    }
+    return {"total": total, **parts, "other": total - sum(parts.values())}
+
+
+def bench(
+    env: str, episodes: int, steps: int, repeats: int, window: int, workers: int, naive_neurons: int, profile: bool = False
+) -> dict:
     policy, kwargs = SETUPS[env]
     load_start = load()
     with tempfile.TemporaryDirectory() as tmp:
@@ -138,6 +168,7 @@ def bench(env: str, episodes: int, steps: int, repeats: int, window: int, worker
         naive = naive_seconds(store, naive_neurons)
         per = wall / interventions
         rate = (before + after) / 2
+        gap = profile_intervene(store, window, repeats, workers) if profile else None
         return {
             "env": env, "policy": Path(policy).name, "neurons": n, "S": episodes, "T": steps, "R": repeats, "w": window,
             "workers": workers, "rollout_s": rollout_s, "intervene_s": wall,
@@ -145,7 +176,7 @@ def bench(env: str, episodes: int, steps: int, repeats: int, window: int, worker
             "naive_s_per_intervention": naive, "xneuron_s_per_intervention": per,
             "ratio_to_limit": xneuron_sps / rate, "speedup_vs_naive": naive / per,
             "peak_rss_mb": peak_rss_mb(), "load_start": load_start, "load_end": load(),
-        }  # fmt: skip
+        } | ({"profile_s": gap} if gap else {})  # fmt: skip
 
 
 def memory(workers: int) -> dict:
@@ -176,11 +207,12 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=1)
     parser.add_argument("--workers", type=int, default=1, help="intervene's own lockstep threads use all cores already")
     parser.add_argument("--naive-neurons", type=int, default=4)
+    parser.add_argument("--profile", action="store_true", help="also say where intervene's time goes (workers=1)")
     args = parser.parse_args()
     if args.memory_only:
         result = {"memory": memory(args.workers)}
     else:
-        result = bench(args.env, args.episodes, args.steps, args.repeats, args.window, args.workers, args.naive_neurons)
+        result = bench(args.env, args.episodes, args.steps, args.repeats, args.window, args.workers, args.naive_neurons, args.profile)
         if args.memory:
             result["memory"] = memory(args.workers)
     print(json.dumps(result, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))

@@ -15,6 +15,8 @@ import zarr
 from conftest import ANT_KWARGS
 from helpers import cli, wait_until_done
 from xneuron_cli.edit import edit
+from xneuron_cli.envs import make_gym
+from xneuron_cli.envs.mujoco_env import termination_rule
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.interpret import interpret
 from xneuron_cli.intervene import branch, branches, intervene, intervene_moment
@@ -281,3 +283,21 @@ def test_lockstep_branches_that_end_hold_and_do_not_depend_on_threads(monkeypatc
         monkeypatch.setenv("XNEURON_THREADS", threads)
         other, pol_other = open_pair(WALKER, {}, "walker2d-forward")
         np.testing.assert_array_equal(branches(other, pol_other, snap, offsets, 8), got)
+
+
+@pytest.mark.parametrize("env_id, kwargs", [("Ant-v4", ANT_KWARGS), ("Ant-v5", {}), ("Walker2d-v5", {}), ("Hopper-v5", {}), ("HalfCheetah-v5", {})])
+def test_lockstep_termination_rule_is_what_gymnasium_step_returns(env_id, kwargs):
+    """Lockstep skips gymnasium's reward/info code and calls the env's own termination rule instead."""
+    gym_env = make_gym(env_id, kwargs)
+    rule = termination_rule(gym_env)
+    assert rule is not None
+    gym_env.reset(seed=0)
+    gym_env.action_space.seed(0)
+    seen = []
+    for k in range(30):
+        if k == 15:  # lift and turn the body: unhealthy for every env that has a health rule
+            gym_env.set_state(gym_env.data.qpos + 3.0, gym_env.data.qvel)
+        _, _, terminated, _, _ = gym_env.step(gym_env.action_space.sample())
+        assert rule(gym_env) == terminated
+        seen.append(terminated)
+    assert any(seen) == (env_id != "HalfCheetah-v5")

@@ -97,6 +97,7 @@ def branches(env: Env, policy: Policy, snapshot: tuple, offsets: np.ndarray, ste
 #: Per process: the latest moment snapshot of each (store, rollout config, episode), so the next (later)
 #: moment of that episode replays from it rather than from reset (moments are sorted and run in order).
 _LATEST: dict[tuple, tuple[int, tuple]] = {}
+LATEST_KEPT = 64
 
 
 def moment_snapshot(env: Env, rollout, s: int, t0: int, key: tuple | None = None) -> tuple:
@@ -107,7 +108,10 @@ def moment_snapshot(env: Env, rollout, s: int, t0: int, key: tuple | None = None
         start = None
     snapshot = replay(env, seed, rollout["actions"][s], rollout["observations"][s], t0, {t0}, start)[t0]
     if key:
+        _LATEST.pop(key, None)
         _LATEST[key] = (t0, snapshot)
+        if len(_LATEST) > LATEST_KEPT:  # a long-lived worker (Dask) sees many stores: drop the oldest
+            _LATEST.pop(next(iter(_LATEST)))
     return snapshot
 
 
