@@ -3,7 +3,7 @@
 For each episode s, R moments t0 are drawn (seeded). At each t0 the simulator's exact state is restored
 and, for each neuron n, the intervention i is added to h_n at t0 only; the env then runs on with the
 unedited policy and ``delta[s, r, n, m] = sum_{t=t0}^{t0+w} (â_{n,m}^t - a_m^t)`` is recorded against the
-rollout's own attributes. A zero intervention therefore gives exactly zero on the one-branch path.
+rollout's own attributes. A zero intervention therefore gives exactly zero.
 (episode, moment) pairs are the unit of work: each writes its own chunk and is marked done after it, so an
 interrupted run resumes where it stopped.
 
@@ -11,8 +11,7 @@ On envs that support it (MuJoCo, metadrive-like) the N branches of a moment run 
 policy forward per step for all of them, the simulator stepping them together. The forward runs ``by_row``
 (each row what a batch-1 call gives: a plain batched matmul rounds differently in the last bits, which a
 branch's contacts can amplify far beyond any useful tolerance), so lockstep gives the same ``delta`` as the
-one-branch path bit for bit, and a zero intervention gives exactly zero on both. ``lockstep=False`` keeps
-the one-branch path.
+one-branch path bit for bit. ``lockstep=False`` keeps the one-branch path.
 """
 
 from __future__ import annotations

@@ -9,8 +9,8 @@ which makes a restored branch continue bit for bit as the original did.
 
 Lockstep branches (``restore_many``/``step_many``): one ``MjData`` per branch, kept for the life of the
 process, stepped by a few threads, each on a shallow copy of the gymnasium env whose ``data`` is swapped to
-the branch's. The env's own methods do the work: ``_step_mujoco_simulation`` (ctrl, ``mj_step`` x frame
-skip, ``mj_rnePostConstraint``), ``_get_obs`` and its termination rule (``terminated``, or v5's ``is_healthy``
+the branch's. The env's own methods do the work: ``do_simulation`` (ctrl, ``mj_step`` x frame skip,
+``mj_rnePostConstraint``), ``_get_obs`` and its termination rule (``terminated``, or v5's ``is_healthy``
 and ``_terminate_when_unhealthy``), so observations and termination are the env's by construction; the
 rest of gymnasium's ``step`` (reward terms, info dict) costs more Python than the physics leaves room for
 under the GIL (measured 130 us of 510 us per Ant step). An env whose termination rule is not one of these
