@@ -37,7 +37,7 @@ STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
 def roll_pitch(quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Roll (about x) and pitch (about y) of unit quaternions (w, x, y, z) ``(..., 4)``, ZYX convention."""
-    w, x, y, z = np.moveaxis(quat, -1, 0)
+    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
     return roll, pitch
@@ -129,8 +129,11 @@ class MujocoEnv(Env):
     @staticmethod
     def _assemble(k: _Kinematics) -> np.ndarray:
         """The attributes ``(B, M)`` of every row at once (the same formula for one env and for B branches)."""
-        roll, pitch = roll_pitch(k.quat)
-        return np.column_stack([k.velocity[:, 3:], k.velocity[:, :3], k.height, roll, pitch, k.qpos])
+        out = np.empty((len(k.height), 9 + k.qpos.shape[1]))
+        out[:, :3], out[:, 3:6], out[:, 6] = k.velocity[:, 3:], k.velocity[:, :3], k.height
+        out[:, 7], out[:, 8] = roll_pitch(k.quat)
+        out[:, 9:] = k.qpos
+        return out
 
     def snapshot(self) -> np.ndarray:
         mujoco.mj_getState(self.model, self.data, self._state, STATE)
