@@ -23,7 +23,7 @@ import numpy as np
 from xneuron_cli.config import InterveneConfig, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.parallel import open_cached, run_units
+from xneuron_cli.parallel import keep_opened, open_cached, run_units
 from xneuron_cli.policies import Policy
 from xneuron_cli.session import Progress, open_from_store, replay
 from xneuron_cli.store import Store
@@ -187,7 +187,8 @@ def intervene(
     if not usable.any():
         raise XNeuronError(f"every episode ends within {window} steps; use a smaller --window or longer episodes")
     env, pol = open_from_store(store, policy)  # fail early on a moved or changed policy
-    env.close()
+    made = rollout.attrs["config"]
+    keep_opened(made["env"], made["env_kwargs"], pol, (env, pol))
     with store.writing("intervene"):
         group, status = store.begin("intervene", config.model_dump(), force)
         if status == "cached":

@@ -31,12 +31,24 @@ def cached(key: Any, make: Callable[[], Any]) -> Any:
     return _OPENED[key]
 
 
+def _pair_key(env: str, env_kwargs: dict, policy: str, fingerprint: str) -> tuple:
+    return (env, json.dumps(env_kwargs, sort_keys=True), policy, fingerprint)
+
+
 def open_cached(env: str, env_kwargs: dict, policy: str, fingerprint: str) -> tuple[Any, Any]:
     """The (env, policy) pair for these settings, opened once per process."""
     from xneuron_cli.session import open_pair
 
-    key = (env, json.dumps(env_kwargs, sort_keys=True), policy, fingerprint)
-    return cached(key, lambda: open_pair(env, env_kwargs, policy))
+    return cached(_pair_key(env, env_kwargs, policy, fingerprint), lambda: open_pair(env, env_kwargs, policy))
+
+
+def keep_opened(env: str, env_kwargs: dict, policy: Any, pair: tuple[Any, Any]) -> None:
+    """Let this process's units reuse a pair the command already opened (opening costs ~0.5 s)."""
+    key = _pair_key(env, env_kwargs, policy.source, policy.fingerprint)
+    if key in _OPENED:
+        pair[0].close()
+    else:
+        _OPENED[key] = pair
 
 
 def default_workers() -> int:

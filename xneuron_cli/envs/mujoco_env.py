@@ -7,9 +7,11 @@ actuated joint (``qpos.<joint>``). The root body is the body of the model's firs
 State: MuJoCo's ``mjSTATE_INTEGRATION`` (time, qpos, qvel, act, warm-start, controls, applied forces, ...),
 which makes a restored branch continue bit for bit as the original did.
 
-Lockstep branches (``restore_many``/``step_many``): one ``MjData`` per branch, kept for the life of the
-process, stepped by a few threads, each on a shallow copy of the gymnasium env whose ``data`` is swapped to
-the branch's. The env's own methods do the work: ``do_simulation`` (ctrl, ``mj_step`` x frame skip,
+Lockstep branches (``restore_many``/``step_many``): each branch is its ``mjSTATE_INTEGRATION`` state, set
+into a thread's own ``MjData`` for its step and read back after it (the integration state is all a step
+depends on, warm-start included, so this is exact, and 512 branches need no 512 ``MjData``: allocating
+them took ~0.5 s per process). Branches are stepped by a few threads, in chunks taken by whichever thread
+is free, each thread on its own shallow copy of the gymnasium env whose ``data`` is its ``MjData``. The env's own methods do the work: ``do_simulation`` (ctrl, ``mj_step`` x frame skip,
 ``mj_rnePostConstraint``), ``_get_obs`` and its termination rule (``terminated``, or v5's ``is_healthy``
 and ``_terminate_when_unhealthy``), so observations and termination are the env's by construction; the
 rest of gymnasium's ``step`` (reward terms, info dict) costs more Python than the physics leaves room for
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -33,6 +36,8 @@ import numpy as np
 from xneuron_cli.envs.base import Env
 
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+#: Branches a lockstep thread takes at a time.
+BRANCH_CHUNK = 16
 
 
 def roll_pitch(quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -92,9 +97,9 @@ class MujocoEnv(Env):
         self._qpos_adr = np.array([self.model.jnt_qposadr[j] for j in self.joints], np.int64)
         self._one = _Kinematics(1, len(self.joints))
         self._state = np.empty(mujoco.mj_stateSize(self.model, STATE))
-        self._datas: list[mujoco.MjData] = []
+        self._states = np.empty((0, self._state.size))  # each branch's integration state between steps
         self._threads = lockstep_threads()
-        self._views = [copy.copy(gym_env) for _ in range(self._threads)]  # per-thread env, its data swapped per branch
+        self._local = threading.local()  # each thread's own shallow copy of the env, its data swapped per branch
         self._pool: ThreadPoolExecutor | None = None
         self._terminated = termination_rule(gym_env)
 
@@ -147,28 +152,32 @@ class MujocoEnv(Env):
     lockstep = True
 
     def restore_many(self, state: np.ndarray, count: int) -> None:
-        while len(self._datas) < count:
-            self._datas.append(mujoco.MjData(self.model))
-        for d in self._datas[:count]:
-            mujoco.mj_setState(self.model, d, state, STATE)
+        if len(self._states) < count:
+            self._states = np.empty((count, state.size))
+        self._states[:count] = state
 
     def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = len(rows)
         obs = np.empty((n, self.observation_size), np.float32)
         done = np.zeros(n, bool)
         kin = _Kinematics(n, len(self.joints))
-        parts = np.array_split(np.arange(n), min(self._threads, n))
-        work = [(self._views[t], part) for t, part in enumerate(parts)]
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self._threads)
-        list(self._pool.map(lambda w: self._advance(*w, rows, actions, obs, done, kin), work))
+        # small chunks, taken by whichever thread is free: a core busy with another job does not hold the step
+        chunks = [range(i, min(i + BRANCH_CHUNK, n)) for i in range(0, n, BRANCH_CHUNK)]
+        list(self._pool.map(lambda part: self._advance(part, rows, actions, obs, done, kin), chunks))
         return obs, done, self._assemble(kin)
 
-    def _advance(self, view: Any, part: np.ndarray, rows, actions, obs, done, kin: _Kinematics) -> None:
-        """Step branches ``rows[part]`` with the env's own methods on ``view``, then measure them."""
+    def _advance(self, part: range, rows, actions, obs, done, kin: _Kinematics) -> None:
+        """Step branches ``rows[part]`` with the env's own methods on this thread's view, then measure them."""
+        view = getattr(self._local, "view", None)
+        if view is None:
+            view = self._local.view = copy.copy(self.env)
+            view.data = mujoco.MjData(self.model)
+        m, d = self.model, view.data
         for i in part:
-            d = self._datas[rows[i]]
-            view.data = d
+            state = self._states[rows[i]]
+            mujoco.mj_setState(m, d, state, STATE)
             if self._terminated is None:
                 o, _, terminated, truncated, _ = view.step(actions[i])
                 obs[i], done[i] = np.asarray(o, np.float32).ravel(), terminated or truncated
@@ -176,3 +185,4 @@ class MujocoEnv(Env):
                 view.do_simulation(actions[i], view.frame_skip)
                 obs[i], done[i] = np.asarray(view._get_obs(), np.float32).ravel(), self._terminated(view)
             self._measure(d, kin, i)
+            mujoco.mj_getState(m, d, state, STATE)
