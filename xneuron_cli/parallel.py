@@ -31,12 +31,24 @@ def cached(key: Any, make: Callable[[], Any]) -> Any:
     return _OPENED[key]
 
 
+def _pair_key(env: str, env_kwargs: dict, policy: str, fingerprint: str) -> tuple:
+    return (env, json.dumps(env_kwargs, sort_keys=True), policy, fingerprint)
+
+
 def open_cached(env: str, env_kwargs: dict, policy: str, fingerprint: str) -> tuple[Any, Any]:
     """The (env, policy) pair for these settings, opened once per process."""
     from xneuron_cli.session import open_pair
 
-    key = (env, json.dumps(env_kwargs, sort_keys=True), policy, fingerprint)
-    return cached(key, lambda: open_pair(env, env_kwargs, policy))
+    return cached(_pair_key(env, env_kwargs, policy, fingerprint), lambda: open_pair(env, env_kwargs, policy))
+
+
+def keep_opened(env: str, env_kwargs: dict, policy: Any, pair: tuple[Any, Any]) -> None:
+    """Let this process's units reuse a pair the command already opened (opening costs ~0.5 s)."""
+    key = _pair_key(env, env_kwargs, policy.source, policy.fingerprint)
+    if key in _OPENED:
+        pair[0].close()
+    else:
+        _OPENED[key] = pair
 
 
 def default_workers() -> int:
@@ -54,7 +66,9 @@ def run_units(
         yield from _on_dask(fn, store_path, units, scheduler)
     elif workers > 1 and len(units) > 1:
         context = multiprocessing.get_context("spawn")  # no fork: torch and MuJoCo state must not be inherited
-        pool = ProcessPoolExecutor(min(workers, len(units)), mp_context=context, initializer=_ignore_interrupts)
+        count = min(workers, len(units))
+        threads = max(1, default_workers() // count)
+        pool = ProcessPoolExecutor(count, mp_context=context, initializer=_init_worker, initargs=(threads,))
         try:
             futures = [pool.submit(fn, store_path, unit) for unit in units]
             for future in as_completed(futures):
@@ -66,9 +80,14 @@ def run_units(
             yield fn(store_path, unit)
 
 
-def _ignore_interrupts() -> None:
-    """Workers leave Ctrl-C to the command, which stops them and says how to resume (no worker tracebacks)."""
+def _init_worker(threads: int) -> None:
+    """Workers leave Ctrl-C to the command, which stops them and says how to resume (no worker tracebacks).
+
+    Each worker gets its share of the cores for lockstep branch threads (``XNEURON_THREADS``, unless set):
+    K processes with all cores each would oversubscribe them.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.environ.setdefault("XNEURON_THREADS", str(threads))
 
 
 def _on_dask(fn: Callable, store_path: str, units: list, scheduler: str) -> Iterator[Any]:

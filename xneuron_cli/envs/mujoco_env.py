@@ -6,10 +6,28 @@ actuated joint (``qpos.<joint>``). The root body is the body of the model's firs
 
 State: MuJoCo's ``mjSTATE_INTEGRATION`` (time, qpos, qvel, act, warm-start, controls, applied forces, ...),
 which makes a restored branch continue bit for bit as the original did.
+
+Lockstep branches (``restore_many``/``step_many``): each branch is its ``mjSTATE_INTEGRATION`` state, set
+into a thread's own ``MjData`` for its step and read back after it (the integration state is all a step
+depends on, warm-start included, so this is exact, and 512 branches need no 512 ``MjData``: allocating
+them took ~0.5 s per process). Branches are stepped by a few threads, in chunks taken by whichever thread
+is free, each thread on its own shallow copy of the gymnasium env whose ``data`` is its ``MjData``. The env's own methods do the work: ``do_simulation`` (ctrl, ``mj_step`` x frame skip,
+``mj_rnePostConstraint``), ``_get_obs`` and its termination rule (``terminated``, or v5's ``is_healthy``
+and ``_terminate_when_unhealthy``), so observations and termination are the env's by construction; the
+rest of gymnasium's ``step`` (reward terms, info dict) costs more Python than the physics leaves room for
+under the GIL (measured 130 us of 510 us per Ant step). An env whose termination rule is not one of these
+runs gymnasium's whole ``step``. ``mj_step`` and the attribute kinematics release the GIL, so the threads
+run the physics in parallel; every branch only touches its own ``MjData``, so the result does not depend
+on the number of threads.
 """
 
 from __future__ import annotations
 
+import copy
+import os
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import mujoco
@@ -18,14 +36,47 @@ import numpy as np
 from xneuron_cli.envs.base import Env
 
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+#: Branches a lockstep thread takes at a time.
+BRANCH_CHUNK = 16
 
 
-def roll_pitch(quat: np.ndarray) -> tuple[float, float]:
-    """Roll (about x) and pitch (about y) of a unit quaternion (w, x, y, z), ZYX convention."""
-    w, x, y, z = quat
+def roll_pitch(quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Roll (about x) and pitch (about y) of unit quaternions (w, x, y, z) ``(..., 4)``, ZYX convention."""
+    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    return float(roll), float(pitch)
+    return roll, pitch
+
+
+#: gymnasium MuJoCo envs whose ``step`` never terminates (no termination rule to call).
+NEVER_TERMINATE = ("HalfCheetahEnv", "SwimmerEnv")
+
+
+def termination_rule(gym_env: Any) -> Callable[[Any], bool] | None:
+    """How ``gym_env.step`` decides ``terminated``, as a function of the env, or None if it is not known."""
+    cls = type(gym_env)
+    if isinstance(getattr(cls, "terminated", None), property):  # v4 envs
+        return lambda env: bool(env.terminated)
+    if isinstance(getattr(cls, "is_healthy", None), property) and hasattr(gym_env, "_terminate_when_unhealthy"):
+        return lambda env: bool((not env.is_healthy) and env._terminate_when_unhealthy)  # v5 envs
+    if cls.__name__ in NEVER_TERMINATE:
+        return lambda env: False
+    return None
+
+
+def lockstep_threads() -> int:
+    """Threads that step lockstep branches: ``XNEURON_THREADS``, else the cores this process may use."""
+    return int(os.environ.get("XNEURON_THREADS", len(os.sched_getaffinity(0))))
+
+
+class _Kinematics:
+    """The raw per-branch quantities the attributes are made of, one row per branch (filled by any thread)."""
+
+    def __init__(self, count: int, joints: int) -> None:
+        self.velocity = np.zeros((count, 6))
+        self.quat = np.zeros((count, 4))
+        self.height = np.zeros(count)
+        self.qpos = np.zeros((count, joints))
 
 
 class MujocoEnv(Env):
@@ -43,8 +94,14 @@ class MujocoEnv(Env):
             "m/s", "m/s", "m/s", "rad/s", "rad/s", "rad/s", "m", "rad", "rad",
             *[units[int(self.model.jnt_type[j])] for j in self.joints],
         ]  # fmt: skip
-        self._velocity = np.zeros(6)
+        self._qpos_adr = np.array([self.model.jnt_qposadr[j] for j in self.joints], np.int64)
+        self._one = _Kinematics(1, len(self.joints))
         self._state = np.empty(mujoco.mj_stateSize(self.model, STATE))
+        self._states = np.empty((0, self._state.size))  # each branch's integration state between steps
+        self._threads = lockstep_threads()
+        self._local = threading.local()  # each thread's own shallow copy of the env, its data swapped per branch
+        self._pool: ThreadPoolExecutor | None = None
+        self._terminated = termination_rule(gym_env)
 
     def _actuated_joints(self) -> list[int]:
         """Hinge and slide joints driven by an actuator, in actuator order, each once."""
@@ -57,17 +114,31 @@ class MujocoEnv(Env):
         return joints
 
     def attributes(self) -> np.ndarray:
-        m, d = self.model, self.data
+        self._measure(self.data, self._one, 0)
+        return self._assemble(self._one)[0]
+
+    def _measure(self, d: mujoco.MjData, out: _Kinematics, row: int) -> None:
+        """Fill ``out[row]`` from ``d`` after a step (MuJoCo calls, which release the GIL)."""
+        m = self.model
         # Positions and velocities of bodies are derived quantities, stale after mj_step: refresh them.
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
         # XBODY is the body's own frame; BODY would be its principal-inertia frame, which MuJoCo rotates for
         # bodies such as HalfCheetah's torso (a capsule along x), making vel_x read 0 while it runs.
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, self.root, self._velocity, 1)
-        roll, pitch = roll_pitch(d.xquat[self.root])
-        qpos = [d.qpos[m.jnt_qposadr[j]] for j in self.joints]
-        return np.array([*self._velocity[3:], *self._velocity[:3], d.xpos[self.root][2], roll, pitch, *qpos])
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, self.root, out.velocity[row], 1)
+        out.quat[row] = d.xquat[self.root]
+        out.height[row] = d.xpos[self.root, 2]
+        out.qpos[row] = d.qpos[self._qpos_adr]
+
+    @staticmethod
+    def _assemble(k: _Kinematics) -> np.ndarray:
+        """The attributes ``(B, M)`` of every row at once (the same formula for one env and for B branches)."""
+        out = np.empty((len(k.height), 9 + k.qpos.shape[1]))
+        out[:, :3], out[:, 3:6], out[:, 6] = k.velocity[:, 3:], k.velocity[:, :3], k.height
+        out[:, 7], out[:, 8] = roll_pitch(k.quat)
+        out[:, 9:] = k.qpos
+        return out
 
     def snapshot(self) -> np.ndarray:
         mujoco.mj_getState(self.model, self.data, self._state, STATE)
@@ -75,3 +146,43 @@ class MujocoEnv(Env):
 
     def restore(self, state: np.ndarray) -> None:
         mujoco.mj_setState(self.model, self.data, state, STATE)
+
+    # -- lockstep branches ---------------------------------------------------------------------------------
+
+    lockstep = True
+
+    def restore_many(self, state: np.ndarray, count: int) -> None:
+        if len(self._states) < count:
+            self._states = np.empty((count, state.size))
+        self._states[:count] = state
+
+    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = len(rows)
+        obs = np.empty((n, self.observation_size), np.float32)
+        done = np.zeros(n, bool)
+        kin = _Kinematics(n, len(self.joints))
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self._threads)
+        # small chunks, taken by whichever thread is free: a core busy with another job does not hold the step
+        chunks = [range(i, min(i + BRANCH_CHUNK, n)) for i in range(0, n, BRANCH_CHUNK)]
+        list(self._pool.map(lambda part: self._advance(part, rows, actions, obs, done, kin), chunks))
+        return obs, done, self._assemble(kin)
+
+    def _advance(self, part: range, rows, actions, obs, done, kin: _Kinematics) -> None:
+        """Step branches ``rows[part]`` with the env's own methods on this thread's view, then measure them."""
+        view = getattr(self._local, "view", None)
+        if view is None:
+            view = self._local.view = copy.copy(self.env)
+            view.data = mujoco.MjData(self.model)
+        m, d = self.model, view.data
+        for i in part:
+            state = self._states[rows[i]]
+            mujoco.mj_setState(m, d, state, STATE)
+            if self._terminated is None:
+                o, _, terminated, truncated, _ = view.step(actions[i])
+                obs[i], done[i] = np.asarray(o, np.float32).ravel(), terminated or truncated
+            else:
+                view.do_simulation(actions[i], view.frame_skip)
+                obs[i], done[i] = np.asarray(view._get_obs(), np.float32).ravel(), self._terminated(view)
+            self._measure(d, kin, i)
+            mujoco.mj_getState(m, d, state, STATE)
