@@ -35,7 +35,7 @@ StoreOpt = Annotated[Path, typer.Option("--store", help="Run store (a zarr direc
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace this step (and the steps after it) if its config differs.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON for scripts.")]
 WorkersOpt = Annotated[
-    Optional[int], typer.Option("--workers", help="Local worker processes (default: the number of cores).", min=1)
+    Optional[int], typer.Option("--workers", help="Local worker processes (default: 1 for MuJoCo envs, whose branches use every core in threads; else the number of cores).", min=1)
 ]
 SchedulerOpt = Annotated[
     Optional[str], typer.Option("--scheduler", help="Run the work units on a Dask scheduler, e.g. tcp://127.0.0.1:8786.")
@@ -125,7 +125,7 @@ def rollout(
     with bar("rollout (episodes)", episodes, unit="episodes") as progress:
         status = run(
             st, env, policy, episodes, steps, seed, kwargs, force, progress,
-            workers or default_workers(), scheduler, on_start=progress.start,
+            workers or default_workers(env), scheduler, on_start=progress.start,
         )  # fmt: skip
     _notes(st)
     group = st.group("rollout")
@@ -164,7 +164,7 @@ def intervene(
     with bar("intervene (episode-moments)", unit="episode-moments") as progress:
         status = run(
             st, magnitude, window, repeats, seed, force, policy, progress, progress.start,
-            workers or default_workers(), scheduler, normalize,
+            workers or default_workers(st.group("rollout").attrs["config"]["env"]), scheduler, normalize,
         )  # fmt: skip
     _notes(st)
     _status("intervene", status, store)

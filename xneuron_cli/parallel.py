@@ -51,8 +51,22 @@ def keep_opened(env: str, env_kwargs: dict, policy: Any, pair: tuple[Any, Any]) 
         _OPENED[key] = pair
 
 
-def default_workers() -> int:
+def default_workers(env: str | None = None) -> int:
+    """``--workers`` when not given: 1 for MuJoCo envs, whose lockstep branches already use every core in
+    threads (docs/performance.md: 2 processes were 2-3x slower), else the number of cores."""
+    if env and env.startswith("gym:") and _is_mujoco(env[4:]):
+        return 1
     return os.cpu_count() or 1
+
+
+def _is_mujoco(env_id: str) -> bool:
+    import gymnasium as gym
+
+    try:
+        entry = gym.spec(env_id).entry_point
+    except gym.error.Error:
+        return False  # an unknown id: make_env gives the one-line error later
+    return "mujoco" in str(entry)
 
 
 def run_units(
