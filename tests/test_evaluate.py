@@ -203,6 +203,12 @@ def test_markdown_of_several_suites_links_copied_plots_and_check_refuses_gaps(sm
     del gap["locating"]["X-neuron K=2"]["decelerate"]
     with pytest.raises(XNeuronError, match="no result for X-neuron K=2 on decelerate"):
         check_filled(gap)
+    rows = [{"density": 0, "method": "original", "success_rate": 1.0, "total_cost": 0.0, "reward": 1.0, "commands": 0.0}]
+    check_filled(result | {"shared_control": rows})
+    with pytest.raises(XNeuronError, match="shared_control table has an empty cell"):
+        check_filled(result | {"shared_control": [rows[0] | {"reward": None}]})
+    with pytest.raises(XNeuronError, match="course table has an empty cell"):
+        check_filled(result | {"course": []})
 
 
 def test_shared_control_drives_with_each_methods_chosen_edits(small, tmp_path):

@@ -335,6 +335,16 @@ def check_filled(summary: dict) -> None:
             cell = row.get(b)
             if not cell or not cell["candidates"] or not np.isfinite(cell["success_rate"]) or not np.isfinite(cell["mean_iterations"]):
                 raise XNeuronError(f"suite {summary['suite']}: the table has no result for {method} on {b}; rerun it with --force")
+    for kind, keys in (("shared_control", DRIVE_KEYS), ("course", COURSE_KEYS)):
+        rows = summary.get(kind)
+        if rows is not None and (not rows or any(r.get(k) is None for r in rows for k in keys)):
+            raise XNeuronError(f"suite {summary['suite']}: the {kind} table has an empty cell; rerun it with --force")
+
+
+#: The cells of the shared-control and course tables that every row must fill (time_s may be empty:
+#: no episode reached the destination).
+DRIVE_KEYS = ("density", "method", "success_rate", "total_cost", "reward", "commands")
+COURSE_KEYS = ("method", "checkpoints", "success_rate", "distance", "reward", "falls", "commands")
 
 
 def write_markdown(summaries: list[dict], path: str | Path, preamble: str | Path | None = None) -> Path:

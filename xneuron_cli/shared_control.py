@@ -64,8 +64,8 @@ DRIVE_COMMANDS = ("turn_left", "turn_right", "accelerate", "decelerate")
 #: Course command names, each with the name ``xneuron commands --from-edits`` gives the locomotion edit.
 COURSE_ALIASES = {"turn_left": ("turn_left", "locomotion_turn_left"), "turn_right": ("turn_right", "locomotion_turn_right")}
 #: The default checkpoint course (m), sized from measurement of ant-forward: see :func:`course`.
-DEFAULT_CHECKPOINTS = ((2.0, 0.0), (3.5, -2.0), (5.5, -2.0))
-DEFAULT_RADIUS = 0.75
+DEFAULT_CHECKPOINTS = ((8.0, 0.0), (14.0, -8.0), (22.0, -8.0))
+DEFAULT_RADIUS = 1.5
 #: Policy Dissection's commands: command -> (the attribute whose matched neuron it sets, the wanted direction).
 DISSECTION_DRIVE = {
     "turn_left": ("yaw_rate", 1),
@@ -482,12 +482,12 @@ def course(
 ) -> list[dict]:
     """Table I: one row per method over the same episode seeds.
 
-    The default course (``DEFAULT_CHECKPOINTS``, radius 0.75 m): 2 m straight ahead, then 2.5 m at 53 deg
-    to the right, then 2 m at 45 deg back to the left; 6.5 m in all, about what the bundled ant-forward
-    walks in 1000 steps when it does not fall. Measured (seed 0, 10 episodes, 1000 steps): alone it
-    reaches the first checkpoint in 7 of 10 episodes and never the second (it walks straight on with a
-    slight drift to the left, and falls in 8 of 10). A better walker may need a longer course: pass
-    ``checkpoints``.
+    The default course (``DEFAULT_CHECKPOINTS``, radius 1.5 m): 8 m straight ahead, then 10 m at 53 deg
+    to the right, then 8 m straight on at 0 deg (53 deg back to the left); 26 m in all, sized for the
+    bundled ant-forward, which walks about 55 m forward in 1000 steps. Measured (seed 7, 4 episodes, 1000
+    steps): alone it reaches the first checkpoint in 4 of 4 episodes and never the second (it walks on
+    straight), falling in 1 of 4. (The first course, 6.5 m at radius 0.75 m, was sized for an earlier,
+    weaker walker.) Another walker may need another course: pass ``checkpoints`` and ``radius``.
 
     Row: mean ``checkpoints`` passed (in order), ``success_rate`` (all passed), mean ``distance``
     travelled (path length of the torso in the ground plane, m), mean ``reward`` (the env's), ``falls``
