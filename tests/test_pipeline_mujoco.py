@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 import shutil
 import signal
 import subprocess
@@ -27,6 +28,8 @@ from xneuron_cli.session import open_from_store, open_pair, replay
 from xneuron_cli.store import Store
 
 WALKER = "gym:Walker2d-v5"
+#: A walker that falls (the first bundled walker2d-forward, 70,537 SAC steps): the tests of branches that end need one.
+FALLING_WALKER = str(Path(__file__).parent / "data" / "walker2d-70k-falls.zip")
 
 
 @pytest.fixture(scope="module")
@@ -266,8 +269,9 @@ def test_lockstep_equals_one_branch_at_a_time_on_ant_with_contact_forces(ant_npz
 
 
 def test_lockstep_branches_that_end_hold_and_do_not_depend_on_threads(monkeypatch):
-    """The bundled walker falls at step 205 of this episode: branches from 201 end inside the window."""
-    env, pol, roll, rec = recorded(WALKER, {}, "walker2d-forward", episode_seed(0, 1), 210)
+    """This walker (the first bundled walker2d-forward, kept as a test file) falls at step 205 of this episode:
+    branches from 201 end inside the window."""
+    env, pol, roll, rec = recorded(WALKER, {}, FALLING_WALKER, episode_seed(0, 1), 210)
     assert rec["length"] == 206
     snap = replay(env, roll["episode_seeds"][0], rec["actions"], rec["observations"], 201, {201})[201]
     offsets = np.zeros((24, pol.n_neurons), np.float32)
@@ -281,7 +285,7 @@ def test_lockstep_branches_that_end_hold_and_do_not_depend_on_threads(monkeypatc
     assert ended >= 1 and np.array_equal(got[0, 4:], np.repeat(got[0, 4:5], 4, axis=0))  # row 0 is the recording
     for threads in ("1", "3"):
         monkeypatch.setenv("XNEURON_THREADS", threads)
-        other, pol_other = open_pair(WALKER, {}, "walker2d-forward")
+        other, pol_other = open_pair(WALKER, {}, FALLING_WALKER)
         np.testing.assert_array_equal(branches(other, pol_other, snap, offsets, 8), got)
 
 
