@@ -191,8 +191,13 @@ def _one_hot(n: int, j: int) -> np.ndarray:
     return v
 
 
-def try_candidate(store: Store, runner: MethodRunner, method: Method, behaviour: Target, cand: Candidate, suite: Suite) -> dict:
-    """Fine-tune one candidate's edit value, then judge the behaviour with it on every evaluation episode."""
+def try_candidate(
+    store: Store, runner: MethodRunner, method: Method, behaviour: Target, cand: Candidate, suite: Suite, std: np.ndarray
+) -> dict:
+    """Fine-tune one candidate's edit value, then judge the behaviour with it on every evaluation episode.
+
+    ``std``: the rollout's per-attribute standard deviation, the unit of the reported side effect.
+    """
     roll = store.group("rollout")
     names = roll.attrs["attribute_names"]
     vector = target_vector(behaviour, names, roll.attrs["config"]["env"])
@@ -213,7 +218,6 @@ def try_candidate(store: Store, runner: MethodRunner, method: Method, behaviour:
     baseline = np.stack([roll["attributes"][s, start : start + steps] for s in runner.episodes])
     passed = [passes(edited[e, :steps], baseline[e], failed[e], success, names) for e in range(len(edited))]
     unnamed = [m for m, a in enumerate(names) if a not in behaviour.delta]
-    std = attribute_scale(roll["attributes"][:], "std")
     side = float(np.mean(np.abs(best.change[unnamed]) / std[unnamed])) if unnamed else 0.0
     return {
         "neurons": [roll.attrs["neuron_names"][j] for j in cand.neurons],
@@ -271,7 +275,8 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
         runner = MethodRunner(env, policy, roll, usable, e.start, e.duration, np.zeros(policy.n_neurons))
         if method.kind == "dissect":
             runner.base = np.nanmean(roll["activations"][:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64)
-        tried = [try_candidate(store, runner, method, behaviour, c, suite) for c in candidates(store, method, behaviour, suite.top)]
+        std = attribute_scale(roll["attributes"][:], "std")  # once: every candidate's side effect is in these units
+        tried = [try_candidate(store, runner, method, behaviour, c, suite, std) for c in candidates(store, method, behaviour, suite.top)]
     finally:
         env.close()
     return {
