@@ -14,17 +14,18 @@ Figures:
   a batch-1 policy for each intervention, timed on a subset of neurons.
 - ratio_to_limit, speedup_vs_naive, xneuron_s_per_intervention, peak RSS of this process and its children,
   and the load average when the run started and ended.
+The intervene and limit figures are those of the median of ``--rounds`` rounds (by ratio), each round a
+limit, an intervene (forced after the first) and a limit; every round's ratio and time are printed too.
 """
 
 from __future__ import annotations
 
 import argparse
-import cProfile
 import json
 import os
-import pstats
 import resource
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -121,35 +122,62 @@ def load() -> str:
     return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-#: Where intervene's wall time goes, by function (cumulative seconds under cProfile, workers=1 only).
-PARTS = {
-    "branch physics, obs, attributes (step_many)": ("envs", "step_many"),
-    "policy forwards (by row)": ("policies/base.py", "act"),
-    "restore branches (restore_many)": ("envs", "restore_many"),
-    "replay to t0 (moment_snapshot)": ("intervene.py", "moment_snapshot"),
-    "store writes + fsync (Store.sync)": ("store.py", "sync"),
-}
-
-
 def profile_intervene(store: Store, window: int, repeats: int, workers: int) -> dict | None:
-    """Rerun intervene (forced) under cProfile and say where its time goes (profiling slows it a little)."""
+    """Rerun intervene (forced) with wall-clock timers on its parts (workers=1 only).
+
+    The lockstep lanes run in threads, so their parts (forwards, ``step_many``) are summed over lanes and
+    overlap each other: they add up to more than the lockstep wall time they share.
+    """
     if workers != 1:
         return None
-    profiler = cProfile.Profile()
-    start = time.perf_counter()
-    profiler.runcall(intervene, store, window=window, repeats=repeats, workers=1, force=True)
-    total = time.perf_counter() - start
-    stats = pstats.Stats(profiler).stats  # (file, line, name) -> (calls, prim, tottime, cumtime, callers)
-    parts = {
-        label: sum(v[3] for (f, _, name), v in stats.items() if name == fn and f"xneuron_cli/{where}" in f)
-        for label, (where, fn) in PARTS.items()
+    import xneuron_cli.intervene as iv
+    from xneuron_cli.policies.base import Policy
+
+    env, _ = open_from_store(store)
+    timed = {
+        "lockstep branches (wall)": (iv, "branches"),
+        "moment state reads / replay (moment_snapshot)": (iv, "moment_snapshot"),
+        "store writes + fsync (Store.sync)": (Store, "sync"),
+        "lanes: policy forwards, by row (summed over lanes)": (Policy, "act"),
+        "lanes: step_many, physics + obs + attributes (summed over lanes)": (type(env), "step_many"),
     }
-    return {"total": total, **parts, "other": total - sum(parts.values())}
+    totals = dict.fromkeys(timed, 0.0)
+    lock = threading.Lock()
+
+    def timer(label, fn):
+        def wrapped(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                with lock:
+                    totals[label] += time.perf_counter() - start
+
+        return wrapped
+
+    originals = {label: getattr(owner, name) for label, (owner, name) in timed.items()}
+    for label, (owner, name) in timed.items():
+        setattr(owner, name, staticmethod(timer(label, originals[label])) if owner is Store else timer(label, originals[label]))
+    try:
+        start = time.perf_counter()
+        intervene(store, window=window, repeats=repeats, workers=1, force=True)
+        total = time.perf_counter() - start
+    finally:
+        for label, (owner, name) in timed.items():
+            setattr(owner, name, staticmethod(originals[label]) if owner is Store else originals[label])
+    outside = total - sum(v for k, v in totals.items() if not k.startswith("lanes"))
+    return {"total": total, **totals, "other (unit setup, zarr, the upfront env/policy check)": outside}
 
 
 def bench(
-    env: str, episodes: int, steps: int, repeats: int, window: int, workers: int, naive_neurons: int, profile: bool = False
-) -> dict:
+    env: str, episodes: int, steps: int, repeats: int, window: int, workers: int, naive_neurons: int,
+    profile: bool = False, rounds: int = 3,
+) -> dict:  # fmt: skip
+    """Rollout once, then ``rounds`` rounds of (limit, intervene, limit); the figures are the median round's.
+
+    The limit is measured right before and after each intervene because the machine's speed drifts (on a
+    shared VM by +-20% within a minute); each round's ratio uses its own limit.
+    """
     policy, kwargs = SETUPS[env]
     load_start = load()
     with tempfile.TemporaryDirectory() as tmp:
@@ -157,24 +185,29 @@ def bench(
         t = time.perf_counter()
         rollout(store, env, policy, episodes, steps, seed=0, env_kwargs=kwargs, workers=workers)
         rollout_s = time.perf_counter() - t
-        before = limit(store, workers)
-        t = time.perf_counter()
-        intervene(store, window=window, repeats=repeats, workers=workers)
-        wall = time.perf_counter() - t
-        after = limit(store, workers)
         n = store.group("rollout")["activations"].shape[2]
-        interventions = int(store.group("intervene").attrs["episodes_used"]) * repeats * n
-        xneuron_sps = interventions * (window + 1) / wall
+        per_round = []
+        for k in range(rounds):
+            before = limit(store, workers)
+            t = time.perf_counter()
+            intervene(store, window=window, repeats=repeats, workers=workers, force=k > 0)
+            wall = time.perf_counter() - t
+            after = limit(store, workers)
+            interventions = int(store.group("intervene").attrs["episodes_used"]) * repeats * n
+            rate = (before + after) / 2
+            per_round.append({"intervene_s": wall, "limit_before_after": [before, after], "limit_steps_per_s": rate,
+                              "xneuron_steps_per_s": interventions * (window + 1) / wall,
+                              "ratio_to_limit": interventions * (window + 1) / wall / rate})  # fmt: skip
+        median = sorted(per_round, key=lambda r: r["ratio_to_limit"])[len(per_round) // 2]
         naive = naive_seconds(store, naive_neurons)
-        per = wall / interventions
-        rate = (before + after) / 2
+        per = median["intervene_s"] / interventions
         gap = profile_intervene(store, window, repeats, workers) if profile else None
         return {
             "env": env, "policy": Path(policy).name, "neurons": n, "S": episodes, "T": steps, "R": repeats, "w": window,
-            "workers": workers, "rollout_s": rollout_s, "intervene_s": wall,
-            "limit_steps_per_s": rate, "limit_before_after": [before, after], "xneuron_steps_per_s": xneuron_sps,
-            "naive_s_per_intervention": naive, "xneuron_s_per_intervention": per,
-            "ratio_to_limit": xneuron_sps / rate, "speedup_vs_naive": naive / per,
+            "workers": workers, "rounds": rounds, "rollout_s": rollout_s, **median,
+            "naive_s_per_intervention": naive, "xneuron_s_per_intervention": per, "speedup_vs_naive": naive / per,
+            "ratio_to_limit_by_round": [r["ratio_to_limit"] for r in per_round],
+            "intervene_s_by_round": [r["intervene_s"] for r in per_round],
             "peak_rss_mb": peak_rss_mb(), "load_start": load_start, "load_end": load(),
         } | ({"profile_s": gap} if gap else {})  # fmt: skip
 
@@ -208,11 +241,12 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1, help="intervene's own lockstep threads use all cores already")
     parser.add_argument("--naive-neurons", type=int, default=4)
     parser.add_argument("--profile", action="store_true", help="also say where intervene's time goes (workers=1)")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of (limit, intervene, limit); the median round is reported")
     args = parser.parse_args()
     if args.memory_only:
         result = {"memory": memory(args.workers)}
     else:
-        result = bench(args.env, args.episodes, args.steps, args.repeats, args.window, args.workers, args.naive_neurons, args.profile)
+        result = bench(args.env, args.episodes, args.steps, args.repeats, args.window, args.workers, args.naive_neurons, args.profile, args.rounds)
         if args.memory:
             result["memory"] = memory(args.workers)
     print(json.dumps(result, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))

@@ -23,7 +23,7 @@ from xneuron_cli.intervene import branch
 from xneuron_cli.locate import locate, ranking, target_vector
 from xneuron_cli.neurons import flat_index
 from xneuron_cli.policies import Policy
-from xneuron_cli.session import Progress, open_from_store, replay
+from xneuron_cli.session import Progress, open_from_store, recorded_snapshot, replay
 from xneuron_cli.store import Store, to_jsonable
 
 DEFAULT_DURATION = 10
@@ -53,10 +53,10 @@ class EditRunner:
         self.rollout, self.episodes, self.start = rollout, episodes, start
         self.snapshots, baselines = [], []
         for s in episodes:
-            snaps = replay(
+            snap = recorded_snapshot(rollout, s, start) or replay(
                 env, int(rollout["episode_seeds"][s]), rollout["actions"][s], rollout["observations"][s], start, {start}
-            )
-            self.snapshots.append(snaps[start])
+            )[start]
+            self.snapshots.append(snap)
             baselines.append(rollout["attributes"][s, start : start + duration])
         self.baselines = np.stack(baselines)
 

@@ -17,6 +17,9 @@ one-branch path bit for bit. ``lockstep=False`` keeps the one-branch path.
 from __future__ import annotations
 
 import json
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -25,7 +28,7 @@ from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.parallel import keep_opened, open_cached, run_units
 from xneuron_cli.policies import Policy
-from xneuron_cli.session import Progress, open_from_store, replay
+from xneuron_cli.session import Progress, open_from_store, recorded_snapshot, replay
 from xneuron_cli.store import Store
 
 #: The default intervention is this many times the mean |activation| of the rollout (the paper: "an order
@@ -74,17 +77,37 @@ def branches(env: Env, policy: Policy, snapshot: tuple, offsets: np.ndarray, ste
 
     All branches step together: one policy forward for the live ones per step, ``env.step_many`` for the
     physics. A branch whose env ended holds its last attributes, as in ``branch``. Each branch's result is
-    bit for bit what ``branch`` gives for it alone.
+    bit for bit what ``branch`` gives for it alone. Where the env steps its branches with the GIL released
+    (``env.lanes`` > 1), the branches are split into that many lanes run in threads, so that one lane's
+    forward and observations overlap another lane's physics.
     """
     state, obs = snapshot
     count = len(offsets)
     env.restore_many(state, count)
+    lanes = min(env.lanes, count)
+    if lanes == 1:
+        return _lockstep(env, policy, obs, offsets, np.arange(count), steps)
+    global _LANES
+    if _LANES is None or _LANES._max_workers < lanes:
+        _LANES = ThreadPoolExecutor(lanes, thread_name_prefix="xneuron-lane")
+    parts = np.array_split(np.arange(count), lanes)
+    return np.concatenate(list(_LANES.map(lambda rows: _lockstep(env, policy, obs, offsets[rows], rows, steps), parts)))
+
+
+_LANES: ThreadPoolExecutor | None = None
+_FORWARD = threading.Lock()  # a Policy holds a forward's offsets while it runs: one forward at a time
+
+
+def _lockstep(env: Env, policy: Policy, obs: np.ndarray, offsets: np.ndarray, rows: np.ndarray, steps: int) -> np.ndarray:
+    """Branches ``rows`` of ``env`` (restored), the offsets at the first step: their attributes ``(B, steps, M)``."""
+    count = len(rows)
     observations = np.repeat(obs[None], count, axis=0)
     out = np.empty((count, steps, len(env.attribute_names)))
     live = np.arange(count)
     for k in range(steps):
-        actions, _ = policy.act(observations[live], offsets[live] if k == 0 else None, by_row=True)
-        observations[live], done, out[live, k] = env.step_many(live, actions)
+        with _FORWARD:
+            actions, _ = policy.act(observations[live], offsets[live] if k == 0 else None, by_row=True)
+        observations[live], done, out[live, k] = env.step_many(rows[live], actions)
         ended = live[done]
         out[ended, k + 1 :] = out[ended, k : k + 1]
         live = live[~done]
@@ -100,7 +123,11 @@ LATEST_KEPT = 64
 
 
 def moment_snapshot(env: Env, rollout, s: int, t0: int, key: tuple | None = None) -> tuple:
-    """``(state, obs)`` at step ``t0`` of episode ``s``, replayed from ``key``'s latest earlier snapshot if any."""
+    """``(state, obs)`` at step ``t0`` of episode ``s``: the recorded state where the rollout has one, else
+    replayed from ``key``'s latest earlier snapshot if any, else from reset."""
+    recorded = recorded_snapshot(rollout, s, t0)
+    if recorded is not None:
+        return recorded
     seed = int(rollout["episode_seeds"][s])
     start = _LATEST.get(key) if key else None
     if start is not None and start[0] > t0:
@@ -138,21 +165,56 @@ def intervene_moment(
 def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
     """Intervene at moment r of episode s and write ``delta[s, r]`` and ``t0[s, r]`` (runs in any process)."""
     s, r = unit
-    store = Store(store_path, create=False)
-    rollout, group = store.root["rollout"], store.root["intervene"]
-    config = group.attrs["config"]
-    window, repeats = config["window"], config["repeats"]
-    length = int(rollout["length"][s])
-    t0 = int(draw_moments(config["seed"], s, length, window, repeats)[r])
-    made = rollout.attrs["config"]
-    env, pol = open_cached(made["env"], made["env_kwargs"], group.attrs["policy_path"], made["policy_fingerprint"])
-    lockstep = group.attrs.get("lockstep", True)  # either way the same delta, bit for bit
-    key = (store_path, env.name, json.dumps(made, sort_keys=True), s)
-    group["delta"][s, r] = intervene_moment(env, pol, rollout, s, t0, group.attrs["magnitude"], window, lockstep, key)
-    group["t0"][s, r] = t0
-    Store.sync(group["delta"], (s, r))
-    Store.sync(group["t0"], (s, r))
+    run = _run(store_path)
+    config = run.config
+    t0 = int(draw_moments(config["seed"], s, int(run.lengths[s]), config["window"], config["repeats"])[r])
+    env, pol = open_cached(run.made["env"], run.made["env_kwargs"], run.policy_path, run.made["policy_fingerprint"])
+    key = (store_path, env.name, json.dumps(run.made, sort_keys=True), s)
+    episode = run.episode(s)  # episode s as the only episode (index 0)
+    run.delta[s, r] = intervene_moment(env, pol, episode, 0, t0, run.magnitude, config["window"], run.lockstep, key)
+    run.t0[s, r] = t0
+    Store.sync(run.delta, (s, r))
+    Store.sync(run.t0, (s, r))
     return unit
+
+
+class _Run:
+    """What the units of one intervene run read from its store, opened once per process: the configs, the
+    output arrays, and the rollout's arrays of the latest episodes (an episode's moments run one after another)."""
+
+    EPISODES_KEPT = 2
+    NAMES = ("episode_seeds", "actions", "observations", "attributes", "states")
+
+    def __init__(self, store_path: str) -> None:
+        store = Store(store_path, create=False)
+        self.rollout, group = store.root["rollout"], store.root["intervene"]
+        self.config, self.made = group.attrs["config"], self.rollout.attrs["config"]
+        self.lengths = self.rollout["length"][:]
+        self.policy_path, self.magnitude = group.attrs["policy_path"], group.attrs["magnitude"]
+        self.lockstep = group.attrs.get("lockstep", True)  # either way the same delta, bit for bit
+        self.delta, self.t0 = group["delta"], group["t0"]
+        self.names = [n for n in self.NAMES if n in self.rollout]
+        self.episodes: dict[int, dict[str, np.ndarray]] = {}
+
+    def episode(self, s: int) -> dict[str, np.ndarray]:
+        if s not in self.episodes:
+            if len(self.episodes) >= self.EPISODES_KEPT:
+                self.episodes.pop(next(iter(self.episodes)))
+            self.episodes[s] = {n: self.rollout[n][s : s + 1] for n in self.names}
+        return self.episodes[s]
+
+
+_RUNS: dict[tuple, _Run] = {}
+
+
+def _run(store_path: str) -> _Run:
+    """This process's ``_Run`` of the store, reopened when either group's metadata differs from when it was
+    opened (a forced rerun, another config): the two ``zarr.json`` files, read whole, are its key."""
+    key = (store_path, *(Path(store_path, g, "zarr.json").read_bytes() for g in ("rollout", "intervene")))
+    if key not in _RUNS:
+        _RUNS.clear()
+        _RUNS[key] = _Run(store_path)
+    return _RUNS[key]
 
 
 def intervene(

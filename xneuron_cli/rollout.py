@@ -2,6 +2,8 @@
 
 At step t the policy sees observation o_t, its neurons take activations h_t, it acts u_t, and the env's
 attributes a_t are measured after that action. An episode that ends before T leaves NaN behind its length.
+Where the env's exact state is a flat vector (MuJoCo), the state before each action is recorded too, so
+that later steps branch from any moment without replaying the episode up to it.
 """
 
 from __future__ import annotations
@@ -31,9 +33,13 @@ def run_episode(env: Env, policy: Policy, seed: int, steps: int) -> dict[str, np
         "attributes": np.full((steps, m), np.nan, np.float64),
         "rewards": np.full(steps, np.nan, np.float64),
     }
+    if env.state_size:
+        out["states"] = np.full((steps, env.state_size), np.nan, np.float64)
     obs = env.reset(seed)
     length = steps
     for t in range(steps):
+        if env.state_size:
+            out["states"][t] = env.snapshot()
         action, activations = policy.act(obs)
         out["observations"][t], out["actions"][t], out["activations"][t] = obs, action, activations
         obs, reward, done, _ = env.step(action)
@@ -134,6 +140,8 @@ def _arrays(store: Store, group, env: Env, policy: Policy, s: int, t: int) -> di
         "episode_seeds": ((s,), "int64", 0),
         "done": ((s,), "bool", False),
     }
+    if env.state_size:
+        spec["states"] = ((s, t, env.state_size), "float64", np.nan)
     return {
         name: store.array(group, name, shape, (1, *shape[1:]), dtype, fill)
         for name, (shape, dtype, fill) in spec.items()

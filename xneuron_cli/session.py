@@ -46,6 +46,15 @@ def open_from_store(store: Store, policy_spec: str | None = None) -> tuple[Env, 
     return env, policy
 
 
+def recorded_snapshot(rollout, s: int, t: int) -> tuple | None:
+    """``(state, obs)`` before the action at step ``t`` of episode ``s``, read from the rollout's recorded
+    states; None for a rollout without them (an env whose state is not a flat vector, or an older store)."""
+    if "states" not in rollout:
+        return None
+    state = rollout["states"][s, t]
+    return None if np.isnan(state).any() else (state, rollout["observations"][s, t])
+
+
 def replay(
     env: Env, seed: int, actions: np.ndarray, observations: np.ndarray, until: int, stops: set[int], start: tuple | None = None
 ) -> dict:

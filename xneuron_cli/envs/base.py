@@ -48,6 +48,10 @@ class Env:
         """The kinematic attributes after the last step, float64, in ``attribute_names`` order."""
         raise NotImplementedError
 
+    #: The length of ``snapshot()`` where it is a flat float64 vector (then ``rollout`` records it at every
+    #: step and the later steps restore it rather than replaying the episode); None for other states.
+    state_size: int | None = None
+
     def snapshot(self) -> Any:
         """The exact simulator state now, restorable any number of times."""
         raise NotImplementedError
@@ -58,6 +62,9 @@ class Env:
     #: Whether ``restore_many``/``step_many`` are implemented: ``intervene`` then runs the branches that
     #: share a moment in lockstep, with one batched policy forward per step.
     lockstep = False
+    #: Lanes of lockstep branches worth running in threads at once: > 1 where ``step_many`` releases the GIL
+    #: for its physics, so that one lane's policy forward overlaps another's physics.
+    lanes = 1
 
     def restore_many(self, state: Any, count: int) -> None:
         """Set ``count`` branches (kept by the env, reused across calls) to ``state``."""

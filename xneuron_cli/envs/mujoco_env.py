@@ -8,17 +8,19 @@ State: MuJoCo's ``mjSTATE_INTEGRATION`` (time, qpos, qvel, act, warm-start, cont
 which makes a restored branch continue bit for bit as the original did.
 
 Lockstep branches (``restore_many``/``step_many``): each branch is its ``mjSTATE_INTEGRATION`` state, set
-into a thread's own ``MjData`` for its step and read back after it (the integration state is all a step
+into a thread's ``MjData`` for its step and read back after it (the integration state is all a step
 depends on, warm-start included, so this is exact, and 512 branches need no 512 ``MjData``: allocating
 them took ~0.5 s per process). Branches are stepped by a few threads, in chunks taken by whichever thread
-is free, each thread on its own shallow copy of the gymnasium env whose ``data`` is its ``MjData``. The env's own methods do the work: ``do_simulation`` (ctrl, ``mj_step`` x frame skip,
-``mj_rnePostConstraint``), ``_get_obs`` and its termination rule (``terminated``, or v5's ``is_healthy``
-and ``_terminate_when_unhealthy``), so observations and termination are the env's by construction; the
-rest of gymnasium's ``step`` (reward terms, info dict) costs more Python than the physics leaves room for
-under the GIL (measured 130 us of 510 us per Ant step). An env whose termination rule is not one of these
-runs gymnasium's whole ``step``. ``mj_step`` and the attribute kinematics release the GIL, so the threads
-run the physics in parallel; every branch only touches its own ``MjData``, so the result does not depend
-on the number of threads.
+is free. A chunk is stepped in C where ``mujoco_batch`` can build its C step (one call per chunk, the GIL
+released throughout): ctrl, ``mj_step`` x frame skip and ``mj_rnePostConstraint`` as gymnasium's
+``do_simulation`` does them, then the ``mjData`` fields the env's ``_get_obs`` and termination rule read
+(traced once) are copied out and those two run, unchanged, on the copies. Elsewhere (the thread path) each
+thread steps its chunk with the env's own methods on its own shallow copy of the gymnasium env. Either way
+observations and termination are the env's by construction, and the first C step of an env is checked
+against the thread path bit for bit. The rest of gymnasium's ``step`` (reward terms, info dict) costs more
+Python than the physics leaves room for under the GIL (measured 130 us of 510 us per Ant step) and is not
+run; an env whose termination rule is not a known one runs gymnasium's whole ``step`` on the thread path.
+Every branch only touches its own state, so the result does not depend on the number of threads.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from xneuron_cli.envs import mujoco_batch
 from xneuron_cli.envs.base import Env
 
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -97,11 +100,15 @@ class MujocoEnv(Env):
         self._qpos_adr = np.array([self.model.jnt_qposadr[j] for j in self.joints], np.int64)
         self._one = _Kinematics(1, len(self.joints))
         self._state = np.empty(mujoco.mj_stateSize(self.model, STATE))
+        self.state_size = self._state.size
         self._states = np.empty((0, self._state.size))  # each branch's integration state between steps
         self._threads = lockstep_threads()
         self._local = threading.local()  # each thread's own shallow copy of the env, its data swapped per branch
         self._pool: ThreadPoolExecutor | None = None
         self._terminated = termination_rule(gym_env)
+        self._fields: list[str] | None = None  # what the C path copies out ([]: not used); decided on first use
+        self._decided = False  # whether the path is settled (the C path's first step checked against the other)
+        self._first = threading.Lock()
 
     def _actuated_joints(self) -> list[int]:
         """Hinge and slide joints driven by an actuator, in actuator order, each once."""
@@ -151,31 +158,97 @@ class MujocoEnv(Env):
 
     lockstep = True
 
+    @property
+    def lanes(self) -> int:
+        return 2 if self._threads > 1 else 1
+
     def restore_many(self, state: np.ndarray, count: int) -> None:
         if len(self._states) < count:
             self._states = np.empty((count, state.size))
         self._states[:count] = state
 
     def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if not self._decided:
+            with self._first:  # lanes may arrive together: one decides the path, the other then finds it decided
+                if self._pool is None:
+                    self._pool = ThreadPoolExecutor(self._threads)
+                if self._fields is None:
+                    self._fields = self._c_fields()
+                if not self._decided:
+                    result = self._check_c(rows, actions) if self._fields else None
+                    self._decided = True
+                    if result is not None:
+                        return result
+        return self._step(rows, actions, self._advance_c if self._fields else self._advance)
+
+    def _check_c(self, rows: np.ndarray, actions: np.ndarray) -> tuple | None:
+        """Step ``rows`` on the C path, and branch rows[0] on the thread path too, which must give the same
+        bits; if it does not, restore the branches, say so, and use the thread path from here on (None)."""
+        before = self._states[rows].copy()
+        result = self._step(rows, actions, self._advance_c)
+        after = self._states[rows[:1]].copy()
+        self._states[rows[:1]] = before[:1]
+        expected = self._step(rows[:1], actions[:1], self._advance)
+        if all(np.array_equal(a[:1], b) for a, b in zip(result, expected)) and np.array_equal(after, self._states[rows[:1]]):
+            self._states[rows[:1]] = after
+            return result
+        mujoco_batch.note(f"{self.name}: the C branch step differs from the env's own step; lockstep uses the thread path")
+        self._fields = []
+        self._states[rows] = before
+        return None
+
+    def _c_fields(self) -> list[str]:
+        """The ``mjData`` fields to copy out for the C path (what ``_get_obs`` and termination read), or []
+        where the C path is not used: no compiler or batch API, or an env whose step it cannot mirror."""
+        fields = self._obs_fields()
+        loaded = mujoco_batch.libraries()
+        if fields is not None and mujoco_batch.field_offsets(self.model, fields) is not None and not isinstance(loaded, str):
+            return fields
+        why = loaded if isinstance(loaded, str) else f"{self.name}'s step or observation does more than the C step mirrors"
+        mujoco_batch.note(f"lockstep branches use the slower thread path ({why})")
+        return []
+
+    def _obs_fields(self) -> list[str] | None:
+        """The ``mjData`` fields the env's ``_get_obs`` and termination rule read (traced on one real step)."""
+        if self._terminated is None:
+            return None
+        view = copy.copy(self.env)
+        view.data = mujoco.MjData(self.model)
+        mujoco.mj_setState(self.model, view.data, self.snapshot(), STATE)
+        view.do_simulation(np.zeros(self.model.nu), view.frame_skip)
+        view.data = reads = _Reads(view.data)
+        try:
+            view._get_obs()
+            self._terminated(view)
+        except Exception:  # noqa: BLE001 -- an env that does more with its data than read arrays: the thread path serves it
+            return None
+        return sorted(set(reads.names))
+
+    def _step(self, rows: np.ndarray, actions: np.ndarray, advance: Callable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step branches ``rows`` in chunks of ``BRANCH_CHUNK`` on the threads, each chunk by ``advance``."""
         n = len(rows)
         obs = np.empty((n, self.observation_size), np.float32)
         done = np.zeros(n, bool)
         kin = _Kinematics(n, len(self.joints))
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(self._threads)
         # small chunks, taken by whichever thread is free: a core busy with another job does not hold the step
-        chunks = [range(i, min(i + BRANCH_CHUNK, n)) for i in range(0, n, BRANCH_CHUNK)]
-        list(self._pool.map(lambda part: self._advance(part, rows, actions, obs, done, kin), chunks))
+        chunks = [slice(i, min(i + BRANCH_CHUNK, n)) for i in range(0, n, BRANCH_CHUNK)]  # fmt: skip
+        list(self._pool.map(lambda part: advance(part, rows, actions, obs, done, kin), chunks))
         return obs, done, self._assemble(kin)
 
-    def _advance(self, part: range, rows, actions, obs, done, kin: _Kinematics) -> None:
-        """Step branches ``rows[part]`` with the env's own methods on this thread's view, then measure them."""
-        view = getattr(self._local, "view", None)
+    def _thread_view(self, name: str) -> Any:
+        """This thread's shallow copy ``name`` of the gymnasium env, with its own ``MjData``."""
+        view = getattr(self._local, name, None)
         if view is None:
-            view = self._local.view = copy.copy(self.env)
+            view = copy.copy(self.env)
             view.data = mujoco.MjData(self.model)
+            setattr(self._local, name, view)
+        return view
+
+    def _advance(self, part: slice, rows, actions, obs, done, kin: _Kinematics) -> None:
+        """Step branches ``rows[part]`` with the env's own methods, one MuJoCo call per GIL release."""
+        view = self._thread_view("view")
         m, d = self.model, view.data
-        for i in part:
+        for i in range(part.start, part.stop):
             state = self._states[rows[i]]
             mujoco.mj_setState(m, d, state, STATE)
             if self._terminated is None:
@@ -186,3 +259,33 @@ class MujocoEnv(Env):
                 obs[i], done[i] = np.asarray(view._get_obs(), np.float32).ravel(), self._terminated(view)
             self._measure(d, kin, i)
             mujoco.mj_getState(m, d, state, STATE)
+
+    def _advance_c(self, part: slice, rows, actions, obs, done, kin: _Kinematics) -> None:
+        """The same for a chunk in one C call with the GIL released (``mujoco_batch``), then the env's own
+        ``_get_obs`` and termination on the fields the call copied out."""
+        batch = getattr(self._local, "batch", None)
+        if batch is None:
+            batch = self._local.batch = mujoco_batch.BranchBatch(
+                self.model, BRANCH_CHUNK, self._fields, self.env.frame_skip, self.root, self._qpos_adr
+            )
+        ids, k = rows[part], part.stop - part.start
+        batch.state[:k] = self._states[ids]
+        batch.step(k, actions[part])
+        self._states[ids] = batch.state[:k]
+        view, terminated = self._thread_view("reader"), self._terminated  # its data: each branch's copied-out fields
+        for j in range(k):
+            view.data = batch.rows[j]
+            obs[part.start + j], done[part.start + j] = np.asarray(view._get_obs(), np.float32).ravel(), terminated(view)
+        kin.velocity[part], kin.quat[part] = batch.velocity[:k], batch.quat[:k]
+        kin.height[part], kin.qpos[part] = batch.height[:k], batch.qpos[:k]
+
+
+class _Reads:
+    """Stands in for an ``MjData`` and records the fields read through it."""
+
+    def __init__(self, data: mujoco.MjData) -> None:
+        self._data, self.names = data, []
+
+    def __getattr__(self, name: str) -> Any:
+        self.names.append(name)
+        return getattr(self._data, name)
