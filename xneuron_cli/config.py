@@ -6,13 +6,16 @@ A step's config is what decides its result; the store keeps it and compares it o
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from xneuron_cli.errors import XNeuronError
+
+ModelT = TypeVar("ModelT", bound=BaseModel)
 
 
 class _Config(BaseModel):
@@ -175,18 +178,23 @@ def read_yaml(path: Path, what: str, hint: str) -> object:
         raise XNeuronError(f"{path} is malformed YAML{where}: {getattr(exc, 'problem', exc)}; fix the file") from None
 
 
-def load_target(path: str | Path) -> Target:
-    """Read and validate a target YAML file, with one-line errors for every way it can be wrong."""
-    path = Path(path)
-    raw = read_yaml(path, "target file", "see examples/targets/ for the format")
+def read_model(path: Path, model: type[ModelT], what: str, hint: str, shape: str, describe: Callable = one_line) -> ModelT:
+    """``path``'s YAML validated as ``model``, with one-line errors for a missing, malformed, non-mapping or
+    invalid file (``shape`` says what the mapping holds and where to look; ``describe`` words a pydantic error)."""
+    raw = read_yaml(path, what, hint)
     if not isinstance(raw, dict):
-        raise XNeuronError(f"{path} must be a YAML mapping with name and delta; see examples/targets/")
+        raise XNeuronError(f"{path} must be a YAML mapping {shape}")
     try:
-        return Target(**raw)
+        return model(**raw)
     except ValidationError as exc:
-        raise XNeuronError(f"{path}: {one_line(exc)}") from None
+        raise XNeuronError(f"{path}: {describe(exc)}") from None
     except TypeError as exc:
         raise XNeuronError(f"{path}: {exc}") from None
+
+
+def load_target(path: str | Path) -> Target:
+    """Read and validate a target YAML file, with one-line errors for every way it can be wrong."""
+    return read_model(Path(path), Target, "target file", "see examples/targets/ for the format", "with name and delta; see examples/targets/")
 
 
 def parse_env_kwargs(text: str | None) -> dict[str, Any]:

@@ -21,7 +21,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from xneuron_cli.config import one_line, read_yaml
+from xneuron_cli.config import one_line, read_model
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.neurons import flat_index
 
@@ -129,14 +129,8 @@ def message(exc: ValidationError) -> str:
 
 def load_commands(path: str | Path) -> CommandsFile:
     """Read and validate a commands file (docs/play.md)."""
-    path = Path(path)
-    raw = read_yaml(path, "commands file", "write one with `xneuron commands --store STORE --from-edits NAME ...`")
-    if not isinstance(raw, dict):
-        raise XNeuronError(f"{path} must be a YAML mapping with a `commands:` mapping; see docs/play.md")
-    try:
-        return CommandsFile(**raw)
-    except ValidationError as exc:
-        raise XNeuronError(f"{path}: {message(exc)}") from None
+    hint = "write one with `xneuron commands --store STORE --from-edits NAME ...`"
+    return read_model(Path(path), CommandsFile, "commands file", hint, "with a `commands:` mapping; see docs/play.md", message)
 
 
 def save_commands(commands: CommandsFile, path: str | Path) -> None:

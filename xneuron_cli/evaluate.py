@@ -16,15 +16,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pydantic import ValidationError
 
-from xneuron_cli.config import Method, Success, Suite, Target, load_target, one_line, read_yaml
+from xneuron_cli.config import Method, Success, Suite, Target, load_target, read_model
 from xneuron_cli.control import CommandsFile, assign_keys
 from xneuron_cli.dissect import dissect, nearest
 from xneuron_cli.edit import EditRunner, Evaluation, best_of, fine_tune, search_scale, search_value, share
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.interpret import attribute_scale, interpret
-from xneuron_cli.intervene import DEFAULT_MAGNITUDE_FACTOR, intervene
+from xneuron_cli.intervene import DEFAULT_MAGNITUDE_FACTOR, branch, intervene
 from xneuron_cli.locate import locate, target_vector
 from xneuron_cli.rollout import rollout
 from xneuron_cli.session import Progress, open_from_store
@@ -34,13 +33,8 @@ from xneuron_cli.store import Store, to_jsonable
 def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
     """A suite file and its behaviours, each of which must say how success is judged."""
     path = Path(path)
-    raw = read_yaml(path, "suite file", "see examples/evaluate/ for the format")
-    if not isinstance(raw, dict):
-        raise XNeuronError(f"{path} must be a YAML mapping with env, policy, behaviours and methods; see examples/evaluate/")
-    try:
-        suite = Suite(**raw)
-    except ValidationError as exc:
-        raise XNeuronError(f"{path}: {one_line(exc)}") from None
+    shape = "with env, policy, behaviours and methods; see examples/evaluate/"
+    suite = read_model(path, Suite, "suite file", "see examples/evaluate/ for the format", shape)
     names = [m.name for m in suite.methods]
     if len(set(names)) != len(names):
         raise XNeuronError(f"{path}: two methods are both named {next(n for n in names if names.count(n) > 1)!r}; name each once")
@@ -102,17 +96,9 @@ class MethodRunner(EditRunner):
         else:
             overwrite = np.where(self.direction != 0, self.base + value * self.direction, np.nan).astype(np.float32)
         traces, failures = [], []
-        for state, obs in self.snapshots:
-            self.env.restore(state)
-            out, failed = np.empty((steps, len(self.env.attribute_names))), np.zeros(steps, bool)
-            for k in range(steps):
-                on = k < self.duration
-                action, _ = self.policy.act(obs, offset if on else None, overwrite if on else None)
-                obs, _, done, info = self.env.step(action)
-                out[k], failed[k] = self.env.attributes(), self.env.failed(info)
-                if done:
-                    out[k + 1 :], failed[k + 1 :] = out[k], failed[k]
-                    break
+        for snapshot in self.snapshots:
+            failed = np.zeros(steps, bool)
+            out, _ = branch(self.env, self.policy, snapshot, offset, steps, True, self.duration, overwrite, failed)
             traces.append(out)
             failures.append(failed)
         return np.stack(traces), np.stack(failures)

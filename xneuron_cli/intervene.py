@@ -51,23 +51,32 @@ def branch(
     steps: int,
     every_step: bool,
     edit_steps: int | None = None,
+    overwrite: np.ndarray | None = None,
+    failed: np.ndarray | None = None,
 ) -> tuple[np.ndarray, bool]:
     """Restore ``snapshot`` and run ``steps`` steps with ``offset`` added at the first step (or every step).
 
-    With ``edit_steps``, the offset is on for the first ``edit_steps`` steps only and the policy runs
-    unedited after them (an edit's after-context). Returns the attributes ``(steps, M)`` and whether the env ended the episode; after it ends, its last
-    attributes are held (an agent that crashed stays where it crashed).
+    With ``edit_steps``, the edit is on for the first ``edit_steps`` steps only and the policy runs
+    unedited after them (an edit's after-context). ``overwrite`` (N,) replaces the activations where it is
+    not NaN while the edit is on (Policy Dissection's edit). ``failed`` (steps,), if given, is filled with
+    the env's per-step failure flag. Returns the attributes ``(steps, M)`` and whether the env ended the
+    episode; after it ends, its last attributes (and failure flag) are held (an agent that crashed stays
+    where it crashed).
     """
     state, obs = snapshot
     env.restore(state)
     out = np.empty((steps, len(env.attribute_names)))
     for k in range(steps):
         on = (k == 0 or every_step) and (edit_steps is None or k < edit_steps)
-        action, _ = policy.act(obs, offset if on else None)
-        obs, _, done, _ = env.step(action)
+        action, _ = policy.act(obs, offset if on else None, overwrite if on else None)
+        obs, _, done, info = env.step(action)
         out[k] = env.attributes()
+        if failed is not None:
+            failed[k] = env.failed(info)
         if done:
             out[k + 1 :] = out[k]
+            if failed is not None:
+                failed[k + 1 :] = failed[k]
             return out, True
     return out, False
 
