@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import ANT_KWARGS
+from helpers import cli
 
 from xneuron_cli.envs import mujoco_batch
 from xneuron_cli.intervene import branch, branches, intervene, intervene_moment, moment_snapshot
@@ -163,3 +164,14 @@ def test_a_forced_rerun_in_the_same_process_uses_its_new_settings(tmp_path):
     intervene(fresh, magnitude=8.0, window=1, repeats=2, seed=0)
     np.testing.assert_array_equal(large, fresh.group("intervene")["delta"][:])
     assert not np.array_equal(small, large)
+
+
+def test_the_cli_says_in_one_line_when_the_c_step_cannot_be_built(tmp_path, monkeypatch):
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setenv("XNEURON_CACHE", str(tmp_path / "cache"))
+    store = tmp_path / "run"
+    cli("rollout", "--env", WALKER, "--policy", FALLING_WALKER, "--episodes", "1", "--steps", "30", "--store", store, check=True)
+    proc = cli("intervene", "--store", store, "--window", "1", "--repeats", "1", check=True)
+    notes = [line for line in proc.stderr.splitlines() if line.startswith("note:")]
+    assert len(notes) == 1 and "install a C compiler or set CC" in notes[0], proc.stderr
+    assert "Traceback" not in proc.stderr and "RuntimeWarning" not in proc.stderr

@@ -552,10 +552,19 @@ def play(
     )
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None, _default=warnings.showwarning) -> None:
+    """xneuron's own warnings (e.g. the slower lockstep path) as one ``note:`` line; others as Python shows them."""
+    if "xneuron_cli" in str(filename):
+        err.print(f"note: {message}", markup=False, highlight=False, soft_wrap=True)
+    else:
+        _default(message, category, filename, lineno, file, line)
+
+
 def main() -> None:
     """Console entry point: one-line errors, no tracebacks, non-zero exit."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     warnings.filterwarnings("ignore", category=DeprecationWarning)
+    warnings.showwarning = _show_warning
     try:
         app()
     except SystemExit as exc:

@@ -80,7 +80,7 @@ def build() -> Path:
     try:
         done = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
     except (OSError, subprocess.TimeoutExpired) as error:
-        raise OSError(f"cannot run {command[0]}: {error}") from None
+        raise OSError(f"cannot run {command[0]} ({error.__class__.__name__}); install a C compiler or set CC for the C step") from None
     if done.returncode != 0:
         tmp.unlink(missing_ok=True)
         raise OSError(f"{command[0]} failed: {(done.stderr or done.stdout).strip().splitlines()[-1:]}")

@@ -205,7 +205,7 @@ class MujocoEnv(Env):
         if fields is not None and mujoco_batch.field_offsets(self.model, fields) is not None and not isinstance(loaded, str):
             return fields
         why = loaded if isinstance(loaded, str) else f"{self.name}'s step or observation does more than the C step mirrors"
-        mujoco_batch.note(f"lockstep branches use the slower thread path ({why})")
+        mujoco_batch.note(f"lockstep branches use the slower thread path, to the same results: {why}")
         return []
 
     def _obs_fields(self) -> list[str] | None:
