@@ -175,3 +175,15 @@ def test_the_cli_says_in_one_line_when_the_c_step_cannot_be_built(tmp_path, monk
     notes = [line for line in proc.stderr.splitlines() if line.startswith("note:")]
     assert len(notes) == 1 and "install a C compiler or set CC" in notes[0], proc.stderr
     assert "Traceback" not in proc.stderr and "RuntimeWarning" not in proc.stderr
+
+
+def test_the_c_step_runs_on_the_envs_live_model():
+    """An env that edits its model after the C step was set up (domain randomisation) is stepped with the edit."""
+    require_c()
+    env, pol, snap, offsets = falling_walker_moment()
+    before = branches(env, pol, snap, offsets, 4)
+    env.model.body_mass[1] *= 1.5
+    heavier = branches(env, pol, snap, offsets, 4)
+    assert not np.array_equal(before, heavier)
+    for row in (0, 5, 39):
+        np.testing.assert_array_equal(heavier[row], branch(env, pol, snap, offsets[row], 4, every_step=False)[0])

@@ -110,6 +110,7 @@ def _load() -> tuple[ctypes.CDLL, ctypes.CDLL] | str:
     libmj.mjb_state.argtypes = [_P]
     libmj.mjb_nstate.argtypes = [_P]
     libmj.mjb_deleteBatch.argtypes = [_P]
+    libmj.mjb_setModels.argtypes = [_P, _P]
     libmj.mjb_error.restype = ctypes.c_char_p
     libmj.mjb_error.argtypes = [_P, ctypes.c_int]
     branches.xn_step.argtypes = [_P, _P, ctypes.c_int, ctypes.POINTER(_Step)]
@@ -149,6 +150,11 @@ class BranchBatch:
         self._b = self._mj.mjb_makeBatch(model._address, nsim, ctypes.byref(_Config(1, 0)), error, 500)
         if not self._b:
             raise OSError(error.value.decode())
+        # step on the env's own model, not the batch's copy of it: an env that edits its model (domain
+        # randomisation) is then stepped as the thread path steps it
+        self._models = (_P * nsim)(*[model._address] * nsim)
+        self._mj.mjb_setModels(self._b, self._models)
+        self._model = model
         self.nsim = nsim
         self.state = np.ctypeslib.as_array(self._mj.mjb_state(self._b), shape=(nsim, self._mj.mjb_nstate(self._b)))
         template = mujoco.MjData(model)
