@@ -105,3 +105,17 @@ def test_resume_continues_from_the_checkpoint(runs, tmp_path):
     assert report["steps"] == 450 and [e["steps"] for e in report["evaluations"]] == [150, 300, 450]
     best = max(report["evaluations"], key=lambda e: e["mean_return"])
     assert report["best"] == best and report["evaluation"]["returns"][0] == best["returns"][0]
+
+
+def test_resume_with_another_seed_diverges_and_with_the_same_seed_repeats(runs, tmp_path):
+    """Two continuations of one checkpoint: the same seed gives the same weights, another seed others."""
+    import shutil
+
+    src, _ = runs["a"]
+    out = {}
+    for name, seed in (("same1", 3), ("same2", 3), ("other", 5)):
+        shutil.copytree(src.with_suffix(".checkpoints"), tmp_path / f"{name}.checkpoints")
+        train(CHEETAH, "sac", 150, tmp_path / f"{name}.zip", seed=seed, resume=tmp_path / f"{name}.checkpoints", **SHORT)
+        out[name] = weights(tmp_path / f"{name}.zip")
+    assert all(torch.equal(out["same1"][k], out["same2"][k]) for k in out["same1"])
+    assert not all(torch.equal(out["same1"][k], out["other"][k]) for k in out["same1"])

@@ -263,7 +263,8 @@ def _interrupt(signum: int, frame: Any) -> None:
 
 
 def _load_or_build(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int, resume: Path | None) -> Any:
-    """A fresh model, or the full checkpoint (and replay buffer) a previous run left in ``resume``."""
+    """A fresh model, or the full checkpoint (and replay buffer) a previous run left in ``resume``, its random
+    generators and env reseeded with ``seed`` where that is not the checkpoint's own."""
     if resume is None:
         return build_model(algo, env, env_kwargs, seed, steps)
     from stable_baselines3 import PPO, SAC
@@ -273,6 +274,9 @@ def _load_or_build(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, s
         raise XNeuronError(f"--resume {resume}: no last.zip there; pass the checkpoints dir a previous train wrote")
     fresh = build_model(algo, env, env_kwargs, seed, steps)
     model = (SAC if algo == "sac" else PPO).load(str(model_file), env=fresh.get_env(), device="cpu")
+    if seed != model.seed:  # loading reseeds with the checkpoint's seed: another seed makes a second, diverging continuation
+        model.seed = seed
+        model.set_random_seed(seed)
     buffer = Path(resume) / "replay_buffer.pkl"
     if algo == "sac" and buffer.exists():
         model.load_replay_buffer(str(buffer))
