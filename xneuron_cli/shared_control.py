@@ -65,7 +65,7 @@ DRIVE_COMMANDS = ("turn_left", "turn_right", "accelerate", "decelerate")
 COURSE_ALIASES = {"turn_left": ("turn_left", "locomotion_turn_left"), "turn_right": ("turn_right", "locomotion_turn_right")}
 #: The default checkpoint course (m), sized from measurement of ant-forward: see :func:`course`.
 DEFAULT_CHECKPOINTS = ((8.0, 0.0), (14.0, -8.0), (22.0, -8.0))
-DEFAULT_RADIUS = 2.5
+DEFAULT_RADIUS = 1.5
 #: Policy Dissection's commands: command -> (the attribute whose matched neuron it sets, the wanted direction).
 DISSECTION_DRIVE = {
     "turn_left": ("yaw_rate", 1),
@@ -482,14 +482,14 @@ def course(
 ) -> list[dict]:
     """Table I: one row per method over the same episode seeds.
 
-    The default course (``DEFAULT_CHECKPOINTS``, radius 2.5 m): 8 m straight ahead, then 10 m at 53 deg
+    The default course (``DEFAULT_CHECKPOINTS``, radius 1.5 m): 8 m straight ahead, then 10 m at 53 deg
     to the right, then 8 m straight on at 0 deg (53 deg back to the left); 26 m in all, sized for the
-    bundled ant-forward, which walks about 98 m forward in 1000 steps. Measured (seed 7, 4 episodes, 1000
-    steps): alone it reaches the first checkpoint in 4 of 4 episodes and never the second (it walks on
-    straight), falling in none. At radius 1.5 m it reached the first in only 1 of 4: it is 1.2-1.8 m to
-    the side when it passes x = 8 m (6 episodes measured). (Earlier courses were sized for earlier
-    walkers: 6.5 m at radius 0.75 m, then this one at 1.5 m for a walker that walked 55 m.) Another walker
-    may need another course: pass ``checkpoints`` and ``radius``.
+    bundled ant-forward. Measured with the current one (step 266,156; seed 7, 6 episodes, 1000 steps):
+    alone it passes x = 8 m within 0.9 m of the axis and reaches the first checkpoint in 6 of 6
+    episodes, never the second (it walks on straight, 72-133 m), falling in 1 of 6. (The first course,
+    6.5 m at radius 0.75 m, was sized for an earlier, weaker walker; the walker bundled for a while in
+    between, step 228,168, was 1.2-1.8 m to the side at x = 8 m and missed the first checkpoint alone in
+    3 of 4 episodes.) Another walker may need another course: pass ``checkpoints`` and ``radius``.
 
     Row: mean ``checkpoints`` passed (in order), ``success_rate`` (all passed), mean ``distance``
     travelled (path length of the torso in the ground plane, m), mean ``reward`` (the env's), ``falls``

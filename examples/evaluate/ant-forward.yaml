@@ -30,4 +30,3 @@ course:
   commands: {turn_left: locomotion_turn_left, turn_right: locomotion_turn_right}
   episodes: 10
   seed: 7
-  radius: 2.5  # m: the bundled ant-forward is up to 1.8 m to the side after 8 m straight
