@@ -70,3 +70,15 @@ def test_halfcheetah_forward_speed_is_read_in_the_torso_frame():
         world.append(env.env.data.qvel[0])
     env.close()
     assert np.corrcoef(speeds, world)[0, 1] > 0.8 and np.mean(speeds) > 0.3
+
+
+def test_policies_lists_each_zoo_policy_with_its_measured_figures():
+    """``xneuron policies`` prints the measurement in each policy's .json, so the listing cannot go stale."""
+    from helpers import cli
+
+    listed = cli("policies", check=True).stdout
+    for name in ZOO:
+        doc = documented(name)
+        block = " ".join(listed[listed.index(name) :].split())  # rich may wrap the lines
+        assert f"measured: {doc['mean_return']:.0f} ± {doc['std_return']:.0f} return over 10 seeds" in block
+        assert f"{doc['falls']}/10 falls" in block

@@ -443,6 +443,11 @@ def policies(
         out.print(f"[bold]{r['name']}[/bold] (env {r['env']}): {r.get('neurons', '?')} neurons ({layers})")
         if r.get("description"):
             out.print(f"  {r['description']}")
+        e = r.get("evaluation") or {}
+        if "mean_return" in e:  # the locomotion zoo's measurement (docs/policies.md), from the .json beside the file
+            seeds = len(e.get("seeds", []))
+            out.print(f"  measured: {e['mean_return']:.0f} ± {e['std_return']:.0f} return over {seeds} seeds, "
+                      f"{e['mean_distance_x']:.0f} m forward, {e['falls']}/{seeds} falls")  # fmt: skip
 
 
 @app.command()

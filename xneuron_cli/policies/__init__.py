@@ -24,17 +24,17 @@ BUNDLED: dict[str, tuple[str, str, str]] = {
     "halfcheetah-forward": (
         "halfcheetah-forward.zip",
         "gym:HalfCheetah-v5",
-        "SAC 2x256 tanh, default HalfCheetah-v5 reward, 60k steps: runs forward, ~4,600 return (make train-halfcheetah)",
+        "SAC 2x256 tanh, default HalfCheetah-v5 reward: runs forward (make train-halfcheetah)",
     ),
     "walker2d-forward": (
         "walker2d-forward.zip",
         "gym:Walker2d-v5",
-        "SAC 2x256 tanh, default Walker2d-v5 reward, 70k steps: under-trained, lurches ~2 m then falls (make train-walker2d)",
+        "SAC 2x256 tanh, default Walker2d-v5 reward: walks forward (make train-walker2d)",
     ),
     "ant-forward": (
         "ant-forward.zip",
         "gym:Ant-v5",
-        "SAC 2x256 tanh, default Ant-v5 reward (no turning term), 50k steps: under-trained, falls in 6/10 (make train-ant)",
+        "SAC 2x256 tanh, default Ant-v5 reward (no turning term): walks forward (make train-ant)",
     ),
 }
 
