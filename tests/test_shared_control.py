@@ -33,7 +33,9 @@ from xneuron_cli.shared_control import (
     course_episode,
     dissection_commands,
     drive,
+    heading,
     lane_of,
+    travel_heading,
 )
 from xneuron_cli.store import Store
 
@@ -293,3 +295,24 @@ def test_course_refuses_bad_input(ant):
             course(policy, {"original": None}, checkpoints=bad, episodes=1)
     with pytest.raises(XNeuronError, match="no turn_left or turn_right"):
         course(policy, {"X": commands("gym:Ant-v5", {"jump": ("0:1", 1.0, "add")})}, episodes=1, max_steps=5)
+
+
+def test_the_course_commander_steers_by_the_direction_of_travel_not_the_torso_yaw(ant):
+    """ant-forward walks with its torso turned from where it goes: the heading is the last second's travel."""
+    env, policy = ant
+    obs = env.reset(3)
+    path = [position_of(env)]
+    for _ in range(120):
+        obs, _, _, _ = env.step(policy.act(obs)[0])
+        path.append(position_of(env))
+    (x0, y0), (x1, y1) = path[-21], path[-1]
+    assert travel_heading(path, env) == pytest.approx(math.atan2(y1 - y0, x1 - x0))
+    gap = (travel_heading(path, env) - heading(env) + math.pi) % (2 * math.pi) - math.pi
+    assert abs(gap) > 0.1  # the torso's yaw says something else here
+    assert travel_heading(path[:5], env) == heading(env)  # before a second of walking: the yaw
+    still = [np.zeros(2)] * 30
+    assert travel_heading(still, env) == heading(env)  # not moving: the yaw
+
+
+def position_of(env) -> np.ndarray:
+    return np.array(env.env.data.qpos[:2], np.float64)

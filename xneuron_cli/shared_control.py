@@ -35,9 +35,10 @@ lane change held over many steps is one command.
 
 Course commander (a MuJoCo walker, e.g. ``gym:Ant-v5`` with ``ant-forward``): checkpoints (x, y) are
 taken in order, each reached when the torso is within ``radius`` of it. When the bearing to the next
-checkpoint differs from the body's heading (yaw of the root quaternion) by more than ``threshold`` it
-commands ``turn_left`` or ``turn_right`` (``locomotion_turn_left``/``_right`` also accepted) for the
-command's hold, then waits ``rest`` steps before deciding again (see :class:`CourseCommander`).
+checkpoint differs from the walker's direction of travel (over the last second, :func:`travel_heading`)
+by more than ``threshold`` it commands ``turn_left`` or ``turn_right`` (``locomotion_turn_left``/``_right``
+also accepted) for the command's hold, then waits ``rest`` steps before deciding again (see
+:class:`CourseCommander`).
 """
 
 from __future__ import annotations
@@ -383,6 +384,25 @@ def position(env: Env) -> np.ndarray:
     return np.array(env.env.data.qpos[:2], np.float64)
 
 
+#: Steps over which the direction of travel is taken (1 s of Ant-v5), and the least distance (m) the
+#: walker must have covered in them for it to count (before that, the torso's yaw stands in).
+TRAVEL_WINDOW, TRAVEL_MIN = 20, 0.2
+
+
+def travel_heading(path: Sequence[np.ndarray], env: Env) -> float:
+    """Direction of travel (rad, counter-clockwise from +x) over the last ``TRAVEL_WINDOW`` steps of ``path``.
+
+    Not the torso's yaw: ant-forward walks with its torso turned ~0.5 rad right of where it goes, swinging
+    by 0.3-0.7 rad (std) about that (measured over 4 straight walks, seeds 1-4), so a commander steering by
+    the yaw would turn left all the way down a straight line.
+    """
+    if len(path) > TRAVEL_WINDOW:
+        dx, dy = np.asarray(path[-1]) - np.asarray(path[-1 - TRAVEL_WINDOW])
+        if math.hypot(dx, dy) > TRAVEL_MIN:
+            return math.atan2(dy, dx)
+    return heading(env)
+
+
 @dataclass
 class CourseCommander:
     """Turn toward the next checkpoint when its bearing is off the heading by more than ``threshold`` rad.
@@ -448,7 +468,7 @@ def course_episode(
         agent.cancel()
     while len(path) <= max_steps and len(reached) < len(checkpoints):
         if commander and agent:
-            commander.step(agent, path[-1], heading(env), checkpoints[len(reached)])
+            commander.step(agent, path[-1], travel_heading(path, env), checkpoints[len(reached)])
             action = agent.act(obs)
             count.add(agent.applied)
         else:
