@@ -76,7 +76,9 @@ def test_policies_lists_each_zoo_policy_with_its_measured_figures():
     """``xneuron policies`` prints the measurement in each policy's .json, so the listing cannot go stale."""
     from helpers import cli
 
-    listed = cli("policies", check=True).stdout
+    proc = cli("policies", check=True)
+    listed = proc.stdout
+    assert "settotalmass" not in proc.stdout + proc.stderr  # MuJoCo's deprecation notes on HalfCheetah's XML are dropped
     for name in ZOO:
         doc = documented(name)
         block = " ".join(listed[listed.index(name) :].split())  # rich may wrap the lines

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import os
+import sys
 import warnings
 from typing import Any
 
@@ -42,7 +45,7 @@ def make_gym(env_id: str, kwargs: dict[str, Any]) -> Any:
     import gymnasium as gym
 
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _quiet_mujoco_compiler():
             warnings.simplefilter("ignore")
             return gym.make(env_id, **kwargs).unwrapped
     except gym.error.Error as exc:
@@ -51,6 +54,23 @@ def make_gym(env_id: str, kwargs: dict[str, Any]) -> Any:
         raise XNeuronError(f"bad --env-kwargs for {env_id}: {exc}") from None
     except ImportError as exc:
         raise XNeuronError(f"{env_id} needs a package that is not installed: {exc}") from None
+
+
+@contextlib.contextmanager
+def _quiet_mujoco_compiler():
+    """MuJoCo's deprecation warnings about an env's XML while it compiles (gymnasium HalfCheetah's
+    ``settotalmass``) are nothing the user can act on: drop those; print any other warning, as MuJoCo would."""
+    try:
+        import mujoco
+    except ImportError:
+        yield
+        return
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: None if "deprecated" in message else print(f"WARNING: {message}", file=sys.stderr))
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 def _make_gym(spec: str, env_id: str, kwargs: dict[str, Any]) -> Env:
