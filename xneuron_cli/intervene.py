@@ -17,7 +17,6 @@ one-branch path bit for bit. ``lockstep=False`` keeps the one-branch path.
 from __future__ import annotations
 
 import json
-import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -104,7 +103,6 @@ def branches(env: Env, policy: Policy, snapshot: tuple, offsets: np.ndarray, ste
 
 
 _LANES: ThreadPoolExecutor | None = None
-_FORWARD = threading.Lock()  # a Policy holds a forward's offsets while it runs: one forward at a time
 
 
 def _lockstep(env: Env, policy: Policy, obs: np.ndarray, offsets: np.ndarray, rows: np.ndarray, steps: int) -> np.ndarray:
@@ -114,8 +112,7 @@ def _lockstep(env: Env, policy: Policy, obs: np.ndarray, offsets: np.ndarray, ro
     out = np.empty((count, steps, len(env.attribute_names)))
     live = np.arange(count)
     for k in range(steps):
-        with _FORWARD:
-            actions, _ = policy.act(observations[live], offsets[live] if k == 0 else None, by_row=True)
+        actions, _ = policy.act(observations[live], offsets[live] if k == 0 else None, by_row=True)
         observations[live], done, out[live, k] = env.step_many(rows[live], actions)
         ended = live[done]
         out[ended, k + 1 :] = out[ended, k : k + 1]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -60,6 +61,7 @@ class Policy:
         self._offset: torch.Tensor | None = None
         self._overwrite: torch.Tensor | None = None
         self._captured: list[torch.Tensor | None] = [None] * len(activations)
+        self._lock = threading.Lock()  # a forward's offsets and captured activations live on self: one at a time
         self._bounds: list[tuple[int, int]] = []
         self._by_row = False
         for layer, module in enumerate(activations):
@@ -125,21 +127,23 @@ class Policy:
         ``offset`` ``(B, N)`` or ``(N,)`` is added to the activations, each row its own (X-neuron's edit);
         ``overwrite`` replaces them where it is not NaN (Policy Dissection's edit). ``None`` changes nothing.
         ``by_row`` does the Linear layers' matmuls one row at a time: slower, and each row is then what a
-        batch-1 call gives, bit for bit (the rest of the forward is elementwise).
+        batch-1 call gives, bit for bit (the rest of the forward is elementwise). Safe to call from several
+        threads (intervene's lanes): the calls take turns.
         """
         single = np.ndim(obs) == 1
         x = torch.as_tensor(np.atleast_2d(obs), dtype=torch.float32)
         as_rows = lambda v: None if v is None else torch.as_tensor(np.atleast_2d(v), dtype=torch.float32)  # noqa: E731
-        self._offset, self._overwrite = as_rows(offset), as_rows(overwrite)
-        self._by_row = by_row
-        try:
-            with torch.inference_mode():
-                raw = self._forward(x)
-        finally:
-            self._offset = self._overwrite = None
-            self._by_row = False
+        with self._lock:
+            self._offset, self._overwrite = as_rows(offset), as_rows(overwrite)
+            self._by_row = by_row
+            try:
+                with torch.inference_mode():
+                    raw = self._forward(x)
+            finally:
+                self._offset = self._overwrite = None
+                self._by_row = False
+            acts = torch.cat(self._captured, dim=1).numpy()  # type: ignore[arg-type]
         actions = self._postprocess(raw.numpy().astype(np.float32))
-        acts = torch.cat(self._captured, dim=1).numpy()  # type: ignore[arg-type]
         return (actions[0], acts[0]) if single else (actions, acts)
 
     def describe(self) -> dict:
