@@ -19,11 +19,11 @@ from xneuron_cli.config import EditConfig, Target, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.interpret import scale_of
-from xneuron_cli.intervene import branch
+from xneuron_cli.intervene import branch, moment_snapshot
 from xneuron_cli.locate import locate, ranking, target_vector
 from xneuron_cli.neurons import flat_index
 from xneuron_cli.policies import Policy
-from xneuron_cli.session import Progress, open_from_store, recorded_snapshot, replay
+from xneuron_cli.session import Progress, open_from_store
 from xneuron_cli.store import Store, to_jsonable
 
 DEFAULT_DURATION = 10
@@ -53,10 +53,7 @@ class EditRunner:
         self.rollout, self.episodes, self.start = rollout, episodes, start
         self.snapshots, baselines = [], []
         for s in episodes:
-            snap = recorded_snapshot(rollout, s, start) or replay(
-                env, int(rollout["episode_seeds"][s]), rollout["actions"][s], rollout["observations"][s], start, {start}
-            )[start]
-            self.snapshots.append(snap)
+            self.snapshots.append(moment_snapshot(env, rollout, s, start))
             baselines.append(rollout["attributes"][s, start : start + duration])
         self.baselines = np.stack(baselines)
 

@@ -175,9 +175,8 @@ def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
     config = run.config
     t0 = int(draw_moments(config["seed"], s, int(run.lengths[s]), config["window"], config["repeats"])[r])
     env, pol = open_cached(run.made["env"], run.made["env_kwargs"], run.policy_path, run.made["policy_fingerprint"])
-    key = (store_path, env.name, json.dumps(run.made, sort_keys=True), s)
     episode = run.episode(s)  # episode s as the only episode (index 0)
-    run.delta[s, r] = intervene_moment(env, pol, episode, 0, t0, run.magnitude, config["window"], run.lockstep, key)
+    run.delta[s, r] = intervene_moment(env, pol, episode, 0, t0, run.magnitude, config["window"], run.lockstep, (*run.key, s))
     run.t0[s, r] = t0
     Store.sync(run.delta, (s, r))
     Store.sync(run.t0, (s, r))
@@ -201,6 +200,7 @@ class _Run:
         self.delta, self.t0 = group["delta"], group["t0"]
         self.names = [n for n in self.NAMES if n in self.rollout]
         self.episodes: dict[int, dict[str, np.ndarray]] = {}
+        self.key = (store_path, json.dumps(self.made, sort_keys=True))  # + the episode: its key in _LATEST
 
     def episode(self, s: int) -> dict[str, np.ndarray]:
         if s not in self.episodes:
