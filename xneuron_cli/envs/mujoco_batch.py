@@ -135,13 +135,16 @@ def field_offsets(model: mujoco.MjModel, fields: list[str]) -> np.ndarray | None
 class BranchBatch:
     """``nsim`` branch states of one model, stepped in C by the calling thread, and their outputs.
 
-    Load states into ``state`` (nsim, nstate), ``step(k, actions)`` advances the first ``k``; then
-    ``rows[i]`` holds branch i's copied-out ``fields`` (an object ``_get_obs`` reads as its ``data``) and
-    ``velocity``/``quat``/``height``/``qpos`` its measured kinematics. One batch per thread: MuJoCo
+    ``offsets`` are ``field_offsets(model, fields)``. Load states into ``state`` (nsim, nstate),
+    ``step(k, actions)`` advances the first ``k``; then ``rows[i]`` holds branch i's copied-out ``fields``
+    (an object ``_get_obs`` reads as its ``data``) and ``velocity``/``quat``/``height``/``qpos`` its
+    measured kinematics. One batch per thread: MuJoCo
     serializes the calls on one batch.
     """
 
-    def __init__(self, model, nsim: int, fields: list[str], frame_skip: int, root: int, qpos_adr: np.ndarray) -> None:
+    def __init__(
+        self, model, nsim: int, fields: list[str], offsets: np.ndarray, frame_skip: int, root: int, qpos_adr: np.ndarray
+    ) -> None:
         loaded = libraries()
         if isinstance(loaded, str):
             raise OSError(loaded)
@@ -158,7 +161,6 @@ class BranchBatch:
         self.nsim = nsim
         self.state = np.ctypeslib.as_array(self._mj.mjb_state(self._b), shape=(nsim, self._mj.mjb_nstate(self._b)))
         template = mujoco.MjData(model)
-        offsets = field_offsets(model, fields)
         outs = {f: np.zeros((nsim, *getattr(template, f).shape)) for f in fields}
         self.rows = [types.SimpleNamespace(**{f: outs[f][i] for f in fields}) for i in range(nsim)]
         self.ctrl = np.zeros((nsim, model.nu))
@@ -168,7 +170,7 @@ class BranchBatch:
         # everything the C side reads or writes, kept alive as long as the batch
         size = np.array([outs[f][0].nbytes for f in fields], np.int64)
         out = (_P * max(len(fields), 1))(*[outs[f].ctypes.data for f in fields])
-        adr = np.asarray(qpos_adr, np.int32)
+        adr, offsets = np.asarray(qpos_adr, np.int32), np.asarray(offsets, np.int64)
         self._keep = (outs, offsets, size, out, adr)
         self._arg = _Step(
             self.ctrl.ctypes.data, frame_skip, len(fields), offsets.ctypes.data, size.ctypes.data,

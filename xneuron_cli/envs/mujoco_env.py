@@ -107,6 +107,7 @@ class MujocoEnv(Env):
         self._pool: ThreadPoolExecutor | None = None
         self._terminated = termination_rule(gym_env)
         self._fields: list[str] | None = None  # what the C path copies out ([]: not used); decided on first use
+        self._offsets: np.ndarray | None = None  # and where those fields are in an mjData
         self._decided = False  # whether the path is settled (the C path's first step checked against the other)
         self._first = threading.Lock()
 
@@ -199,10 +200,12 @@ class MujocoEnv(Env):
 
     def _c_fields(self) -> list[str]:
         """The ``mjData`` fields to copy out for the C path (what ``_get_obs`` and termination read), or []
-        where the C path is not used: no compiler or batch API, or an env whose step it cannot mirror."""
+        where the C path is not used: no compiler or batch API, or an env whose step it cannot mirror.
+        Their offsets in ``mjData`` are kept for the threads' batches."""
         fields = self._obs_fields()
         loaded = mujoco_batch.libraries()
-        if fields is not None and mujoco_batch.field_offsets(self.model, fields) is not None and not isinstance(loaded, str):
+        self._offsets = mujoco_batch.field_offsets(self.model, fields) if fields is not None else None
+        if self._offsets is not None and not isinstance(loaded, str):
             return fields
         why = loaded if isinstance(loaded, str) else f"{self.name}'s step or observation does more than the C step mirrors"
         mujoco_batch.note(f"lockstep branches use the slower thread path, to the same results: {why}")
@@ -235,12 +238,13 @@ class MujocoEnv(Env):
         list(self._pool.map(lambda part: advance(part, rows, actions, obs, done, kin), chunks))
         return obs, done, self._assemble(kin)
 
-    def _thread_view(self, name: str) -> Any:
-        """This thread's shallow copy ``name`` of the gymnasium env, with its own ``MjData``."""
+    def _thread_view(self, name: str, own_data: bool = True) -> Any:
+        """This thread's shallow copy ``name`` of the gymnasium env, with its own ``MjData`` if ``own_data``."""
         view = getattr(self._local, name, None)
         if view is None:
             view = copy.copy(self.env)
-            view.data = mujoco.MjData(self.model)
+            if own_data:
+                view.data = mujoco.MjData(self.model)
             setattr(self._local, name, view)
         return view
 
@@ -266,13 +270,13 @@ class MujocoEnv(Env):
         batch = getattr(self._local, "batch", None)
         if batch is None:
             batch = self._local.batch = mujoco_batch.BranchBatch(
-                self.model, BRANCH_CHUNK, self._fields, self.env.frame_skip, self.root, self._qpos_adr
+                self.model, BRANCH_CHUNK, self._fields, self._offsets, self.env.frame_skip, self.root, self._qpos_adr
             )
         ids, k = rows[part], part.stop - part.start
         batch.state[:k] = self._states[ids]
         batch.step(k, actions[part])
         self._states[ids] = batch.state[:k]
-        view, terminated = self._thread_view("reader"), self._terminated  # its data: each branch's copied-out fields
+        view, terminated = self._thread_view("reader", own_data=False), self._terminated  # data: each branch's copied-out fields
         for j in range(k):
             view.data = batch.rows[j]
             obs[part.start + j], done[part.start + j] = np.asarray(view._get_obs(), np.float32).ravel(), terminated(view)
