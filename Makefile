@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 DEMO   := runs/demo
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: install test demo reproduce reproduce-smoke train-driver train-halfcheetah train-walker2d train-ant clean
+.PHONY: install test demo reproduce reproduce-smoke train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -58,6 +58,10 @@ train-walker2d: $(STAMP)
 
 train-ant: $(STAMP)
 	$(TRAIN) --env gym:Ant-v5 --out xneuron_cli/policies/data/ant-forward.zip --checkpoints runs/checkpoints/ant
+
+# The body-frame walk-forward Ant (xneuron_cli/envs/ant_bodyframe.py): it cannot see which way it faces.
+train-ant-bodyframe: $(STAMP)
+	$(TRAIN) --env gym:xneuron/AntBodyFrame-v0 --out xneuron_cli/policies/data/ant-bodyframe.zip --checkpoints runs/checkpoints/ant-bodyframe
 
 clean:
 	rm -rf $(DEMO) $(DEMO).commands.yaml $(DEMO).plays runs/reproduce .pytest_cache

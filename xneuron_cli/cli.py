@@ -462,6 +462,7 @@ def train(
     eval_episodes: Annotated[int, typer.Option(help="Episodes per periodic evaluation (seeds 1000, 1001, ...).")] = 5,
     checkpoints: Annotated[Optional[Path], typer.Option(help="Full last model + replay buffer (default <out>.checkpoints).")] = None,
     resume: Annotated[Optional[Path], typer.Option(help="Continue from the checkpoints dir of an earlier run.")] = None,
+    checkpoint_every: Annotated[int, typer.Option(help="Save the full checkpoint every N steps (0: only at the end).")] = 50_000,
 ) -> None:
     """Train a locomotion policy (2x256 tanh MLP) with stable-baselines3; keep the best one by evaluation return."""
     from xneuron_cli.config import parse_env_kwargs
@@ -471,7 +472,7 @@ def train(
         mark = "  new best, saved" if row["best"] else ""
         out.print(
             f"eval @ {row['steps']:>8} steps ({row['wall_seconds']:.0f} s): return {row['mean_return']:.1f} ± {row['std_return']:.1f}, "
-            f"distance x {row['mean_distance_x']:.1f} m, falls {row['falls']}/{len(row['seeds'])}{mark}",
+            f"distance x {row['mean_distance_x']:.1f} m, forward {row['mean_forward_speed']:.2f} m/s, falls {row['falls']}/{len(row['seeds'])}{mark}",
             highlight=False,
             soft_wrap=True,
         )
@@ -479,7 +480,8 @@ def train(
     command = "xneuron train " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""
     with bar(f"train {algo} on {env} (steps)", steps) as progress:
         report = run(env, algo, steps, out_file, seed, parse_env_kwargs(env_kwargs), eval_every, eval_episodes,
-                     checkpoints, resume, on_step=progress, on_eval=line, command=command)  # fmt: skip
+                     checkpoints, resume, on_step=progress, on_eval=line, command=command,
+                     checkpoint_every=checkpoint_every)  # fmt: skip
     best = report["best"]
     out.print(
         f"train: done, best policy (return {best['mean_return']:.1f} at {best['steps']} steps) written to "

@@ -19,7 +19,24 @@ KNOWN: dict[str, dict[str, Any]] = {
     "gym:Ant-v5": {"kwargs": {}},
     "gym:HalfCheetah-v5": {"kwargs": {}},
     "gym:BipedalWalker-v3": {"kwargs": {}},
+    "gym:xneuron/AntBodyFrame-v0": {"kwargs": {}},
 }
+
+
+#: gymnasium id of the body-frame walk-forward Ant (``envs/ant_bodyframe.py``).
+ANT_BODYFRAME = "xneuron/AntBodyFrame-v0"
+
+
+def register_envs() -> None:
+    """Register xneuron's own gymnasium envs (``xneuron/AntBodyFrame-v0``), so ``gym:`` specs and
+    ``gymnasium.make`` find them; registering is cheap (the env module is imported on first make)."""
+    import gymnasium as gym
+
+    if ANT_BODYFRAME not in gym.registry:
+        gym.register(ANT_BODYFRAME, entry_point="xneuron_cli.envs.ant_bodyframe:AntBodyFrameEnv", max_episode_steps=1000)
+
+
+register_envs()
 
 
 def make_env(spec: str, kwargs: dict[str, Any] | None = None) -> Env:

@@ -106,15 +106,20 @@ def save_actor(model: Any, path: Path) -> None:
 
 
 def episode(act: Callable[[np.ndarray], np.ndarray], env: Any, seed: int, max_steps: int = EPISODE_STEPS) -> dict:
-    """One deterministic episode on an xneuron Env: return, distance along x, steps, fall (termination)."""
+    """One deterministic episode on an xneuron Env: return, distance along x, mean speed along the root body's
+    own heading (what a body-frame walker is rewarded for), steps, fall (termination)."""
     obs = env.reset(seed)
-    x0 = float(env.env.data.qpos[0])
-    total, steps, done = 0.0, 0, False
+    data, root = env.env.data, env.root
+    x0 = float(data.qpos[0])
+    total, steps, done, forward = 0.0, 0, False, 0.0
     while steps < max_steps and not done:
+        before, facing = data.xpos[root, :2].copy(), data.xmat[root].reshape(3, 3)[:2, 0].copy()
         obs, reward, done, _ = env.step(act(obs))
+        forward += float((data.xpos[root, :2] - before) @ (facing / max(float(np.linalg.norm(facing)), 1e-9)))
         total += reward
         steps += 1
-    return {"return": total, "distance_x": float(env.env.data.qpos[0]) - x0, "steps": steps, "fell": bool(done)}
+    return {"return": total, "distance_x": float(data.qpos[0]) - x0, "forward_speed": forward / (steps * env.env.dt),
+            "steps": steps, "fell": bool(done)}  # fmt: skip
 
 
 def summarise(episodes: list[dict], seeds: list[int]) -> dict:
@@ -127,6 +132,7 @@ def summarise(episodes: list[dict], seeds: list[int]) -> dict:
         "std_return": round(float(returns.std()), 1),
         "mean_distance_x": round(float(distances.mean()), 2),
         "std_distance_x": round(float(distances.std()), 2),
+        "mean_forward_speed": round(float(np.mean([e["forward_speed"] for e in episodes])), 3),
         "falls": int(sum(e["fell"] for e in episodes)),
         "returns": [round(float(r), 1) for r in returns],
     }
@@ -150,17 +156,21 @@ def _evaluate_model(model: Any, xenv: Any, episodes: int) -> dict:
 
 
 def _callback(model_out: Path, xenv: Any, eval_every: int, eval_episodes: int, on_step: StepCallback | None,
-              on_eval: EvalCallback | None, history: list[dict], start: float) -> Any:  # fmt: skip
+              on_eval: EvalCallback | None, history: list[dict], start: float, checkpoints: Path | None = None,
+              checkpoint_every: int = 0) -> Any:  # fmt: skip
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Periodic(BaseCallback):
-        """Advances the bar; every ``eval_every`` steps evaluates and keeps the best actor in ``model_out``."""
+        """Advances the bar; every ``eval_every`` steps evaluates and keeps the best actor in ``model_out``;
+        every ``checkpoint_every`` steps (0: never) saves the full model and buffer, so a killed run loses little."""
 
         def _on_step(self) -> bool:
             if on_step:
                 on_step(1)
             if self.num_timesteps % eval_every == 0:
                 self.evaluate_now()
+            if checkpoints is not None and checkpoint_every and self.num_timesteps % checkpoint_every == 0:
+                _save_checkpoint(self.model, checkpoints)
             return True
 
         def evaluate_now(self) -> None:
@@ -191,11 +201,13 @@ def train(
     on_eval: EvalCallback | None = None,
     command: str = "",
     final_episodes: int = 10,
+    checkpoint_every: int = 50_000,
 ) -> dict:
     """Train, evaluate every ``eval_every`` steps (and at the end), keep the best actor in ``out``; return the report.
 
     ``out`` gets the best actor by mean evaluation return; ``out``'s ``.json`` the report; ``checkpoints``
-    (default ``<out>.checkpoints/``) the full last model and replay buffer for ``resume``. The report's
+    (default ``<out>.checkpoints/``) the full last model and replay buffer for ``resume``, written every
+    ``checkpoint_every`` steps and at the end. The report's
     ``evaluation`` measures the saved best actor, loaded as the pipeline loads it, over ``final_episodes`` seeds.
     """
     env_kwargs = dict(env_kwargs or {})
@@ -210,7 +222,7 @@ def train(
     xenv = make_env("gym:" + env_id(env), env_kwargs)
     history = _previous_evaluations(out) if resume is not None else []
     first_step, start = int(model.num_timesteps), time.perf_counter()
-    callback = _callback(out, xenv, eval_every, eval_episodes, on_step, on_eval, history, start)
+    callback = _callback(out, xenv, eval_every, eval_episodes, on_step, on_eval, history, start, checkpoints, checkpoint_every)
     interrupted = _learn(model, steps, callback, resume is not None)
     if not history or history[-1]["steps"] != model.num_timesteps:
         callback.evaluate_now()
@@ -284,10 +296,14 @@ def _load_or_build(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, s
 
 
 def _save_checkpoint(model: Any, checkpoints: Path) -> None:
+    """The full model and replay buffer, each written to a temporary name and renamed over the last one, so a
+    kill while saving leaves the previous checkpoint whole."""
     checkpoints.mkdir(parents=True, exist_ok=True)
-    model.save(str(checkpoints / "last.zip"))
+    model.save(str(checkpoints / "last.partial.zip"))
     if hasattr(model, "replay_buffer"):
-        model.save_replay_buffer(str(checkpoints / "replay_buffer.pkl"))
+        model.save_replay_buffer(str(checkpoints / "replay_buffer.partial.pkl"))
+        os.replace(checkpoints / "replay_buffer.partial.pkl", checkpoints / "replay_buffer.pkl")
+    os.replace(checkpoints / "last.partial.zip", checkpoints / "last.zip")
 
 
 def measure(policy: Path, env: str, env_kwargs: dict[str, Any] | None = None, note: str = "") -> dict:

@@ -1,0 +1,81 @@
+"""``xneuron/AntBodyFrame-v0``: gymnasium's Ant that sees only body-frame quantities and walks along its heading.
+
+Why: the paper's quadruped (ANYmal, legged_gym) observes projected gravity, body-frame velocities and joint
+states, and is rewarded for walking forward only; it has no idea which way it faces, so a turning edit
+turns it for good. Gymnasium's Ant observes its absolute orientation (the torso quaternion) and world-frame
+velocities and is rewarded for +x speed, so a policy trained on it steers back to +x after every edit.
+
+Observation (26 floats, all invariant to a rotation of the robot about the vertical axis):
+projected gravity (3), torso height (1), torso linear velocity in the torso frame (3), torso angular
+velocity in the torso frame (3), the 8 joint positions and the 8 joint velocities. Everything is read from
+``qpos``/``qvel`` alone (a free joint's angular velocity is already in the body frame).
+
+Reward: the torso's planar speed along its own heading (the horizontal projection of its x axis), plus
+Ant-v5's healthy reward and minus its control and contact costs, minus ``yaw_rate_cost_weight`` times the
+squared world-frame yaw rate (legged_gym's forward-only ANYmal is likewise trained to a zero yaw-rate
+command). There is no turning reward. Termination is Ant-v5's (torso height outside [0.2, 1.0]).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium.envs.mujoco.ant_v5 import AntEnv
+from gymnasium.spaces import Box
+
+OBSERVATION_SIZE = 26
+
+
+def rotation(quat: np.ndarray) -> np.ndarray:
+    """The 3x3 rotation matrix (body to world) of a quaternion (w, x, y, z), normalised first."""
+    w, x, y, z = np.asarray(quat, np.float64) / np.linalg.norm(quat)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def heading(quat: np.ndarray) -> np.ndarray:
+    """Unit vector of the body's x axis projected on the ground plane (its walking direction)."""
+    axis = rotation(quat)[:2, 0]
+    return axis / max(float(np.linalg.norm(axis)), 1e-9)
+
+
+class AntBodyFrameEnv(AntEnv):
+    """Ant-v5 with a body-frame observation and a walk-along-your-heading reward (module docstring)."""
+
+    def __init__(self, yaw_rate_cost_weight: float = 0.25, **kwargs: Any) -> None:
+        kwargs.setdefault("include_cfrc_ext_in_observation", False)  # world-frame forces: not yaw-invariant
+        super().__init__(**kwargs)
+        self._yaw_rate_cost_weight = yaw_rate_cost_weight
+        self.observation_space = Box(low=-np.inf, high=np.inf, shape=(OBSERVATION_SIZE,), dtype=np.float64)
+        self.observation_structure = {"projected_gravity": 3, "height": 1, "lin_vel": 3, "ang_vel": 3, "qpos": 8, "qvel": 8}
+
+    def _get_obs(self) -> np.ndarray:
+        qpos, qvel = self.data.qpos, self.data.qvel
+        world_to_body = rotation(qpos[3:7]).T
+        gravity = world_to_body @ np.array([0.0, 0.0, -1.0])
+        return np.concatenate([gravity, qpos[2:3], world_to_body @ qvel[0:3], qvel[3:6], qpos[7:15], qvel[6:14]])
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        xy_before = self.data.qpos[0:2].copy()
+        facing = heading(self.data.qpos[3:7])
+        self.do_simulation(action, self.frame_skip)
+        xy_velocity = (self.data.qpos[0:2] - xy_before) / self.dt
+        forward = float(xy_velocity @ facing)
+        yaw_rate = float((rotation(self.data.qpos[3:7]) @ self.data.qvel[3:6])[2])
+        healthy = self.healthy_reward
+        ctrl, contact = self.control_cost(action), self.contact_cost
+        yaw_cost = self._yaw_rate_cost_weight * yaw_rate**2
+        reward = self._forward_reward_weight * forward + healthy - ctrl - contact - yaw_cost
+        terminated = (not self.is_healthy) and self._terminate_when_unhealthy
+        info = {
+            "x_position": float(self.data.qpos[0]), "y_position": float(self.data.qpos[1]),
+            "forward_velocity": forward, "yaw_rate": yaw_rate, "reward_forward": forward, "reward_ctrl": -ctrl,
+            "reward_contact": -contact, "reward_survive": healthy, "reward_yaw_rate": -yaw_cost,
+        }  # fmt: skip
+        if self.render_mode == "human":
+            self.render()
+        return self._get_obs(), reward, terminated, False, info
