@@ -12,8 +12,12 @@ velocity in the torso frame (3), the 8 joint positions and the 8 joint velocitie
 
 Reward: the torso's planar speed along its own heading (the horizontal projection of its x axis), plus
 Ant-v5's healthy reward and minus its control and contact costs, minus ``yaw_rate_cost_weight`` times the
-squared world-frame yaw rate (legged_gym's forward-only ANYmal is likewise trained to a zero yaw-rate
-command). There is no turning reward. Termination is Ant-v5's (torso height outside [0.2, 1.0]).
+squared world-frame yaw rate and ``drift_cost_weight`` times the square of that yaw rate averaged over the
+last ``drift_seconds`` (an exponential average): legged_gym's forward-only ANYmal is likewise trained to a
+zero yaw-rate command. Without the drift term a policy that never sees its heading learns a gait that
+drifts by 0.1-0.2 rad/s, walking in circles (measured: 4-9 rad of yaw over 1000 steps at 90k SAC steps
+with the instantaneous term alone, weight 0.25). There is no turning reward. Termination is Ant-v5's
+(torso height outside [0.2, 1.0]).
 """
 
 from __future__ import annotations
@@ -46,10 +50,12 @@ def heading(quat: np.ndarray) -> np.ndarray:
 class AntBodyFrameEnv(AntEnv):
     """Ant-v5 with a body-frame observation and a walk-along-your-heading reward (module docstring)."""
 
-    def __init__(self, yaw_rate_cost_weight: float = 0.25, **kwargs: Any) -> None:
+    def __init__(self, yaw_rate_cost_weight: float = 0.25, drift_cost_weight: float = 0.0, drift_seconds: float = 1.0,
+                 **kwargs: Any) -> None:  # fmt: skip
         kwargs.setdefault("include_cfrc_ext_in_observation", False)  # world-frame forces: not yaw-invariant
         super().__init__(**kwargs)
-        self._yaw_rate_cost_weight = yaw_rate_cost_weight
+        self._yaw_rate_cost_weight, self._drift_cost_weight = yaw_rate_cost_weight, drift_cost_weight
+        self._drift_rate, self._drift = self.dt / drift_seconds, 0.0  # the averaged yaw rate: only the reward reads it
         self.observation_space = Box(low=-np.inf, high=np.inf, shape=(OBSERVATION_SIZE,), dtype=np.float64)
         self.observation_structure = {"projected_gravity": 3, "height": 1, "lin_vel": 3, "ang_vel": 3, "qpos": 8, "qvel": 8}
 
@@ -68,7 +74,8 @@ class AntBodyFrameEnv(AntEnv):
         yaw_rate = float((rotation(self.data.qpos[3:7]) @ self.data.qvel[3:6])[2])
         healthy = self.healthy_reward
         ctrl, contact = self.control_cost(action), self.contact_cost
-        yaw_cost = self._yaw_rate_cost_weight * yaw_rate**2
+        self._drift += (yaw_rate - self._drift) * self._drift_rate
+        yaw_cost = self._yaw_rate_cost_weight * yaw_rate**2 + self._drift_cost_weight * self._drift**2
         reward = self._forward_reward_weight * forward + healthy - ctrl - contact - yaw_cost
         terminated = (not self.is_healthy) and self._terminate_when_unhealthy
         info = {
@@ -79,3 +86,7 @@ class AntBodyFrameEnv(AntEnv):
         if self.render_mode == "human":
             self.render()
         return self._get_obs(), reward, terminated, False, info
+
+    def reset_model(self) -> np.ndarray:
+        self._drift = 0.0
+        return super().reset_model()
