@@ -11,13 +11,16 @@ velocity in the torso frame (3), the 8 joint positions and the 8 joint velocitie
 ``qpos``/``qvel`` alone (a free joint's angular velocity is already in the body frame).
 
 Reward: the torso's planar speed along its own heading (the horizontal projection of its x axis), plus
-Ant-v5's healthy reward and minus its control and contact costs, minus ``yaw_rate_cost_weight`` times the
-squared world-frame yaw rate and ``drift_cost_weight`` times the square of that yaw rate averaged over the
-last ``drift_seconds`` (an exponential average): legged_gym's forward-only ANYmal is likewise trained to a
-zero yaw-rate command. Without the drift term a policy that never sees its heading learns a gait that
-drifts by 0.1-0.2 rad/s, walking in circles (measured: 4-9 rad of yaw over 1000 steps at 90k SAC steps
-with the instantaneous term alone, weight 0.25). There is no turning reward. Termination is Ant-v5's
-(torso height outside [0.2, 1.0]).
+Ant-v5's healthy reward and minus its control and contact costs, plus a straight-walking bonus
+``straight_weight * exp(-(w / straight_scale)^2)``, ``w`` the world-frame yaw rate averaged over the last
+``drift_seconds`` (an exponential average), so a gait that drifts earns less: legged_gym's forward-only
+ANYmal is likewise rewarded for tracking a zero yaw-rate command with such a kernel. A bonus, not a cost:
+costs that make a step's reward negative teach the agent to fall early and end the episode (measured: a
+cost of 10 x the averaged rate squared gave 5 falls in 5 evaluations at 40k steps). Without any yaw term
+a policy that never sees its heading learns a gait that drifts by 0.1-0.2 rad/s and walks in circles
+(measured: 4-9 rad of yaw over 1000 steps at 90k SAC steps, with a cost of 0.25 x the instantaneous yaw
+rate squared, ``yaw_rate_cost_weight``, kept as an option). There is no turning reward. Termination is
+Ant-v5's (torso height outside [0.2, 1.0]).
 """
 
 from __future__ import annotations
@@ -50,11 +53,11 @@ def heading(quat: np.ndarray) -> np.ndarray:
 class AntBodyFrameEnv(AntEnv):
     """Ant-v5 with a body-frame observation and a walk-along-your-heading reward (module docstring)."""
 
-    def __init__(self, yaw_rate_cost_weight: float = 0.25, drift_cost_weight: float = 0.0, drift_seconds: float = 1.0,
-                 **kwargs: Any) -> None:  # fmt: skip
+    def __init__(self, straight_weight: float = 0.5, straight_scale: float = 0.1, drift_seconds: float = 1.0,
+                 yaw_rate_cost_weight: float = 0.0, **kwargs: Any) -> None:  # fmt: skip
         kwargs.setdefault("include_cfrc_ext_in_observation", False)  # world-frame forces: not yaw-invariant
         super().__init__(**kwargs)
-        self._yaw_rate_cost_weight, self._drift_cost_weight = yaw_rate_cost_weight, drift_cost_weight
+        self._straight_weight, self._straight_scale, self._yaw_rate_cost_weight = straight_weight, straight_scale, yaw_rate_cost_weight
         self._drift_rate, self._drift = self.dt / drift_seconds, 0.0  # the averaged yaw rate: only the reward reads it
         self.observation_space = Box(low=-np.inf, high=np.inf, shape=(OBSERVATION_SIZE,), dtype=np.float64)
         self.observation_structure = {"projected_gravity": 3, "height": 1, "lin_vel": 3, "ang_vel": 3, "qpos": 8, "qvel": 8}
@@ -75,13 +78,14 @@ class AntBodyFrameEnv(AntEnv):
         healthy = self.healthy_reward
         ctrl, contact = self.control_cost(action), self.contact_cost
         self._drift += (yaw_rate - self._drift) * self._drift_rate
-        yaw_cost = self._yaw_rate_cost_weight * yaw_rate**2 + self._drift_cost_weight * self._drift**2
-        reward = self._forward_reward_weight * forward + healthy - ctrl - contact - yaw_cost
+        straight = self._straight_weight * float(np.exp(-((self._drift / self._straight_scale) ** 2)))
+        yaw_cost = self._yaw_rate_cost_weight * yaw_rate**2
+        reward = self._forward_reward_weight * forward + healthy + straight - ctrl - contact - yaw_cost
         terminated = (not self.is_healthy) and self._terminate_when_unhealthy
         info = {
             "x_position": float(self.data.qpos[0]), "y_position": float(self.data.qpos[1]),
             "forward_velocity": forward, "yaw_rate": yaw_rate, "reward_forward": forward, "reward_ctrl": -ctrl,
-            "reward_contact": -contact, "reward_survive": healthy, "reward_yaw_rate": -yaw_cost,
+            "reward_contact": -contact, "reward_survive": healthy, "reward_straight": straight, "reward_yaw_rate": -yaw_cost,
         }  # fmt: skip
         if self.render_mode == "human":
             self.render()
