@@ -56,7 +56,7 @@ def test_the_c_step_builds_from_source_and_reads_what_the_observation_reads(tmp_
     require_c()
     env, _ = open_pair("gym:Ant-v4", ANT_KWARGS, str(ant_npz))
     env.reset(0)
-    env.restore_many(env.snapshot(), 3)
+    env.restore_many([env.snapshot()] * 3)
     env.step_many(np.arange(3), np.zeros((3, 8), np.float32))
     assert env._fields == ["cfrc_ext", "qpos", "qvel"]  # Ant-v4's contact forces come from mj_rnePostConstraint
 

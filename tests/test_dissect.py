@@ -33,7 +33,7 @@ def test_distance_equals_a_direct_loop(tmp_path, walker_npz):
     store = Store(tmp_path / "d")
     rollout(store, "gym:Walker2d-v5", str(walker_npz), episodes=2, steps=64, seed=1)
     result, status = dissect(store)
-    assert status == "new" and len(result["matches"]) == 15
+    assert status == "new" and len(result["matches"]) == len(store.group("rollout").attrs["attribute_names"]) == 20
     roll = store.group("rollout")
     h, a = roll["activations"][:].astype(np.float64), roll["attributes"][:]
     z = lambda x: (x - x.mean()) / (x.std() if x.std() > 0 else 1.0)  # noqa: E731
@@ -69,3 +69,29 @@ def test_episodes_of_their_own_lengths_pool_frames_and_too_short_ones_are_left_o
         assert dist[n, m] == pytest.approx(np.sqrt(total / count), rel=1e-12)
     with pytest.raises(XNeuronError, match="shorter than the STFT window 32"):
         spectra(acts[2:], attrs[2:], 32)
+
+
+def test_faithful_stft_equals_scipys_centred_stft():
+    """The original's librosa.stft(n_fft=32) (hop 8, centred, zero-padded, periodic Hann): scipy's stft with
+    the same settings is the same transform scaled by 1 / sum(window)."""
+    signal = pytest.importorskip("scipy.signal")
+    from xneuron_cli.dissect import centred_stft
+
+    x = np.random.default_rng(3).normal(size=203)
+    ours = centred_stft(x)
+    _, _, ref = signal.stft(x, window="hann", nperseg=32, noverlap=24, nfft=32, boundary="zeros", padded=False, detrend=False)
+    window = signal.get_window("hann", 32)
+    assert ours.shape == ref.shape == (17, 1 + 203 // 8)
+    np.testing.assert_allclose(ours / window.sum(), ref, rtol=1e-10, atol=1e-12)
+
+
+def test_faithful_matching_on_signals_with_known_spectra():
+    from xneuron_cli.dissect import faithful_spectra
+
+    t = np.arange(120)
+    fast, slow = np.sin(2 * np.pi * t / 8) + 0.5, np.sin(2 * np.pi * t / 32)
+    acts = np.stack([fast, -fast, 2 * slow, slow], axis=1)[None]  # raw traces: scale matters, unlike the default
+    dist, sign = faithful_spectra(acts, np.stack([fast, slow], axis=1)[None])
+    assert dist[0, 0] == pytest.approx(0.0, abs=1e-9) and dist[3, 1] == pytest.approx(0.0, abs=1e-9)
+    assert dist[2, 1] > 1.0 and np.argmin(dist[:, 1]) == 3  # twice the amplitude is a worse match here
+    assert (sign[0, 0], sign[1, 0]) == (1, -1)

@@ -59,7 +59,7 @@ def naive_window_sum(store: Store, s: int, t0: int, neuron: int, magnitude: floa
 
 def test_rollout_records_what_the_issue_names(walker_store):
     g = walker_store.group("rollout")
-    assert g["activations"].shape == (2, 40, 512) and g["attributes"].shape == (2, 40, 15)
+    assert g["activations"].shape == (2, 40, 512) and g["attributes"].shape == (2, 40, 20)
     assert g["observations"].shape == (2, 40, 17) and g["actions"].shape == (2, 40, 6)
     assert g.attrs["neuron_names"][:2] == ["0:0", "0:1"] and g.attrs["neuron_names"][-1] == "1:255"
     assert g.attrs["attribute_names"][:3] == ["vel_x", "vel_y", "vel_z"]
@@ -81,7 +81,7 @@ def test_zero_intervention_gives_exactly_zero(tmp_path, walker_npz):
     rollout(store, WALKER, str(walker_npz), episodes=1, steps=30, seed=1)
     intervene(store, magnitude=0.0, window=3, repeats=3)
     delta = store.group("intervene")["delta"][:]
-    assert delta.shape == (1, 3, 512, 15) and np.all(delta == 0.0)
+    assert delta.shape == (1, 3, 512, 20) and np.all(delta == 0.0)
 
 
 def test_same_seed_same_arrays_bit_for_bit(tmp_path, walker_store, walker_npz):
@@ -166,7 +166,9 @@ def test_cli_end_to_end_on_ant(tmp_path, ant_npz):
     dists = [c["distance"] for c in located["candidates"]]
     assert dists == sorted(dists) and set(located["candidates"][0]) == {"neuron", "index", "distance", "impact", "preference_factor"}
     result = json.loads(cli("edit", "--store", store, "--target", target, "--max-iterations", "3", "--json", check=True).stdout)
-    assert result["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 3
+    assert result["tried"][0]["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 3
+    assert [t["neuron"] for t in result["tried"]] == [c["neuron"] for c in located["candidates"][: len(result["tried"])]]
+    assert result["neuron"] in [t["neuron"] for t in result["tried"]] and result["status"] in ("reached", "not_reached")
     assert result["estimate"] > 0 and set(result["achieved_change"]) == set(result["target_change"])
     rerun = cli("edit", "--store", store, "--target", target, "--max-iterations", "3", check=True)
     assert "cache hit" in rerun.stdout
@@ -195,7 +197,7 @@ def test_walker_interpret_locate_edit(walker_store):
     want[0] = 1.0
     dist = np.where(ok, ((pref - want) ** 2).sum(axis=1), np.inf)
     assert top3["candidates"][0]["index"] == int(np.argmin(dist))
-    result, _ = edit(walker_store, target, max_iterations=3)
+    result, _ = edit(walker_store, target, max_iterations=3, candidates=1)
     assert result["neuron"] == top3["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 3
     assert result["value"] in [h["value"] for h in result["history"]]
 
@@ -233,7 +235,7 @@ def test_normalized_and_signed_locate(tmp_path, walker_npz):
     best = signed["candidates"][0]
     assert (best["index"], best["sign"]) == (n, -1) and best["distance"] == pytest.approx(0.0, abs=1e-12)
     assert plain["candidates"][0]["distance"] >= best["distance"] and "sign" not in plain["candidates"][0]
-    result, _ = edit(store, Target(name="negated_signed", delta=negated.delta), max_iterations=1)
+    result, _ = edit(store, Target(name="negated_signed", delta=negated.delta), max_iterations=1, candidates=1)
     assert result["neuron"] == best["neuron"] and result["estimate"] < 0
 
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from xneuron_cli.config import InterveneConfig, validated
 from xneuron_cli.envs import Env
+from xneuron_cli.envs.base import attribute_change
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.parallel import keep_opened, open_cached, run_units
 from xneuron_cli.policies import Policy
@@ -80,46 +81,69 @@ def branch(
     return out, False
 
 
-def branches(env: Env, policy: Policy, snapshot: tuple, offsets: np.ndarray, steps: int) -> np.ndarray:
-    """``branch(..., every_step=False)`` for every row of ``offsets`` at once: the attributes ``(B, steps, M)``.
+def branches(
+    env: Env,
+    policy: Policy,
+    snapshots: tuple | list[tuple],
+    offsets: np.ndarray | None,
+    steps: int,
+    edit_steps: int = 1,
+    overwrite: np.ndarray | None = None,
+    failed: np.ndarray | None = None,
+    ended: np.ndarray | None = None,
+) -> np.ndarray:
+    """Many branches at once: the attributes ``(B, steps, M)``, each row what ``branch`` gives for it alone.
 
-    All branches step together: one policy forward for the live ones per step, ``env.step_many`` for the
-    physics. A branch whose env ended holds its last attributes, as in ``branch``. Each branch's result is
-    bit for bit what ``branch`` gives for it alone. Where the env steps its branches with the GIL released
-    (``env.lanes`` > 1), the branches are split into that many lanes run in threads, so that one lane's
-    forward and observations overlap another lane's physics.
+    Row b starts from ``snapshots[b]`` (or every row from one ``(state, obs)``), and its edit, ``offsets[b]``
+    added and ``overwrite[b]`` written where not NaN (either may be None), is on for the first ``edit_steps``
+    steps (1: an intervention; ``steps``: an edit held throughout). ``failed`` ``(B, steps)``, if given, gets
+    each step's failure flag, and ``ended`` ``(B,)`` whether the env ended the branch. All branches step together: one policy forward for the live ones per step,
+    ``env.step_many`` for the physics; a branch whose env ended holds its last attributes (and failure
+    flag), as in ``branch``. Each row is bit for bit what ``branch`` gives for it alone. Where the env steps
+    its branches with the GIL released (``env.lanes`` > 1), the branches are split into that many lanes run
+    in threads, so that one lane's forward and observations overlap another lane's physics.
     """
-    state, obs = snapshot
-    count = len(offsets)
-    env.restore_many(state, count)
+    count = len(offsets) if offsets is not None else len(overwrite)
+    if isinstance(snapshots, tuple):
+        snapshots = [snapshots] * count
+    env.restore_many([state for state, _ in snapshots])
+    obs = np.stack([o for _, o in snapshots])
+    out = np.empty((count, steps, len(env.attribute_names)))
+    flags = np.zeros((count, steps), bool) if failed is None else failed
+    edit = (offsets, overwrite, edit_steps, np.zeros(count, bool) if ended is None else ended)
     lanes = min(env.lanes, count)
     if lanes == 1:
-        return _lockstep(env, policy, obs, offsets, np.arange(count), steps)
+        _lockstep(env, policy, obs, edit, np.arange(count), out, flags)
+        return out
     global _LANES
     if _LANES is None or _LANES._max_workers < lanes:
         _LANES = ThreadPoolExecutor(lanes, thread_name_prefix="xneuron-lane")
-    parts = np.array_split(np.arange(count), lanes)
-    return np.concatenate(list(_LANES.map(lambda rows: _lockstep(env, policy, obs, offsets[rows], rows, steps), parts)))
+    list(_LANES.map(lambda rows: _lockstep(env, policy, obs, edit, rows, out, flags), np.array_split(np.arange(count), lanes)))
+    return out
 
 
 _LANES: ThreadPoolExecutor | None = None
 
 
-def _lockstep(env: Env, policy: Policy, obs: np.ndarray, offsets: np.ndarray, rows: np.ndarray, steps: int) -> np.ndarray:
-    """Branches ``rows`` of ``env`` (restored), the offsets at the first step: their attributes ``(B, steps, M)``."""
-    count = len(rows)
-    observations = np.repeat(obs[None], count, axis=0)
-    out = np.empty((count, steps, len(env.attribute_names)))
-    live = np.arange(count)
-    for k in range(steps):
-        actions, _ = policy.act(observations[live], offsets[live] if k == 0 else None, by_row=True)
-        observations[live], done, out[live, k] = env.step_many(rows[live], actions)
-        ended = live[done]
+def _lockstep(env: Env, policy: Policy, obs: np.ndarray, edit: tuple, rows: np.ndarray, out: np.ndarray, failed: np.ndarray) -> None:
+    """Branches ``rows`` of ``env`` (restored) into ``out[rows]`` and ``failed[rows]``; ``edit`` is
+    ``(offsets, overwrite, edit_steps, ended)`` for all rows."""
+    offsets, overwrite, edit_steps, was_ended = edit
+    observations = obs[rows].copy()
+    live = np.arange(len(rows))
+    for k in range(out.shape[1]):
+        on = k < edit_steps
+        add = offsets[rows[live]] if on and offsets is not None else None
+        write = overwrite[rows[live]] if on and overwrite is not None else None
+        actions, _ = policy.act(observations[live], add, write, by_row=True)
+        observations[live], done, out[rows[live], k], failed[rows[live], k] = env.step_many(rows[live], actions)
+        ended = rows[live[done]]
+        was_ended[ended] = True
         out[ended, k + 1 :] = out[ended, k : k + 1]
+        failed[ended, k + 1 :] = failed[ended, k : k + 1]
         live = live[~done]
         if not live.size:
             break
-    return out
 
 
 #: Per process: the latest moment snapshot of each (store, rollout config, episode), so the next (later)
@@ -157,13 +181,13 @@ def intervene_moment(
     if lockstep and env.lockstep:
         offsets = np.zeros((n, n), np.float32)
         np.fill_diagonal(offsets, magnitude)
-        return (branches(env, policy, snapshot, offsets, window + 1) - baseline).sum(axis=1)
+        return attribute_change(branches(env, policy, snapshot, offsets, window + 1), baseline, env.attribute_names).sum(axis=1)
     delta = np.empty((n, len(env.attribute_names)))
     offset = np.zeros(n, np.float32)
     for j in range(n):
         offset[j] = magnitude
         attributes_nm, _ = branch(env, policy, snapshot, offset, window + 1, every_step=False)
-        delta[j] = (attributes_nm - baseline).sum(axis=0)
+        delta[j] = attribute_change(attributes_nm, baseline, env.attribute_names).sum(axis=0)
         offset[j] = 0.0
     return delta
 

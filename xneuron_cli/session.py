@@ -43,6 +43,12 @@ def open_from_store(store: Store, policy_spec: str | None = None) -> tuple[Env, 
             f"policy {policy.source} has other weights than the one {store.path} was made with; "
             "pass --policy with the original file or rerun rollout with --force"
         )
+    if list(rollout.attrs["attribute_names"]) != list(env.attribute_names):
+        env.close()
+        raise XNeuronError(
+            f"{store.path} was recorded with other attributes than {config['env']} measures in this version "
+            f"({len(rollout.attrs['attribute_names'])} then, {len(env.attribute_names)} now); rerun rollout with --force"
+        )
     return env, policy
 
 

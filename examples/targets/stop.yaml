@@ -1,12 +1,12 @@
-# Stop: lose forward speed, for any MuJoCo body (vel_x is along the root body's own forward axis).
+# Stop: lose horizontal speed, for any MuJoCo (or Box2D) walker (`speed`: world frame, any gait direction).
 name: stop
-description: less forward speed, no turning
+description: less speed, no turning
 delta:
-  vel_x: -1.0       # m/s
+  speed: -1.0       # m/s
 
-# Judged as speed_up, mirrored: forward speed averages at least 0.5 m/s less than the unedited run's.
+# Judged as speed_up, mirrored: the speed averages at least 0.5 m/s less than the unedited run's.
 success:
   steps: 10
   criteria:
-    - {attribute: vel_x, mean: -0.5}
+    - {attribute: speed, mean: -0.5}
   no_failure: true

@@ -12,6 +12,22 @@ from typing import Any
 import numpy as np
 
 
+#: Attributes that are angles: their changes are taken modulo 2 pi, into (-pi, pi].
+ANGLES = ("heading",)
+
+
+def attribute_change(edited: np.ndarray, baseline: np.ndarray, names: list[str]) -> np.ndarray:
+    """``edited - baseline`` over the last axis (attributes), angles (``ANGLES``) wrapped to (-pi, pi]: a
+    walker that turns past +-pi has changed its heading a little, not by 2 pi. Every change of attributes
+    xneuron computes goes through here."""
+    change = np.asarray(edited, np.float64) - baseline
+    for m, name in enumerate(names):
+        if name in ANGLES:  # only what lies outside (-pi, pi] is wrapped: the rest keeps its exact bits
+            c = change[..., m]
+            change[..., m] = np.where((c > np.pi) | (c <= -np.pi), np.pi - np.remainder(np.pi - c, 2 * np.pi), c)
+    return change
+
+
 class Env:
     """Base adapter. Subclasses set ``attribute_names``/``attribute_units`` and implement the four hooks."""
 
@@ -66,12 +82,13 @@ class Env:
     #: for its physics, so that one lane's policy forward overlaps another's physics.
     lanes = 1
 
-    def restore_many(self, state: Any, count: int) -> None:
-        """Set ``count`` branches (kept by the env, reused across calls) to ``state``."""
+    def restore_many(self, states: list[Any]) -> None:
+        """Set branches ``0..len(states)-1`` (kept by the env, reused across calls) to one state each."""
         raise NotImplementedError
 
-    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Step branches ``rows`` with ``actions`` (one row each): observations, ``done`` and attributes, one row each.
+    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Step branches ``rows`` with ``actions`` (one row each): observations, ``done``, attributes and
+        ``failed`` (what :meth:`failed` says of the step), one row each.
 
         Each row is what ``step`` then ``attributes`` would give for that branch alone.
         """

@@ -41,19 +41,22 @@ class DrivingEnv(Env):
     def restore(self, state: Any) -> None:
         self.env.set_state(state)
 
-    def restore_many(self, state: Any, count: int) -> None:
-        while len(self._copies) < count:
+    def restore_many(self, states: list[Any]) -> None:
+        while len(self._copies) < len(states):
             self._copies.append(copy.deepcopy(self.env))
-        frozen = pickle.dumps(state, pickle.HIGHEST_PROTOCOL)  # unpickling is a faster deep copy than deepcopy
-        for env in self._copies[:count]:
-            env.set_state(pickle.loads(frozen), owned=True)
+        frozen: dict[int, bytes] = {}  # each distinct state pickled once; unpickling is a faster deep copy than deepcopy
+        for env, state in zip(self._copies, states):
+            if id(state) not in frozen:
+                frozen[id(state)] = pickle.dumps(state, pickle.HIGHEST_PROTOCOL)
+            env.set_state(pickle.loads(frozen[id(state)]), owned=True)
 
-    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         obs = np.empty((len(rows), self.observation_size), np.float32)
-        done = np.zeros(len(rows), bool)
+        done, failed = np.zeros(len(rows), bool), np.zeros(len(rows), bool)
         attributes = np.empty((len(rows), len(self.attribute_names)))
         for i, row in enumerate(rows):
             env = self._copies[row]
-            o, _, terminated, truncated, _ = env.step(actions[i])
+            o, _, terminated, truncated, info = env.step(actions[i])
             obs[i], done[i], attributes[i] = np.asarray(o, np.float32).ravel(), terminated or truncated, env.attributes()
-        return obs, done, attributes
+            failed[i] = self.failed(info)
+        return obs, done, attributes, failed

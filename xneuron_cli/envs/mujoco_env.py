@@ -1,8 +1,11 @@
 """Any MuJoCo-based gymnasium env, with generic attributes read from the simulator.
 
-Attributes: the root body's linear velocity (``vel_x/y/z``) and angular velocity (``ang_vel_x/y/z``;
-``ang_vel_z`` is the yaw rate) in its own frame, its height, roll and pitch, and the position of every
-actuated joint (``qpos.<joint>``). The root body is the body of the model's first joint.
+Attributes: the root body's linear velocity (``vel_x/y/z``) and angular velocity (``ang_vel_x/y/z``) in its
+own frame, its height, roll and pitch; then in the world frame, which means the same on every walker
+whatever its gait: its planar ``speed`` (the horizontal speed of the root), ``vel_forward`` and
+``vel_lateral`` (the horizontal velocity along and across its ``heading``, the yaw of its x axis, left
+positive), ``yaw_rate`` (about the vertical) and ``heading``; and the position of every actuated joint
+(``qpos.<joint>``). The root body is the body of the model's first joint.
 
 State: MuJoCo's ``mjSTATE_INTEGRATION`` (time, qpos, qvel, act, warm-start, controls, applied forces, ...),
 which makes a restored branch continue bit for bit as the original did.
@@ -51,6 +54,38 @@ def roll_pitch(quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return roll, pitch
 
 
+#: The world-frame attributes, after the nine body-frame ones (module docstring).
+WORLD_ATTRIBUTES = ("speed", "vel_forward", "vel_lateral", "yaw_rate", "heading")
+
+
+def rotations(quat: np.ndarray) -> np.ndarray:
+    """Rotation matrices (body to world) ``(..., 3, 3)`` of unit quaternions (w, x, y, z) ``(..., 4)``."""
+    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
+    out = np.empty((*quat.shape[:-1], 3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    out[..., 2, 0], out[..., 2, 1], out[..., 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    return out
+
+
+def world_attributes(velocity: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """``WORLD_ATTRIBUTES`` ``(B, 5)`` from body-frame velocities ``(B, 6)`` (angular, then linear, as
+    ``mj_objectVelocity`` gives them) and the body's orientation ``(B, 4)``."""
+    rot = rotations(quat)
+    linear = np.einsum("bij,bj->bi", rot, velocity[:, 3:])
+    angular = np.einsum("bij,bj->bi", rot, velocity[:, :3])
+    axis = rot[:, :2, 0]
+    norm = np.linalg.norm(axis, axis=1)
+    facing = np.where(norm[:, None] > 1e-9, axis / np.maximum(norm, 1e-9)[:, None], np.array([1.0, 0.0]))
+    out = np.empty((len(velocity), len(WORLD_ATTRIBUTES)))
+    out[:, 0] = np.hypot(linear[:, 0], linear[:, 1])
+    out[:, 1] = linear[:, 0] * facing[:, 0] + linear[:, 1] * facing[:, 1]
+    out[:, 2] = -linear[:, 0] * facing[:, 1] + linear[:, 1] * facing[:, 0]
+    out[:, 3] = angular[:, 2]
+    out[:, 4] = np.arctan2(facing[:, 1], facing[:, 0])
+    return out
+
+
 #: gymnasium MuJoCo envs whose ``step`` never terminates (no termination rule to call).
 NEVER_TERMINATE = ("HalfCheetahEnv", "SwimmerEnv")
 
@@ -65,6 +100,15 @@ def termination_rule(gym_env: Any) -> Callable[[Any], bool] | None:
     if cls.__name__ in NEVER_TERMINATE:
         return lambda env: False
     return None
+
+
+def shallow_copy(env: Any) -> Any:
+    """A copy of ``env`` sharing every attribute (its model included). Not ``copy.copy``: gymnasium's envs are
+    ``EzPickle``, whose copy calls ``__init__`` again and compiles the model anew (a new model, tens of ms, and
+    its XML's warnings printed once more)."""
+    view = object.__new__(type(env))
+    view.__dict__.update(env.__dict__)
+    return view
 
 
 def lockstep_threads() -> int:
@@ -91,11 +135,11 @@ class MujocoEnv(Env):
         units = {int(mujoco.mjtJoint.mjJNT_HINGE): "rad", int(mujoco.mjtJoint.mjJNT_SLIDE): "m"}
         self.attribute_names = [
             "vel_x", "vel_y", "vel_z", "ang_vel_x", "ang_vel_y", "ang_vel_z", "height", "roll", "pitch",
-            *[f"qpos.{mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)}" for j in self.joints],
+            *WORLD_ATTRIBUTES, *[f"qpos.{mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)}" for j in self.joints],
         ]  # fmt: skip
         self.attribute_units = [
             "m/s", "m/s", "m/s", "rad/s", "rad/s", "rad/s", "m", "rad", "rad",
-            *[units[int(self.model.jnt_type[j])] for j in self.joints],
+            "m/s", "m/s", "m/s", "rad/s", "rad", *[units[int(self.model.jnt_type[j])] for j in self.joints],
         ]  # fmt: skip
         self._qpos_adr = np.array([self.model.jnt_qposadr[j] for j in self.joints], np.int64)
         self._one = _Kinematics(1, len(self.joints))
@@ -142,10 +186,12 @@ class MujocoEnv(Env):
     @staticmethod
     def _assemble(k: _Kinematics) -> np.ndarray:
         """The attributes ``(B, M)`` of every row at once (the same formula for one env and for B branches)."""
-        out = np.empty((len(k.height), 9 + k.qpos.shape[1]))
+        world = 9 + len(WORLD_ATTRIBUTES)
+        out = np.empty((len(k.height), world + k.qpos.shape[1]))
         out[:, :3], out[:, 3:6], out[:, 6] = k.velocity[:, 3:], k.velocity[:, :3], k.height
         out[:, 7], out[:, 8] = roll_pitch(k.quat)
-        out[:, 9:] = k.qpos
+        out[:, 9:world] = world_attributes(k.velocity, k.quat)
+        out[:, world:] = k.qpos
         return out
 
     def snapshot(self) -> np.ndarray:
@@ -163,12 +209,18 @@ class MujocoEnv(Env):
     def lanes(self) -> int:
         return 2 if self._threads > 1 else 1
 
-    def restore_many(self, state: np.ndarray, count: int) -> None:
+    def restore_many(self, states: list[np.ndarray]) -> None:
+        count = len(states)
         if len(self._states) < count:
-            self._states = np.empty((count, state.size))
-        self._states[:count] = state
+            self._states = np.empty((count, self.state_size))
+        self._states[:count] = states
 
-    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A branch fails where it ends: gymnasium's locomotion envs end an episode only when the body falls."""
+        obs, done, attributes = self._step_many(rows, actions)
+        return obs, done, attributes, done
+
+    def _step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if not self._decided:
             with self._first:  # lanes may arrive together: one decides the path, the other then finds it decided
                 if self._pool is None:
@@ -215,7 +267,7 @@ class MujocoEnv(Env):
         """The ``mjData`` fields the env's ``_get_obs`` and termination rule read (traced on one real step)."""
         if self._terminated is None:
             return None
-        view = copy.copy(self.env)
+        view = shallow_copy(self.env)
         view.data = mujoco.MjData(self.model)
         mujoco.mj_setState(self.model, view.data, self.snapshot(), STATE)
         view.do_simulation(np.zeros(self.model.nu), view.frame_skip)
@@ -242,7 +294,7 @@ class MujocoEnv(Env):
         """This thread's shallow copy ``name`` of the gymnasium env, with its own ``MjData`` if ``own_data``."""
         view = getattr(self._local, name, None)
         if view is None:
-            view = copy.copy(self.env)
+            view = shallow_copy(self.env)
             if own_data:
                 view.data = mujoco.MjData(self.model)
             setattr(self._local, name, view)

@@ -60,12 +60,13 @@ class Box2DWalkerEnv(ReplayEnv):
         super().__init__(factory, name)
         self.env.reset(seed=0)
         n_joints = len(self.env.unwrapped.joints)
-        self.attribute_names = ["vel_x", "vel_y", "ang_vel_z", "height", "pitch", *[f"qpos.joint{k}" for k in range(n_joints)]]
-        self.attribute_units = ["m/s", "m/s", "rad/s", "m", "rad", *["rad"] * n_joints]
+        self.attribute_names = ["vel_x", "vel_y", "ang_vel_z", "height", "pitch", "speed", *[f"qpos.joint{k}" for k in range(n_joints)]]
+        self.attribute_units = ["m/s", "m/s", "rad/s", "m", "rad", "m/s", *["rad"] * n_joints]
 
     def attributes(self) -> np.ndarray:
         unwrapped = self.env.unwrapped
         hull = unwrapped.hull
         vel = hull.GetLocalVector(hull.linearVelocity)
         joints = [j.angle for j in unwrapped.joints]
-        return np.array([vel[0], vel[1], hull.angularVelocity, hull.position[1], hull.angle, *joints], np.float64)
+        speed = abs(hull.linearVelocity[0])  # the world frame's horizontal speed, as on MuJoCo walkers
+        return np.array([vel[0], vel[1], hull.angularVelocity, hull.position[1], hull.angle, speed, *joints], np.float64)
