@@ -64,7 +64,7 @@ def test_trained_policy_runs_through_the_pipeline(runs, tmp_path):
     located, _ = locate(store, target, top=3)
     result, _ = edit(store, target, max_iterations=2)
     assert store.group("rollout")["activations"].shape == (1, 40, 512)
-    assert result["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 2
+    assert result["tried"][0]["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 2
 
 
 def test_cli_train_prints_evaluations_and_writes_a_loadable_ppo_policy(tmp_path):

@@ -53,7 +53,8 @@ def test_bundled_policy_runs_through_the_pipeline(tmp_path, name, target):
     roll = store.group("rollout")
     assert roll["activations"].shape == (1, 50, 512) and np.nanmax(np.abs(roll["activations"][:])) <= 1.0
     assert np.any(store.group("intervene")["delta"][:] != 0.0)  # perturbing the neurons moves the body
-    assert result["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 2
+    assert result["tried"][0]["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 2
+    assert result["neuron"] in [c["neuron"] for c in located["candidates"]] and abs(result["value"]) <= result["bound"]
     if name == "halfcheetah-forward":  # it runs along its torso's own x axis
         assert np.nanmean(roll["attributes"][0, 10:, 0]) > 0.3
 

@@ -244,44 +244,74 @@ def edit(
     neuron: Annotated[Optional[str], typer.Option(help="Edit this neuron (L:i) instead of the located one.")] = None,
     value: Annotated[Optional[float], typer.Option(help="Apply this edit value as is (no search).")] = None,
     start: Annotated[Optional[int], typer.Option(help="Step the edit starts at (default: T/4).")] = None,
-    duration: Annotated[Optional[int], typer.Option(help="Steps the edit stays on (default: 10).")] = None,
-    episodes: Annotated[Optional[int], typer.Option(help="Evaluation episodes (default: up to 4 of the rollout's).")] = None,
-    max_iterations: Annotated[int, typer.Option(help="Fine-tuning budget (closed-loop evaluations).")] = 12,
-    tolerance: Annotated[float, typer.Option(help="Stop when the achieved share of the target is within this of 1.")] = 0.1,
+    duration: Annotated[Optional[str], typer.Option(help="Steps the edit stays on (default: 10), or 'end': to the episodes' end.")] = None,
+    episodes: Annotated[Optional[int], typer.Option(help="Tuning episodes (default: up to 8 of the rollout's).")] = None,
+    max_iterations: Annotated[int, typer.Option(help="Search rounds per candidate (the batched grid is the first).")] = 8,
+    tolerance: Annotated[float, typer.Option(help="Reached when the achieved share of the target is within this of 1.")] = 0.1,
+    bound: Annotated[Optional[float], typer.Option(help="Largest |e| searched (default: 10 x max(i, q99 |h_n|)).", min=0)] = None,
+    allow_flip: Annotated[bool, typer.Option("--allow-flip", help="Also search the sign opposite to the located one.")] = False,
+    candidates: Annotated[int, typer.Option(help="Located candidates to try down the ranking until one reaches the target.", min=1)] = 3,
+    heldout: Annotated[int, typer.Option(help="Fresh episodes (not used to tune) the value is judged on.", min=0)] = 4,
+    estimator: Annotated[str, typer.Option(help="Estimate put in the grid: paper (i|Δ|/I_n) or projected (i|Δ|²/<I_n,Δ>).")] = "paper",
     force: ForceOpt = False,
     policy: PolicyOverride = None,
     as_json: JsonOpt = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the attributes over time, edited vs not (PNG).")] = None,
     video: VideoOpt = None,
 ) -> None:
-    """Estimate and fine-tune the value added to the X-neuron so that the agent does the target."""
+    """Find the value added to the X-neuron so that the agent does the target: a bounded search, judged on held-out episodes."""
     from xneuron_cli.config import load_target
     from xneuron_cli.edit import edit as run
 
     goal = load_target(target) if target else None
-    with bar("edit (closed-loop evaluations)", max_iterations if value is None else 1) as progress:
+    if duration not in (None, "end") and not duration.isdigit():
+        raise XNeuronError(f"--duration {duration!r} is not a number of steps or 'end'")
+    held = duration if duration in (None, "end") else int(duration)
+    with bar("edit (search rounds)", max_iterations if value is None else 1) as progress:
         result, status = run(
-            _store(store), goal, neuron, value, start, duration, episodes, max_iterations, tolerance, force, policy, progress
-        )
+            _store(store), goal, neuron, value, start, held, episodes, max_iterations, tolerance, force, policy, progress,
+            bound, allow_flip, candidates, heldout, estimator,
+        )  # fmt: skip
     _edit_outputs(_store(store), result, plot, video, policy)
     if as_json:
-        keys = ("target", "neuron", "index", "estimate", "value", "iterations", "target_change", "achieved_change")
-        _print_json({k: result[k] for k in keys})
+        keys = ("target", "status", "neuron", "index", "rank", "sign", "bound", "estimate", "estimates", "value", "iterations",
+                "evaluations", "share", "target_change", "achieved_change", "steady_change", "heldout_share", "heldout_change",
+                "heldout_steady_change", "heldout_ended", "heldout_episodes", "edits", "tried", "start", "duration")  # fmt: skip
+        _print_json({k: result.get(k) for k in keys})
         return
     _status(f"edit {result['target'] or result['neuron']}", status, store)
-    est = "none (given)" if result["estimate"] is None else f"{result['estimate']:.4g}"
-    out.print(
-        f"neuron {result['neuron']}: estimate ê = {est}, edit value e* = {result['value']:.4g} after {result['iterations']} "
-        f"iterations; edit on steps {result['start']}-{result['start'] + result['duration'] - 1} of {result['episodes']} episodes"
-    )
+    out.print(_edit_sentence(result), highlight=False, soft_wrap=True)
     t = Table(title="mean change of attributes while the edit is on (edited - unedited)")
     t.add_column("attribute")
     t.add_column("target", justify="right")
-    t.add_column("achieved", justify="right")
+    t.add_column("tuning", justify="right")
+    t.add_column("held-out", justify="right")
     for name, achieved in result["achieved_change"].items():
         wanted = result["target_change"][name] if result["target_change"] else None
-        t.add_row(name, "" if wanted is None else f"{wanted:+.4g}", f"{achieved:+.4g}")
+        held_out = (result.get("heldout_change") or {}).get(name)
+        t.add_row(name, "" if wanted is None else f"{wanted:+.4g}", f"{achieved:+.4g}", "" if held_out is None else f"{held_out:+.4g}")
     out.print(t)
+
+
+def _edit_sentence(result: dict) -> str:
+    """What the edit found, in plain words: reached or not, with which neuron, value and share, and held out."""
+    window = f"steps {result['start']}-{result['start'] + result['duration'] - 1}"
+    edit_text = f"neuron {result['neuron']} += {result['value']:.4g}" + (f" (|e| <= {result['bound']:.3g})" if result.get("bound") else "")
+    if result["status"] == "applied":
+        text = f"applied {edit_text} on {window} of {result['episodes']} episodes"
+    else:
+        shown = f"{result['share']:.0%}" if result.get("share") is not None else "-"
+        if result["status"] == "reached":
+            text = f"reached the target with {edit_text}: {shown} of the asked change on {window} of {result['episodes']} tuning episodes"
+        else:
+            text = f"could not reach the target: the best edit, {edit_text}, gives {shown} of the asked change on {window}"
+        if result.get("iterations"):
+            text += f", after {result['iterations']} search rounds ({result['evaluations']} values)"
+        if result.get("rank", 1) > 1 or len(result.get("tried", [])) > 1:
+            text += f"; candidate {result['rank']} of {len(result['tried'])} tried"
+    if result.get("heldout_share") is not None:
+        text += f". On {result['heldout_episodes']} held-out episodes: {result['heldout_share']:.0%}, {result['heldout_ended']} ended"
+    return text + "."
 
 
 def _edit_outputs(st, result: dict, plot: Path | None, video: Path | None, policy: str | None) -> None:
@@ -314,22 +344,24 @@ def report(
 def dissect(
     store: StoreOpt,
     window: Annotated[int, typer.Option(help="STFT window (steps).", min=4)] = 32,
+    faithful: Annotated[bool, typer.Option("--faithful", help="As metadriverse/policydissect computes it (docs/method.md).")] = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """The Policy Dissection baseline: match each attribute to the neuron with the nearest spectrum."""
     from xneuron_cli.dissect import dissect as run
 
-    result, status = run(_store(store), window, force)
+    result, status = run(_store(store), window, force, faithful)
     if as_json:
         _print_json(result)
         return
     _status("dissect", status, store)
-    t = Table(title=f"Policy Dissection: nearest neuron per attribute (STFT window {result['window']})")
-    for col in ("attribute", "neuron", "distance", "sign"):
-        t.add_column(col, justify="left" if col == "attribute" else "right")
+    kind = "faithful to the original, " if result["faithful"] else ""
+    t = Table(title=f"Policy Dissection: nearest neuron per attribute ({kind}STFT window {result['window']})")
+    for col in ("attribute", "trace", "neuron", "distance", "sign"):
+        t.add_column(col, justify="left" if col in ("attribute", "trace") else "right")
     for r in result["matches"]:
-        t.add_row(r["attribute"], r["neuron"], f"{r['distance']:.4f}", f"{r['sign']:+d}")
+        t.add_row(r["attribute"], r["trace"], r["neuron"], f"{r['distance']:.4f}", f"{r['sign']:+d}")
     out.print(t)
 
 

@@ -55,8 +55,13 @@ class EditConfig(_Config):
     start: int = Field(ge=0)
     duration: int = Field(gt=0)
     episodes: int = Field(gt=0)
-    max_iterations: int = Field(default=12, gt=0)
+    max_iterations: int = Field(default=8, gt=0, description="rounds of the search; the batched grid is one")
     tolerance: float = Field(default=0.1, gt=0)
+    bound: float | None = Field(default=None, gt=0, description="largest |e|; None: 10 x max(i, q99 |h_n|)")
+    allow_flip: bool = False
+    candidates: int = Field(default=3, gt=0, description="located candidates tried down the ranking")
+    heldout: int = Field(default=4, ge=0, description="fresh episodes the value is judged on")
+    estimator: Literal["paper", "projected"] = "paper"
 
 
 class Criterion(_Config):
@@ -118,27 +123,41 @@ class SuiteRollout(_Config):
     episodes: int = Field(default=8, gt=0)
     steps: int = Field(default=200, gt=1)
     seed: int = Field(default=0, ge=0)
+    seeds: list[int] | None = Field(default=None, min_length=1, description="rollout seeds (one run store each); None: [seed]")
+
+    @property
+    def all_seeds(self) -> list[int]:
+        return list(self.seeds) if self.seeds else [self.seed]
 
 
 class SuiteEdit(_Config):
-    """Where and how long each candidate is edited, on how many recorded episodes, with what search budget."""
+    """Where and how long each candidate is edited, on how many recorded episodes it is tuned, with what search
+    budget (rounds: the batched grid is one), and on how many fresh episodes it is judged."""
 
     start: int = Field(default=50, ge=0)
     duration: int = Field(default=10, gt=0)
     episodes: int = Field(default=4, gt=0)
-    max_iterations: int = Field(default=12, gt=0)
+    max_iterations: int = Field(default=8, gt=0)
     tolerance: float = Field(default=0.1, gt=0)
+    heldout: int = Field(default=4, gt=0, description="fresh episodes each candidate is judged on")
+    bound: float | None = Field(default=None, gt=0, description="largest |e|; None: the edit's rule, per neuron")
 
 
 class Method(_Config):
-    """A row of the locating table: Policy Dissection, or X-neuron with its window and matching options."""
+    """A row of the locating table: Policy Dissection (``faithful``: as the original computes it), X-neuron with
+    its window and matching options, or random neurons from the Eq. 5 pool (the control)."""
 
     name: str = Field(min_length=1)
-    kind: Literal["xneuron", "dissect"] = "xneuron"
+    kind: Literal["xneuron", "dissect", "random"] = "xneuron"
     window: int = Field(default=1, ge=0)
     normalize: Literal["none", "std"] = "none"
     signed: bool = False
     neurons: int = Field(default=1, ge=1, le=4)
+    search: Literal["bounded", "secant"] = Field(default="bounded", description="secant: the unbounded search of earlier versions")
+    faithful: bool = False
+    draws: int = Field(default=3, gt=0, description="random: draws of `top` neurons")
+    random_seed: int = Field(default=0, ge=0)
+    seeds: Literal["all", "first"] = Field(default="all", description="the suite's rollout seeds this row runs on")
 
 
 class Suite(_Config):

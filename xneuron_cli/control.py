@@ -29,6 +29,8 @@ if TYPE_CHECKING:  # torch is heavy: `xneuron commands` needs no policy
     from xneuron_cli.policies import Policy
 
 DEFAULT_HOLD = 10
+#: The hold of a sustained command: longer than any episode.
+SUSTAINED = 2**62
 #: Keys the player keeps for itself: reset, quit.
 RESERVED_KEYS = ("r", "q", "escape")
 #: Keys ``xneuron commands`` gives the four driving commands; other commands get "1", "2", ...
@@ -58,6 +60,7 @@ class Command(_Model):
     key: str = Field(min_length=1, description="a pygame key name: left, up, a, 1, space, ...")
     edits: list[NeuronEdit] = Field(min_length=1)
     hold: int = Field(default=DEFAULT_HOLD, gt=0, description="steps the command stays on after its key")
+    sustained: bool = Field(default=False, description="on until cancelled or replaced (its key toggles it); hold unused")
     description: str | None = None
 
     @field_validator("edits")
@@ -162,9 +165,11 @@ def assign_keys(names: Sequence[str], keys: dict[str, str]) -> dict[str, str]:
 
 
 def commands_from_store(store, names: Sequence[str], keys: dict[str, str] | None = None) -> CommandsFile:
-    """A commands file from the fine-tuned edits ``edit/<name>`` in ``store``: one single-neuron command each.
+    """A commands file from the fine-tuned edits ``edit/<name>`` in ``store``: one command each, with the edit's
+    neurons and values (one neuron, or a located set).
 
-    The hold is the edit's own duration: that is the window its value was tuned for.
+    The hold is the edit's own duration: that is the window its value was tuned for. An edit tuned to stay on
+    to the end of the episodes (``edit --duration end``) becomes a sustained command.
     """
     if not names:
         raise XNeuronError("name at least one edit with --from-edits, e.g. --from-edits turn_left turn_right")
@@ -180,11 +185,14 @@ def commands_from_store(store, names: Sequence[str], keys: dict[str, str] | None
                 f"{store.path} has no finished edit {name!r}; make it with `xneuron edit --store {store.path} --target {target}`"
             )
         result = store.group(f"edit/{name}").attrs["result"]
+        edits = result.get("edits") or {result["neuron"]: result["value"]}
+        sustained = result["start"] + result["duration"] >= rollout.attrs["config"]["steps"]
         commands[name] = {
             "key": assigned[name],
-            "edits": [{"neuron": result["neuron"], "value": result["value"]}],
+            "edits": [{"neuron": neuron, "value": value} for neuron, value in edits.items()],
             "hold": result["duration"],
-            "description": f"edit/{name} of {Path(store.path).name}: {result['neuron']} += {result['value']:.4g}",
+            "sustained": sustained,
+            "description": f"edit/{name} of {Path(store.path).name}: " + ", ".join(f"{n} += {v:.4g}" for n, v in edits.items()),
         }
     try:
         return CommandsFile(
@@ -253,10 +261,13 @@ class CommandedAgent:
         return vector
 
     def trigger(self, name: str, steps: int | None = None) -> None:
-        """Switch command ``name`` on for ``steps`` (default: its hold) from the next ``act``."""
+        """Switch command ``name`` on for ``steps`` (default: its hold; a sustained command: until cancelled or
+        replaced) from the next ``act``."""
         if name not in self.offsets:
             raise XNeuronError(f"unknown command {name!r}; the commands are {', '.join(self.names)}")
-        self.active, self.remaining = name, int(steps if steps is not None else self.commands.commands[name].hold)
+        command = self.commands.commands[name]
+        default = SUSTAINED if command.sustained else command.hold
+        self.active, self.remaining = name, int(steps if steps is not None else default)
 
     def cancel(self) -> None:
         self.active, self.remaining = None, 0

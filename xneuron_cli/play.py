@@ -22,7 +22,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from xneuron_cli.config import read_yaml
-from xneuron_cli.control import CommandedAgent, CommandsFile, check_fits, file_sha256, load_commands, message
+from xneuron_cli.control import SUSTAINED, CommandedAgent, CommandsFile, check_fits, file_sha256, load_commands, message
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.policies import Policy
@@ -65,7 +65,8 @@ def load_script(path: str | Path, commands: CommandsFile, steps: int) -> list[tu
             raise XNeuronError(
                 f"{path}: entry {k + 1}: unknown command {entry.command!r}; the commands file has {', '.join(commands.commands)}"
             )
-        end = entry.end if entry.end is not None else entry.start + commands.commands[entry.command].hold
+        command = commands.commands[entry.command]
+        end = entry.end if entry.end is not None else steps if command.sustained else entry.start + command.hold
         if entry.start >= steps:
             raise XNeuronError(f"{path}: entry {k + 1} starts at step {entry.start} but the play has {steps} steps; raise --steps")
         entries.append((entry.command, entry.start, end))
@@ -125,7 +126,7 @@ class Game:
                 "key": key,
                 "episode": self.current.episode,
                 "step": self.current.steps,
-                "hold": self.agent.remaining,
+                "hold": None if self.agent.remaining >= SUSTAINED else self.agent.remaining,
                 "wall_time": datetime.fromtimestamp(now, UTC).isoformat(timespec="milliseconds"),
                 "elapsed_s": round(now - self.started, 3),
             }
@@ -353,7 +354,11 @@ class LivePlayer:
             elif key == "r":
                 self.game.reset()
             elif key in self.keys:
-                self.game.command(self.keys[key], key=key)
+                name = self.keys[key]
+                if self.game.agent.active == name and self.game.agent.commands.commands[name].sustained:
+                    self.game.agent.cancel()  # a sustained command's key toggles it off
+                else:
+                    self.game.command(name, key=key)
 
     def tick(self) -> bool:
         """Handle the pending events, play one step, show it. False once the player quit."""
@@ -380,7 +385,8 @@ class LivePlayer:
     def overlay(self) -> list[str]:
         """The panel's lines: the active command, the keys, then the current attributes as many to a line as fit."""
         g, agent = self.game, self.game.agent
-        active = f"{agent.active} ({agent.remaining} steps left)" if agent.active else "none"
+        left = "held" if agent.remaining >= SUSTAINED // 2 else f"{agent.remaining} steps left"
+        active = f"{agent.active} ({left})" if agent.active else "none"
         lines = [
             f"episode {g.current.episode}  step {g.current.steps}  command: {active}  commands given: {len(g.log)}",
             "  ".join(f"[{c.key}] {n}" for n, c in self.commands.commands.items()) + "  [r] reset  [q] quit",
