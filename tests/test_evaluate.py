@@ -13,7 +13,8 @@ from helpers import cli, tree_digest
 from xneuron_cli.config import Success, load_target
 from xneuron_cli.dissect import spectra
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.evaluate import MethodRunner, evaluate, load_suite, passes
+from xneuron_cli.edit import EditRunner
+from xneuron_cli.evaluate import eq5_pool, evaluate, load_suite, passes, random_draws
 from xneuron_cli.session import open_from_store
 from xneuron_cli.store import Store
 
@@ -83,16 +84,19 @@ def suite_file(tmp_path: Path, **changes) -> Path:
         "name": "small",
         "env": "metadrive-like",
         "policy": "metadrive-like",
-        "rollout": {"episodes": 2, "steps": 80, "seed": 0},
+        "rollout": {"episodes": 2, "steps": 80, "seeds": [0, 1]},
         "repeats": 2,
         "behaviours": [str(TARGETS / "turn_left.yaml"), str(TARGETS / "decelerate.yaml")],
         "methods": [
             {"name": "Policy Dissection", "kind": "dissect"},
             {"name": "X-neuron w=1", "window": 1},
             {"name": "X-neuron K=2", "window": 1, "neurons": 2},
+            {"name": "random", "kind": "random", "draws": 2},
+            {"name": "PD faithful", "kind": "dissect", "faithful": True, "seeds": "first"},
+            {"name": "X-neuron secant", "window": 1, "search": "secant", "seeds": "first"},
         ],
         "top": 3,
-        "edit": {"start": 40, "duration": 10, "episodes": 2, "max_iterations": 6},
+        "edit": {"start": 40, "duration": 10, "episodes": 2, "max_iterations": 6, "heldout": 2},
         "paper": {"X-neuron w=1": {"turn_left": 1.0}},
     } | changes
     path = tmp_path / "suite.yaml"
@@ -110,27 +114,64 @@ def small(tmp_path_factory) -> tuple[Path, dict]:
 def test_small_suite_fills_every_cell(small):
     out, result = small
     table = result["locating"]
-    assert set(table) == {"Policy Dissection", "X-neuron w=1", "X-neuron K=2"}
+    assert set(table) == {"Policy Dissection", "X-neuron w=1", "X-neuron K=2", "random", "PD faithful", "X-neuron secant"}
     for method, row in table.items():
         assert set(row) == {"turn_left", "decelerate"}
         for cell in row.values():
-            expected = 1 if method == "X-neuron K=2" else 3
+            expected = {"X-neuron K=2": 1, "random": 6}.get(method, 3)
             assert len(cell["candidates"]) == expected
-            assert cell["success_rate"] == pytest.approx(np.mean([c["evoked"] for c in cell["candidates"]]))
+            assert cell["seeds"] == ([0] if method in ("PD faithful", "X-neuron secant") else [0, 1])
+            flat = [x for group in cell["groups"] for x in group]
+            assert cell["success_rate"] == pytest.approx(np.mean(flat))
+            assert cell["interval"]["low"] <= cell["success_rate"] <= cell["interval"]["high"]
+            assert [np.mean(g) for g in cell["groups"]] == pytest.approx(cell["seed_rates"])
             assert all(1 <= c["iterations"] <= 6 for c in cell["candidates"])
+            if method != "X-neuron secant":  # the bounded search stays inside its bound and on its sign
+                assert all(abs(c["value"]) <= c["bound"] and not c["flipped"] for c in cell["candidates"])
     text = (out / "results.md").read_text()
     assert "| X-neuron w=1 |" in text and "nan" not in text and "(1.0)" in text  # the paper's figure beside ours
+    assert "X-neuron w=1 − random" in text and "X-neuron w=1 − Policy Dissection" in text
+    assert {(d["subtrahend"], d["behaviour"]) for d in result["contrasts"]} == {
+        (m, b) for m in ("Policy Dissection", "random", "PD faithful", "X-neuron secant") for b in ("turn_left", "decelerate")
+    }
     assert (out / "img" / "small-locating.png").stat().st_size > 5000
+
+
+def test_random_draws_are_reproducible_and_from_the_eq5_pool(small):
+    out, result = small
+    store = Store(out / "stores" / "s0" / "w1", create=False)
+    suite, _ = load_suite(suite_file(out.parent))
+    method = next(m for m in suite.methods if m.kind == "random")
+    draws = random_draws(store, method, 3, 0)
+    assert draws == random_draws(store, method, 3, 0) and draws != random_draws(store, method, 3, 1)
+    pool = set(eq5_pool(store).tolist())
+    interp = store.group("interpret")
+    alpha = 0.02 * interp["impact"][:].max()
+    assert pool == {n for n in range(len(interp["impact"][:])) if interp["impact"][n] > alpha and interp["preference_factor"][n] > 0.1}
+    assert all(j in pool and s in (-1, 1) for draw in draws for j, s in draw) and all(len({j for j, _ in d}) == 3 for d in draws)
+    names = store.group("rollout").attrs["neuron_names"]
+    got = [c["neurons"][0] for c in result["locating"]["random"]["turn_left"]["candidates"]]
+    assert got == [names[j] for draw in draws for j, _ in draw]
+
+
+def test_heldout_episodes_never_overlap_the_tuning_episodes(small):
+    out, _ = small
+    results = Store(out / "results", create=False)
+    for seed in (0, 1):
+        store = Store(out / "stores" / f"s{seed}" / "w1", create=False)
+        tuning = set(int(s) for s in store.group("rollout")["episode_seeds"][:])
+        cell = results.group(f"locating/X-neuron w=1/turn_left/s{seed}").attrs["result"]
+        assert len(cell["heldout_seeds"]) == 2 and not tuning & set(cell["heldout_seeds"])
 
 
 def test_candidates_are_each_methods_own_ranking(small):
     out, result = small
-    w1 = Store(out / "stores" / "w1", create=False)
+    w1 = Store(out / "stores" / "s0" / "w1", create=False)
     ranked = w1.group("locate/turn_left")["ranking"][:3]
     names = w1.group("rollout").attrs["neuron_names"]
     assert [c["neurons"][0] for c in result["locating"]["X-neuron w=1"]["turn_left"]["candidates"]] == [names[j] for j in ranked]
     # Policy Dissection: nearest spectra to yaw_rate (turn_left asks most of it in std units), recomputed here
-    pd = Store(out / "stores" / "dissect", create=False)
+    pd = Store(out / "stores" / "s0" / "dissect", create=False)
     roll = pd.group("rollout")
     dist, _, _ = spectra(roll["activations"][:], roll["attributes"][:], 32)
     attrs = roll.attrs["attribute_names"]
@@ -141,16 +182,19 @@ def test_candidates_are_each_methods_own_ranking(small):
 
 
 def test_dissection_edit_overwrites_and_is_judged_as_reported(small):
-    """Rerun the reported Policy Dissection edit by hand: the activation equals the value, and the pass count matches."""
+    """Rerun the reported Policy Dissection edit by hand on its held-out episodes: the activation equals the value,
+    and the pass count matches."""
     out, result = small
-    cand = result["locating"]["Policy Dissection"]["decelerate"]["candidates"][0]
-    store = Store(out / "stores" / "dissect", create=False)
+    cell = result["locating"]["Policy Dissection"]["decelerate"]
+    cand = cell["candidates"][0]
+    store = Store(out / "stores" / "s0" / "dissect", create=False)
     roll = store.group("rollout")
     env, policy = open_from_store(store)
     j = roll.attrs["neuron_names"].index(cand["neurons"][0])
     target = load_target(TARGETS / "decelerate.yaml")
-    runner = MethodRunner(env, policy, roll, [0, 1], 40, 10, np.eye(policy.n_neurons)[j])
-    runner.base = np.full(policy.n_neurons, cand["base"])
+    base = np.full(policy.n_neurons, cand["base"])
+    runner, used = EditRunner.fresh(env, policy, cell["heldout_seeds"], 40, 10, np.eye(policy.n_neurons)[j], 2, base=base)
+    assert used == cell["heldout_seeds"]
     edited, failed = runner.run(cand["value"], 10)
     state, obs = runner.snapshots[0]
     env.restore(state)
@@ -158,8 +202,7 @@ def test_dissection_edit_overwrites_and_is_judged_as_reported(small):
     overwrite[j] = cand["base"] + cand["value"]
     _, acts = policy.act(obs, None, overwrite)
     assert acts[j] == np.float32(cand["base"] + cand["value"])
-    base = roll["attributes"][:2, 40:50]
-    passed = sum(passes(edited[e], base[e], failed[e], target.success, roll.attrs["attribute_names"]) for e in range(2))
+    passed = sum(passes(edited[e], runner.baselines[e], failed[e], target.success, roll.attrs["attribute_names"]) for e in range(2))
     assert passed == cand["episodes_passed"]
     env.close()
 
@@ -167,7 +210,8 @@ def test_dissection_edit_overwrites_and_is_judged_as_reported(small):
 def test_rerun_is_a_cache_hit_and_same_seed_gives_same_results(small, tmp_path):
     out, result = small
     before = tree_digest(out / "results")
-    assert evaluate(suite_file(out.parent), out) == result
+    timeless = lambda summary: {k: v for k, v in summary.items() if k != "seconds"}  # noqa: E731
+    assert timeless(evaluate(suite_file(out.parent), out)) == timeless(result)
     assert tree_digest(out / "results") == before
     again = evaluate(suite_file(tmp_path), tmp_path / "out")
     assert json.dumps(again["locating"], sort_keys=True) == json.dumps(result["locating"], sort_keys=True)
@@ -217,7 +261,7 @@ def test_shared_control_drives_with_each_methods_chosen_edits(small, tmp_path):
 
     out, result = small
     suite, _ = load_suite(suite_file(out.parent))
-    stores = {k: Store(out / "stores" / k, create=False) for k in ("dissect", "w1")}
+    stores = {k: Store(out / "stores" / "s0" / k, create=False) for k in ("dissect", "w1")}
     names = {"turn_left": "turn_left", "decelerate": "decelerate"}
     table = result["locating"]
     x = method_commands(suite, suite.methods[1], stores["w1"], table, names)

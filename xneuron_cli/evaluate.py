@@ -12,6 +12,7 @@ a killed run resumes at the next group.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,13 +21,18 @@ import numpy as np
 from xneuron_cli.config import Method, Success, Suite, Target, load_target, read_model
 from xneuron_cli.control import CommandsFile, assign_keys
 from xneuron_cli.dissect import dissect, nearest
-from xneuron_cli.edit import EditRunner, Evaluation, best_of, fine_tune, search_scale, search_value, share
+from xneuron_cli.edit import (
+    EditRunner, Evaluation, SearchResult, best_of, bound_of, drive_many, fine_tune, heldout_seeds, neuron_candidate, searcher,
+    set_candidate, share,
+)  # fmt: skip
+from xneuron_cli.envs.base import attribute_change
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.interpret import attribute_scale, interpret
-from xneuron_cli.intervene import DEFAULT_MAGNITUDE_FACTOR, branch, intervene
-from xneuron_cli.locate import locate, target_vector
+from xneuron_cli.intervene import DEFAULT_MAGNITUDE_FACTOR, intervene
+from xneuron_cli.locate import DEFAULT_ALPHA_SHARE, locate, target_vector
 from xneuron_cli.rollout import rollout
 from xneuron_cli.session import Progress, open_from_store
+from xneuron_cli.stats import bootstrap_difference, bootstrap_mean
 from xneuron_cli.store import Store, to_jsonable
 
 
@@ -55,7 +61,7 @@ def passes(edited: np.ndarray, baseline: np.ndarray, failed: np.ndarray, success
         return False
     for criterion in success.criteria:
         m = names.index(criterion.attribute)
-        change = edited[:, m] - baseline[:, m]
+        change = attribute_change(edited[:, [m]], baseline[:, [m]], [criterion.attribute])[:, 0]
         kind, value = criterion.test
         if kind == "reach":
             ok = (np.sign(value) * change).max() >= abs(value)
@@ -79,46 +85,20 @@ def check_criteria(success: Success, names: list[str], behaviour: str) -> None:
 # -- running a method's edit ---------------------------------------------------------------------------
 
 
-class MethodRunner(EditRunner):
-    """An :class:`EditRunner` that also overwrites (Policy Dissection) and records failures for judging.
-
-    With ``base`` set, value u overwrites the neuron with ``base + u`` (u = 0 is its mean activation);
-    otherwise u · direction is added, as X-neuron's edit does.
-    """
-
-    base: np.ndarray | None = None
-
-    def run(self, value: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
-        """Edited attributes ``(E, steps, M)`` with the edit on for ``duration`` steps, and failures ``(E, steps)``."""
-        offset, overwrite = None, None
-        if self.base is None:
-            offset = (self.direction * value).astype(np.float32)
-        else:
-            overwrite = np.where(self.direction != 0, self.base + value * self.direction, np.nan).astype(np.float32)
-        traces, failures = [], []
-        for snapshot in self.snapshots:
-            failed = np.zeros(steps, bool)
-            out, _ = branch(self.env, self.policy, snapshot, offset, steps, True, self.duration, overwrite, failed)
-            traces.append(out)
-            failures.append(failed)
-        return np.stack(traces), np.stack(failures)
-
-    def __call__(self, value: float) -> Evaluation:
-        traces, failures = self.run(value, self.duration)
-        return Evaluation(value, (traces - self.baselines).mean(axis=(0, 1)), traces, int(failures.any(axis=1).sum()))
-
-
 @dataclass
 class Candidate:
     neurons: list[int]
     direction: np.ndarray  # (N,) per unit of the searched value
     sign: int = 1
+    coefficients: list[tuple[int, float]] | None = None  # a located set's (index, c_n)
 
 
 def _variant(method: Method) -> str:
+    """The run store a method is computed on (random neurons are drawn from the w = 1 store's Eq. 5 pool)."""
     if method.kind == "dissect":
-        return "dissect"
-    return f"w{method.window}" + ("-std" if method.normalize == "std" else "")
+        return "dissect-faithful" if method.faithful else "dissect"
+    window = 1 if method.kind == "random" else method.window
+    return f"w{window}" + ("-std" if method.normalize == "std" else "")
 
 
 def _located_name(behaviour: Target, method: Method) -> str:
@@ -126,29 +106,37 @@ def _located_name(behaviour: Target, method: Method) -> str:
     return behaviour.name + suffix
 
 
-def prepare(suite: Suite, out: Path, progress: Progress | None = None) -> dict[str, Store]:
-    """Every variant store the methods need, made (or found cached) by the ordinary pipeline steps."""
-    stores: dict[str, Store] = {}
+def method_seeds(suite: Suite, method: Method) -> list[int]:
+    """The rollout seeds a method's row runs on: all of the suite's, or its first (``seeds: first``)."""
+    seeds = suite.rollout.all_seeds
+    return seeds[:1] if method.seeds == "first" else seeds
+
+
+def prepare(suite: Suite, out: Path, progress: Progress | None = None) -> dict[tuple[int, str], Store]:
+    """Every (rollout seed, variant) store the methods need, made (or found cached) by the ordinary pipeline steps."""
+    stores: dict[tuple[int, str], Store] = {}
     for method in suite.methods:
-        key = _variant(method)
-        if key in stores:
-            continue
-        store = Store(out / "stores" / key)
-        r = suite.rollout
-        rollout(store, suite.env, suite.policy, r.episodes, r.steps, seed=r.seed, env_kwargs=suite.env_kwargs)
-        if method.kind == "dissect":
-            dissect(store)
-        else:
-            intervene(store, window=method.window, repeats=suite.repeats, seed=r.seed, normalize=method.normalize)
-            interpret(store)
-        stores[key] = store
-        if progress:
-            progress(1)
+        for seed in method_seeds(suite, method):
+            key = (seed, _variant(method))
+            if key in stores:
+                continue
+            store = Store(out / "stores" / f"s{seed}" / key[1])
+            r = suite.rollout
+            rollout(store, suite.env, suite.policy, r.episodes, r.steps, seed=seed, env_kwargs=suite.env_kwargs)
+            if method.kind == "dissect":
+                dissect(store, faithful=method.faithful)
+            else:
+                intervene(store, window=1 if method.kind == "random" else method.window, repeats=suite.repeats, seed=seed,
+                          normalize=method.normalize)  # fmt: skip
+                interpret(store)
+            stores[key] = store
+            if progress:
+                progress(1)
     return stores
 
 
-def candidates(store: Store, method: Method, behaviour: Target, top: int) -> list[Candidate]:
-    """The method's top candidates for the behaviour, each with its edit direction."""
+def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: int = 0) -> list[Candidate]:
+    """The method's top candidates for the behaviour, each with its edit direction (random: every draw's, in order)."""
     roll = store.group("rollout")
     names, n = roll.attrs["attribute_names"], len(roll.attrs["neuron_names"])
     vector = target_vector(behaviour, names, roll.attrs["config"]["env"])
@@ -159,6 +147,8 @@ def candidates(store: Store, method: Method, behaviour: Target, top: int) -> lis
         order, signs = nearest(store, m, top)
         signs = signs * int(np.sign(vector[m]))
         return [Candidate([int(j)], _one_hot(n, j), int(s)) for j, s in zip(order, signs)]
+    if method.kind == "random":
+        return [Candidate([j], _one_hot(n, j), s) for draw in random_draws(store, method, top, seed) for j, s in draw]
     named = behaviour.model_copy(update={"name": _located_name(behaviour, method)})
     ranked, _ = locate(store, named, top=top, signed=method.signed, neurons=method.neurons)
     if method.neurons > 1:
@@ -167,8 +157,29 @@ def candidates(store: Store, method: Method, behaviour: Target, top: int) -> lis
         direction = np.zeros(n)
         for member in members:
             direction[member["index"]] = magnitude * member["coefficient"]
-        return [Candidate([m["index"] for m in members], direction)]
+        return [Candidate([m["index"] for m in members], direction, 1, [(m["index"], m["coefficient"]) for m in members])]
     return [Candidate([c["index"]], _one_hot(n, c["index"]), c.get("sign", 1)) for c in ranked["candidates"]]
+
+
+def eq5_pool(store: Store, alpha: float | None = None, beta: float = 0.1) -> np.ndarray:
+    """Every neuron that passes Eq. 5 (I_n > alpha, P_n > beta, locate's defaults): the pool random draws come from."""
+    interp = store.group("interpret")
+    impact, pf = interp["impact"][:], interp["preference_factor"][:]
+    alpha = DEFAULT_ALPHA_SHARE * float(impact.max()) if alpha is None else alpha
+    return np.flatnonzero((impact > alpha) & (pf > beta))
+
+
+def random_draws(store: Store, method: Method, top: int, seed: int) -> list[list[tuple[int, int]]]:
+    """``method.draws`` draws of ``top`` distinct neurons, uniform over the Eq. 5 pool, each with a sign drawn
+    uniformly too (a random neuron carries no sign): the same draws for every behaviour of a rollout seed."""
+    pool = eq5_pool(store)
+    rng = np.random.default_rng([method.random_seed, seed])
+    draws = []
+    for _ in range(method.draws):
+        picked = rng.choice(pool, size=min(top, len(pool)), replace=False)
+        signs = rng.choice([-1, 1], size=len(picked))
+        draws.append([(int(j), int(s)) for j, s in zip(picked, signs)])
+    return draws
 
 
 def _one_hot(n: int, j: int) -> np.ndarray:
@@ -177,77 +188,67 @@ def _one_hot(n: int, j: int) -> np.ndarray:
     return v
 
 
-def try_candidate(
-    store: Store, runner: MethodRunner, method: Method, behaviour: Target, cand: Candidate, suite: Suite, std: np.ndarray
-) -> dict:
-    """Fine-tune one candidate's edit value, then judge the behaviour with it on every evaluation episode.
+def _searches(store: Store, method: Method, behaviour: Target, cands: list[Candidate], suite: Suite) -> list[tuple]:
+    """Each candidate's bound, start value and search (a :func:`searcher` generator; None for the secant variant)."""
+    roll = store.group("rollout")
+    vector = target_vector(behaviour, roll.attrs["attribute_names"], roll.attrs["config"]["env"])
+    e, failure_ok = suite.edit, not behaviour.success.no_failure
+    out = []
+    for cand in cands:
+        if method.kind == "dissect":
+            magnitude = DEFAULT_MAGNITUDE_FACTOR * roll.attrs["mean_abs_activation"]
+            bound = e.bound or bound_of(magnitude, roll["activations"][:, :, cand.neurons[0]])
+            start = cand.sign * magnitude
+        elif method.neurons > 1:
+            members = [{"index": j, "coefficient": c, "neuron": str(j)} for j, c in cand.coefficients]
+            located = set_candidate(store, {"neurons": members}, e.bound)
+            bound, start = located.bound, 1.0
+        else:
+            located = neuron_candidate(store, cand.neurons[0], vector, cand.sign, bound=e.bound)
+            bound, start = located.bound, located.estimate
+        steps = None if method.search == "secant" else searcher(vector, (cand.sign,), bound, e.tolerance, e.max_iterations, [start], failure_ok)
+        out.append((bound, start, steps))
+    return out
 
-    ``std``: the rollout's per-attribute standard deviation, the unit of the reported side effect.
-    """
+
+def _tune(runner: EditRunner, cands: list[Candidate], searches: list[tuple], vector: np.ndarray, suite: Suite) -> list[SearchResult]:
+    """Every candidate's search on the tuning episodes: the bounded ones in lockstep (one batch per round for all
+    candidates), the secant variant one evaluation at a time, as it always ran."""
+    directions = np.stack([c.direction for c in cands])
+    bounded = [k for k, (_, _, steps) in enumerate(searches) if steps is not None]
+    results: list[SearchResult | None] = [None] * len(cands)
+
+    def rows(batch: list[tuple[int, float]]) -> list[Evaluation]:
+        values = [v for _, v in batch]
+        return runner.evaluate(values, directions[[bounded[k] for k, _ in batch]])
+
+    for k, result in zip(bounded, drive_many([searches[k][2] for k in bounded], rows)):
+        results[k] = result
+    for k, (_, start, steps) in enumerate(searches):
+        if steps is None:
+            runner.direction = cands[k].direction
+            history = fine_tune(runner, vector, start, suite.edit.max_iterations, suite.edit.tolerance)
+            best = best_of(history, vector)
+            status = "reached" if abs(share(best.change, vector) - 1.0) <= suite.edit.tolerance else "not_reached"
+            results[k] = SearchResult(status, best, history, len(history), None, {"share": share(best.change, vector)})
+    return results
+
+
+def _judge(runner: EditRunner, cands: list[Candidate], values: list[float], behaviour: Target, steps: int, names: list[str]) -> list[list[bool]]:
+    """Whether each candidate's edit passes the behaviour's criteria on each of the runner's episodes (one batch)."""
+    if not runner.snapshots:
+        return [[] for _ in cands]
+    traces, failed, _ = runner.run_many(values, np.stack([c.direction for c in cands]), steps)
+    base = runner.baselines[:, :steps]
+    return [[passes(traces[k, e], base[e], failed[k, e], behaviour.success, names) for e in range(len(runner.snapshots))]
+            for k in range(len(cands))]  # fmt: skip
+
+
+def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suite, seed: int) -> dict:
+    """One (method, behaviour, rollout seed) cell: every candidate searched on the tuning episodes and judged on
+    held-out episodes (fresh, never used to tune; the same for every method of this seed)."""
     roll = store.group("rollout")
     names = roll.attrs["attribute_names"]
-    vector = target_vector(behaviour, names, roll.attrs["config"]["env"])
-    budget = suite.edit.max_iterations, suite.edit.tolerance
-    runner.direction = cand.direction
-    if method.kind == "dissect":
-        magnitude = DEFAULT_MAGNITUDE_FACTOR * roll.attrs["mean_abs_activation"]
-        history = fine_tune(runner, vector, cand.sign * magnitude, *budget)
-    elif method.neurons > 1:
-        history, _ = search_scale(runner, vector, *budget, None)
-    else:
-        history, _ = search_value(store, runner, vector, cand.neurons[0], None, *budget, None, cand.sign)
-    best = best_of(history, vector)
-    success = behaviour.success
-    steps = success.steps or suite.edit.duration
-    edited, failed = runner.run(best.value, max(steps, suite.edit.duration))
-    start = runner.start
-    baseline = np.stack([roll["attributes"][s, start : start + steps] for s in runner.episodes])
-    passed = [passes(edited[e, :steps], baseline[e], failed[e], success, names) for e in range(len(edited))]
-    unnamed = [m for m, a in enumerate(names) if a not in behaviour.delta]
-    side = float(np.mean(np.abs(best.change[unnamed]) / std[unnamed])) if unnamed else 0.0
-    return {
-        "neurons": [roll.attrs["neuron_names"][j] for j in cand.neurons],
-        "sign": cand.sign,
-        "value": best.value,
-        "mode": "set" if method.kind == "dissect" else "add",
-        "base": float(runner.base[cand.neurons[0]]) if runner.base is not None else None,
-        "iterations": len(history),
-        "share": share(best.change, vector),
-        "side_effect": side,
-        "episodes_passed": int(sum(passed)),
-        "evoked": bool(np.mean(passed) >= success.episodes_share),
-    }
-
-
-def evaluate_locating(
-    suite: Suite, behaviours: list[Target], stores: dict[str, Store], results: Store, force: bool = False, progress: Progress | None = None
-) -> dict[str, dict[str, dict]]:
-    """``{method: {behaviour: result}}``; each (method, behaviour) is one cached group of ``results``."""
-    table: dict[str, dict[str, dict]] = {}
-    for method in suite.methods:
-        store = stores[_variant(method)]
-        made = store.group("rollout").attrs["config"]
-        upstream = store.group("dissect" if method.kind == "dissect" else "interpret").attrs["config"]
-        for behaviour in behaviours:
-            check_criteria(behaviour.success, store.group("rollout").attrs["attribute_names"], behaviour.name)
-            step = f"locating/{method.name}/{behaviour.name}"
-            config = {
-                "method": method.model_dump(), "behaviour": behaviour.model_dump(), "edit": suite.edit.model_dump(),
-                "top": suite.top, "rollout": made, "upstream": upstream,
-            }  # fmt: skip
-            with results.writing(step):
-                _, status = results.begin(step, to_jsonable(config), force)
-                if status != "cached":
-                    result = _locate_and_try(store, method, behaviour, suite)
-                    results.complete(step, result=to_jsonable(result))
-            table.setdefault(method.name, {})[behaviour.name] = results.group(step).attrs["result"]
-            if progress:
-                progress(1)
-    return table
-
-
-def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suite) -> dict:
-    roll = store.group("rollout")
     steps, lengths = roll.attrs["config"]["steps"], roll["length"][:]
     e = suite.edit
     judged = max(e.duration, behaviour.success.steps or e.duration)
@@ -256,22 +257,134 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
     usable = [s for s in range(len(lengths)) if lengths[s] >= e.start + judged][: e.episodes]
     if not usable:
         raise XNeuronError(f"no recorded episode lasts {e.start + judged} steps; use an earlier edit start in the suite")
+    vector = target_vector(behaviour, names, roll.attrs["config"]["env"])
     env, policy = open_from_store(store)
     try:
-        runner = MethodRunner(env, policy, roll, usable, e.start, e.duration, np.zeros(policy.n_neurons))
-        if method.kind == "dissect":
-            runner.base = np.nanmean(roll["activations"][:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64)
+        zeros = np.zeros(policy.n_neurons)
+        base = np.nanmean(roll["activations"][:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64) if method.kind == "dissect" else None
+        tuning = EditRunner.from_rollout(env, policy, roll, usable, e.start, e.duration, zeros, horizon=judged, base=base)
+        exclude = [int(x) for x in roll["episode_seeds"][:]]
+        held, held_seeds = EditRunner.fresh(env, policy, heldout_seeds(seed, 4 * e.heldout, exclude), e.start, e.duration, zeros,
+                                            e.heldout, horizon=judged, base=base)  # fmt: skip
+        cands = candidates(store, method, behaviour, suite.top, seed)
+        searches = _searches(store, method, behaviour, cands, suite)
+        outcomes = _tune(tuning, cands, searches, vector, suite)
+        values = [o.best.value for o in outcomes]
+        in_sample = _judge(tuning, cands, values, behaviour, judged, names)
+        held_out = _judge(held, cands, values, behaviour, judged, names)
+        held_changes = held.evaluate(values, np.stack([c.direction for c in cands])) if held.snapshots else [None] * len(cands)
         std = attribute_scale(roll["attributes"][:], "std")  # once: every candidate's side effect is in these units
-        tried = [try_candidate(store, runner, method, behaviour, c, suite, std) for c in candidates(store, method, behaviour, suite.top)]
     finally:
         env.close()
+    unnamed = [m for m, a in enumerate(names) if a not in behaviour.delta]
+    share_of = behaviour.success.episodes_share
+    tried = []
+    for k, (cand, outcome) in enumerate(zip(cands, outcomes)):
+        best = outcome.best
+        tried.append({
+            "neurons": [roll.attrs["neuron_names"][j] for j in cand.neurons],
+            "sign": cand.sign,
+            "value": best.value,
+            "mode": "set" if method.kind == "dissect" else "add",
+            "base": float(base[cand.neurons[0]]) if base is not None else None,
+            "bound": searches[k][0],
+            "status": outcome.status,
+            "iterations": outcome.rounds,
+            "evaluations": len(outcome.history),
+            "share": share(best.change, vector),
+            "heldout_share": share(held_changes[k].change, vector) if held_changes[k] is not None else None,
+            "flipped": bool(np.sign(best.value) not in (0, cand.sign)),
+            "side_effect": float(np.mean(np.abs(best.change[unnamed]) / std[unnamed])) if unnamed else 0.0,
+            "episodes_passed": int(sum(held_out[k])),
+            "evoked": bool(held_out[k]) and bool(np.mean(held_out[k]) >= share_of),
+            "evoked_tuning": bool(np.mean(in_sample[k]) >= share_of),
+        })  # fmt: skip
+    draws = method.draws if method.kind == "random" else 1
+    per_draw = np.array([c["evoked"] for c in tried], float).reshape(draws, -1).mean(axis=1)
     return {
+        "seed": seed,
         "candidates": tried,
         "success_rate": float(np.mean([c["evoked"] for c in tried])),
+        "success_rate_tuning": float(np.mean([c["evoked_tuning"] for c in tried])),
+        "draws": per_draw.tolist(),
         "top1_evoked": tried[0]["evoked"],
         "mean_iterations": float(np.mean([c["iterations"] for c in tried])),
         "episodes": len(usable),
+        "heldout_episodes": len(held_seeds),
+        "heldout_seeds": held_seeds,
     }
+
+
+def evaluate_locating(
+    suite: Suite, behaviours: list[Target], stores: dict[tuple[int, str], Store], results: Store, force: bool = False,
+    progress: Progress | None = None,
+) -> dict[str, dict[str, dict]]:  # fmt: skip
+    """``{method: {behaviour: cell}}``; each (method, behaviour, seed) is one cached group of ``results``, and a
+    cell pools its seeds (:func:`pool_cell`)."""
+    table: dict[str, dict[str, dict]] = {}
+    for method in suite.methods:
+        for behaviour in behaviours:
+            per_seed = []
+            for seed in method_seeds(suite, method):
+                store = stores[(seed, _variant(method))]
+                made = store.group("rollout").attrs["config"]
+                upstream = store.group("dissect" if method.kind == "dissect" else "interpret").attrs["config"]
+                check_criteria(behaviour.success, store.group("rollout").attrs["attribute_names"], behaviour.name)
+                step = f"locating/{method.name}/{behaviour.name}/s{seed}"
+                config = {
+                    "method": method.model_dump(), "behaviour": behaviour.model_dump(), "edit": suite.edit.model_dump(),
+                    "top": suite.top, "rollout": made, "upstream": upstream,
+                }  # fmt: skip
+                with results.writing(step):
+                    _, status = results.begin(step, to_jsonable(config), force)
+                    if status != "cached":
+                        results.complete(step, result=to_jsonable(_locate_and_try(store, method, behaviour, suite, seed)))
+                per_seed.append(results.group(step).attrs["result"])
+                if progress:
+                    progress(1)
+            table.setdefault(method.name, {})[behaviour.name] = pool_cell(per_seed)
+    return table
+
+
+def pool_cell(per_seed: list[dict]) -> dict:
+    """A table cell from its seeds: the mean success rate over seeds and candidates with its bootstrap interval,
+    the seeds' own rates, and the first seed's candidates (the ones commands are made from)."""
+    groups = [[float(c["evoked"]) for c in r["candidates"]] for r in per_seed]
+    successes = [c for r in per_seed for c in r["candidates"] if c["evoked"]]
+    return {
+        "success_rate": bootstrap_mean(groups)["mean"],
+        "interval": bootstrap_mean(groups),
+        "success_rate_tuning": float(np.mean([r["success_rate_tuning"] for r in per_seed])),
+        "seed_rates": [r["success_rate"] for r in per_seed],
+        "seeds": [r["seed"] for r in per_seed],
+        "groups": groups,
+        "mean_iterations": float(np.mean([c["iterations"] for r in per_seed for c in r["candidates"]])),
+        "top1_evoked": float(np.mean([r["top1_evoked"] for r in per_seed])),
+        "flipped_share": float(np.mean([c["flipped"] for c in successes])) if successes else 0.0,
+        "candidates": per_seed[0]["candidates"],
+        "episodes": per_seed[0]["episodes"],
+        "heldout_episodes": per_seed[0]["heldout_episodes"],
+        "heldout_seeds": per_seed[0]["heldout_seeds"],
+    }
+
+
+def contrasts(suite: Suite, table: dict, behaviours: list[str]) -> list[dict]:
+    """X-neuron (the first X-neuron row) minus every Policy Dissection, random and secant row, per behaviour,
+    paired by seed, with bootstrap intervals."""
+    xs = [m for m in suite.methods if m.kind == "xneuron" and m.search == "bounded"]
+    if not xs:
+        return []
+    x = xs[0]
+    others = [m for m in suite.methods if m.kind in ("dissect", "random") or (m.kind == "xneuron" and m.search == "secant")]
+    rows = []
+    for other in others:
+        for b in behaviours:
+            a_cell, b_cell = table[x.name][b], table[other.name][b]
+            common = [s for s in a_cell["seeds"] if s in b_cell["seeds"]]
+            ga = [a_cell["groups"][a_cell["seeds"].index(s)] for s in common]
+            gb = [b_cell["groups"][b_cell["seeds"].index(s)] for s in common]
+            rows.append({"minuend": x.name, "subtrahend": other.name, "behaviour": b, "seeds": len(common)} | bootstrap_difference(ga, gb))
+    return rows
 
 
 # -- the whole suite -----------------------------------------------------------------------------------
@@ -288,44 +401,57 @@ def evaluate(
     if smoke:
         suite = reduced(suite)
     out = Path(out)
+    started = time.perf_counter()
     stores = prepare(suite, out, progress)
     results = Store(out / "results")
     table = evaluate_locating(suite, behaviours, stores, results, force, progress)
-    control = {kind: evaluate_control(suite, kind, stores, table, results, force) for kind in ("shared_control", "course")}
+    first = {variant: store for (seed, variant), store in stores.items() if seed == suite.rollout.all_seeds[0]}
+    control = {kind: evaluate_control(suite, kind, first, table, results, force) for kind in ("shared_control", "course")}
     neurons = len(next(iter(stores.values())).group("rollout").attrs["neuron_names"])
+    diffs = contrasts(suite, table, [b.name for b in behaviours])
     images = plot_results(suite, behaviours, table, out / "img", control["shared_control"])
-    text = markdown(suite, behaviours, table, neurons, images, out) + control_markdown(suite, control)
+    seconds = time.perf_counter() - started
+    text = markdown(suite, behaviours, table, neurons, images, out, diffs) + control_markdown(suite, control)
     (out / "results.md").write_text(text)
-    summary = {"suite": suite.name, "neurons": neurons, "locating": table, "images": [str(p) for p in images], "out": str(out)}
+    summary = {"suite": suite.name, "neurons": neurons, "locating": table, "contrasts": diffs, "images": [str(p) for p in images],
+               "out": str(out), "seconds": round(seconds, 1)}  # fmt: skip
     return to_jsonable(summary | {k: v for k, v in control.items() if v is not None})
 
 
 def reduced(suite: Suite) -> Suite:
-    """The suite at smoke-test sizes: 2 short episodes, 1 moment each, 2 candidates on 1 episode, 4 evaluations;
-    shared control at densities 0 and 6 and the course, 1 episode of 150 steps each."""
+    """The suite at smoke-test sizes: 2 short episodes, 1 moment each, 2 candidates on 1 episode judged on 1
+    held-out one, 4 search rounds, 2 rollout seeds (so every interval fills); shared control at densities 0 and 6
+    and the course, 1 episode of 150 steps each."""
     steps = min(suite.rollout.steps, 100)
     edit = suite.edit.model_copy(
-        update={"start": min(suite.edit.start, steps // 2), "episodes": 1, "max_iterations": min(suite.edit.max_iterations, 4)}
+        update={"start": min(suite.edit.start, steps // 2), "episodes": 1, "heldout": 1, "max_iterations": min(suite.edit.max_iterations, 4)}
     )
-    rollout_ = suite.rollout.model_copy(update={"episodes": min(suite.rollout.episodes, 2), "steps": steps})
+    seeds = suite.rollout.all_seeds[:2]
+    rollout_ = suite.rollout.model_copy(update={"episodes": min(suite.rollout.episodes, 2), "steps": steps, "seeds": seeds})
+    methods = [m.model_copy(update={"draws": min(m.draws, 2)}) for m in suite.methods]
     control = {}
     if suite.shared_control:
         control["shared_control"] = suite.shared_control | {"densities": [0, 6], "episodes": 1, "max_steps": 150}
     if suite.course:
         control["course"] = suite.course | {"episodes": 1, "max_steps": 150}
-    sizes = {"name": suite.name + "-smoke", "rollout": rollout_, "repeats": 1, "top": min(suite.top, 2), "edit": edit}
+    sizes = {"name": suite.name + "-smoke", "rollout": rollout_, "repeats": 1, "top": min(suite.top, 2), "edit": edit, "methods": methods}
     return suite.model_copy(update=sizes | control)
 
 
 def check_filled(summary: dict) -> None:
-    """Refuse a summary with an empty cell: every method needs a result for every behaviour, with candidates."""
+    """Refuse a summary with an empty cell: every method needs a result for every behaviour, with candidates and
+    an interval, and every contrast its interval."""
     table = summary["locating"]
     behaviours = set().union(*(row.keys() for row in table.values()))
     for method, row in table.items():
         for b in behaviours:
             cell = row.get(b)
-            if not cell or not cell["candidates"] or not np.isfinite(cell["success_rate"]) or not np.isfinite(cell["mean_iterations"]):
+            filled = cell and cell["candidates"] and all(np.isfinite(cell[k]) for k in ("success_rate", "mean_iterations", "flipped_share"))
+            if not filled or not all(np.isfinite(cell["interval"][k]) for k in ("low", "high")):
                 raise XNeuronError(f"suite {summary['suite']}: the table has no result for {method} on {b}; rerun it with --force")
+    for row in summary.get("contrasts", []):
+        if not all(np.isfinite(row[k]) for k in ("mean", "low", "high")):
+            raise XNeuronError(f"suite {summary['suite']}: the contrast {row['minuend']} - {row['subtrahend']} on {row['behaviour']} is empty")
     for kind, keys in (("shared_control", DRIVE_KEYS), ("course", COURSE_KEYS)):
         rows = summary.get(kind)
         if rows is not None and (not rows or any(r.get(k) is None for r in rows for k in keys)):
@@ -355,58 +481,100 @@ def write_markdown(summaries: list[dict], path: str | Path, preamble: str | Path
 
 
 def _cell(result: dict, paper: float | None) -> str:
-    text = f"{result['success_rate']:.2f}"
+    """``mean [low, high]``, the paper's figure in parentheses where the suite gives it."""
+    i = result["interval"]
+    text = f"{result['success_rate']:.2f} [{i['low']:.2f}, {i['high']:.2f}]"
     return text + (f" ({paper:.1f})" if paper is not None else "")
 
 
-def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, images: list[Path], out: Path) -> str:
-    """The suite's tables as Markdown; the paper's figures, where the suite gives them, in parentheses."""
+def _method_label(method: Method) -> str:
+    return method.name + (" †" if method.seeds == "first" else "")
+
+
+def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, images: list[Path], out: Path,
+             diffs: list[dict] | None = None) -> str:  # fmt: skip
+    """The suite's tables as Markdown: means with 95% bootstrap intervals; the paper's figures, where the suite
+    gives them, in parentheses."""
     names = [b.name for b in behaviours]
     r, e = suite.rollout, suite.edit
+    seeds = r.all_seeds
     lines = [
         f"## {suite.name}: locating success (Table II) and fine-tuning cost (Fig. 6)",
         "",
-        f"`{suite.policy}` on `{suite.env}` ({neurons} neurons). Rollout: {r.episodes} episodes x {r.steps} steps, seed "
-        f"{r.seed}; {suite.repeats} intervention moments per episode. Each method's top {suite.top} candidates per behaviour "
-        f"are fine-tuned alone (at most {e.max_iterations} closed-loop evaluations, tolerance {e.tolerance}) on the same "
-        f"{e.episodes} recorded episodes, edited from step {e.start} for {e.duration} steps, and judged by the "
-        "behaviour's success criteria. Success rate: the share of candidates that evoke the behaviour (a K-neuron row "
-        "has one candidate, the set locate fits)"
-        + (" (the paper's figure in parentheses)." if suite.paper else "."),
+        f"`{suite.policy}` on `{suite.env}` ({neurons} neurons). Rollouts: {r.episodes} episodes x {r.steps} steps for each "
+        f"of the rollout seeds {', '.join(map(str, seeds))} (one run store each); {suite.repeats} intervention moments per "
+        f"episode. Each method's top {suite.top} candidates per behaviour are fine-tuned alone by the bounded search "
+        f"(the edit's rule: |e| within its bound, on the located sign; at most {e.max_iterations} rounds, tolerance "
+        f"{e.tolerance}) on {e.episodes} recorded episodes, edited from step {e.start} for {e.duration} steps, then judged "
+        f"by the behaviour's success criteria on {e.heldout} **held-out** episodes that did not tune them (fresh seeds, the "
+        "same for every method of a rollout seed). Success rate: the share of candidates that evoke the behaviour, the "
+        "mean over seeds and candidates, with a 95% two-level bootstrap interval (seeds, then candidates within a seed). "
+        "A K-neuron row has one candidate per seed (the set locate fits); the random row draws its candidates uniformly "
+        "from the Eq. 5 pool, with random signs, several draws per seed; the secant row is the unbounded, sign-flipping "
+        "search of earlier versions. † : on the first rollout seed only."
+        + (" The paper's figure in parentheses." if suite.paper else ""),
         "",
-        "| method | " + " | ".join(names) + " | mean iterations |",
-        "| --- | " + " | ".join("---:" for _ in names) + " | ---: |",
+        "| method | " + " | ".join(names) + " | mean iterations | successes with a flipped sign |",
+        "| --- | " + " | ".join("---:" for _ in names) + " | ---: | ---: |",
     ]
     for method in suite.methods:
         row, paper = table[method.name], (suite.paper or {}).get(method.name, {})
         iterations = np.mean([row[b]["mean_iterations"] for b in names])
-        lines.append(f"| {method.name} | " + " | ".join(_cell(row[b], paper.get(b)) for b in names) + f" | {iterations:.2f} |")
+        flipped = _flipped(row, names)
+        lines.append(f"| {_method_label(method)} | " + " | ".join(_cell(row[b], paper.get(b)) for b in names) + f" | {iterations:.2f} | {flipped} |")
+    if diffs:
+        lines += [
+            "",
+            "Differences of success rate, the first X-neuron row minus each control (paired by rollout seed; mean and 95% "
+            "bootstrap interval; an interval above 0 means the X-neuron row is better):",
+            "",
+            "| difference | " + " | ".join(names) + " |",
+            "| --- | " + " | ".join("---:" for _ in names) + " |",
+        ]
+        for pair in dict.fromkeys((d["minuend"], d["subtrahend"]) for d in diffs):
+            cells = {d["behaviour"]: d for d in diffs if (d["minuend"], d["subtrahend"]) == pair}
+            lines.append(f"| {pair[0]} − {pair[1]} | " + " | ".join(
+                f"{cells[b]['mean']:+.2f} [{cells[b]['low']:+.2f}, {cells[b]['high']:+.2f}]" for b in names) + " |")  # fmt: skip
     lines += [
         "",
-        "Per method, over the behaviours: the mean success rate, how many behaviours its top-1 candidate evokes, the mean "
-        "search iterations and the mean side effect of its top-1 candidates (mean |change| of the attributes the target "
-        "does not name, in rollout standard deviations):",
+        "Per method, over the behaviours: the mean success rate judged on held-out episodes and, for comparison, on the "
+        "tuning episodes themselves (in-sample, as earlier versions judged); the share of rollout seeds whose top-1 "
+        "candidate evokes the behaviour, averaged over behaviours; the mean search rounds; the mean side effect of the "
+        "first seed's top-1 candidates (mean |change| of the attributes the target does not name, in rollout standard "
+        "deviations):",
         "",
-        "| method | mean success rate | top-1 evokes | mean iterations | top-1 side effect |",
-        "| --- | ---: | ---: | ---: | ---: |",
+        "| method | held-out success | in-sample success | top-1 evokes | mean iterations | top-1 side effect |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for method in suite.methods:
         cells = [table[method.name][b] for b in names]
         lines.append(
-            f"| {method.name} | {np.mean([c['success_rate'] for c in cells]):.2f} | {sum(c['top1_evoked'] for c in cells)}/{len(cells)} | "
+            f"| {_method_label(method)} | {np.mean([c['success_rate'] for c in cells]):.2f} | "
+            f"{np.mean([c['success_rate_tuning'] for c in cells]):.2f} | {np.mean([c['top1_evoked'] for c in cells]):.2f} | "
             f"{np.mean([c['mean_iterations'] for c in cells]):.2f} | {np.mean([c['candidates'][0]['side_effect'] for c in cells]):.2f} |"
         )
-    lines += ["", "Top-1 candidate of each method (side effect: mean |change| of the attributes the target does not name, in rollout std units):", ""]
-    lines += ["| method | behaviour | neurons | edit | iterations | share of target | side effect | episodes passed |", "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    lines += ["", f"Top-1 candidate of each method on rollout seed {seeds[0]} (share: of the target on the tuning episodes; "
+              "held-out share: on the held-out ones; side effect in rollout std units):", ""]  # fmt: skip
+    lines += ["| method | behaviour | neurons | edit | bound | search | share | held-out share | side effect | held-out episodes passed |",
+              "| --- | --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
     for method in suite.methods:
         for b in names:
-            c, episodes = table[method.name][b]["candidates"][0], table[method.name][b]["episodes"]
+            cell = table[method.name][b]
+            c = cell["candidates"][0]
+            held = "—" if c["heldout_share"] is None else f"{c['heldout_share']:.2f}"
             lines.append(
-                f"| {method.name} | {b} | {', '.join(c['neurons'])} | {_edit_text(c)} | {c['iterations']} | {c['share']:.2f} | "
-                f"{c['side_effect']:.3f} | {c['episodes_passed']}/{episodes} |"
+                f"| {_method_label(method)} | {b} | {', '.join(c['neurons'])} | {_edit_text(c)} | {c['bound']:.3g} | {c['status']}, "
+                f"{c['iterations']} rounds | {c['share']:.2f} | {held} | {c['side_effect']:.3f} | {c['episodes_passed']}/{cell['heldout_episodes']} |"
             )
     lines += [""] + [f"![{p.stem}]({p.relative_to(out).as_posix()})" for p in images] + [""]
     return "\n".join(lines)
+
+
+def _flipped(row: dict, names: list[str]) -> str:
+    """The share of a row's successes (over behaviours) whose edit has the sign opposite to the located one."""
+    shares = [(row[b]["flipped_share"], sum(sum(g) for g in row[b]["groups"])) for b in names]
+    total = sum(n for _, n in shares)
+    return "—" if not total else f"{sum(f * n for f, n in shares) / total:.2f}"
 
 
 def _edit_text(candidate: dict) -> str:

@@ -207,13 +207,18 @@ def edit_plot(store: Store, step: str, path: str | Path) -> Path:
 
 
 def locating_plot(methods: list[str], behaviours: list[str], table: dict, path: str | Path) -> Path:
-    """Grouped bars: each method's locating success rate per behaviour (``xneuron evaluate``)."""
+    """Grouped bars: each method's locating success rate per behaviour (``xneuron evaluate``), with its 95%
+    interval as an error bar where the cell has one."""
     fig, ax = plt.subplots(figsize=(1.6 + 1.5 * len(behaviours), 3.4 + 0.22 * ((len(methods) + 3) // 4)))
     width = 0.8 / len(methods)
     x = np.arange(len(behaviours))
     for k, method in enumerate(methods):
-        rates = [table[method][b]["success_rate"] for b in behaviours]
-        ax.bar(x + (k - (len(methods) - 1) / 2) * width, rates, width, label=method)
+        cells = [table[method][b] for b in behaviours]
+        rates = [c["success_rate"] for c in cells]
+        err = None
+        if all("interval" in c for c in cells):
+            err = np.array([[max(c["success_rate"] - c["interval"]["low"], 0), max(c["interval"]["high"] - c["success_rate"], 0)] for c in cells]).T
+        ax.bar(x + (k - (len(methods) - 1) / 2) * width, rates, width, label=method, yerr=err, capsize=2, error_kw={"elinewidth": 0.8})
     ax.set_xticks(x, behaviours)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("locating success rate")

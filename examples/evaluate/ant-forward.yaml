@@ -3,7 +3,7 @@
 name: ant-forward
 env: gym:Ant-v5
 policy: ant-forward
-rollout: {episodes: 6, steps: 200, seed: 0}
+rollout: {episodes: 6, steps: 200, seeds: [0, 1, 2]}
 repeats: 4
 behaviours:
   - ../targets/locomotion_turn_left.yaml
@@ -12,18 +12,24 @@ behaviours:
   - ../targets/stop.yaml
   - ../targets/jump.yaml
 methods:
-  - {name: Policy Dissection, kind: dissect}
   - {name: X-neuron w=1, window: 1}
   - {name: X-neuron w=2, window: 2}
   - {name: X-neuron w=4, window: 4}
   - {name: X-neuron w=8, window: 8}
-  - {name: X-neuron K=2, window: 1, neurons: 2}
-  - {name: X-neuron K=3, window: 1, neurons: 3}
-  - {name: X-neuron K=4, window: 1, neurons: 4}
-  - {name: X-neuron signed, window: 1, signed: true}
-  - {name: X-neuron std, window: 1, normalize: std}
+  - {name: Policy Dissection, kind: dissect}
+  # Controls (docs/evaluate.md)
+  - {name: PD faithful, kind: dissect, faithful: true}
+  - {name: random, kind: random, draws: 3}
+  - {name: X-neuron w=1 secant, window: 1, search: secant}
+  # Beyond the paper, on the first rollout seed
+  - {name: X-neuron K=2, window: 1, neurons: 2, seeds: first}
+  - {name: X-neuron K=3, window: 1, neurons: 3, seeds: first}
+  - {name: X-neuron K=4, window: 1, neurons: 4, seeds: first}
+  - {name: X-neuron signed, window: 1, signed: true, seeds: first}
+  - {name: X-neuron std, window: 1, normalize: std, seeds: first}
 top: 10
-edit: {start: 50, duration: 10, episodes: 4, max_iterations: 12, tolerance: 0.1}
+# tuned on 4 recorded episodes by the bounded search (at most 8 rounds), judged on 4 held-out ones
+edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 4}
 # Table I: a scripted commander steers the walker through a course with turns (xneuron_cli/shared_control.py).
 course:
   methods: [Policy Dissection, X-neuron w=1]

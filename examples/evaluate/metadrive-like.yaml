@@ -2,7 +2,7 @@
 name: metadrive-like
 env: metadrive-like
 policy: metadrive-like
-rollout: {episodes: 8, steps: 200, seed: 0}
+rollout: {episodes: 8, steps: 200, seeds: [0, 1, 2]}
 repeats: 4
 behaviours:
   - ../targets/turn_left.yaml
@@ -10,20 +10,28 @@ behaviours:
   - ../targets/accelerate.yaml
   - ../targets/decelerate.yaml
 methods:
-  # The paper's Table II rows
-  - {name: Policy Dissection, kind: dissect}
+  # The paper's Table II rows, every rollout seed
   - {name: X-neuron w=1, window: 1}
   - {name: X-neuron w=2, window: 2}
   - {name: X-neuron w=4, window: 4}
   - {name: X-neuron w=8, window: 8}
-  # Beyond the paper (docs/results.md): sets of K neurons, signed matching, unit-free attributes; all w = 1
-  - {name: X-neuron K=2, window: 1, neurons: 2}
-  - {name: X-neuron K=3, window: 1, neurons: 3}
-  - {name: X-neuron K=4, window: 1, neurons: 4}
-  - {name: X-neuron signed, window: 1, signed: true}
-  - {name: X-neuron std, window: 1, normalize: std}
+  - {name: Policy Dissection, kind: dissect}
+  # Controls: Policy Dissection as the original computes it, random neurons from the Eq. 5 pool, and the
+  # unbounded sign-flipping search of earlier versions
+  - {name: PD faithful, kind: dissect, faithful: true}
+  - {name: random, kind: random, draws: 3}
+  - {name: X-neuron w=1 secant, window: 1, search: secant}
+  - {name: X-neuron w=8 secant, window: 8, search: secant}
+  # Beyond the paper (docs/results.md): sets of K neurons, signed matching, unit-free attributes; all w = 1,
+  # on the first rollout seed
+  - {name: X-neuron K=2, window: 1, neurons: 2, seeds: first}
+  - {name: X-neuron K=3, window: 1, neurons: 3, seeds: first}
+  - {name: X-neuron K=4, window: 1, neurons: 4, seeds: first}
+  - {name: X-neuron signed, window: 1, signed: true, seeds: first}
+  - {name: X-neuron std, window: 1, normalize: std, seeds: first}
 top: 10
-edit: {start: 50, duration: 10, episodes: 4, max_iterations: 12, tolerance: 0.1}
+# tuned on 4 recorded episodes by the bounded search (at most 8 rounds), judged on 4 held-out ones
+edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 4}
 # The paper's Table II (MetaDrive, its own policy), shown beside ours.
 paper:
   Policy Dissection: {turn_left: 0.4, turn_right: 0.8, accelerate: 0.6, decelerate: 0.4}
