@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 DEMO   := runs/demo
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: install test demo reproduce reproduce-smoke train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe clean
+.PHONY: install test demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,10 @@ reproduce: $(STAMP)
 # The same suites at reduced sizes, as a batch: fails unless every table of every suite fills.
 reproduce-smoke: $(STAMP)
 	$(BIN)/xneuron evaluate $(SUITES) --out runs/reproduce --smoke --markdown runs/reproduce/smoke.md --check
+
+# The precise-edits table: the edit search on every bundled and external policy (needs ../shared for the latter).
+precise-edits: $(STAMP)
+	$(BIN)/python -m xneuron_cli.precision examples/precision.yaml --out runs/precision --markdown docs/precise-edits.md
 
 # Reproduces the bundled driving policy (docs/policies.md has the measured figures).
 train-driver: $(STAMP)
