@@ -407,14 +407,15 @@ def evaluate(
 def _locating_table(result: dict) -> None:
     table = result["locating"]
     behaviours = list(next(iter(table.values())))
-    t = Table(title=f"{result['suite']}: locating success rate (top candidates that evoke the behaviour)")
+    t = Table(title=f"{result['suite']}: locating success rate on held-out episodes, mean [95% interval]")
     t.add_column("method")
     for b in behaviours:
         t.add_column(b, justify="right")
     t.add_column("mean iterations", justify="right")
     for method, row in table.items():
         iterations = sum(row[b]["mean_iterations"] for b in behaviours) / len(behaviours)
-        t.add_row(method, *(f"{row[b]['success_rate']:.2f}" for b in behaviours), f"{iterations:.2f}")
+        cells = [f"{row[b]['success_rate']:.2f} [{row[b]['interval']['low']:.2f}, {row[b]['interval']['high']:.2f}]" for b in behaviours]
+        t.add_row(method, *cells, f"{iterations:.2f}")
     out.print(t)
 
 
