@@ -15,12 +15,14 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from xneuron_cli.config import Method, Success, Suite, Target, load_target, read_model
 from xneuron_cli.control import CommandsFile, assign_keys
 from xneuron_cli.dissect import dissect, nearest
+from xneuron_cli.edit import edit as edit_step
 from xneuron_cli.edit import (
     EditRunner, Evaluation, SearchResult, best_of, bound_of, drive_many, fine_tune, heldout_seeds, neuron_candidate, searcher,
     set_candidate, share,
@@ -45,6 +47,7 @@ def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
     if len(set(names)) != len(names):
         raise XNeuronError(f"{path}: two methods are both named {next(n for n in names if names.count(n) > 1)!r}; name each once")
     behaviours = [load_target(path.parent / b) for b in suite.behaviours]
+    SUITE_BEHAVIOURS[suite.name] = behaviours
     for b in behaviours:
         if b.success is None:
             raise XNeuronError(f"behaviour {b.name} has no success block, so evaluate cannot judge it; add one (docs/evaluate.md)")
@@ -406,10 +409,13 @@ def evaluate(
     results = Store(out / "results")
     table = evaluate_locating(suite, behaviours, stores, results, force, progress)
     first = {variant: store for (seed, variant), store in stores.items() if seed == suite.rollout.all_seeds[0]}
-    control = {kind: evaluate_control(suite, kind, first, table, results, force) for kind in ("shared_control", "course")}
+    SUITE_BEHAVIOURS[suite.name] = behaviours  # the reduced suite's name too
+    video = out / "img" / f"{suite.name}-course.mp4"
+    control = {kind: evaluate_control(suite, kind, first, table, results, force, video) for kind in ("shared_control", "course")}
     neurons = len(next(iter(stores.values())).group("rollout").attrs["neuron_names"])
     diffs = contrasts(suite, table, [b.name for b in behaviours])
-    images = plot_results(suite, behaviours, table, out / "img", control["shared_control"])
+    paths = course_paths(results, control["course"]) if control["course"] else None
+    images = plot_results(suite, behaviours, table, out / "img", control["shared_control"], control["course"], paths)
     seconds = time.perf_counter() - started
     text = markdown(suite, behaviours, table, neurons, images, out, diffs) + control_markdown(suite, control)
     (out / "results.md").write_text(text)
@@ -586,16 +592,24 @@ def _edit_text(candidate: dict) -> str:
     return f"+= {candidate['value']:.3g}"
 
 
-def plot_results(suite: Suite, behaviours: list[Target], table: dict, out_dir: Path, shared: list[dict] | None = None) -> list[Path]:
-    from xneuron_cli.plots import cost_plot, locating_plot, shared_control_plot
+def plot_results(suite: Suite, behaviours: list[Target], table: dict, out_dir: Path, shared: list[dict] | None = None,
+                 course_rows: list[dict] | None = None, course_paths: list[np.ndarray] | None = None) -> list[Path]:  # fmt: skip
+    from xneuron_cli.plots import cost_plot, course_plot, locating_plot, shared_control_plot
 
     names = [b.name for b in behaviours]
     paths = [locating_plot([m.name for m in suite.methods], names, table, out_dir / f"{suite.name}-locating.png")]
-    windows = [m for m in suite.methods if m.kind == "xneuron" and m.neurons == 1 and not m.signed and m.normalize == "none"]
+    windows = [m for m in suite.methods if m.kind == "xneuron" and m.neurons == 1 and not m.signed and m.normalize == "none"
+               and m.search == "bounded"]  # fmt: skip
     if len({m.window for m in windows}) > 1:
         paths.append(cost_plot([(m.window, m.name) for m in windows], names, table, out_dir / f"{suite.name}-cost.png"))
     if shared:
         paths.append(shared_control_plot(shared, out_dir / f"{suite.name}-shared-control.png"))
+    if course_rows and course_paths:
+        from xneuron_cli.shared_control import DEFAULT_CHECKPOINTS, DEFAULT_RADIUS
+
+        block = suite.course or {}
+        checkpoints, radius = block.get("checkpoints", DEFAULT_CHECKPOINTS), block.get("radius", DEFAULT_RADIUS)
+        paths.append(course_plot(course_rows, course_paths, checkpoints, radius, out_dir / f"{suite.name}-course.png"))
     return paths
 
 
@@ -633,20 +647,26 @@ def control_markdown(suite: Suite, control: dict) -> str:
         lines.append("")
     if control.get("course"):
         rows = control["course"]
+        block = suite.course or {}
+        held = "held while the bearing error asks for them (sustained edits re-tuned on steps "
+        held += f"{block['tune']['start']}+ of the rollout)" if block.get("tune") else ""
         lines += [
             f"## {suite.name}: checkpoint course (Table I)",
             "",
-            f"A scripted commander steers toward the next of {rows[0]['checkpoints_total']} checkpoints with the methods' "
-            "turn edits (xneuron_cli/shared_control.py); the original policy gets no commands. Means over "
-            f"{_count(rows[0]['episodes'], 'episode')} (the same seeds for every method).",
+            f"A scripted commander steers toward the next of {rows[0]['checkpoints_total']} checkpoints by the bearing error "
+            "to it (xneuron_cli/shared_control.py): with graded turns "
+            + (held if held else "pulsed for their hold")
+            + "; a PID row overwrites the method's turning neuron with a heading-error PID every step, as Policy "
+            "Dissection's tracking experiment does; the original policy gets no commands. Means over "
+            f"{_count(rows[0]['episodes'], 'episode')} (the same seeds for every method); distance is the torso's path length.",
             "",
-            "| method | checkpoints passed | success rate | distance (m) | episode reward | falls | commands issued |",
+            "| method | checkpoints passed | success rate | falls | distance (m) | episode reward | commands issued |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for r in rows:
             lines.append(
-                f"| {r['method']} | {r['checkpoints']:.1f} / {r['checkpoints_total']} | {r['success_rate']:.2f} | {r['distance']:.2f} | "
-                f"{r['reward']:.1f} | {r['falls']}/{r['episodes']} | {r['commands']:.1f} |"
+                f"| {r['method']} | {r['checkpoints']:.1f} / {r['checkpoints_total']} | {r['success_rate']:.2f} | {r['falls']}/{r['episodes']} | "
+                f"{r['distance']:.2f} | {r['reward']:.1f} | {r['commands']:.1f} |"
             )
         lines.append("")
     return "\n".join(lines)
@@ -690,39 +710,179 @@ def _edits(store: Store, method: Method, behaviour: str, c: dict) -> list[dict]:
     return [{"neuron": names[j], "value": c["value"] * magnitude * k} for j, k in zip(located["index"], located["coefficient"])]
 
 
-def _control_methods(suite: Suite, block: dict, stores: dict[str, Store], table: dict) -> tuple[dict, dict]:
-    """``(methods for shared_control, the rest of the block as kwargs)``: the original policy first."""
+def _control_methods(suite: Suite, block: dict, stores: dict[str, Store], table: dict, results: Store | None = None,
+                     force: bool = False) -> tuple[dict, dict]:  # fmt: skip
+    """``(methods for shared_control or the course, the rest of the block as kwargs)``: the original policy first.
+
+    A course block may ask for ``tune: {start, duration}``: each method's commands are then re-tuned on that
+    window as sustained edits (X-neuron: the pipeline's ``edit`` of the located neuron into its store; Policy
+    Dissection: the same bounded search of its chosen neuron's overwrite), held while the commander wants
+    them. ``pid: {method, kp, ki, kd}`` adds that method's heading-PID row (Policy Dissection's tracking mode).
+    """
     kwargs = dict(block)
     wanted, names = kwargs.pop("methods", None), kwargs.pop("commands", None)
+    tune, pid = kwargs.pop("tune", None), kwargs.pop("pid", None)
     if not wanted or not names:
         raise XNeuronError(f"suite {suite.name}: shared_control and course need methods: [...] and commands: {{command: behaviour}}")
     by_name = {m.name: m for m in suite.methods}
-    methods: dict[str, CommandsFile | None] = {"original": None}
-    for name in wanted:
+    methods: dict[str, Any] = {"original": None}
+    for name in [*wanted, *([pid["method"]] if pid else [])]:
         if name not in by_name:
             raise XNeuronError(f"suite {suite.name}: shared control names method {name!r}, which is not among the suite's methods")
-        methods[name] = method_commands(suite, by_name[name], stores[_variant(by_name[name])], table, names)
+    for name in wanted:
+        method, store = by_name[name], stores[_variant(by_name[name])]
+        if tune:
+            methods[name] = sustained_commands(suite, method, store, table, names, tune, results, force)
+        else:
+            methods[name] = method_commands(suite, method, store, table, names)
+    if pid:
+        method = by_name[pid["method"]]
+        methods[f"{pid['method']} (PID)"] = heading_pid(suite, method, stores[_variant(method)], table, names, pid)
     return methods, kwargs
 
 
+def heading_pid(suite: Suite, method: Method, store: Store, table: dict, names: dict[str, str], options: dict):
+    """Policy Dissection's tracking mode on the course: a PID on the heading error overwrites its turn-left neuron
+    (its chosen candidate for the turn_left command's behaviour), around the neuron's rollout mean."""
+    from xneuron_cli.neurons import flat_index
+    from xneuron_cli.shared_control import HeadingPID
+
+    role = next((r for r in ("turn_left", "turn_left_sharp") if r in names), None)
+    if role is None:
+        raise XNeuronError(f"suite {suite.name}: the pid row needs a turn_left command to take its neuron from")
+    c = chosen(table[method.name][names[role]])
+    gains = {k: float(options[k]) for k in ("kp", "ki", "kd") if k in options}
+    index = flat_index(c["neurons"][0], store.group("rollout").attrs["layer_sizes"])
+    base = c["base"] if c["base"] is not None else 0.0
+    return HeadingPID(c["neurons"][0], index, base, int(c["sign"]), float(c["bound"]), **gains)
+
+
+def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, names: dict[str, str], tune: dict,
+                       results: Store | None, force: bool) -> CommandsFile:  # fmt: skip
+    """``method``'s course commands re-tuned as sustained edits on the window ``tune`` (see :func:`_control_methods`)."""
+    roll = store.group("rollout")
+    keys = assign_keys(list(names), {})
+    commands = {}
+    for command, behaviour in names.items():
+        if behaviour not in table[method.name]:
+            raise XNeuronError(f"suite {suite.name}: command {command} names behaviour {behaviour!r}, which the suite does not evaluate")
+        target = next(b for b in load_suite_behaviours(suite) if b.name == behaviour)
+        c = chosen(table[method.name][behaviour])
+        if method.kind == "xneuron" and method.neurons == 1:
+            located = target.model_copy(update={"name": f"{_located_name(target, method)}.course"})
+            locate(store, located, top=3, signed=method.signed)
+            result, _ = edit_step(store, located, start=int(tune["start"]), duration=tune.get("duration", "end"))
+            edits = [{"neuron": n, "value": v} for n, v in result["edits"].items()]
+            text = ", ".join(f"{n} += {v:.3g}" for n, v in result["edits"].items()) + f" ({result['status']})"
+        else:
+            value, status = _tuned_value(suite, method, store, target, c, tune, results, force)
+            c = c | {"value": value}
+            edits, text = _edits(store, method, behaviour, c), f"{', '.join(c['neurons'])}, {_edit_text(c)} ({status})"
+        commands[command] = {"key": keys[command], "sustained": True, "edits": edits, "description": f"{method.name}: {behaviour}, {text}"}
+    config = roll.attrs["config"]
+    return CommandsFile(env=config["env"], policy_fingerprint=config["policy_fingerprint"], commands=commands)
+
+
+def load_suite_behaviours(suite: Suite) -> list[Target]:
+    return SUITE_BEHAVIOURS[suite.name]
+
+
+#: The behaviours of each loaded suite (by name), for the control experiments that re-tune them.
+SUITE_BEHAVIOURS: dict[str, list[Target]] = {}
+
+
+def _tuned_value(suite: Suite, method: Method, store: Store, target: Target, c: dict, tune: dict, results: Store | None,
+                 force: bool) -> tuple[float, str]:  # fmt: skip
+    """The bounded search of one chosen candidate (Policy Dissection's overwrite, or a set's scale) on the
+    sustained window ``tune``, cached in ``results``."""
+    roll = store.group("rollout")
+    steps = roll.attrs["config"]["steps"]
+    start = int(tune["start"])
+    duration = steps - start if tune.get("duration", "end") == "end" else int(tune["duration"])
+    step = f"course-tuning/{method.name}/{target.name}"
+    config = {"candidate": c, "tune": {"start": start, "duration": duration}, "rollout": roll.attrs["config"]}
+    if results is not None:
+        with results.writing(step):
+            _, status = results.begin(step, to_jsonable(config), force)
+            if status == "cached":
+                got = results.group(step).attrs["result"]
+                return got["value"], got["status"]
+    value, status = _search_one(suite, method, store, target, c, start, duration)
+    if results is not None:
+        with results.writing(step):
+            results.complete(step, result={"value": value, "status": status})
+    return value, status
+
+
+def _search_one(suite: Suite, method: Method, store: Store, target: Target, c: dict, start: int, duration: int) -> tuple[float, str]:
+    roll = store.group("rollout")
+    names = roll.attrs["attribute_names"]
+    vector = target_vector(target, names, roll.attrs["config"]["env"])
+    lengths = roll["length"][:]
+    usable = [s for s in range(len(lengths)) if lengths[s] >= start + duration][: suite.edit.episodes]
+    if not usable:
+        raise XNeuronError(f"no recorded episode lasts {start + duration} steps; use an earlier course tune start")
+    neuron_names = roll.attrs["neuron_names"]
+    env, policy = open_from_store(store)
+    try:
+        direction = np.zeros(policy.n_neurons)
+        if len(c["neurons"]) == 1:
+            direction[neuron_names.index(c["neurons"][0])] = 1.0
+        else:
+            for n, v in zip(c["neurons"], c.get("unit", [])):
+                direction[neuron_names.index(n)] = v
+        base = None
+        if method.kind == "dissect":
+            base = np.nanmean(roll["activations"][:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64)
+        runner = EditRunner.from_rollout(env, policy, roll, usable, start, duration, direction, base=base)
+        steps = searcher(vector, (int(c["sign"]),), float(c["bound"]), suite.edit.tolerance, suite.edit.max_iterations, [c["value"]],
+                         not target.success.no_failure if target.success else False)  # fmt: skip
+        outcome = drive_many([steps], lambda rows: runner.evaluate([v for _, v in rows]))[0]
+    finally:
+        env.close()
+    return outcome.best.value, outcome.status
+
+
 def evaluate_control(
-    suite: Suite, kind: str, stores: dict[str, Store], table: dict, results: Store, force: bool = False
-) -> list[dict] | None:
-    """Rows of ``shared_control.drive`` (kind ``shared_control``) or ``course`` (kind ``course``), cached in ``results``."""
+    suite: Suite, kind: str, stores: dict[str, Store], table: dict, results: Store, force: bool = False,
+    video: Path | None = None,
+) -> list[dict] | None:  # fmt: skip
+    """Rows of ``shared_control.drive`` (kind ``shared_control``) or ``course`` (kind ``course``), cached in ``results``;
+    the course's paths are kept as arrays ``course/paths/<k>`` (one per row), and ``video`` films one episode."""
     from xneuron_cli import shared_control
 
     block = getattr(suite, kind)
     if block is None:
         return None
-    methods, kwargs = _control_methods(suite, block, stores, table)
+    methods, kwargs = _control_methods(suite, block, stores, table, results, force)
     run = shared_control.drive if kind == "shared_control" else shared_control.course
-    config = {"block": block, "commands": {k: v.model_dump() if v else None for k, v in methods.items()}, "policy": suite.policy}
+    if kind == "course":
+        kwargs = {"env": suite.env, "env_kwargs": suite.env_kwargs} | kwargs
+        filmed = kwargs.pop("video", None)
+        if filmed and video is not None:
+            kwargs["video"] = (filmed, video)
+    described = {k: v.model_dump() if hasattr(v, "model_dump") else (vars(v) if v is not None else None) for k, v in methods.items()}
+    config = {"block": block, "commands": described, "policy": suite.policy}
     with results.writing(kind):
-        _, status = results.begin(kind, to_jsonable(config), force)
+        group, status = results.begin(kind, to_jsonable(config), force)
         if status != "cached":
             try:
                 rows = run(suite.policy, methods, **kwargs)
             except TypeError as exc:
                 raise XNeuronError(f"suite {suite.name}: bad {kind} option: {exc}") from None
+            for k, row in enumerate(rows):
+                paths = row.pop("paths", None)
+                if paths:
+                    longest = max(len(p) for p in paths)
+                    padded = np.full((len(paths), longest, 2), np.nan)
+                    for e, p in enumerate(paths):
+                        padded[e, : len(p)] = p
+                    results.array(group, f"paths_{k}", padded.shape, padded.shape, "float64", np.nan)[...] = padded
             results.complete(kind, rows=to_jsonable(rows))
     return results.group(kind).attrs["rows"]
+
+
+def course_paths(results: Store, rows: list[dict]) -> list[np.ndarray]:
+    """Each course row's paths (E, T, 2), NaN after an episode's end, as :func:`evaluate_control` kept them."""
+    group = results.group("course")
+    return [group[f"paths_{k}"][:] for k in range(len(rows))]

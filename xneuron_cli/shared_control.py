@@ -46,6 +46,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -62,8 +63,15 @@ DRIVE_ENV = "metadrive-like"
 COURSE_ENV = "gym:Ant-v5"
 METHODS = ("original", "Policy Dissection", "X-neuron")
 DRIVE_COMMANDS = ("turn_left", "turn_right", "accelerate", "decelerate")
-#: Course command names, each with the name ``xneuron commands --from-edits`` gives the locomotion edit.
-COURSE_ALIASES = {"turn_left": ("turn_left", "locomotion_turn_left"), "turn_right": ("turn_right", "locomotion_turn_right")}
+#: Course command roles, each with the names a commands file may give it (``xneuron commands --from-edits``
+#: names a command after its edit): a gentle and a sharp turn to each side, and stop.
+COURSE_ALIASES = {
+    "turn_left": ("turn_left", "locomotion_turn_left", "turn_left_slow"),
+    "turn_right": ("turn_right", "locomotion_turn_right", "turn_right_slow"),
+    "turn_left_sharp": ("turn_left_sharp", "turn_left_fast"),
+    "turn_right_sharp": ("turn_right_sharp", "turn_right_fast"),
+    "stop": ("stop",),
+}
 #: The default checkpoint course (m), sized from measurement of ant-forward: see :func:`course`.
 DEFAULT_CHECKPOINTS = ((8.0, 0.0), (14.0, -8.0), (22.0, -8.0))
 DEFAULT_RADIUS = 1.5
@@ -435,6 +443,98 @@ class CourseCommander:
             self.wait = agent.remaining + self.rest
 
 
+def bearing_error(xy: np.ndarray, yaw: float, target: Sequence[float]) -> float:
+    """The bearing to ``target`` minus the direction ``yaw`` (rad, wrapped to [-pi, pi)): > 0 means turn left."""
+    bearing = math.atan2(target[1] - xy[1], target[0] - xy[0])
+    return (bearing - yaw + math.pi) % (2 * math.pi) - math.pi
+
+
+@dataclass
+class GradedCommander:
+    """Steer with sustained graded turns by the bearing error to the next checkpoint, as the paper's human
+    chose among turns of different yaw rates: none within ``threshold`` rad, the gentle turn up to ``sharp``,
+    the sharp one beyond it (the other where a method has only one); a command stays on at least
+    ``min_steps`` before the commander may change it (no chattering on the threshold)."""
+
+    names: dict[str, str]  # role (COURSE_ALIASES) -> the command's name in the method's file
+    threshold: float = 0.15
+    sharp: float = 0.6
+    min_steps: int = 10
+    since: int = 10**9
+
+    def want(self, off: float) -> str | None:
+        side = "left" if off > 0 else "right"
+        if abs(off) <= self.threshold:
+            return None
+        order = (f"turn_{side}_sharp", f"turn_{side}") if abs(off) > self.sharp else (f"turn_{side}", f"turn_{side}_sharp")
+        return next((self.names[r] for r in order if r in self.names), None)
+
+    def step(self, agent: CommandedAgent, xy: np.ndarray, yaw: float, target: Sequence[float]) -> None:
+        self.since += 1
+        name = self.want(bearing_error(xy, yaw, target))
+        if name == agent.active or self.since < self.min_steps:
+            return
+        if name:
+            agent.trigger(name)
+        else:
+            agent.cancel()
+        self.since = 0
+
+
+@dataclass
+class HeadingPID:
+    """Policy Dissection's course mode (its tracking experiment, metadriverse/policydissect): a PID on the
+    heading error drives the value the turning neuron is overwritten with, every step.
+
+    ``u = -(kp e + ki sum(e) + kd (e - e_prev))`` with ``e`` = heading - bearing (rad), the original's gains by
+    default (kp 20, ki 0.01, kd 0); the neuron is set to ``base + sign u``, ``u`` clipped to +-``bound`` (the
+    bound every method's edits keep). ``sign`` is the neuron's direction for a left turn.
+    """
+
+    neuron: str
+    index: int
+    base: float
+    sign: int
+    bound: float
+    kp: float = 20.0
+    ki: float = 0.01
+    kd: float = 0.0
+    total: float = 0.0
+    last: float = 0.0
+    value: float = 0.0
+
+    def reset(self) -> None:
+        self.total = self.last = self.value = 0.0
+
+    def update(self, error: float) -> float:
+        """The overwrite value for a heading error ``error`` (heading - bearing, rad)."""
+        self.total += error
+        u = -(self.kp * error + self.ki * self.total + self.kd * (error - self.last))
+        self.last = error
+        self.value = self.base + self.sign * float(np.clip(u, -self.bound, self.bound))
+        return self.value
+
+    def act(self, policy: Policy, obs: np.ndarray) -> np.ndarray:
+        overwrite = np.full(policy.n_neurons, np.nan, np.float32)
+        overwrite[self.index] = self.value
+        return policy.act(obs, None, overwrite)[0]
+
+
+def passed_checkpoints(path: np.ndarray, checkpoints: Sequence[Sequence[float]], radius: float) -> list[int]:
+    """The course scorer: the indices into ``path`` (N, 2) at which each checkpoint was reached, in order (a
+    checkpoint counts only once the ones before it are passed; within ``radius`` m of it)."""
+    reached: list[int] = []
+    for t, xy in enumerate(np.asarray(path, np.float64)):
+        if len(reached) < len(checkpoints):
+            reached += _reached(xy, t, checkpoints[len(reached)], radius)
+    return reached
+
+
+def _reached(xy: np.ndarray, t: int, checkpoint: Sequence[float], radius: float) -> list[int]:
+    """``[t]`` if ``xy`` is within ``radius`` of ``checkpoint``, else ``[]``: the one rule of the course scorer."""
+    return [t] if np.linalg.norm(np.asarray(xy, np.float64) - np.asarray(checkpoint, np.float64)) < radius else []
+
+
 def _course_names(agent: CommandedAgent | None, method: str) -> dict[str, str]:
     if agent is None:
         return {}
@@ -447,7 +547,7 @@ def _course_names(agent: CommandedAgent | None, method: str) -> dict[str, str]:
 def course_episode(
     env: Env,
     policy: Policy,
-    agent: CommandedAgent | None,
+    agent: CommandedAgent | HeadingPID | None,
     seed: int,
     checkpoints: Sequence[Sequence[float]],
     radius: float,
@@ -455,29 +555,47 @@ def course_episode(
     threshold: float = 0.3,
     method: str = "",
     rest: int = 10,
+    frames: list | None = None,
+    every: int = 2,
 ) -> dict:
     """One episode: until every checkpoint is passed, the body falls (the env ends it) or ``max_steps``.
 
+    ``agent``: a method's commands (a sustained one is steered by :class:`GradedCommander`, pulses by
+    :class:`CourseCommander`), Policy Dissection's :class:`HeadingPID`, or None (the original policy).
     ``path`` (steps+1, 2) is the torso's xy after reset and after each step; ``reached_at`` the step
-    (index into ``path``) at which each checkpoint passed was reached.
+    (index into ``path``) at which each checkpoint passed was reached. ``frames``, if given, collects a
+    rendered frame every ``every`` steps (the env must render to arrays).
     """
-    commander = CourseCommander(_course_names(agent, method), threshold, rest) if agent else None
+    commander = None
+    if isinstance(agent, CommandedAgent):
+        names = _course_names(agent, method)
+        held = any(agent.commands.commands[n].sustained for n in names.values())
+        commander = GradedCommander(names) if held else CourseCommander(names, threshold, rest)
+        agent.cancel()
+    elif isinstance(agent, HeadingPID):
+        agent.reset()
     obs, count, reward, done = env.reset(seed), _Count(), 0.0, False
     path, reached = [position(env)], []
-    if agent:
-        agent.cancel()
     while len(path) <= max_steps and len(reached) < len(checkpoints):
-        if commander and agent:
-            commander.step(agent, path[-1], travel_heading(path, env), checkpoints[len(reached)])
+        target = checkpoints[len(reached)]
+        if commander is not None:
+            commander.step(agent, path[-1], travel_heading(path, env), target)
             action = agent.act(obs)
             count.add(agent.applied)
+        elif agent is not None:
+            agent.update(-bearing_error(path[-1], travel_heading(path, env), target))
+            action = agent.act(policy, obs)
+            count.add(None)
         else:
             action = policy.act(obs)[0]
         obs, r, done, _ = env.step(action)
         reward += r
         path.append(position(env))
-        if np.linalg.norm(path[-1] - np.asarray(checkpoints[len(reached)], np.float64)) < radius:
-            reached.append(len(path) - 1)
+        if frames is not None and (len(path) - 1) % every == 0:
+            from xneuron_cli.video import frame
+
+            frames.append(frame(env))
+        reached += _reached(path[-1], len(path) - 1, checkpoints[len(reached)], radius)
         if done:
             break
     xy = np.array(path)
@@ -490,7 +608,7 @@ def course_episode(
 
 def course(
     policy: Policy | str,
-    methods: Mapping[str, CommandsFile | None],
+    methods: Mapping[str, CommandsFile | HeadingPID | None],
     checkpoints: Sequence[Sequence[float]] = DEFAULT_CHECKPOINTS,
     episodes: int = 10,
     seed: int = 0,
@@ -499,6 +617,8 @@ def course(
     threshold: float = 0.3,
     rest: int = 10,
     env: str = COURSE_ENV,
+    env_kwargs: dict | None = None,
+    video: tuple[str, str | Path] | None = None,
 ) -> list[dict]:
     """Table I: one row per method over the same episode seeds.
 
@@ -511,30 +631,56 @@ def course(
     between, step 228,168, was 1.2-1.8 m to the side at x = 8 m and missed the first checkpoint alone in
     3 of 4 episodes.) Another walker may need another course: pass ``checkpoints`` and ``radius``.
 
+    A method is a commands file (its turns pulsed, or held while wanted if they are sustained), a
+    :class:`HeadingPID` (Policy Dissection's tracking mode) or None (the original policy).
+
     Row: mean ``checkpoints`` passed (in order), ``success_rate`` (all passed), mean ``distance``
     travelled (path length of the torso in the ground plane, m), mean ``reward`` (the env's), ``falls``
     (episodes the env ended: the body fell), mean ``commands`` issued, each episode in ``per_episode``
-    (without its path).
+    (without its path), and ``paths``: each episode's torso xy, for plots. ``video`` ``(method, file)``
+    films that method's first episode (a second, rendering run of it) into an mp4.
     """
     checkpoints = _checkpoints(checkpoints)
     if episodes < 1 or max_steps < 1 or radius <= 0:
         raise XNeuronError(f"episodes and max_steps must be at least 1 and radius positive, got {episodes}, {max_steps}, {radius}")
-    sim = make_env(env, {})
+    sim = make_env(env, env_kwargs or {})
     try:
         model = getattr(sim.env, "model", None)
         if model is None or not model.njnt or int(model.jnt_type[0]) != 0:  # 0: mjJNT_FREE
             raise XNeuronError(f"the checkpoint course needs a MuJoCo walker with a free root joint (e.g. {COURSE_ENV}), not {env}")
         pol = _policy(policy, sim)
+        pids = {name: m for name, m in methods.items() if isinstance(m, HeadingPID)}
+        agents = {**_agents(pol, {k: v for k, v in methods.items() if k not in pids}, env), **pids}
         rows = []
-        for method, agent in _agents(pol, methods, env).items():
+        for method in methods:
+            agent = agents[method]
             runs = [
                 course_episode(sim, pol, agent, episode_seed(seed, e), checkpoints, radius, max_steps, threshold, method, rest)
                 for e in range(episodes)
             ]
-            rows.append({"method": method, **_course_means(runs, len(checkpoints))})
-        return rows
+            rows.append({"method": method, **_course_means(runs, len(checkpoints)), "paths": [r["path"] for r in runs]})
     finally:
         sim.close()
+    if video is not None:
+        _course_video(pol, agents[video[0]], env, env_kwargs or {}, episode_seed(seed, 0), checkpoints, radius, max_steps,
+                      threshold, video[0], rest, video[1])  # fmt: skip
+    return rows
+
+
+def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, checkpoints, radius: float, max_steps: int,
+                  threshold: float, method: str, rest: int, path: str | Path) -> Path:  # fmt: skip
+    """The episode rerun in an env that renders, every other step filmed, the method and checkpoints captioned."""
+    from xneuron_cli.video import caption, fps, write_mp4
+
+    sim = make_env(env, {**env_kwargs, "render_mode": "rgb_array"})
+    try:
+        frames: list = []
+        run = course_episode(sim, policy, agent, seed, checkpoints, radius, max_steps, threshold, method, rest, frames, every=2)
+        rate = max(fps(sim) // 2, 5)
+    finally:
+        sim.close()
+    label = f"{method}: {run['checkpoints']}/{len(checkpoints)} checkpoints" + (", fell" if run["fell"] else "")
+    return write_mp4([caption(f, [label], (30, 30, 30)) for f in frames], path, rate)
 
 
 def _checkpoints(checkpoints: Sequence[Sequence[float]]) -> list[tuple[float, float]]:

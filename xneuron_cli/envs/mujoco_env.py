@@ -28,7 +28,6 @@ Every branch only touches its own state, so the result does not depend on the nu
 
 from __future__ import annotations
 
-import copy
 import os
 import threading
 from collections.abc import Callable
