@@ -1,0 +1,138 @@
+"""Table I's parts: the body-frame Ant's observation, the course scorer, the graded commander, the heading PID."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import xneuron_cli.envs  # noqa: F401  (registers xneuron/AntBodyFrame-v0)
+from xneuron_cli.envs.ant_bodyframe import rotation
+from xneuron_cli.shared_control import GradedCommander, HeadingPID, bearing_error, passed_checkpoints, travel_heading
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])  # fmt: skip
+
+
+def test_body_frame_observation_is_the_same_at_any_yaw():
+    env = gym.make("xneuron/AntBodyFrame-v0").unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(40):  # a mid-gait body state, with velocities
+        env.step(rng.uniform(-1, 1, 8))
+    qpos, qvel = env.data.qpos.copy(), env.data.qvel.copy()
+    seen = env._get_obs()
+    assert seen.shape == (26,) and env.observation_space.shape == (26,)
+    for yaw in (0.7, -2.0, math.pi):
+        turned_q, turned_v = qpos.copy(), qvel.copy()
+        spin = rotation(_yaw_quat(yaw))
+        turned_q[3:7] = _qmul(_yaw_quat(yaw), qpos[3:7])
+        turned_q[0:3], turned_v[0:3] = spin @ qpos[0:3], spin @ qvel[0:3]  # world-frame position and linear velocity turn too
+        env.set_state(turned_q, turned_v)
+        np.testing.assert_allclose(env._get_obs(), seen, atol=1e-12)
+    # the Ant-v5 observation it replaces does see the yaw
+    plain = gym.make("Ant-v5").unwrapped
+    plain.reset(seed=0)
+    plain.set_state(qpos, qvel)
+    before = plain._get_obs().copy()
+    turned_q[3:7] = _qmul(_yaw_quat(0.7), qpos[3:7])
+    plain.set_state(turned_q, qvel)
+    assert np.abs(plain._get_obs() - before).max() > 0.1
+
+
+def test_the_straight_walking_bonus_rewards_a_zero_averaged_yaw_rate():
+    env = gym.make("xneuron/AntBodyFrame-v0").unwrapped
+    env.reset(seed=1)
+    _, _, _, _, info = env.step(np.zeros(8))
+    assert 0 < info["reward_straight"] <= 0.5 and set(info) >= {"forward_velocity", "yaw_rate", "reward_forward"}
+
+
+def test_the_course_scorer_counts_checkpoints_in_order():
+    checkpoints = [(4.0, 0.0), (4.0, 4.0), (0.0, 4.0)]
+    line = lambda a, b, n=41: np.linspace(a, b, n)  # noqa: E731  (steps of 0.1 m on these legs)
+    square = np.concatenate([line((0, 0), (4, 0)), line((4, 0), (4, 4)), line((4, 4), (0, 4))])
+    # within 0.5 m (strictly) 0.4 m before each corner: step 36 of each 41-point leg
+    assert passed_checkpoints(square, checkpoints, 0.5) == [36, 41 + 36, 82 + 36]
+    # passing the second checkpoint first does not count it: the first one has not been passed
+    detour = np.concatenate([line((0, 0), (4, 4)), line((4, 4), (4, 0)), line((4, 0), (4, 4))])
+    assert passed_checkpoints(detour, checkpoints, 0.5) == [41 + 36, 82 + 36]
+    assert passed_checkpoints(line((0, 0), (3, 0)), checkpoints, 0.5) == []  # falls short of the first
+    assert passed_checkpoints(line((0, 1.0), (8, 1.0)), checkpoints, 0.5) == []  # passes beside it, outside the radius
+    assert passed_checkpoints(line((0, 1.0), (8, 1.0)), checkpoints, 1.2) == [17]  # x = 3.4: sqrt(0.6^2 + 1) < 1.2
+
+
+def test_graded_commander_picks_the_turn_by_the_bearing_error():
+    names = {"turn_left": "L", "turn_left_sharp": "LL", "turn_right": "R", "turn_right_sharp": "RR"}
+    c = GradedCommander(names, threshold=0.15, sharp=0.6)
+    assert (c.want(0.1), c.want(0.3), c.want(1.0), c.want(-0.3), c.want(-2.0)) == (None, "L", "LL", "R", "RR")
+    only_gentle = GradedCommander({"turn_left": "L"})
+    assert only_gentle.want(1.0) == "L" and only_gentle.want(-1.0) is None
+    assert bearing_error(np.zeros(2), 0.0, (0.0, 5.0)) == pytest.approx(math.pi / 2)
+    # across the -pi/pi seam: the bearing just below -pi, the yaw 3 rad: a small left turn, not a full circle
+    assert bearing_error(np.zeros(2), 3.0, (-1.0, -0.01)) == pytest.approx(math.atan2(-0.01, -1.0) - 3.0 + 2 * math.pi)
+
+
+def test_heading_pid_follows_the_original_law_and_keeps_its_bound():
+    pid = HeadingPID("0:1", 1, base=0.2, sign=-1, bound=5.0, kp=20.0, ki=0.01, kd=0.5)
+    v1 = pid.update(0.1)  # u = -(2.0 + 0.001 + 0.05) = -2.051; value = 0.2 - 1 * u
+    assert v1 == pytest.approx(0.2 + 2.051)
+    v2 = pid.update(0.1)  # u = -(2.0 + 0.002 + 0.0)
+    assert v2 == pytest.approx(0.2 + 2.002)
+    assert pid.update(3.0) == pytest.approx(0.2 + 5.0)  # clipped to the bound
+    pid.reset()
+    assert (pid.total, pid.last) == (0.0, 0.0)
+
+
+def test_heading_pid_shrinks_a_constant_heading_error_on_a_real_run(tmp_path):
+    """ant-forward with a neuron whose held overwrite turns it (found by trying the strongest yaw neurons of the
+    store's own effects), driven by the PID toward a bearing 0.6 rad to the left: the heading error shrinks."""
+    from xneuron_cli.edit import EditRunner
+    from xneuron_cli.interpret import interpret
+    from xneuron_cli.intervene import intervene
+    from xneuron_cli.rollout import rollout
+    from xneuron_cli.session import open_from_store
+    from xneuron_cli.store import Store
+
+    store = Store(tmp_path / "ant")
+    rollout(store, "gym:Ant-v5", "ant-forward", episodes=1, steps=80, seed=0)
+    intervene(store, window=4, repeats=4)
+    interpret(store)
+    roll = store.group("rollout")
+    m = roll.attrs["attribute_names"].index("yaw_rate")
+    strongest = np.argsort(-np.abs(store.group("interpret")["effect"][:, m]))[:8]
+    base = np.nanmean(roll["activations"][0], axis=0).astype(np.float64)
+    env, policy = open_from_store(store)
+    try:
+        runner = EditRunner.from_rollout(env, policy, roll, [0], 20, 40, np.zeros(policy.n_neurons), base=base)
+        turns = runner.run_many([2.0] * len(strongest), np.eye(policy.n_neurons)[strongest], 40)[0][:, 0, :, m].mean(axis=1)
+        k = int(np.argmax(np.abs(turns)))
+        n, sign = int(strongest[k]), int(np.sign(turns[k]))  # overwriting base + 2 sign turns it left
+        pid = HeadingPID(f"n{n}", n, float(base[n]), sign, bound=2.0, kp=4.0, ki=0.0)
+        obs = env.reset(7)
+        path = [env.env.data.qpos[:2].copy()]
+        for _ in range(30):  # walk straight first, to have a direction of travel
+            obs, _, _, _ = env.step(policy.act(obs)[0])
+            path.append(env.env.data.qpos[:2].copy())
+        goal_heading = travel_heading(path, env) + 0.6
+        errors = []
+        for _ in range(120):
+            error = (travel_heading(path, env) - goal_heading + math.pi) % (2 * math.pi) - math.pi
+            errors.append(error)
+            pid.update(error)
+            obs, _, done, _ = env.step(pid.act(policy, obs))
+            path.append(env.env.data.qpos[:2].copy())
+            assert not done
+    finally:
+        env.close()
+    assert abs(turns[k]) > 0.2  # the neuron does turn the walker
+    assert abs(errors[0]) > 0.5 and abs(np.mean(errors[-20:])) < 0.5 * abs(errors[0])
