@@ -40,12 +40,19 @@ WorkersOpt = Annotated[
 SchedulerOpt = Annotated[
     Optional[str], typer.Option("--scheduler", help="Run the work units on a Dask scheduler, e.g. tcp://127.0.0.1:8786.")
 ]
+TlsCaOpt = Annotated[Optional[Path], typer.Option("--tls-ca-file", help="With a tls:// scheduler: the CA certificate (PEM).")]
+TlsCertOpt = Annotated[Optional[Path], typer.Option("--tls-cert", help="With a tls:// scheduler: this client's certificate (PEM).")]
+TlsKeyOpt = Annotated[Optional[Path], typer.Option("--tls-key", help="With a tls:// scheduler: this client's private key (PEM).")]
 PlotDirOpt = Annotated[
     Optional[Path], typer.Option("--plot", help="Write radar charts of the top neurons and a heat map (PNG) into DIR.")
 ]
 VideoOpt = Annotated[
     Optional[Path],
     typer.Option("--video", help="Write an mp4 to FILE.mp4: rollout's episode 0, or edit's first episode with and without the edit."),
+]
+TrustOpt = Annotated[
+    bool,
+    typer.Option("--trust-policy-code", help="Let the policy file run its own code (SB3's loader, TorchScript): only for files you trust."),
 ]
 PolicyOverride = Annotated[
     Optional[str], typer.Option("--policy", help="The rollout's policy file, if it has moved (same weights).")
@@ -75,6 +82,20 @@ def bar(description: str, total: int | None = None, unit: str = "units"):
     )  # fmt: skip
     with Progress(*columns, console=err, transient=False, disable=not err.is_terminal) as p:
         yield Bar(p, description, total, unit)
+
+
+def _tls(ca: Path | None, cert: Path | None, key: Path | None) -> dict[str, str] | None:
+    given = {k: str(v) for k, v in (("ca_file", ca), ("cert", cert), ("key", key)) if v is not None}
+    return given or None
+
+
+def _trust(flag: bool) -> None:
+    """``--trust-policy-code`` for the rest of this command (one command per process; else the environment
+    variable XNEURON_TRUST_POLICY_CODE decides)."""
+    if flag:
+        from xneuron_cli.policies.loaders import _TRUST
+
+        _TRUST.set(True)
 
 
 def _status(step: str, status: str, store: Path) -> None:
@@ -114,8 +135,14 @@ def rollout(
     workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
     video: VideoOpt = None,
+    trust_policy_code: TrustOpt = False,
+    activation: Annotated[Optional[str], typer.Option(help="The hidden activation of an SB3 zip that does not say it (e.g. Tanh).")] = None,
+    tls_ca_file: TlsCaOpt = None,
+    tls_cert: TlsCertOpt = None,
+    tls_key: TlsKeyOpt = None,
 ) -> None:
     """Record neuron activations and kinematic attributes over S episodes of T steps."""
+    _trust(trust_policy_code)
     from xneuron_cli.config import parse_env_kwargs
     from xneuron_cli.parallel import default_workers
     from xneuron_cli.rollout import rollout as run
@@ -125,7 +152,8 @@ def rollout(
     with bar("rollout (episodes)", episodes, unit="episodes") as progress:
         status = run(
             st, env, policy, episodes, steps, seed, kwargs, force, progress,
-            workers or default_workers(env), scheduler, on_start=progress.start,
+            workers or default_workers(env), scheduler, on_start=progress.start, activation=activation,
+            tls=_tls(tls_ca_file, tls_cert, tls_key),
         )  # fmt: skip
     _notes(st)
     group = st.group("rollout")
@@ -155,8 +183,13 @@ def intervene(
     policy: PolicyOverride = None,
     workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
+    trust_policy_code: TrustOpt = False,
+    tls_ca_file: TlsCaOpt = None,
+    tls_cert: TlsCertOpt = None,
+    tls_key: TlsKeyOpt = None,
 ) -> None:
     """Perturb each neuron for one step at random moments and record how the attributes deviate."""
+    _trust(trust_policy_code)
     from xneuron_cli.intervene import intervene as run
     from xneuron_cli.parallel import default_workers
 
@@ -165,6 +198,7 @@ def intervene(
         status = run(
             st, magnitude, window, repeats, seed, force, policy, progress, progress.start,
             workers or default_workers(st.group("rollout").attrs["config"]["env"]), scheduler, normalize,
+            tls=_tls(tls_ca_file, tls_cert, tls_key),
         )  # fmt: skip
     _notes(st)
     _status("intervene", status, store)
@@ -258,8 +292,10 @@ def edit(
     as_json: JsonOpt = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the attributes over time, edited vs not (PNG).")] = None,
     video: VideoOpt = None,
+    trust_policy_code: TrustOpt = False,
 ) -> None:
     """Find the value added to the X-neuron so that the agent does the target: a bounded search, judged on held-out episodes."""
+    _trust(trust_policy_code)
     from xneuron_cli.config import load_target
     from xneuron_cli.edit import edit as run
 
@@ -377,8 +413,10 @@ def evaluate(
     check: Annotated[bool, typer.Option("--check", help="Exit non-zero unless every table cell of every suite is filled.")] = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
+    trust_policy_code: TrustOpt = False,
 ) -> None:
     """The paper's comparisons: locating success and fine-tuning cost of Policy Dissection and X-neuron."""
+    _trust(trust_policy_code)
     from xneuron_cli.evaluate import evaluate as run
     from xneuron_cli.evaluate import check_filled, load_suite, write_markdown
 
@@ -448,8 +486,11 @@ def policies(
     env: Annotated[Optional[str], typer.Option(help="The env the file drives (needed for its action bounds).")] = None,
     env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env.")] = None,
     as_json: JsonOpt = False,
+    trust_policy_code: TrustOpt = False,
+    activation: Annotated[Optional[str], typer.Option(help="The hidden activation of an SB3 zip that does not say it (e.g. Tanh).")] = None,
 ) -> None:
     """List the bundled policies, or inspect one file: its format, layers and neuron count."""
+    _trust(trust_policy_code)
     from xneuron_cli.config import parse_env_kwargs
     from xneuron_cli.policies import BUNDLED, bundled_info
     from xneuron_cli.session import open_pair
@@ -465,7 +506,7 @@ def policies(
         spec = env or (BUNDLED[path][1] if path in BUNDLED else None)
         if spec is None:
             raise XNeuronError("pass --env with the env this policy drives, e.g. --env gym:Walker2d-v5")
-        e, p = open_pair(spec, parse_env_kwargs(env_kwargs), path)
+        e, p = open_pair(spec, parse_env_kwargs(env_kwargs), path, activation)
         rows = [{"name": path, "env": spec, **p.describe(), "neurons": p.n_neurons}]
         e.close()
     if as_json:
@@ -568,8 +609,10 @@ def play(
     record: Annotated[Optional[Path], typer.Option(help="Run record JSON (default: beside the commands' store).")] = None,
     fps: Annotated[Optional[float], typer.Option(help="Window steps per second (default: real time; 0: as fast as possible).", min=0)] = None,
     video: Annotated[Optional[Path], typer.Option("--video", help="With --script: also write the play as FILE.mp4.")] = None,
+    trust_policy_code: TrustOpt = False,
 ) -> None:
     """Drive the policy with commands: keys in a live window, or a timed --script headless."""
+    _trust(trust_policy_code)
     from xneuron_cli.config import parse_env_kwargs
     from xneuron_cli.control import load_commands
     from xneuron_cli.play import Setup, play_live, play_script

@@ -26,7 +26,7 @@ from xneuron_cli.config import InterveneConfig, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.envs.base import attribute_change
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.parallel import keep_opened, open_cached, run_units
+from xneuron_cli.parallel import check_scheduler, keep_opened, open_cached, run_units
 from xneuron_cli.policies import Policy
 from xneuron_cli.session import Progress, open_from_store, recorded_snapshot, replay
 from xneuron_cli.store import Store
@@ -198,7 +198,8 @@ def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
     run = _run(store_path)
     config = run.config
     t0 = int(draw_moments(config["seed"], s, int(run.lengths[s]), config["window"], config["repeats"])[r])
-    env, pol = open_cached(run.made["env"], run.made["env_kwargs"], run.policy_path, run.made["policy_fingerprint"])
+    env, pol = open_cached(run.made["env"], run.made["env_kwargs"], run.policy_path, run.made["policy_fingerprint"],
+                           run.rollout.attrs.get("policy_activation"))  # fmt: skip
     episode = run.episode(s)  # episode s as the only episode (index 0)
     run.delta[s, r] = intervene_moment(env, pol, episode, 0, t0, run.magnitude, config["window"], run.lockstep, (*run.key, s))
     run.t0[s, r] = t0
@@ -261,6 +262,7 @@ def intervene(
     scheduler: str | None = None,
     normalize: str = "none",
     lockstep: bool = True,
+    tls: dict[str, str] | None = None,
 ) -> str:
     """Fill ``store/intervene``. Returns ``"cached"``, ``"resumed"`` or ``"new"``.
 
@@ -278,6 +280,7 @@ def intervene(
     usable = lengths > window
     if not usable.any():
         raise XNeuronError(f"every episode ends within {window} steps; use a smaller --window or longer episodes")
+    check_scheduler(scheduler, tls)
     env, pol = open_from_store(store, policy)  # fail early on a moved or changed policy
     made = rollout.attrs["config"]
     keep_opened(made["env"], made["env_kwargs"], pol, (env, pol))
@@ -299,7 +302,7 @@ def intervene(
         todo = [u for u in units if not finished[u]]
         if on_start:
             on_start(total=len(units), already=len(units) - len(todo))
-        for s, r in run_units(intervene_unit, str(store.path), todo, workers, scheduler):
+        for s, r in run_units(intervene_unit, str(store.path), todo, workers, scheduler, tls):
             done[s, r] = True
             Store.sync(done, (s, r))
             if progress:

@@ -9,6 +9,7 @@ arrays.
 
 from __future__ import annotations
 
+import functools
 import json
 import multiprocessing
 import os
@@ -35,16 +36,17 @@ def _pair_key(env: str, env_kwargs: dict, policy: str, fingerprint: str) -> tupl
     return (env, json.dumps(env_kwargs, sort_keys=True), policy, fingerprint)
 
 
-def open_cached(env: str, env_kwargs: dict, policy: str, fingerprint: str) -> tuple[Any, Any]:
+def open_cached(env: str, env_kwargs: dict, policy: str, fingerprint: str, activation: str | None = None) -> tuple[Any, Any]:
     """The (env, policy) pair for these settings, opened once per process."""
     from xneuron_cli.session import open_pair
 
-    return cached(_pair_key(env, env_kwargs, policy, fingerprint), lambda: open_pair(env, env_kwargs, policy))
+    key = (*_pair_key(env, env_kwargs, policy, fingerprint), activation)
+    return cached(key, lambda: open_pair(env, env_kwargs, policy, activation))
 
 
 def keep_opened(env: str, env_kwargs: dict, policy: Any, pair: tuple[Any, Any]) -> None:
     """Let this process's units reuse a pair the command already opened (opening costs ~0.5 s)."""
-    key = _pair_key(env, env_kwargs, policy.source, policy.fingerprint)
+    key = (*_pair_key(env, env_kwargs, policy.source, policy.fingerprint), None)
     if key in _OPENED:
         pair[0].close()
     else:
@@ -70,14 +72,21 @@ def _is_mujoco(env_id: str) -> bool:
 
 
 def run_units(
-    fn: Callable[[str, Any], Any], store_path: str, units: Iterable[Unit], workers: int = 1, scheduler: str | None = None
+    fn: Callable[[str, Any], Any], store_path: str, units: Iterable[Unit], workers: int = 1, scheduler: str | None = None,
+    tls: dict[str, str] | None = None,
 ) -> Iterator[Any]:
-    """Run ``fn(store_path, unit)`` for every unit; yield each unit as it finishes (in completion order)."""
+    """Run ``fn(store_path, unit)`` for every unit; yield each unit as it finishes (in completion order).
+
+    ``tls`` (``ca_file``, ``cert``, ``key``: file paths) secures a ``tls://`` scheduler connection.
+    """
     units = list(units)
     if not units:
         return
+    from xneuron_cli.policies import trusted
+
+    fn = functools.partial(_trusting, fn, trusted())  # the command's trust in policy code goes with each unit
     if scheduler:
-        yield from _on_dask(fn, store_path, units, scheduler)
+        yield from _on_dask(fn, store_path, units, scheduler, tls)
     elif workers > 1 and len(units) > 1:
         context = multiprocessing.get_context("spawn")  # no fork: torch and MuJoCo state must not be inherited
         count = min(workers, len(units))
@@ -94,6 +103,14 @@ def run_units(
             yield fn(store_path, unit)
 
 
+def _trusting(fn: Callable[[str, Any], Any], trust: bool, store_path: str, unit: Any) -> Any:
+    """``fn(store_path, unit)`` with the submitting command's trust in policy code (in any process)."""
+    from xneuron_cli.policies import trusting
+
+    with trusting(trust):
+        return fn(store_path, unit)
+
+
 def _init_worker(threads: int) -> None:
     """Workers leave Ctrl-C to the command, which stops them and says how to resume (no worker tracebacks).
 
@@ -104,14 +121,56 @@ def _init_worker(threads: int) -> None:
     os.environ.setdefault("XNEURON_THREADS", str(threads))
 
 
-def _on_dask(fn: Callable, store_path: str, units: list, scheduler: str) -> Iterator[Any]:
+def security(scheduler: str, tls: dict[str, str] | None, warn: bool = True) -> Any:
+    """The ``distributed.Security`` of a connection: TLS with the given files for ``tls://``; none for ``tcp://``,
+    with a one-line warning when the scheduler is not on this machine (anyone who reaches an unsecured
+    scheduler can run code on its workers)."""
+    import ipaddress
+    import socket
+    import warnings
+    from urllib.parse import urlparse
+
+    address = urlparse(scheduler)
+    if address.scheme == "tls":
+        missing = [k for k in ("ca_file", "cert", "key") if not (tls or {}).get(k)]
+        if missing:
+            raise XNeuronError(f"a tls:// scheduler needs --tls-ca-file, --tls-cert and --tls-key (missing: {', '.join(missing)})")
+        for k, v in tls.items():
+            if not os.path.isfile(v):
+                raise XNeuronError(f"--tls-{k.replace('_', '-')} {v} does not exist; pass the PEM file")
+        from distributed.security import Security
+
+        return Security(tls_ca_file=tls["ca_file"], tls_client_cert=tls["cert"], tls_client_key=tls["key"], require_encryption=True)
+    if tls:
+        raise XNeuronError(f"--tls-* files are for a tls:// scheduler, not {scheduler}; use tls://HOST:PORT")
+    host = address.hostname or ""
+    try:
+        local = ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        local = False
+    if address.scheme == "tcp" and not local and warn:
+        warnings.warn(f"the scheduler {scheduler} is reached unencrypted and unauthenticated: anyone who reaches it can run "
+                      "code on its workers; use tls:// (docs/scale-out.md)", RuntimeWarning, stacklevel=3)  # fmt: skip
+    return None
+
+
+def check_scheduler(scheduler: str | None, tls: dict[str, str] | None) -> None:
+    """Refuse bad TLS options, and warn of an unsecured remote scheduler, before a step touches its store."""
+    if scheduler:
+        security(scheduler, tls)
+    elif tls:
+        raise XNeuronError("--tls-* files need --scheduler tls://HOST:PORT")
+
+
+def _on_dask(fn: Callable, store_path: str, units: list, scheduler: str, tls: dict[str, str] | None = None) -> Iterator[Any]:
     try:
         from distributed import Client
         from distributed import as_completed as dask_completed
     except ImportError:
         raise XNeuronError("--scheduler needs the `distributed` package; pip install distributed") from None
+    secure = security(scheduler, tls, warn=False)  # checked (and warned of) before any work: check_scheduler
     try:
-        client = Client(scheduler, timeout="10s")
+        client = Client(scheduler, timeout="10s", security=secure) if secure else Client(scheduler, timeout="10s")
     except (OSError, TimeoutError) as exc:
         raise XNeuronError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); start it with `dask scheduler` or drop --scheduler") from None
     with client:

@@ -13,7 +13,7 @@ import numpy as np
 from xneuron_cli.config import RolloutConfig, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.policies import Policy
-from xneuron_cli.parallel import open_cached, run_units
+from xneuron_cli.parallel import check_scheduler, open_cached, run_units
 from xneuron_cli.session import Progress, open_pair
 from xneuron_cli.store import Store
 
@@ -64,13 +64,16 @@ def rollout(
     workers: int = 1,
     scheduler: str | None = None,
     on_start=None,
+    activation: str | None = None,
+    tls: dict[str, str] | None = None,
 ) -> str:
     """Record ``episodes`` episodes into ``store/rollout``. Returns ``"cached"``, ``"resumed"`` or ``"new"``.
 
     Episodes are the work units: ``workers`` local processes or a Dask ``scheduler`` run them, each
     writing its own chunks; the arrays are the same bit for bit wherever they ran.
     """
-    sim, pol = open_pair(env, env_kwargs or {}, policy)
+    check_scheduler(scheduler, tls)
+    sim, pol = open_pair(env, env_kwargs or {}, policy, activation)
     config = validated(
         RolloutConfig, env=env, env_kwargs=env_kwargs or {}, policy_fingerprint=pol.fingerprint,
         episodes=episodes, steps=steps, seed=seed,
@@ -84,7 +87,7 @@ def rollout(
             {
                 "policy": pol.source, "policy_info": pol.describe(), "env": env, "env_info": sim.describe(),
                 "attribute_names": sim.attribute_names, "attribute_units": sim.attribute_units,
-                "neuron_names": pol.neuron_names, "layer_sizes": pol.layer_sizes,
+                "neuron_names": pol.neuron_names, "layer_sizes": pol.layer_sizes, "policy_activation": activation,
             }
         )  # fmt: skip
         arrays = _arrays(store, group, sim, pol, episodes, steps)
@@ -94,7 +97,7 @@ def rollout(
         if on_start:
             on_start(total=episodes, already=int(finished.sum()))
         todo = [s for s in range(episodes) if not finished[s]]
-        for s in run_units(rollout_unit, str(store.path), todo, workers, scheduler):
+        for s in run_units(rollout_unit, str(store.path), todo, workers, scheduler, tls):
             done[s] = True
             Store.sync(done, (s,))
             if progress:
@@ -108,7 +111,8 @@ def rollout_unit(store_path: str, s: int) -> int:
     store = Store(store_path, create=False)
     group = store.root["rollout"]
     config = group.attrs["config"]
-    sim, pol = open_cached(config["env"], config["env_kwargs"], group.attrs["policy"], config["policy_fingerprint"])
+    sim, pol = open_cached(config["env"], config["env_kwargs"], group.attrs["policy"], config["policy_fingerprint"],
+                           group.attrs.get("policy_activation"))  # fmt: skip
     record = run_episode(sim, pol, episode_seed(config["seed"], s), config["steps"])
     record["episode_seeds"] = np.int64(episode_seed(config["seed"], s))
     for name, value in record.items():

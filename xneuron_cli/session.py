@@ -16,10 +16,17 @@ from xneuron_cli.store import Store
 Progress = Callable[[int], None]
 
 
-def open_pair(env_spec: str, env_kwargs: dict, policy_spec: str) -> tuple[Env, Policy]:
-    """Make the env and load the policy; refuse a policy whose input size does not match the env."""
+def open_pair(env_spec: str, env_kwargs: dict, policy_spec: str, activation: str | None = None) -> tuple[Env, Policy]:
+    """Make the env and load the policy; refuse a policy whose input size does not match the env.
+
+    ``activation`` names the hidden activation of an SB3 zip that does not say it in plain text.
+    """
     env = make_env(env_spec, env_kwargs)
-    policy = load_policy(policy_spec, env.action_low, env.action_high)
+    try:
+        policy = load_policy(policy_spec, env.action_low, env.action_high, activation=activation)
+    except BaseException:
+        env.close()
+        raise
     if policy.obs_size != env.observation_size:
         env.close()
         raise XNeuronError(
@@ -36,7 +43,7 @@ def open_from_store(store: Store, policy_spec: str | None = None) -> tuple[Env, 
     recorded = rollout.attrs["policy"]
     if policy_spec is None and recorded not in BUNDLED and not Path(recorded).exists():
         raise XNeuronError(f"the policy {store.path} was made with, {recorded}, is gone; pass --policy with that file (same weights)")
-    env, policy = open_pair(config["env"], config["env_kwargs"], policy_spec or recorded)
+    env, policy = open_pair(config["env"], config["env_kwargs"], policy_spec or recorded, rollout.attrs.get("policy_activation"))
     if policy.fingerprint != config["policy_fingerprint"]:
         env.close()
         raise XNeuronError(

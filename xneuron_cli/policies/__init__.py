@@ -10,7 +10,7 @@ import numpy as np
 
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.policies.base import Policy
-from xneuron_cli.policies.loaders import load_rllib_npz, load_sb3, load_torchscript
+from xneuron_cli.policies.loaders import load_rllib_npz, load_sb3, load_sb3_safe, load_torchscript, trusted, trusting, untrusted  # noqa: F401
 
 DATA = Path(__file__).parent / "data"
 
@@ -52,17 +52,23 @@ def resolve(spec: str) -> Path:
     return path
 
 
-def load_policy(spec: str, action_low: np.ndarray, action_high: np.ndarray) -> Policy:
+def load_policy(spec: str, action_low: np.ndarray, action_high: np.ndarray, trust: bool | None = None,
+                activation: str | None = None) -> Policy:  # fmt: skip
     """Load ``spec`` (bundled name, SB3 ``.zip``, TorchScript ``.pt``/``.pth``/``.ts``, or RLlib ``.npz``).
 
-    The env's action bounds are needed because npz and TorchScript files do not carry them.
+    The env's action bounds are needed because npz and TorchScript files do not carry them. Nothing in the
+    file runs unless ``trust`` (None: ``XNEURON_TRUST_POLICY_CODE=1``): SB3 zips are read by the safe loader,
+    and a file that needs code to open is refused in one line naming ``--trust-policy-code``.
     """
     path = resolve(spec)
+    allowed = trusted(trust)
     if path.suffix == ".npz":
         policy = load_rllib_npz(path, action_low, action_high)
     elif zipfile.is_zipfile(path) and _is_sb3_zip(path):
-        policy = load_sb3(path, action_low, action_high)
+        policy = load_sb3(path, action_low, action_high) if allowed else load_sb3_safe(path, action_low, action_high, activation)
     elif path.suffix in (".pt", ".pth", ".ts", ".jit") or zipfile.is_zipfile(path):
+        if not allowed:
+            raise untrusted(path, "a TorchScript file is a program xneuron would run")
         policy = load_torchscript(path, action_low, action_high)
     else:
         raise XNeuronError(f"{path}: unknown policy format; use an SB3 .zip, a TorchScript .pt, or an RLlib actor .npz")

@@ -1,8 +1,24 @@
-"""Loaders that turn a policy file into a hooked :class:`Policy`, one function per format."""
+"""Loaders that turn a policy file into a hooked :class:`Policy`, one function per format.
+
+Opening a policy must not run its author's code. stable-baselines3's own loader unpickles (cloudpickle)
+every serialized field of a zip while reading it, so a crafted ``data`` member runs code on open; so do
+TorchScript programs (xneuron runs the script to check its rebuilt copy) and ``torch.save`` pickles. The
+default loader of SB3 zips, :func:`load_sb3_safe`, reads only plain JSON and the weights
+(``torch.load(weights_only=True)``) and rebuilds the MLP actor from them. Anything it cannot read that way,
+and every TorchScript file, needs explicit trust: ``--trust-policy-code`` (or ``XNEURON_TRUST_POLICY_CODE=1``),
+which switches to SB3's own loader.
+"""
 
 from __future__ import annotations
 
+import io
+import json
+import os
+import re
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +36,214 @@ from xneuron_cli.policies.base import (
 )
 
 
+TRUST_FLAG = "--trust-policy-code"
+TRUST_ENV = "XNEURON_TRUST_POLICY_CODE"
+
+
+_TRUST: ContextVar[bool | None] = ContextVar("xneuron_trust_policy_code", default=None)
+
+
+@contextmanager
+def trusting(trust: bool = True) -> Iterator[None]:
+    """Within the block, policy files may (or may not) run code: what ``--trust-policy-code`` sets for a command."""
+    token = _TRUST.set(trust)
+    try:
+        yield
+    finally:
+        _TRUST.reset(token)
+
+
+def trusted(trust: bool | None = None) -> bool:
+    """Whether policy code may run: ``trust`` if given, else the innermost :func:`trusting`, else
+    ``XNEURON_TRUST_POLICY_CODE=1``."""
+    if trust is not None:
+        return bool(trust)
+    scoped = _TRUST.get()
+    return scoped if scoped is not None else os.environ.get(TRUST_ENV) == "1"
+
+
+def untrusted(path: Path, why: str) -> XNeuronError:
+    return XNeuronError(
+        f"{path}: {why}; opening it would run code from the file: pass {TRUST_FLAG} (or set {TRUST_ENV}=1) if you trust its author"
+    )
+
+
+#: SB3 policy classes whose MLP actor :func:`load_sb3_safe` rebuilds, with their actor's default activation.
+SAFE_SB3 = {"ActorCriticPolicy": ("ppo", nn.Tanh), "SACPolicy": ("sac", nn.ReLU), "TD3Policy": ("td3", nn.ReLU)}
+_ACTIVATIONS = {cls.__name__: cls for cls in ACTIVATION_TYPES}
+
+
+def load_sb3_safe(path: Path, low: np.ndarray, high: np.ndarray, activation: str | None = None) -> Policy:
+    """A stable-baselines3 ``.zip`` (PPO, A2C, SAC, TD3 with MLP actors) read without unpickling anything.
+
+    From the zip's plain JSON: the policy class's name (from the readable text SB3 writes beside each
+    serialized value), the activation (``policy_kwargs.activation_fn``'s text, the class's default if
+    absent, or ``activation``), the spaces' shapes and bounds; from ``policy.pth`` (``weights_only``) the
+    layer sizes and weights. The actor is rebuilt as the same sequence of Linear and activation layers SB3
+    runs, so the actions are SB3's own deterministic ones, bit for bit (tests/test_policies.py).
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+            state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise XNeuronError(f"{path} is not a readable stable-baselines3 .zip ({exc}); save it with model.save()") from None
+    except Exception as exc:  # noqa: BLE001 -- torch's weights-only unpickler refuses anything but tensors, in many ways
+        raise untrusted(path, f"its weights are not plain tensors ({str(exc).splitlines()[0][:80]})") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise untrusted(path, "its weights are not a plain dict of tensors")
+    for key in ("policy_class", "policy_kwargs", "observation_space", "action_space"):
+        called = foreign_globals(data.get(key))
+        if called:
+            raise untrusted(path, f"its {key} field would call {called[0]}, which is no part of an SB3 policy")
+    text = str(data.get("policy_class", {}).get("__init__", ""))
+    name = re.search(r"<function (\w+)\.__init__", text)
+    if name is None or name.group(1) not in SAFE_SB3:
+        found = name.group(1) if name else "an unreadable policy class"
+        raise untrusted(path, f"{found} is not a policy class xneuron rebuilds without its code ({', '.join(SAFE_SB3)})")
+    family, default = SAFE_SB3[name.group(1)]
+    kwargs = {k: v for k, v in dict(data.get("policy_kwargs") or {}).items() if not k.startswith(":")}
+    unknown = set(kwargs) - {"net_arch", "activation_fn", "log_std_init", "ortho_init", "optimizer_class", "optimizer_kwargs",
+                             "use_sde", "squash_output", "share_features_extractor", "n_critics", "normalize_images"}  # fmt: skip
+    if unknown or kwargs.get("use_sde") or kwargs.get("squash_output") and family == "ppo":
+        raise untrusted(path, f"its policy_kwargs ({', '.join(sorted(unknown)) or 'use_sde / squash_output'}) change the network")
+    act_cls = _activation_class(path, activation or _class_text(kwargs.get("activation_fn")) or default.__name__)
+    obs_size, _ = _space(path, data, "observation_space")
+    act_size, (a_low, a_high) = _space(path, data, "action_space")
+    if np.size(low) != act_size:
+        raise XNeuronError(f"{path} acts in {act_size} dimensions but the env has {np.size(low)}; use the env it was trained on")
+    prefixes = {"ppo": ("mlp_extractor.policy_net.", "action_net."), "sac": ("actor.latent_pi.", "actor.mu."), "td3": ("actor.mu.", None)}
+    hidden, head = prefixes[family]
+    linears = [_linear(state, f"{hidden}{i}") for i in _indices(state, hidden)]
+    if head is not None:
+        linears.append(_linear(state, head.rstrip(".")))
+    if not linears or linears[0].in_features != obs_size or linears[-1].out_features != act_size:
+        raise untrusted(path, "its weights are not the MLP actor its policy class describes")
+    layers: list[nn.Module] = []
+    for k, linear in enumerate(linears):
+        layers.append(linear)
+        if k < len(linears) - 1:
+            layers.append(act_cls())
+    net = nn.Sequential(*layers).eval()
+    squash = family in ("sac", "td3")
+    forward = (lambda x: torch.tanh(net(x))) if squash else net
+    post = squash_to_bounds(a_low, a_high) if squash else clip_to_bounds(a_low, a_high)
+    return Policy(
+        hidden_activations(layers), forward=forward, postprocess=post, obs_size=obs_size, act_size=act_size,
+        kind=f"sb3:{name.group(1)}", source=str(path), fingerprint=file_fingerprint(path), linears=_linears(layers),
+    )  # fmt: skip
+
+
+#: What the pickles of an SB3 zip's fields may name (read, never run, by :func:`foreign_globals`).
+_SAFE_MODULES = ("stable_baselines3", "gymnasium", "numpy", "torch", "collections", "builtins", "copyreg", "_codecs", "cloudpickle", "abc")
+_UNSAFE_NAMES = {"os", "sys", "subprocess", "system", "popen", "eval", "exec", "compile", "open", "__import__", "getattr",
+                 "setattr", "delattr", "globals", "locals", "vars", "breakpoint", "input", "exit", "quit", "load", "loads"}  # fmt: skip
+
+
+def foreign_globals(field) -> list[str]:
+    """The ``module.name`` s a serialized (pickled) field would import or call that no SB3 policy needs, found by
+    reading the pickle's opcodes (``pickletools``; nothing is unpickled). [] for a plain field."""
+    import base64
+
+    if not isinstance(field, dict) or ":serialized:" not in field:
+        return []
+    try:
+        named = pickle_globals(base64.b64decode(field[":serialized:"]))
+    except Exception:  # noqa: BLE001 -- a pickle that does not even parse is no SB3 field
+        return ["an unreadable pickle"]
+    return [f"{m}.{n}" for m, n in named if m.split(".")[0] not in _SAFE_MODULES or n.split(".")[-1] in _UNSAFE_NAMES]
+
+
+def pickle_globals(data: bytes) -> list[tuple[str, str]]:
+    """Every (module, name) a pickle imports, by walking its opcodes with a model of the stack that follows only
+    strings (what GLOBAL and STACK_GLOBAL take their names from, memo included): the pickle is never run."""
+    import pickletools
+
+    stack: list = []
+    memo: dict = {}
+    found = []
+    mark = object()
+    for op, arg, _ in pickletools.genops(data):
+        name = op.name
+        if name == "MARK":
+            stack.append(mark)
+            continue
+        if name in ("BINPUT", "LONG_BINPUT", "PUT"):
+            memo[arg] = stack[-1] if stack else None
+            continue
+        if name == "MEMOIZE":
+            memo[len(memo)] = stack[-1] if stack else None
+            continue
+        if name in ("BINGET", "LONG_BINGET", "GET"):
+            stack.append(memo.get(arg))
+            continue
+        if name in ("GLOBAL", "INST"):
+            module, attr = str(arg).split(" ", 1) if " " in str(arg) else (str(arg).split("\n")[0], "")
+            found.append((module, attr))
+        if name == "STACK_GLOBAL":
+            module, attr = (stack[-2], stack[-1]) if len(stack) >= 2 else (None, None)
+            found.append((str(module), str(attr)))
+        before = op.stack_before
+        if any(s.name == "stackslice" for s in before):  # pops to the last mark, and the mark
+            while stack and stack[-1] is not mark:
+                stack.pop()
+            if stack:
+                stack.pop()
+            before = [s for s in before if s.name not in ("stackslice", "mark")]
+        for _ in before:
+            if stack:
+                stack.pop()
+        pushed = arg if name in ("SHORT_BINUNICODE", "BINUNICODE", "UNICODE", "BINUNICODE8", "SHORT_BINSTRING", "BINSTRING", "STRING") else None
+        for _ in op.stack_after:
+            stack.append(pushed)
+    return found
+
+
+def _class_text(value) -> str | None:
+    """``Tanh`` from SB3's readable ``"<class 'torch.nn.modules.activation.Tanh'>"``."""
+    found = re.search(r"\.(\w+)'>", str(value)) if value is not None else None
+    return found.group(1) if found else None
+
+
+def _activation_class(path: Path, name: str) -> type:
+    if name not in _ACTIVATIONS:
+        raise untrusted(path, f"its activation {name!r} is none xneuron knows ({', '.join(_ACTIVATIONS)}); or pass --activation")
+    return _ACTIVATIONS[name]
+
+
+def _space(path: Path, data: dict, key: str) -> tuple[int, tuple[np.ndarray, np.ndarray]]:
+    """A Box space's size and bounds (float32), from the readable fields SB3 writes beside its pickle."""
+    field = data.get(key) or {}
+    if "Box" not in str(field.get(":type:", "")) or len(field.get("_shape") or []) != 1:
+        raise XNeuronError(f"{path}: its {key} is not a flat Box; xneuron needs continuous vector spaces")
+    size = int(field["_shape"][0])
+    try:
+        bounds = tuple(np.array(str(field[b]).strip("[]").split(), np.float64).astype(np.float32) for b in ("low", "high"))
+    except (KeyError, ValueError):
+        raise untrusted(path, f"its {key} bounds are not readable as text") from None
+    if any(b.shape != (size,) for b in bounds):
+        raise untrusted(path, f"its {key} bounds are not readable as text")
+    return size, bounds
+
+
+def _indices(state: dict, prefix: str) -> list[int]:
+    return sorted({int(k[len(prefix) :].split(".")[0]) for k in state if k.startswith(prefix) and k[len(prefix) :].split(".")[0].isdigit()})
+
+
+def _linear(state: dict, prefix: str) -> nn.Linear:
+    weight, bias = state.get(f"{prefix}.weight"), state.get(f"{prefix}.bias")
+    if weight is None or weight.dim() != 2:
+        raise XNeuronError(f"a stable-baselines3 zip lacks {prefix}.weight")
+    linear = nn.Linear(weight.shape[1], weight.shape[0], bias=bias is not None)
+    with torch.no_grad():
+        linear.weight.copy_(weight)
+        if bias is not None:
+            linear.bias.copy_(bias)
+    return linear
+
+
 def load_sb3(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
-    """A stable-baselines3 ``.zip`` (PPO, A2C, SAC, TD3 with MLP actors), deterministic action.
+    """A stable-baselines3 ``.zip`` through SB3's own loader (it unpickles the file: trusted files only).
 
     The policy class is rebuilt from the zip itself, so any algorithm that saves one of these policy classes
     loads the same way, and ``_predict`` is SB3's own deterministic action path.
@@ -125,7 +347,8 @@ def load_rllib_npz(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
 
 
 def load_torchscript(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
-    """A TorchScript MLP (Linear and activation layers in order) mapping observations to actions.
+    """A TorchScript MLP (Linear and activation layers in order) mapping observations to actions (a program:
+    trusted files only).
 
     Loaded script modules refuse forward hooks, so the same weights are rebuilt as an eager ``nn.Sequential``
     and checked against the script on random inputs; the output is clipped to the action bounds.
