@@ -10,17 +10,17 @@ projected gravity (3), torso height (1), torso linear velocity in the torso fram
 velocity in the torso frame (3), the 8 joint positions and the 8 joint velocities. Everything is read from
 ``qpos``/``qvel`` alone (a free joint's angular velocity is already in the body frame).
 
-Reward: the torso's planar speed along its own heading (the horizontal projection of its x axis), plus
-Ant-v5's healthy reward and minus its control and contact costs, plus a straight-walking bonus
-``straight_weight * exp(-(w / straight_scale)^2)``, ``w`` the world-frame yaw rate averaged over the last
-``drift_seconds`` (an exponential average), so a gait that drifts earns less: legged_gym's forward-only
-ANYmal is likewise rewarded for tracking a zero yaw-rate command with such a kernel. A bonus, not a cost:
-costs that make a step's reward negative teach the agent to fall early and end the episode (measured: a
-cost of 10 x the averaged rate squared gave 5 falls in 5 evaluations at 40k steps). Without any yaw term
-a policy that never sees its heading learns a gait that drifts by 0.1-0.2 rad/s and walks in circles
-(measured: 4-9 rad of yaw over 1000 steps at 90k SAC steps, with a cost of 0.25 x the instantaneous yaw
-rate squared, ``yaw_rate_cost_weight``, kept as an option). There is no turning reward. Termination is
-Ant-v5's (torso height outside [0.2, 1.0]).
+Reward: the torso's planar speed along the heading it had when the episode began (the horizontal projection
+of its x axis at reset), plus Ant-v5's healthy reward and minus its control and contact costs. The policy
+never sees that heading (nor any other), so it earns most by a gait that does not turn: walking forward,
+as legged_gym's forward-only ANYmal is trained to. Rewarding the speed along the body's *current* heading
+instead let gaits that spin pay: measured at 90k-190k SAC steps, every run circled at 0.4-0.55 rad/s while
+walking 2.4-3.1 m/s along its current heading, with a straight-walking bonus (``straight_weight``, a
+kernel on the yaw rate averaged over ``drift_seconds``, like legged_gym's zero yaw-rate command; off by
+default) or a yaw-rate cost (``yaw_rate_cost_weight``, off) kept as options. Costs that make a step's
+reward negative taught falling instead (a cost of 10 x the averaged yaw rate squared: 5 falls in 5 at 40k
+steps). ``heading_reward="current"`` restores the current-heading reward. There is no turning reward.
+Termination is Ant-v5's (torso height outside [0.2, 1.0]).
 """
 
 from __future__ import annotations
@@ -53,12 +53,16 @@ def heading(quat: np.ndarray) -> np.ndarray:
 class AntBodyFrameEnv(AntEnv):
     """Ant-v5 with a body-frame observation and a walk-along-your-heading reward (module docstring)."""
 
-    def __init__(self, straight_weight: float = 0.5, straight_scale: float = 0.1, drift_seconds: float = 1.0,
-                 yaw_rate_cost_weight: float = 0.0, **kwargs: Any) -> None:  # fmt: skip
+    def __init__(self, heading_reward: str = "initial", straight_weight: float = 0.0, straight_scale: float = 0.1,
+                 drift_seconds: float = 1.0, yaw_rate_cost_weight: float = 0.0, **kwargs: Any) -> None:  # fmt: skip
         kwargs.setdefault("include_cfrc_ext_in_observation", False)  # world-frame forces: not yaw-invariant
         super().__init__(**kwargs)
         self._straight_weight, self._straight_scale, self._yaw_rate_cost_weight = straight_weight, straight_scale, yaw_rate_cost_weight
         self._drift_rate, self._drift = self.dt / drift_seconds, 0.0  # the averaged yaw rate: only the reward reads it
+        if heading_reward not in ("initial", "current"):
+            raise ValueError(f"heading_reward must be 'initial' or 'current', not {heading_reward!r}")
+        self._heading_reward = heading_reward
+        self._start_heading = heading(self.data.qpos[3:7])  # set at each reset: only the reward reads it
         self.observation_space = Box(low=-np.inf, high=np.inf, shape=(OBSERVATION_SIZE,), dtype=np.float64)
         self.observation_structure = {"projected_gravity": 3, "height": 1, "lin_vel": 3, "ang_vel": 3, "qpos": 8, "qvel": 8}
 
@@ -70,7 +74,7 @@ class AntBodyFrameEnv(AntEnv):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         xy_before = self.data.qpos[0:2].copy()
-        facing = heading(self.data.qpos[3:7])
+        facing = self._start_heading if self._heading_reward == "initial" else heading(self.data.qpos[3:7])
         self.do_simulation(action, self.frame_skip)
         xy_velocity = (self.data.qpos[0:2] - xy_before) / self.dt
         forward = float(xy_velocity @ facing)
@@ -93,4 +97,6 @@ class AntBodyFrameEnv(AntEnv):
 
     def reset_model(self) -> np.ndarray:
         self._drift = 0.0
-        return super().reset_model()
+        obs = super().reset_model()
+        self._start_heading = heading(self.data.qpos[3:7])
+        return obs
