@@ -50,11 +50,19 @@ def test_body_frame_observation_is_the_same_at_any_yaw():
     assert np.abs(plain._get_obs() - before).max() > 0.1
 
 
-def test_the_straight_walking_bonus_rewards_a_zero_averaged_yaw_rate():
+def test_the_forward_reward_is_along_the_heading_at_reset():
     env = gym.make("xneuron/AntBodyFrame-v0").unwrapped
     env.reset(seed=1)
-    _, _, _, _, info = env.step(np.zeros(8))
-    assert 0 < info["reward_straight"] <= 0.5 and set(info) >= {"forward_velocity", "yaw_rate", "reward_forward"}
+    start = env._start_heading.copy()
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        xy = env.data.qpos[:2].copy()
+        _, _, _, _, info = env.step(rng.uniform(-1, 1, 8))
+        assert info["forward_velocity"] == pytest.approx((env.data.qpos[:2] - xy) @ start / env.dt)
+    assert info["reward_straight"] == 0.0  # the optional straight-walking bonus is off by default
+    bonus = gym.make("xneuron/AntBodyFrame-v0", straight_weight=0.5).unwrapped
+    bonus.reset(seed=1)
+    assert 0 < bonus.step(np.zeros(8))[4]["reward_straight"] <= 0.5
 
 
 def test_the_course_scorer_counts_checkpoints_in_order():
