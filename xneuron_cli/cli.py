@@ -643,6 +643,27 @@ def _show_warning(message, category, filename, lineno, file=None, line=None, _de
         _default(message, category, filename, lineno, file, line)
 
 
+def _damage_message() -> str:
+    """A chunk failed its checksum while a command read it: which step holds it, and how to recompute it."""
+    from xneuron_cli.store import Store
+
+    argv = sys.argv[1:]
+    path = argv[argv.index("--store") + 1] if "--store" in argv[:-1] else None
+    found = []
+    if path:
+        try:
+            found = Store(path, create=False).find_damage()
+        except (XNeuronError, OSError, ValueError):
+            found = []
+    if not found:
+        return "a chunk of a store failed its checksum (a damaged file); rerun the step that wrote it to recompute it"
+    step, array = found[0]
+    return (
+        f"{step} in {path} is damaged (a chunk of {array} fails its checksum); rerun `xneuron {step.split('/')[0]} --store {path} ...` "
+        "with its options to recompute the damaged part (the rest is kept)"
+    )
+
+
 def main() -> None:
     """Console entry point: one-line errors, no tracebacks, non-zero exit."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -656,6 +677,13 @@ def main() -> None:
         raise
     except XNeuronError as exc:
         err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except (ValueError, RuntimeError) as exc:
+        from xneuron_cli.store import is_damage
+
+        if not is_damage(exc):
+            raise
+        err.print(f"error: {_damage_message()}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(1)
     except OSError as exc:
         from xneuron_cli.store import disk_full

@@ -285,7 +285,7 @@ def intervene(
     made = rollout.attrs["config"]
     keep_opened(made["env"], made["env_kwargs"], pol, (env, pol))
     with store.writing("intervene"):
-        group, status = store.begin("intervene", config.model_dump(), force)
+        group, status = store.begin("intervene", config.model_dump(), force, units=("done", 2))
         if status == "cached":
             return status
         resolved = magnitude if magnitude is not None else DEFAULT_MAGNITUDE_FACTOR * rollout.attrs["mean_abs_activation"]

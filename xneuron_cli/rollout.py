@@ -79,7 +79,7 @@ def rollout(
         episodes=episodes, steps=steps, seed=seed,
     )  # fmt: skip
     with store.writing("rollout"):
-        group, status = store.begin("rollout", config.model_dump(), force)
+        group, status = store.begin("rollout", config.model_dump(), force, units=("done", 1))
         if status == "cached":
             sim.close()
             return status

@@ -3,6 +3,12 @@
 Each step group records its full config in ``attrs["config"]`` and sets ``attrs["complete"]`` only after its
 last chunk is written. Rerunning a step with the same config is a cache hit; with another config it is
 refused unless forced, and forcing replaces that step and every step after it.
+
+Faults (docs/store.md, "Guarantees"): every file is written to a temporary name in its folder, fsynced and
+renamed over the target, the folder fsynced (:class:`DurableStore`), so no reader sees half a file and a
+finished write survives a power loss. Every chunk carries a crc32c checksum, so a damaged chunk is never
+read as data: the step that wrote it finds it when rerun and recomputes those units. A step whose metadata
+cannot be read is reported in one line with the command that recomputes it; the steps before it are kept.
 """
 
 from __future__ import annotations
@@ -12,7 +18,9 @@ import errno
 import fcntl
 import json
 import os
+import shutil
 import socket
+import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -20,6 +28,8 @@ from typing import Any
 
 import numpy as np
 import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
+from zarr.storage import LocalStore
 
 from xneuron_cli import __version__
 from xneuron_cli.errors import XNeuronError
@@ -49,6 +59,74 @@ def _diff(stored: dict, wanted: dict) -> str:
     return "; ".join(parts[:3]) + ("; ..." if len(parts) > 3 else "")
 
 
+#: Temporary files the store writes before a rename (``.<name>.<hex>.tmp``): a kill may leave one behind.
+TMP_SUFFIX = ".xneuron-tmp"
+
+
+def fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def durable_write(path: Path, data: bytes | memoryview) -> int:
+    """Write ``path`` whole or not at all: a temporary file in the same folder, fsynced, renamed over it, the
+    folder fsynced (a rename is atomic on POSIX; the fsyncs make it outlive a power loss)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}{TMP_SUFFIX}")
+    try:
+        with open(tmp, "wb") as handle:
+            written = handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_path(path.parent)
+    return written
+
+
+class DurableStore(LocalStore):
+    """zarr's local store with every write made by :func:`durable_write`."""
+
+    async def _set(self, key: str, value: Any, exclusive: bool = False) -> None:
+        import asyncio
+
+        if not self._is_open:
+            await self._open()
+        self._check_writable()
+        path = self.root / key
+        if exclusive and path.exists():
+            raise FileExistsError(path)
+        await asyncio.to_thread(durable_write, path, value.as_buffer_like())
+
+    def set_sync(self, key: str, value: Any) -> None:
+        self._ensure_open_sync()
+        self._check_writable()
+        durable_write(self.root / key, value.as_buffer_like())
+
+
+#: New arrays: zarr's default compression, then a crc32c of every chunk (a damaged chunk fails to decode).
+CODECS = (ZstdCodec(level=0, checksum=False), Crc32cCodec())
+
+
+def is_damage(exc: BaseException) -> bool:
+    """Whether an error is zarr failing to decode a chunk or parse metadata (a damaged file)."""
+    text = str(exc)
+    return isinstance(exc, (ValueError, RuntimeError)) and (
+        "checksum do not match" in text or "decompression error" in text or isinstance(exc, json.JSONDecodeError)
+    )
+
+
+def _leftovers_only(path: Path) -> bool:
+    """Whether a folder holds nothing but what xneuron makes before a store's root metadata (a kill between
+    the two): old in-store locks and temporary files."""
+    return all(p.name == ".locks" or p.name.endswith(TMP_SUFFIX) for p in path.iterdir())
+
+
 class Store:
     """A run store on disk. ``Store(path)`` opens or creates it; a foreign or newer store is refused."""
 
@@ -57,7 +135,7 @@ class Store:
         if self.path.exists() and not self.path.is_dir():
             raise XNeuronError(f"store {self.path} is a file, not a directory; pass a new or existing store directory")
         fresh = not (self.path / "zarr.json").exists()
-        if fresh and self.path.exists() and any(self.path.iterdir()):
+        if fresh and self.path.exists() and any(self.path.iterdir()) and not _leftovers_only(self.path):
             raise XNeuronError(f"{self.path} is a non-empty directory that is not an xneuron store; pass another --store")
         if fresh and not create:
             raise XNeuronError(f"no store at {self.path}; make one with `xneuron rollout --store {self.path} ...`")
@@ -72,8 +150,10 @@ class Store:
         if self._root is not None:
             return self._root
         fresh = not (self.path / "zarr.json").exists()
+        if not fresh:
+            self._repair_root()
         try:
-            self._root = zarr.open_group(str(self.path), mode="a", zarr_format=3)
+            self._root = zarr.open_group(store=DurableStore(self.path), mode="a", zarr_format=3)
         except (OSError, ValueError) as exc:
             raise XNeuronError(f"cannot open store {self.path}: {exc}") from None
         if fresh:
@@ -86,14 +166,66 @@ class Store:
             )
         return self._root
 
+    def _repair_root(self) -> None:
+        """A root ``zarr.json`` that does not parse (a torn write, a power loss) holds nothing but the store's
+        format, which is rewritten; every step below it is intact and kept."""
+        meta = self.path / "zarr.json"
+        try:
+            json.loads(meta.read_bytes())
+            return
+        except (ValueError, UnicodeDecodeError):
+            pass
+        attrs = {"xneuron_format": FORMAT_VERSION, "xneuron_version": __version__}
+        durable_write(meta, json.dumps({"zarr_format": 3, "node_type": "group", "attributes": attrs}).encode())
+        self.notes.append(f"repaired the unreadable root metadata of {self.path} (its steps are kept)")
+
+    def _repair_parents(self, step: str) -> None:
+        """The folders between the root and a nested step (``locate`` of ``locate/turn_left``) are plain groups
+        with no attributes of xneuron's: one whose metadata does not parse is rewritten (nothing is lost)."""
+        parts = step.split("/")[:-1]
+        for k in range(1, len(parts) + 1):
+            meta = self.path.joinpath(*parts[:k], "zarr.json")
+            if not meta.exists():
+                return
+            try:
+                json.loads(meta.read_bytes())
+            except (ValueError, UnicodeDecodeError):
+                durable_write(meta, json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {}}).encode())
+                self._root = None
+                self.notes.append(f"repaired the unreadable metadata of {'/'.join(parts[:k])} in {self.path}")
+
     @property
     def root(self) -> zarr.Group:
         return self._open()
 
+    def _step_group(self, step: str) -> zarr.Group | None:
+        """``step``'s group (None if there is none), or a one-line error when its metadata is damaged."""
+        if not (self.path / "zarr.json").exists():
+            return None
+        self._repair_parents(step)
+        try:
+            if step not in self.root:
+                return None
+            group = self.root[step]
+            for _ in group.members(max_depth=None):  # every array's metadata below it parses
+                pass
+            return group
+        except (ValueError, UnicodeDecodeError) as exc:
+            if not is_damage(exc) and not isinstance(exc, UnicodeDecodeError):
+                raise
+            raise self.damaged(step, "its metadata cannot be read") from None
+
+    def damaged(self, step: str, what: str) -> XNeuronError:
+        return XNeuronError(
+            f"{step} in {self.path} is damaged ({what}); `{self.command(step)} --force ...` recomputes it and the steps after "
+            "it, and keeps the steps before it"
+        )
+
     # -- writers ---------------------------------------------------------------------------------------
 
     def _lock_path(self, step: str) -> Path:
-        return self.path / ".locks" / f"{step.replace('/', '__')}.lock"
+        """Locks live beside the store (``.<name>.locks/``), not inside it: zarr and xarray see only the store."""
+        return self.path.parent / f".{self.path.name}.locks" / f"{step.replace('/', '__')}.lock"
 
     @contextmanager
     def writing(self, step: str) -> Iterator[None]:
@@ -107,7 +239,7 @@ class Store:
             raise XNeuronError(f"store {self.path} is read-only; pass a writable --store (or copy it elsewhere)")
         lock_path = self._lock_path(step)
         lock_path.parent.mkdir(exist_ok=True)
-        handle = open(lock_path, "a+")
+        handle = open(lock_path, "a+")  # noqa: SIM115 -- held open for the whole write
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -127,6 +259,8 @@ class Store:
         handle.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": _now()}))
         handle.flush()
         self._held.add(step)
+        self._sweep(step)
+        shutil.rmtree(self.path / ".locks", ignore_errors=True)  # where earlier versions kept their locks
         try:
             yield
         finally:
@@ -135,6 +269,16 @@ class Store:
             handle.truncate()
             fcntl.flock(handle, fcntl.LOCK_UN)
             handle.close()
+
+    def _sweep(self, step: str) -> None:
+        """Delete the temporary files a killed writer of ``step`` left (only its lock holder may: another
+        writer's temporary file is never touched)."""
+        folder = self.path / step
+        if folder.is_dir():
+            for tmp in folder.rglob(f"*{TMP_SUFFIX}"):
+                tmp.unlink(missing_ok=True)
+        for tmp in self.path.glob(f".zarr.json.*{TMP_SUFFIX}"):
+            tmp.unlink(missing_ok=True)
 
     def _assert_not_written(self, step: str) -> None:
         """Refuse to delete a step another process is writing."""
@@ -155,16 +299,17 @@ class Store:
 
     @staticmethod
     def sync(array: zarr.Array, index: tuple[int, ...]) -> None:
-        """fsync the chunk holding ``array[index]`` (chunks are one unit each) so a done mark never outruns its data."""
+        """fsync the chunk holding ``array[index]`` (chunks are one unit each) so a done mark never outruns its data.
+
+        A store opened by :class:`Store` already fsyncs every file it writes; this covers arrays of a zarr
+        store opened another way."""
+        if isinstance(array.store_path.store, DurableStore):
+            return
         chunk = [str(i // c) for i, c in zip(index, array.chunks)] + ["0"] * (array.ndim - len(index))
         path = Path(array.store_path.store.root) / array.path / "c" / Path(*chunk)
         for target in (path, path.parent):
             if target.exists():
-                fd = os.open(target, os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
+                fsync_path(target)
 
     def command(self, step: str) -> str:
         return COMMANDS[_top(step)].format(store=self.path)
@@ -172,24 +317,87 @@ class Store:
     def has(self, step: str) -> bool:
         if self._root is None and not (self.path / "zarr.json").exists():
             return False
-        return step in self.root and bool(self.root[step].attrs.get("complete"))
+        group = self._step_group(step)
+        return group is not None and bool(group.attrs.get("complete"))
 
     def group(self, step: str) -> zarr.Group:
-        """A complete step's group, or a one-line error saying which command makes or resumes it."""
-        if not (self.path / "zarr.json").exists() or step not in self.root:
+        """A complete step's group, or a one-line error saying which command makes, resumes or repairs it."""
+        group = self._step_group(step)
+        if group is None:
             raise XNeuronError(f"{self.path} has no {step} yet; run `{self.command(step)} ...` first")
-        group = self.root[step]
         if not group.attrs.get("complete"):
             raise XNeuronError(f"{step} in {self.path} is incomplete; rerun the same `{self.command(step)} ...` to resume it")
         return group
 
-    def begin(self, step: str, config: dict[str, Any], force: bool = False) -> tuple[zarr.Group, str]:
-        """Open ``step`` for writing. Returns the group and ``"cached"``, ``"resume"`` or ``"new"``."""
-        if step in self.root:
-            group = self.root[step]
+    def begin(self, step: str, config: dict[str, Any], force: bool = False, units: tuple[str, int] | None = None) -> tuple[zarr.Group, str]:
+        """Open ``step`` for writing. Returns the group and ``"cached"``, ``"resume"`` or ``"new"``.
+
+        ``--force`` replaces a step even when its metadata is damaged (its folder is deleted outright). A step
+        rerun with its own config has its chunks checked first: with ``units`` (``(done array, unit axes)``:
+        the step resumes by units), the units whose chunks are damaged are marked undone and the step
+        resumes; otherwise a damaged step is recomputed (the steps after it stay: the same config gives the
+        same arrays)."""
+        status = self._begin(step, config, force)
+        group = self.root[step]
+        if status == "new":
+            return group, status
+        damaged = self.damaged_chunks(group)
+        if not damaged:
+            return group, status
+        if units is None:
+            shutil.rmtree(self.path / step)
+            self._root = None
+            self.notes.append(f"recomputing {step}: {len(damaged)} of its chunks were damaged")
+            group = self.root.create_group(step)
+            group.attrs.update({"config": config, "complete": False, "started": _now()})
+            return group, "new"
+        done_name, axes = units
+        bad = {index[:axes] for _, index in damaged}
+        done = group[done_name] if done_name in group else None
+        if done is not None:
+            for unit in bad:
+                done[unit] = False
+        group.attrs["complete"] = False
+        self.notes.append(f"recomputing {len(bad)} unit(s) of {step} whose chunks were damaged")
+        return group, "resume"
+
+    def damaged_chunks(self, group: zarr.Group) -> list[tuple[str, tuple[int, ...]]]:
+        """Every chunk of ``group``'s arrays that fails to decode (checksum, truncation): ``(array, chunk index)``."""
+        bad = []
+        for name, array in group.arrays():
+            for index in np.ndindex(*array.cdata_shape):
+                try:
+                    array.blocks[index]
+                except (ValueError, RuntimeError) as exc:
+                    if not is_damage(exc) and "size" not in str(exc):
+                        raise
+                    bad.append((name, index))
+        return bad
+
+    def find_damage(self) -> list[tuple[str, str]]:
+        """Every step holding a chunk that fails to decode, with one such array: ``(step, array)``."""
+        found = []
+        for top in (*PIPELINE, "dissect"):
+            names = [f"{top}/{t}" for t in self.targets(top)] if top in ("locate", "edit") else [top]
+            for step in names:
+                group = self._step_group(step) if step in self.root else None
+                bad = self.damaged_chunks(group) if group is not None else []
+                if bad:
+                    found.append((step, bad[0][0]))
+        return found
+
+    def _begin(self, step: str, config: dict[str, Any], force: bool = False) -> str:
+        try:
+            group = self._step_group(step)
+        except XNeuronError:
+            if not force:
+                raise
+            group = None
+            self.remove(step)
+        if group is not None:
             stored = group.attrs.get("config")
             if stored == config and not force:
-                return group, "cached" if group.attrs.get("complete") else "resume"
+                return "cached" if group.attrs.get("complete") else "resume"
             if not force:
                 raise XNeuronError(
                     f"{step} in {self.path} was made with another config ({_diff(stored or {}, config)}); "
@@ -198,7 +406,7 @@ class Store:
         self.remove(step)
         group = self.root.create_group(step)
         group.attrs.update({"config": config, "complete": False, "started": _now()})
-        return group, "new"
+        return "new"
 
     def complete(self, step: str, **attrs: Any) -> None:
         """Mark ``step`` complete, after its last chunk is on disk."""
@@ -210,15 +418,18 @@ class Store:
         for name in names:
             self._assert_not_written(name)
         for name in names:
-            if name in self.root:
-                del self.root[name]
+            folder = self.path / name
+            if folder.is_dir():  # by the file system: a step with damaged metadata cannot be deleted through zarr
+                shutil.rmtree(folder)
+                fsync_path(folder.parent)
+        self._root = None  # reopen: zarr caches what it has seen
 
     @staticmethod
     def array(group: zarr.Group, name: str, shape: tuple[int, ...], chunks: tuple[int, ...], dtype: str, fill: Any) -> zarr.Array:
         """Create an array in a fresh step group, or reopen it when resuming."""
         if name in group:
             return group[name]
-        return group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill)
+        return group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill, compressors=CODECS)
 
     def targets(self, step: str) -> list[str]:
         """Target names that have a ``locate`` or ``edit`` result."""

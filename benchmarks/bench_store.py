@@ -1,0 +1,69 @@
+"""What the store's durable writes cost: rollout and intervene with every file fsynced and renamed into place
+(``DurableStore``), against zarr's own local store (a rename, no fsync), on the same run.
+
+    python benchmarks/bench_store.py --json    # gym:Ant-v4, pd_sac_ant.npz, S=4 T=200 R=4 w=1, 3 rounds each
+
+Each round records the run into a fresh temporary store with each store class in turn (alternating, so a
+drifting machine load hits both alike) and times ``rollout`` and ``intervene``; the median round is reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from zarr.storage import LocalStore
+
+import xneuron_cli.store as store_module
+from xneuron_cli.intervene import intervene
+from xneuron_cli.rollout import rollout
+from xneuron_cli.store import DurableStore, Store
+
+ROOT = Path(__file__).resolve().parents[1]
+ANT = ROOT.parent / "shared" / "external-policies" / "pd_sac_ant.npz"
+
+
+def one(durable: bool, tmp: Path) -> dict:
+    store_module.DurableStore = DurableStore if durable else _Plain
+    try:
+        store = Store(tmp / ("durable" if durable else "plain"))
+        start = time.perf_counter()
+        rollout(store, "gym:Ant-v4", str(ANT), 4, 200, seed=0, env_kwargs={"use_contact_forces": True})
+        middle = time.perf_counter()
+        intervene(store, window=1, repeats=4)
+        end = time.perf_counter()
+    finally:
+        store_module.DurableStore = DurableStore
+    files = sum(1 for p in (tmp / ("durable" if durable else "plain")).rglob("*") if p.is_file())
+    return {"rollout_s": round(middle - start, 2), "intervene_s": round(end - middle, 2), "files": files}
+
+
+class _Plain(LocalStore):
+    """zarr's own local store: a temporary file renamed into place, never fsynced."""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    load = os.getloadavg()[0]
+    rounds = []
+    for _ in range(args.rounds):
+        with tempfile.TemporaryDirectory() as tmp:
+            rounds.append({"durable": one(True, Path(tmp)), "plain": one(False, Path(tmp))})
+    for r in rounds:
+        r["rollout_cost"] = round(r["durable"]["rollout_s"] / r["plain"]["rollout_s"] - 1, 3)
+        r["intervene_cost"] = round(r["durable"]["intervene_s"] / r["plain"]["intervene_s"] - 1, 3)
+    median = lambda key: sorted(r[key] for r in rounds)[len(rounds) // 2]  # noqa: E731
+    report = {"rounds": rounds, "median_rollout_cost": median("rollout_cost"), "median_intervene_cost": median("intervene_cost"),
+              "load_start": round(load, 2), "load_end": round(os.getloadavg()[0], 2)}  # fmt: skip
+    print(json.dumps(report, indent=2) if args.json else report)
+
+
+if __name__ == "__main__":
+    main()

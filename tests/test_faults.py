@@ -1,0 +1,223 @@
+"""The store under harder faults: half-made folders, torn metadata and chunks, and a storm of kill -9."""
+
+from __future__ import annotations
+
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+import zarr
+
+from helpers import cli, tree_digest
+from xneuron_cli.config import load_target
+from xneuron_cli.dissect import dissect
+from xneuron_cli.edit import edit
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.interpret import interpret
+from xneuron_cli.intervene import intervene
+from xneuron_cli.locate import locate
+from xneuron_cli.rollout import rollout
+from xneuron_cli.store import Store
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGET = ROOT / "examples" / "targets" / "turn_left.yaml"
+
+
+def pipeline(path: Path, force_from: str | None = None) -> None:
+    """The small driving pipeline, every step with the same config; ``force_from`` forces that step."""
+    store = Store(path)
+    target = load_target(TARGET)
+    steps = [
+        ("rollout", lambda f: rollout(store, "metadrive-like", "metadrive-like", 2, 30, seed=0, force=f)),
+        ("intervene", lambda f: intervene(store, window=1, repeats=2, force=f)),
+        ("interpret", lambda f: interpret(store, force=f)),
+        ("locate", lambda f: locate(store, target, top=2, force=f)),
+        ("edit", lambda f: edit(store, target, start=10, duration=5, episodes=2, heldout=1, max_iterations=2, force=f)),
+        ("dissect", lambda f: dissect(store, window=8, force=f)),
+    ]
+    for name, run in steps:
+        run(name == force_from)
+
+
+def arrays(path: Path) -> dict[str, bytes]:
+    root = zarr.open_group(str(path), mode="r")
+    out = {}
+
+    def walk(group, prefix=""):
+        for name, a in group.arrays():
+            out[prefix + name] = a[...].tobytes()
+        for name, g in group.groups():
+            walk(g, f"{prefix}{name}/")
+
+    walk(root)
+    return out
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("faults") / "run"
+    pipeline(path)
+    return path
+
+
+def test_a_folder_with_only_xneuron_leftovers_is_a_fresh_store(tmp_path):
+    path = tmp_path / "half"
+    (path / ".locks").mkdir(parents=True)
+    (path / ".locks" / "rollout.lock").write_text("")
+    (path / ".zarr.json.0123.xneuron-tmp").write_text("{")
+    rollout(Store(path), "metadrive-like", "metadrive-like", 1, 8)
+    assert Store(path).has("rollout") and not (path / ".locks").exists()
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(XNeuronError, match="not an xneuron store"):
+        Store(foreign)
+
+
+def test_locks_live_beside_the_store(finished):
+    assert not (finished / ".locks").exists()
+    assert (finished.parent / f".{finished.name}.locks").is_dir()
+    assert not [p for p in finished.rglob("*") if p.name.endswith(".xneuron-tmp")]
+
+
+def test_a_torn_root_metadata_file_is_rewritten_and_every_step_kept(finished, tmp_path):
+    path = shutil.copytree(finished, tmp_path / "run")
+    before = {k: v for k, v in tree_digest(path).items() if k != "zarr.json"}
+    with open(path / "zarr.json", "r+b") as f:
+        f.truncate(20)
+    store = Store(path)
+    assert any("repaired" in n for n in store.notes) and store.has("edit/turn_left")
+    assert {k: v for k, v in tree_digest(path).items() if k != "zarr.json"} == before
+    pipeline(path)  # every step a cache hit
+    assert arrays(path) == arrays(finished)
+
+
+def _files(path: Path) -> tuple[list[Path], list[Path]]:
+    metadata = sorted(p for p in path.rglob("zarr.json") if p.parent != path)
+    chunks = sorted(p for p in path.rglob("*") if p.is_file() and "/c/" in p.as_posix())
+    return metadata, chunks
+
+
+def test_every_torn_metadata_file_and_a_sample_of_torn_chunks_is_a_one_line_error_or_a_repair(finished, tmp_path):
+    """Each file cut at a random byte, one at a time: the pipeline rerun either repairs it transparently or
+    stops with a one-line error naming the damaged step, which --force on that step then recomputes. Either
+    way the final arrays are the original's bit for bit (nothing damaged was read as data), and the steps
+    before the damaged one are never touched."""
+    want = arrays(finished)
+    metadata, chunks = _files(finished)
+    rng = random.Random(0)
+    sample = metadata + rng.sample(chunks, min(12, len(chunks)))
+    outcomes = {"repaired": 0, "error": 0}
+    for original in sample:
+        path = tmp_path / "case"
+        shutil.rmtree(path, ignore_errors=True)
+        shutil.copytree(finished, path)
+        victim = path / original.relative_to(finished)
+        size = victim.stat().st_size
+        with open(victim, "r+b") as f:
+            f.truncate(rng.randrange(0, max(size - 1, 1)))
+        step = victim.relative_to(path).parts[0]
+        others = {k: v for k, v in tree_digest(path).items() if not k.startswith(step)}
+        try:
+            pipeline(path)
+            outcomes["repaired"] += 1
+        except XNeuronError as exc:  # anything else would be a traceback
+            message = str(exc)
+            assert "\n" not in message and "damaged" in message and "--force" in message, (victim, message)
+            named = message.split(" in ")[0]
+            assert named.split("/")[0] == step, (victim, message)
+            outcomes["error"] += 1
+            pipeline(path, force_from=step)
+        got = arrays(path)
+        assert got.keys() == want.keys() and all(got[k] == want[k] for k in want), victim
+        kept = {k: v for k, v in tree_digest(path).items() if k in others}
+        before_step = {k for k in others if k.split("/")[0] in _before(step)}
+        assert all(kept[k] == others[k] for k in before_step), victim
+    assert outcomes["repaired"] > 0 and outcomes["error"] > 0, outcomes
+
+
+def _before(step: str) -> list[str]:
+    order = ["rollout", "intervene", "interpret", "locate", "edit"]
+    return order[: order.index(step)] if step in order else ["rollout"]
+
+
+def test_a_flipped_byte_in_a_chunk_is_never_read_as_data(finished, tmp_path):
+    path = shutil.copytree(finished, tmp_path / "flip")
+    chunk = next(p for p in sorted((path / "intervene" / "delta" / "c").rglob("*")) if p.is_file())
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x40
+    chunk.write_bytes(bytes(data))
+    proc = cli("interpret", "--store", path, "--force")
+    assert proc.returncode == 1 and "damaged" in proc.stderr and "xneuron intervene" in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    again = cli("intervene", "--store", path, "--window", "1", "--repeats", "2", check=True)
+    assert "recomputing 1 unit(s) of intervene" in again.stdout + again.stderr
+    cli("interpret", "--store", path, check=True)
+    assert arrays(path)["intervene/delta"] == arrays(finished)["intervene/delta"]
+
+
+SUITE = {
+    "name": "storm", "env": "metadrive-like", "policy": "metadrive-like", "rollout": {"episodes": 2, "steps": 60, "seeds": [0]},
+    "repeats": 1, "behaviours": [str(TARGET)], "top": 2,
+    "methods": [{"name": "X-neuron w=1", "window": 1}, {"name": "Policy Dissection", "kind": "dissect"}],
+    "edit": {"start": 30, "duration": 8, "episodes": 2, "max_iterations": 3, "heldout": 1},
+}  # fmt: skip
+
+
+def _storm(tmp: Path, args: list, kills: int, rng: random.Random, delays: tuple[float, float]) -> int:
+    """Start the command, kill -9 it after a random delay, ``kills`` times; then let it finish. Kills that hit."""
+    hit = 0
+    for _ in range(kills):
+        proc = subprocess.Popen([sys.executable, "-m", "xneuron_cli.cli", *map(str, args)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        time.sleep(rng.uniform(*delays))
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            hit += 1
+        _, stderr = proc.communicate()
+        assert b"Traceback" not in stderr, stderr.decode()
+    cli(*args, check=True)
+    return hit
+
+
+@pytest.mark.slow
+def test_a_kill_storm_ends_with_the_uninterrupted_arrays_and_tables(tmp_path):
+    rng = random.Random(7)
+    suite = tmp_path / "storm.yaml"
+    suite.write_text(yaml.safe_dump(SUITE))
+    roll = ["--env", "metadrive-like", "--policy", "metadrive-like", "--episodes", "6", "--steps", "60", "--workers", "1"]
+    calm, stormy = tmp_path / "calm", tmp_path / "stormy"
+    cli("rollout", *roll, "--store", calm, check=True)
+    cli("intervene", "--store", calm, "--repeats", "2", "--workers", "1", check=True)
+    cli("evaluate", suite, "--out", tmp_path / "calm-eval", check=True)
+    hits = _storm(tmp_path, ["rollout", *roll, "--store", stormy], 5, rng, (2.5, 6.0))
+    hits += _storm(tmp_path, ["intervene", "--store", stormy, "--repeats", "2", "--workers", "1"], 5, rng, (2.5, 7.0))
+    hits += _storm(tmp_path, ["evaluate", suite, "--out", tmp_path / "stormy-eval"], 4, rng, (3.0, 12.0))
+    assert hits >= 10, hits
+    for step in ("rollout", "intervene"):
+        a, b = arrays(calm), arrays(stormy)
+        assert {k: v for k, v in b.items() if k.startswith(step)} == {k: v for k, v in a.items() if k.startswith(step)}
+    text = lambda name: (tmp_path / name / "storm" / "results.md").read_text()  # noqa: E731
+    assert text("stormy-eval") == text("calm-eval")
+    assert _attrs(tmp_path / "stormy-eval" / "storm" / "results") == _attrs(tmp_path / "calm-eval" / "storm" / "results")
+
+
+def _attrs(path: Path) -> dict:
+    root = zarr.open_group(str(path), mode="r")
+    out = {}
+
+    def walk(group, prefix=""):
+        for name, g in group.groups():
+            attrs = dict(g.attrs)
+            if "result" in attrs or "rows" in attrs:
+                out[prefix + name] = {k: v for k, v in attrs.items() if k not in ("started", "finished")}
+            walk(g, f"{prefix}{name}/")
+
+    walk(root)
+    return out
