@@ -28,7 +28,7 @@ demo: $(STAMP)
 	$(BIN)/xneuron interpret --store $(DEMO) --top 8
 	$(BIN)/xneuron locate --store $(DEMO) --target examples/targets/turn_left.yaml --top 5
 	$(BIN)/xneuron edit --store $(DEMO) --target examples/targets/turn_left.yaml
-	$(BIN)/xneuron report $(DEMO) --out runs/demo-report.html
+	$(BIN)/xneuron report --store $(DEMO) --out runs/demo-report.html
 	$(BIN)/xneuron commands --store $(DEMO) --from-edits turn_left --out $(DEMO).commands.yaml
 	$(BIN)/xneuron play --policy metadrive-like --commands $(DEMO).commands.yaml --script examples/scripts/left-50-60.yaml --steps 100 --record $(DEMO).plays/left-50-60.json
 
@@ -36,11 +36,11 @@ demo: $(STAMP)
 # pd-sac-ant.yaml needs ../shared (the Policy Dissection policies). A rerun is a cache hit.
 SUITES := examples/evaluate/metadrive-like.yaml examples/evaluate/ant-forward.yaml examples/evaluate/pd-sac-ant.yaml
 reproduce: $(STAMP)
-	$(BIN)/xneuron evaluate $(SUITES) --out runs/reproduce --markdown docs/results.md --preamble docs/results-notes.md
+	$(BIN)/xneuron evaluate $(SUITES) --out-dir runs/reproduce --markdown docs/results.md --preamble docs/results-notes.md
 
 # The same suites at reduced sizes, as a batch: fails unless every table of every suite fills.
 reproduce-smoke: $(STAMP)
-	$(BIN)/xneuron evaluate $(SUITES) --out runs/reproduce --smoke --markdown runs/reproduce/smoke.md --check
+	$(BIN)/xneuron evaluate $(SUITES) --out-dir runs/reproduce --smoke --markdown runs/reproduce/smoke.md --check
 
 # The precise-edits table: the edit search on every bundled and external policy (needs ../shared for the latter).
 precise-edits: $(STAMP)

@@ -227,7 +227,7 @@ def test_suite_errors_are_one_line(tmp_path):
         load_suite(suite_file(tmp_path, methods=twice))
     with pytest.raises(XNeuronError, match="target file .* does not exist"):
         load_suite(suite_file(tmp_path, behaviours=["missing.yaml"]))
-    proc = cli("evaluate", suite_file(tmp_path, methods=[{"name": "A", "kind": "pca"}]), "--out", tmp_path / "o")
+    proc = cli("evaluate", suite_file(tmp_path, methods=[{"name": "A", "kind": "pca"}]), "--out-dir", tmp_path / "o")
     assert proc.returncode == 1 and "methods.0.kind" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "o").exists()
 

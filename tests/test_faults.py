@@ -195,10 +195,10 @@ def test_a_kill_storm_ends_with_the_uninterrupted_arrays_and_tables(tmp_path):
     calm, stormy = tmp_path / "calm", tmp_path / "stormy"
     cli("rollout", *roll, "--store", calm, check=True)
     cli("intervene", "--store", calm, "--repeats", "2", "--workers", "1", check=True)
-    cli("evaluate", suite, "--out", tmp_path / "calm-eval", check=True)
+    cli("evaluate", suite, "--out-dir", tmp_path / "calm-eval", check=True)
     hits = _storm(tmp_path, ["rollout", *roll, "--store", stormy], 5, rng, (2.5, 6.0))
     hits += _storm(tmp_path, ["intervene", "--store", stormy, "--repeats", "2", "--workers", "1"], 5, rng, (2.5, 7.0))
-    hits += _storm(tmp_path, ["evaluate", suite, "--out", tmp_path / "stormy-eval"], 4, rng, (3.0, 12.0))
+    hits += _storm(tmp_path, ["evaluate", suite, "--out-dir", tmp_path / "stormy-eval"], 4, rng, (3.0, 12.0))
     assert hits >= 10, hits
     for step in ("rollout", "intervene"):
         a, b = arrays(calm), arrays(stormy)

@@ -71,7 +71,7 @@ def test_a_booby_trapped_zip_is_refused_everywhere_without_the_trap_firing(tmp_p
         "rollout": ["rollout", "--env", "metadrive-like", "--policy", evil, "--episodes", "1", "--steps", "5", "--store", tmp_path / "s"],
         "play": ["play", "--policy", evil, "--env", "metadrive-like", "--commands", commands, "--script", script, "--steps", "5",
                  "--record", tmp_path / "r.json"],
-        "evaluate": ["evaluate", suite, "--out", tmp_path / "eval"],
+        "evaluate": ["evaluate", suite, "--out-dir", tmp_path / "eval"],
     }
     for name, args in runs.items():
         proc = cli(*args)

@@ -220,8 +220,8 @@ def test_the_browser_check_sees_console_errors(tmp_path):
 
 def test_report_cli_writes_the_file_and_refuses_a_missing_store(drive, tmp_path):
     out = tmp_path / "sub" / "r.html"
-    proc = cli("report", drive.path, "--out", out, "--top", 1, check=True)
+    proc = cli("report", "--store", drive.path, "--out", out, "--top", 1, check=True)
     assert out.exists() and out.read_text().count("<tr data-rank=") == len(drive.group("rollout").attrs["neuron_names"])
     assert "wrote" in proc.stdout
-    proc = cli("report", tmp_path / "nothing", "--out", tmp_path / "x.html")
+    proc = cli("report", "--store", tmp_path / "nothing", "--out", tmp_path / "x.html")
     assert proc.returncode == 1 and proc.stderr.startswith("error: no store at") and "Traceback" not in proc.stderr

@@ -11,6 +11,7 @@ import os
 import sys
 import warnings
 from contextlib import contextmanager
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -23,15 +24,48 @@ from rich.table import Table
 from xneuron_cli.errors import XNeuronError
 
 app = typer.Typer(
-    add_completion=False,
+    add_completion=True,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
     help="Interpret, locate and edit the neurons of a trained RL policy (the X-neuron method).",
 )
+
+
+def _version(value: bool) -> None:
+    if value:
+        from xneuron_cli import __version__
+
+        out.print(f"xneuron {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[Optional[bool], typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = None,
+) -> None:
+    """Interpret, locate and edit the neurons of a trained RL policy (the X-neuron method)."""
 out = Console()
 err = Console(stderr=True)
 
-StoreOpt = Annotated[Path, typer.Option("--store", help="Run store (a zarr directory).")]
+class Normalize(str, Enum):
+    none = "none"
+    std = "std"
+
+
+class Estimator(str, Enum):
+    paper = "paper"
+    projected = "projected"
+
+
+class Algo(str, Enum):
+    ppo = "ppo"
+    sac = "sac"
+
+
+#: Where the steps read and write when no --store is given: each finds the one the step before it wrote.
+DEFAULT_STORE = Path("xneuron.zarr")
+StoreOpt = Annotated[Path, typer.Option("--store", help="Run store (a zarr directory); default ./xneuron.zarr.")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace this step (and the steps after it) if its config differs.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON for scripts.")]
 WorkersOpt = Annotated[
@@ -44,7 +78,7 @@ TlsCaOpt = Annotated[Optional[Path], typer.Option("--tls-ca-file", help="With a 
 TlsCertOpt = Annotated[Optional[Path], typer.Option("--tls-cert", help="With a tls:// scheduler: this client's certificate (PEM).")]
 TlsKeyOpt = Annotated[Optional[Path], typer.Option("--tls-key", help="With a tls:// scheduler: this client's private key (PEM).")]
 PlotDirOpt = Annotated[
-    Optional[Path], typer.Option("--plot", help="Write radar charts of the top neurons and a heat map (PNG) into DIR.")
+    Optional[Path], typer.Option("--plot-dir", help="Write radar charts of the top neurons and a heat map (PNG) into DIR.")
 ]
 VideoOpt = Annotated[
     Optional[Path],
@@ -125,8 +159,10 @@ def _print_json(value) -> None:
 @app.command()
 def rollout(
     env: Annotated[str, typer.Option(help="metadrive-like or gym:<ID>, e.g. gym:Walker2d-v5.")],
-    policy: Annotated[str, typer.Option(help="Bundled name, SB3 .zip, TorchScript .pt or RLlib actor .npz.")],
-    store: StoreOpt,
+    store: StoreOpt = DEFAULT_STORE,
+    policy: Annotated[
+        Optional[str], typer.Option(help="Bundled name, SB3 .zip, TorchScript .pt or RLlib actor .npz (default: the env's bundled policy).")
+    ] = None,
     episodes: Annotated[int, typer.Option(help="S: episodes to record.")] = 4,
     steps: Annotated[int, typer.Option(help="T: steps per episode.")] = 200,
     seed: Annotated[int, typer.Option(help="Seed of the episodes.")] = 0,
@@ -140,14 +176,17 @@ def rollout(
     tls_ca_file: TlsCaOpt = None,
     tls_cert: TlsCertOpt = None,
     tls_key: TlsKeyOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Record neuron activations and kinematic attributes over S episodes of T steps."""
     _trust(trust_policy_code)
     from xneuron_cli.config import parse_env_kwargs
     from xneuron_cli.parallel import default_workers
+    from xneuron_cli.policies import default_policy
     from xneuron_cli.rollout import rollout as run
 
     kwargs = parse_env_kwargs(env_kwargs)
+    policy = policy or default_policy(env)
     st = _store(store, create=True)
     with bar("rollout (episodes)", episodes, unit="episodes") as progress:
         status = run(
@@ -155,30 +194,38 @@ def rollout(
             workers or default_workers(env), scheduler, on_start=progress.start, activation=activation,
             tls=_tls(tls_ca_file, tls_cert, tls_key),
         )  # fmt: skip
-    _notes(st)
     group = st.group("rollout")
     lengths = group["length"][:]
+    wrote = None
+    if video is not None:
+        from xneuron_cli.video import rollout_video
+
+        wrote = str(rollout_video(st, video))
+    if as_json:
+        _print_json({"status": status, "store": str(store), "env": env, "policy": group.attrs["policy"], "episodes": len(lengths),
+                     "lengths": lengths.tolist(), "neurons": len(group.attrs["neuron_names"]),
+                     "attributes": group.attrs["attribute_names"], "notes": st.notes, "video": wrote})  # fmt: skip
+        return
+    _notes(st)
     _status("rollout", status, store)
     out.print(
         f"{env}: {len(lengths)} episodes, {int(lengths.min())}-{int(lengths.max())} steps, "
         f"{len(group.attrs['neuron_names'])} neurons, {len(group.attrs['attribute_names'])} attributes"
     )
-    if video is not None:
-        from xneuron_cli.video import rollout_video
-
-        out.print(f"wrote {rollout_video(st, video)} (episode 0)", highlight=False)
+    if wrote:
+        out.print(f"wrote {wrote} (episode 0)", highlight=False)
 
 
 @app.command()
 def intervene(
-    store: StoreOpt,
+    store: StoreOpt = DEFAULT_STORE,
     window: Annotated[int, typer.Option(help="w: steps after t0 summed into the effect.")] = 1,
     repeats: Annotated[int, typer.Option(help="R: moments t0 per episode.")] = 4,
     magnitude: Annotated[Optional[float], typer.Option(help="Intervention i (default: 10 x mean |activation|).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the moments t0.")] = 0,
     normalize: Annotated[
-        str, typer.Option(help="Attribute units for Eq. 1: none (raw) or std (each attribute's rollout std).")
-    ] = "none",
+        Normalize, typer.Option(help="Attribute units for Eq. 1: none (raw) or std (each attribute's rollout std).")
+    ] = Normalize.none,
     force: ForceOpt = False,
     policy: PolicyOverride = None,
     workers: WorkersOpt = None,
@@ -187,6 +234,7 @@ def intervene(
     tls_ca_file: TlsCaOpt = None,
     tls_cert: TlsCertOpt = None,
     tls_key: TlsKeyOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Perturb each neuron for one step at random moments and record how the attributes deviate."""
     _trust(trust_policy_code)
@@ -197,17 +245,22 @@ def intervene(
     with bar("intervene (episode-moments)", unit="episode-moments") as progress:
         status = run(
             st, magnitude, window, repeats, seed, force, policy, progress, progress.start,
-            workers or default_workers(st.group("rollout").attrs["config"]["env"]), scheduler, normalize,
+            workers or default_workers(st.group("rollout").attrs["config"]["env"]), scheduler, normalize.value,
             tls=_tls(tls_ca_file, tls_cert, tls_key),
         )  # fmt: skip
+    group = st.group("intervene")
+    if as_json:
+        _print_json({"status": status, "store": str(store), "magnitude": group.attrs["magnitude"], "window": window, "repeats": repeats,
+                     "episodes_used": group.attrs["episodes_used"], "notes": st.notes})  # fmt: skip
+        return
     _notes(st)
     _status("intervene", status, store)
-    out.print(f"intervention i = {st.group('intervene').attrs['magnitude']:.4g}, window w = {window}, repeats R = {repeats}")
+    out.print(f"intervention i = {group.attrs['magnitude']:.4g}, window w = {window}, repeats R = {repeats}")
 
 
 @app.command()
 def interpret(
-    store: StoreOpt,
+    store: StoreOpt = DEFAULT_STORE,
     top: Annotated[int, typer.Option(help="Rows to show.")] = 10,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -239,8 +292,8 @@ def interpret(
 
 @app.command()
 def locate(
-    store: StoreOpt,
-    target: Annotated[Path, typer.Option(help="Target YAML: name, optional env, delta per attribute.")],
+    target: Annotated[Path, typer.Option(help="Target YAML (name, optional env, delta per attribute), or a bundled target's name (turn_left).")],
+    store: StoreOpt = DEFAULT_STORE,
     alpha: Annotated[Optional[float], typer.Option(help="Minimum Impact Factor (default: 0.02 x max I_n).")] = None,
     beta: Annotated[float, typer.Option(help="Minimum Preference Factor.")] = 0.1,
     top: Annotated[int, typer.Option(help="Candidates to show.")] = 10,
@@ -273,8 +326,8 @@ def locate(
 
 @app.command()
 def edit(
-    store: StoreOpt,
-    target: Annotated[Optional[Path], typer.Option(help="Target YAML; the X-neuron comes from `locate`.")] = None,
+    store: StoreOpt = DEFAULT_STORE,
+    target: Annotated[Optional[Path], typer.Option(help="Target YAML or a bundled target's name; the X-neuron comes from `locate`.")] = None,
     neuron: Annotated[Optional[str], typer.Option(help="Edit this neuron (L:i) instead of the located one.")] = None,
     value: Annotated[Optional[float], typer.Option(help="Apply this edit value as is (no search).")] = None,
     start: Annotated[Optional[int], typer.Option(help="Step the edit starts at (default: T/4).")] = None,
@@ -286,7 +339,7 @@ def edit(
     allow_flip: Annotated[bool, typer.Option("--allow-flip", help="Also search the sign opposite to the located one.")] = False,
     candidates: Annotated[int, typer.Option(help="Located candidates to try down the ranking until one reaches the target.", min=1)] = 3,
     heldout: Annotated[int, typer.Option(help="Fresh episodes (not used to tune) the value is judged on.", min=0)] = 4,
-    estimator: Annotated[str, typer.Option(help="Estimate put in the grid: paper (i|Δ|/I_n) or projected (i|Δ|²/<I_n,Δ>).")] = "paper",
+    estimator: Annotated[Estimator, typer.Option(help="Estimate put in the grid: paper (i|Δ|/I_n) or projected (i|Δ|²/<I_n,Δ>).")] = Estimator.paper,
     force: ForceOpt = False,
     policy: PolicyOverride = None,
     as_json: JsonOpt = False,
@@ -306,7 +359,7 @@ def edit(
     with bar("edit (search rounds)", max_iterations if value is None else 1) as progress:
         result, status = run(
             _store(store), goal, neuron, value, start, held, episodes, max_iterations, tolerance, force, policy, progress,
-            bound, allow_flip, candidates, heldout, estimator,
+            bound, allow_flip, candidates, heldout, estimator.value,
         )  # fmt: skip
     _edit_outputs(_store(store), result, plot, video, policy)
     if as_json:
@@ -365,7 +418,7 @@ def _edit_outputs(st, result: dict, plot: Path | None, video: Path | None, polic
 
 @app.command()
 def report(
-    store: Annotated[Path, typer.Argument(help="Run store (a zarr directory).")],
+    store: StoreOpt = DEFAULT_STORE,
     out_file: Annotated[Path, typer.Option("--out", help="The HTML file to write.")] = Path("report.html"),
     top: Annotated[int, typer.Option(help="Radar charts of this many neurons by Impact Factor.")] = 8,
 ) -> None:
@@ -378,7 +431,7 @@ def report(
 
 @app.command()
 def dissect(
-    store: StoreOpt,
+    store: StoreOpt = DEFAULT_STORE,
     window: Annotated[int, typer.Option(help="STFT window (steps).", min=4)] = 32,
     faithful: Annotated[bool, typer.Option("--faithful", help="As metadriverse/policydissect computes it (docs/method.md).")] = False,
     force: ForceOpt = False,
@@ -404,7 +457,7 @@ def dissect(
 @app.command()
 def evaluate(
     suites: Annotated[list[Path], typer.Argument(help="Suite files, e.g. examples/evaluate/metadrive-like.yaml.")],
-    out_dir: Annotated[Path, typer.Option("--out", help="Directory: one subdirectory per suite (stores, results, plots).")],
+    out_dir: Annotated[Path, typer.Option("--out-dir", help="Directory: one subdirectory per suite (stores, results, plots).")],
     markdown: Annotated[
         Optional[Path], typer.Option("--markdown", help="Also write every suite's tables into FILE (plots into img/results beside it).")
     ] = None,
@@ -527,7 +580,7 @@ def policies(
 @app.command()
 def train(
     env: Annotated[str, typer.Option(help="gymnasium MuJoCo env with a Box action, e.g. gym:HalfCheetah-v5.")],
-    algo: Annotated[str, typer.Option(help="ppo or sac (stable-baselines3).")],
+    algo: Annotated[Algo, typer.Option(help="ppo or sac (stable-baselines3).")],
     steps: Annotated[int, typer.Option(help="Environment steps to train for.")],
     out_file: Annotated[Path, typer.Option("--out", help="Where to write the best policy (.zip, loads with --policy FILE).")],
     seed: Annotated[int, typer.Option(help="Seed: the same seed and settings give the same weights.")] = 0,
@@ -537,6 +590,7 @@ def train(
     checkpoints: Annotated[Optional[Path], typer.Option(help="Full last model + replay buffer (default <out>.checkpoints).")] = None,
     resume: Annotated[Optional[Path], typer.Option(help="Continue from the checkpoints dir of an earlier run.")] = None,
     checkpoint_every: Annotated[int, typer.Option(help="Save the full checkpoint every N steps (0: only at the end).")] = 50_000,
+    as_json: JsonOpt = False,
 ) -> None:
     """Train a locomotion policy (2x256 tanh MLP) with stable-baselines3; keep the best one by evaluation return."""
     from xneuron_cli.config import parse_env_kwargs
@@ -552,11 +606,14 @@ def train(
         )
 
     command = "xneuron train " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""
-    with bar(f"train {algo} on {env} (steps)", steps) as progress:
-        report = run(env, algo, steps, out_file, seed, parse_env_kwargs(env_kwargs), eval_every, eval_episodes,
+    with bar(f"train {algo.value} on {env} (steps)", steps) as progress:
+        report = run(env, algo.value, steps, out_file, seed, parse_env_kwargs(env_kwargs), eval_every, eval_episodes,
                      checkpoints, resume, on_step=progress, on_eval=line, command=command,
                      checkpoint_every=checkpoint_every)  # fmt: skip
     best = report["best"]
+    if as_json:
+        _print_json(report)
+        return
     out.print(
         f"train: done, best policy (return {best['mean_return']:.1f} at {best['steps']} steps) written to "
         f"{out_file.with_suffix('.zip')}; {report['steps_per_second']:.0f} steps/s; full checkpoint in {report['checkpoints']}"
@@ -570,8 +627,8 @@ def _split(values: list[str] | None) -> list[str]:
 
 @app.command()
 def commands(
-    store: StoreOpt,
     out_file: Annotated[Path, typer.Option("--out", help="The commands YAML to write.")],
+    store: StoreOpt = DEFAULT_STORE,
     from_edits: Annotated[
         Optional[list[str]], typer.Option("--from-edits", help="Edits of the store to make commands of (edit/<NAME>).")
     ] = None,
@@ -579,6 +636,7 @@ def commands(
     keys: Annotated[
         Optional[list[str]], typer.Option("--keys", help="NAME=KEY (pygame key names), e.g. --keys jump=j,flip=f.")
     ] = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Write a commands file for `xneuron play` from the located and fine-tuned edits in a store."""
     from xneuron_cli.control import commands_from_store, save_commands
@@ -591,6 +649,9 @@ def commands(
         pairs[name] = key
     made = commands_from_store(_store(store), _split(from_edits) + _split(names), pairs)
     save_commands(made, out_file)
+    if as_json:
+        _print_json({"out": str(out_file), **made.model_dump(exclude_none=True)})
+        return
     out.print(f"commands: wrote {len(made.commands)} to {out_file}")
     for name, c in made.commands.items():
         edits = ", ".join(f"{e.neuron} {'+=' if e.mode == 'add' else '='} {e.value:.4g}" for e in c.edits)
@@ -610,6 +671,7 @@ def play(
     fps: Annotated[Optional[float], typer.Option(help="Window steps per second (default: real time; 0: as fast as possible).", min=0)] = None,
     video: Annotated[Optional[Path], typer.Option("--video", help="With --script: also write the play as FILE.mp4.")] = None,
     trust_policy_code: TrustOpt = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """Drive the policy with commands: keys in a live window, or a timed --script headless."""
     _trust(trust_policy_code)
@@ -629,6 +691,9 @@ def play(
 
         out.print(f"wrote {play_video(rec, traces_path, video)}", highlight=False)
     played = sum(e["steps"] for e in rec["episodes"])
+    if as_json:
+        _print_json({"record": str(rec_path), "traces": str(traces_path), "steps": played, **rec})
+        return
     out.print(
         f"play: {played} steps in {len(rec['episodes'])} episode(s), {rec['human_involvement']} commands given; "
         f"record {rec_path}, traces {traces_path}"
@@ -665,8 +730,14 @@ def _damage_message() -> str:
 
 
 def main() -> None:
-    """Console entry point: one-line errors, no tracebacks, non-zero exit."""
-    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    """Console entry point: one-line errors, no tracebacks, non-zero exit.
+
+    The command (not the library) sets what a headless machine needs where it is unset: MuJoCo renders with
+    OSMesa off-screen (``apt-get install libosmesa6``; MUJOCO_GL=egl or glfw to use another), pygame with
+    SDL's dummy driver when there is no display."""
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     warnings.showwarning = _show_warning
     try:

@@ -211,9 +211,24 @@ def read_model(path: Path, model: type[ModelT], what: str, hint: str, shape: str
         raise XNeuronError(f"{path}: {exc}") from None
 
 
+#: The example targets that ship with the package (``examples/targets`` in a clone links here).
+TARGETS = Path(__file__).with_name("targets")
+
+
+def bundled_targets() -> list[str]:
+    return sorted(p.stem for p in TARGETS.glob("*.yaml"))
+
+
 def load_target(path: str | Path) -> Target:
-    """Read and validate a target YAML file, with one-line errors for every way it can be wrong."""
-    return read_model(Path(path), Target, "target file", "see examples/targets/ for the format", "with name and delta; see examples/targets/")
+    """Read and validate a target YAML file, with one-line errors for every way it can be wrong.
+
+    A name that is not a file (``turn_left`` or ``turn_left.yaml``) is a bundled example target, if one has it.
+    """
+    path = Path(path)
+    if not path.is_file() and path.parent == Path(".") and (TARGETS / f"{path.name.removesuffix('.yaml')}.yaml").is_file():
+        path = TARGETS / f"{path.name.removesuffix('.yaml')}.yaml"
+    hint = f"see examples/targets/ for the format, or name a bundled target ({', '.join(bundled_targets())})"
+    return read_model(path, Target, "target file", hint, "with name and delta; see examples/targets/")
 
 
 def parse_env_kwargs(text: str | None) -> dict[str, Any]:

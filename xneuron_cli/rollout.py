@@ -13,7 +13,8 @@ import numpy as np
 from xneuron_cli.config import RolloutConfig, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.policies import Policy
-from xneuron_cli.parallel import check_scheduler, open_cached, run_units
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.parallel import check_scheduler, keep_opened, open_cached, run_units
 from xneuron_cli.session import Progress, open_pair
 from xneuron_cli.store import Store
 
@@ -54,7 +55,7 @@ def run_episode(env: Env, policy: Policy, seed: int, steps: int) -> dict[str, np
 def rollout(
     store: Store,
     env: str,
-    policy: str,
+    policy: str | Policy,
     episodes: int,
     steps: int,
     seed: int = 0,
@@ -74,6 +75,11 @@ def rollout(
     """
     check_scheduler(scheduler, tls)
     sim, pol = open_pair(env, env_kwargs or {}, policy, activation)
+    if isinstance(policy, Policy):  # an in-memory policy: its units run here, on a pair this process keeps
+        if workers > 1 or scheduler:
+            sim.close()
+            raise XNeuronError("an in-memory policy runs in this process only; use workers=1 and no scheduler, or save it to a file")
+        keep_opened(env, env_kwargs or {}, pol, open_pair(env, env_kwargs or {}, pol))
     config = validated(
         RolloutConfig, env=env, env_kwargs=env_kwargs or {}, policy_fingerprint=pol.fingerprint,
         episodes=episodes, steps=steps, seed=seed,

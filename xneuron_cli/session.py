@@ -16,17 +16,21 @@ from xneuron_cli.store import Store
 Progress = Callable[[int], None]
 
 
-def open_pair(env_spec: str, env_kwargs: dict, policy_spec: str, activation: str | None = None) -> tuple[Env, Policy]:
-    """Make the env and load the policy; refuse a policy whose input size does not match the env.
+def open_pair(env_spec: str, env_kwargs: dict, policy_spec: str | Policy, activation: str | None = None) -> tuple[Env, Policy]:
+    """Make the env and load the policy (or take an in-memory :class:`Policy`); refuse a policy whose input size
+    does not match the env.
 
     ``activation`` names the hidden activation of an SB3 zip that does not say it in plain text.
     """
     env = make_env(env_spec, env_kwargs)
-    try:
-        policy = load_policy(policy_spec, env.action_low, env.action_high, activation=activation)
-    except BaseException:
-        env.close()
-        raise
+    if isinstance(policy_spec, Policy):
+        policy = policy_spec
+    else:
+        try:
+            policy = load_policy(policy_spec, env.action_low, env.action_high, activation=activation)
+        except BaseException:
+            env.close()
+            raise
     if policy.obs_size != env.observation_size:
         env.close()
         raise XNeuronError(
@@ -36,11 +40,14 @@ def open_pair(env_spec: str, env_kwargs: dict, policy_spec: str, activation: str
     return env, policy
 
 
-def open_from_store(store: Store, policy_spec: str | None = None) -> tuple[Env, Policy]:
-    """The env and policy of the store's rollout; ``policy_spec`` overrides a moved policy file (same weights)."""
+def open_from_store(store: Store, policy_spec: str | Policy | None = None) -> tuple[Env, Policy]:
+    """The env and policy of the store's rollout; ``policy_spec`` overrides a moved policy file (same weights), or
+    is the in-memory :class:`Policy` the rollout was made with."""
     rollout = store.group("rollout")
     config = rollout.attrs["config"]
     recorded = rollout.attrs["policy"]
+    if policy_spec is None and recorded.startswith("<in-memory"):
+        raise XNeuronError(f"{store.path} was made with an in-memory policy; pass it again (policy=...)")
     if policy_spec is None and recorded not in BUNDLED and not Path(recorded).exists():
         raise XNeuronError(f"the policy {store.path} was made with, {recorded}, is gone; pass --policy with that file (same weights)")
     env, policy = open_pair(config["env"], config["env_kwargs"], policy_spec or recorded, rollout.attrs.get("policy_activation"))

@@ -23,27 +23,15 @@ KNOWN: dict[str, dict[str, Any]] = {
 }
 
 
-#: gymnasium id of the body-frame walk-forward Ant (``envs/ant_bodyframe.py``).
-ANT_BODYFRAME = "xneuron/AntBodyFrame-v0"
-
-
-def register_envs() -> None:
-    """Register xneuron's own gymnasium envs (``xneuron/AntBodyFrame-v0``), so ``gym:`` specs and
-    ``gymnasium.make`` find them; registering is cheap (the env module is imported on first make)."""
-    import gymnasium as gym
-
-    if ANT_BODYFRAME not in gym.registry:
-        gym.register(ANT_BODYFRAME, entry_point="xneuron_cli.envs.ant_bodyframe:AntBodyFrameEnv", max_episode_steps=1000)
-
-
-register_envs()
+from xneuron_cli.envs.registration import ANT_BODYFRAME, METADRIVE_LIKE, register_envs  # noqa: E402,F401
 
 
 def make_env(spec: str, kwargs: dict[str, Any] | None = None) -> Env:
     """Build the env named by ``spec``: ``metadrive-like`` or ``gym:<ID>`` (any gymnasium id)."""
     kwargs = dict(kwargs or {})
-    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     if spec == "metadrive-like":
+        if kwargs.get("render_mode") and not os.environ.get("DISPLAY"):  # headless: pygame needs SDL's dummy driver
+            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
         from xneuron_cli.envs.driving import make_env as make_driving
         from xneuron_cli.envs.driving_adapter import DrivingEnv
 

@@ -39,6 +39,15 @@ BUNDLED: dict[str, tuple[str, str, str]] = {
 }
 
 
+def default_policy(env: str) -> str:
+    """The bundled policy of ``env`` (for ``xneuron rollout --env ENV`` without ``--policy``), or a one-line error."""
+    names = [name for name, (_, spec, _) in BUNDLED.items() if spec == env]
+    if not names:
+        have = ", ".join(f"{spec} ({name})" for name, (_, spec, _) in BUNDLED.items())
+        raise XNeuronError(f"{env} has no bundled policy; pass --policy FILE (bundled: {have})")
+    return names[0]
+
+
 def resolve(spec: str) -> Path:
     """The file behind a bundled name or a path."""
     if spec in BUNDLED:

@@ -10,6 +10,7 @@ import hashlib
 import os
 import threading
 from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -51,9 +52,10 @@ class Policy:
         fingerprint: str,
         linears: tuple[nn.Module, ...] | list[nn.Module] = (),
     ) -> None:
-        # xneuron's forwards are batch-1 MLP calls: intra-op threads cost far more than they give (measured
-        # 4.1 ms vs 0.12 ms per call on 2 busy cores). XNEURON_TORCH_THREADS overrides.
-        torch.set_num_threads(int(os.environ.get("XNEURON_TORCH_THREADS", "1")))
+        # xneuron's forwards are small MLP calls: intra-op threads cost far more than they give (measured
+        # 4.1 ms vs 0.12 ms per call on 2 busy cores), so each forward runs on XNEURON_TORCH_THREADS (1)
+        # threads, and the process's own setting is restored after it (0.3 us).
+        self._threads = int(os.environ.get("XNEURON_TORCH_THREADS", "1"))
         self._forward = forward
         self._postprocess = postprocess
         self.obs_size, self.act_size = obs_size, act_size
@@ -68,7 +70,7 @@ class Policy:
             module.register_forward_hook(self._make_hook(layer))
         for module in linears:
             self._row_by_row(module)
-        with torch.inference_mode():
+        with torch.inference_mode(), self._torch_threads():
             self._forward(torch.zeros(1, obs_size))
         sizes = [int(h.shape[-1]) for h in self._captured]  # type: ignore[union-attr]
         starts = np.cumsum([0, *sizes])
@@ -76,6 +78,18 @@ class Policy:
         self.layer_sizes = sizes
         self.neuron_names = neuron_names(sizes)
         self.n_neurons = int(starts[-1])
+
+    @contextmanager
+    def _torch_threads(self):
+        """torch's intra-op threads set to ours for one forward, then back to what the process had."""
+        previous = torch.get_num_threads()
+        if previous != self._threads:
+            torch.set_num_threads(self._threads)
+        try:
+            yield
+        finally:
+            if previous != self._threads:
+                torch.set_num_threads(previous)
 
     def _make_hook(self, layer: int) -> Callable:
         def hook(module: nn.Module, inputs: tuple, output: torch.Tensor) -> torch.Tensor:
@@ -137,7 +151,7 @@ class Policy:
             self._offset, self._overwrite = as_rows(offset), as_rows(overwrite)
             self._by_row = by_row
             try:
-                with torch.inference_mode():
+                with torch.inference_mode(), self._torch_threads():
                     raw = self._forward(x)
             finally:
                 self._offset = self._overwrite = None
@@ -145,6 +159,42 @@ class Policy:
             acts = torch.cat(self._captured, dim=1).numpy()  # type: ignore[arg-type]
         actions = self._postprocess(raw.numpy().astype(np.float32))
         return (actions[0], acts[0]) if single else (actions, acts)
+
+    @classmethod
+    def from_module(cls, module: nn.Module, action_low, action_high, obs_size: int | None = None, squashed: bool = False) -> Policy:
+        """Wrap an in-memory torch MLP (Linear and activation layers, e.g. an ``nn.Sequential``) with the same named
+        hooks: ``module(obs)`` is the raw action, clipped to the bounds (``squashed``: a tanh output, mapped onto them).
+
+        Its weights' sha256 is the fingerprint, so stores made with it refuse other weights, as for files.
+        """
+        layers = [m for m in module.modules() if isinstance(m, (nn.Linear, *ACTIVATION_TYPES))]
+        linears = [m for m in layers if isinstance(m, nn.Linear)]
+        if not linears:
+            from xneuron_cli.errors import XNeuronError
+
+            raise XNeuronError(f"{type(module).__name__} has no Linear layer; xneuron hooks MLP actors")
+        low, high = np.asarray(action_low, np.float32), np.asarray(action_high, np.float32)
+        post = squash_to_bounds(low, high) if squashed else clip_to_bounds(low, high)
+        digest = hashlib.sha256(b"".join(t.detach().cpu().numpy().tobytes() for t in module.state_dict().values())).hexdigest()
+        module.eval()
+        return cls(hidden_activations(layers), module, post, obs_size or linears[0].in_features, linears[-1].out_features,
+                   f"module:{type(module).__name__}", f"<in-memory {type(module).__name__}>", digest, linears)  # fmt: skip
+
+    @classmethod
+    def from_sb3(cls, model) -> Policy:
+        """Wrap an in-memory stable-baselines3 model (PPO, A2C, SAC, TD3 with an MLP actor), deterministic action,
+        as ``load_policy`` wraps a saved one."""
+        from xneuron_cli.policies.loaders import _linears, _sb3_actor_modules
+
+        sb3 = model.policy
+        sb3.set_training_mode(False)
+        modules = _sb3_actor_modules(sb3, Path(f"<in-memory {type(model).__name__}>"))
+        space = model.action_space
+        post = squash_to_bounds(space.low, space.high) if sb3.squash_output else clip_to_bounds(space.low, space.high)
+        digest = hashlib.sha256(b"".join(t.detach().cpu().numpy().tobytes() for t in sb3.state_dict().values())).hexdigest()
+        return cls(hidden_activations(modules), lambda x: sb3._predict(x, deterministic=True), post,
+                   int(np.prod(model.observation_space.shape)), int(space.shape[0]), f"sb3:{type(sb3).__name__}",
+                   f"<in-memory {type(model).__name__}>", digest, _linears(modules))  # fmt: skip
 
     def describe(self) -> dict:
         """What the store records about the policy."""
