@@ -4,16 +4,21 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO   := runs/demo
+# torch's CPU wheels: PyTorch's own index where it is reached; pip's other sources (PyPI, local wheels) are
+# still searched, so a machine that reaches only PyPI and has the CPU wheel on disk takes that one.
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 export SDL_VIDEODRIVER ?= dummy
 
 .PHONY: install test demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	# torch first, pinned: the CPU build (a plain `torch` would pull a multi-GB CUDA build)
-	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev,box2d]'
+	# torch first, pinned to the CPU build (a plain `torch` from PyPI is a multi-GB CUDA build): from TORCH_INDEX,
+	# falling back at once to the default sources where that index cannot be reached
+	$(BIN)/pip install --quiet --timeout 10 --retries 0 --index-url $(TORCH_INDEX) torch==2.13.0 || $(BIN)/pip install --quiet torch==2.13.0
+	# everything else at the versions the tests last passed with (requirements.lock, from `pip freeze`)
+	$(BIN)/pip install --quiet -c requirements.lock -e '.[dev,box2d]'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -137,7 +137,8 @@ def test_a_store_holds_no_code(tmp_path):
     root = zarr.open_group(str(store), mode="r")
     arrays = [a for _, a in root.arrays()] + [a for _, g in root.groups() for a in _all_arrays(g)]
     assert len(arrays) > 20
-    assert all(a.dtype.kind in "biuf" for a in arrays), {a.path: str(a.dtype) for a in arrays if a.dtype.kind not in "biuf"}
+    # numbers, booleans, and the coordinates' labels as variable-length UTF-8 text (numpy's StringDType, kind T)
+    assert all(a.dtype.kind in "biufT" for a in arrays), {a.path: str(a.dtype) for a in arrays if a.dtype.kind not in "biufT"}
 
 
 def _all_arrays(group):

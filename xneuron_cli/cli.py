@@ -736,6 +736,7 @@ def main() -> None:
     OSMesa off-screen (``apt-get install libosmesa6``; MUJOCO_GL=egl or glfw to use another), pygame with
     SDL's dummy driver when there is no display."""
     os.environ.setdefault("MUJOCO_GL", "osmesa")
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # no pygame banner on stdout (--json stays parseable)
     if not os.environ.get("DISPLAY"):
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     warnings.filterwarnings("ignore", category=DeprecationWarning)

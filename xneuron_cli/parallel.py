@@ -138,7 +138,10 @@ def security(scheduler: str, tls: dict[str, str] | None, warn: bool = True) -> A
         for k, v in tls.items():
             if not os.path.isfile(v):
                 raise XNeuronError(f"--tls-{k.replace('_', '-')} {v} does not exist; pass the PEM file")
-        from distributed.security import Security
+        try:
+            from distributed.security import Security
+        except ImportError:
+            raise XNeuronError("--scheduler needs the `distributed` package; pip install 'xneuron_cli[dask]'") from None
 
         return Security(tls_ca_file=tls["ca_file"], tls_client_cert=tls["cert"], tls_client_key=tls["key"], require_encryption=True)
     if tls:
@@ -167,7 +170,7 @@ def _on_dask(fn: Callable, store_path: str, units: list, scheduler: str, tls: di
         from distributed import Client
         from distributed import as_completed as dask_completed
     except ImportError:
-        raise XNeuronError("--scheduler needs the `distributed` package; pip install distributed") from None
+        raise XNeuronError("--scheduler needs the `distributed` package; pip install 'xneuron_cli[dask]'") from None
     secure = security(scheduler, tls, warn=False)  # checked (and warned of) before any work: check_scheduler
     try:
         client = Client(scheduler, timeout="10s", security=secure) if secure else Client(scheduler, timeout="10s")

@@ -30,7 +30,6 @@ from xneuron_cli.rollout import episode_seed
 from xneuron_cli.session import open_pair
 
 RECORD_FORMAT = 1
-os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # highway-env imports pygame: no banner on stdout
 
 
 # ----------------------------------------------------------------------------------------------- scripts

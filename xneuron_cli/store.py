@@ -109,6 +109,53 @@ class DurableStore(LocalStore):
         durable_write(self.root / key, value.as_buffer_like())
 
 
+#: Every array's dimension names (zarr v3 ``dimension_names``), by step and array; ``*`` stands for a target or
+#: any name. The one place the layout's dimensions are written down (docs/store.md lists the same).
+DIMENSIONS = {
+    "rollout/observations": ("episode", "step", "observation"),
+    "rollout/actions": ("episode", "step", "action"),
+    "rollout/activations": ("episode", "step", "neuron"),
+    "rollout/attributes": ("episode", "step", "attribute"),
+    "rollout/rewards": ("episode", "step"),
+    "rollout/states": ("episode", "step", "state"),
+    "rollout/length": ("episode",),
+    "rollout/episode_seeds": ("episode",),
+    "rollout/done": ("episode",),
+    "intervene/delta": ("episode", "moment", "neuron", "attribute"),
+    "intervene/t0": ("episode", "moment"),
+    "intervene/done": ("episode", "moment"),
+    "interpret/effect": ("neuron", "attribute"),
+    "interpret/impact": ("neuron",),
+    "interpret/preference": ("neuron", "attribute"),
+    "interpret/preference_factor": ("neuron",),
+    "interpret/scale": ("attribute",),
+    "locate/*/ranking": ("rank",),
+    "locate/*/distance": ("neuron",),
+    "locate/*/sign": ("neuron",),
+    "dissect/distance": ("neuron", "attribute"),
+    "dissect/sign": ("neuron", "attribute"),
+    "dissect/dominant_bin": ("attribute",),
+    "edit/*/trace_edited": ("edit_episode", "edit_step", "attribute"),
+    "edit/*/trace_baseline": ("edit_episode", "edit_step", "attribute"),
+    "edit/*/context_edited": ("edit_episode", "context_step", "attribute"),
+    "edit/*/context_baseline": ("edit_episode", "context_step", "attribute"),
+    "course/paths_*": ("course_episode", "course_step", "xy"),
+}
+#: Coordinate arrays written beside the data in every group that has the dimension.
+COORDINATES = ("neuron", "layer", "attribute", "unit")
+
+
+def dimensions(path: str, ndim: int) -> tuple[str, ...]:
+    """The dimension names of the array at ``path`` (``step/.../name``) in the layout, else generic ones."""
+    parts = path.strip("/").split("/")
+    for pattern, dims in DIMENSIONS.items():
+        keys = pattern.split("/")
+        if len(keys) == len(parts) and all(k == p or k == "*" or (k.endswith("*") and p.startswith(k[:-1])) for k, p in zip(keys, parts)):
+            if len(dims) == ndim:
+                return dims
+    return tuple(f"{parts[-1]}_{k}" for k in range(ndim))
+
+
 #: New arrays: zarr's default compression, then a crc32c of every chunk (a damaged chunk fails to decode).
 CODECS = (ZstdCodec(level=0, checksum=False), Crc32cCodec())
 
@@ -153,7 +200,9 @@ class Store:
         if not fresh:
             self._repair_root()
         try:
-            self._root = zarr.open_group(store=DurableStore(self.path), mode="a", zarr_format=3)
+            # consolidated metadata is written for readers such as xarray (:meth:`complete`); xneuron reads the
+            # members themselves, which are always current
+            self._root = zarr.open_group(store=DurableStore(self.path), mode="a", zarr_format=3, use_consolidated=False)
         except (OSError, ValueError) as exc:
             raise XNeuronError(f"cannot open store {self.path}: {exc}") from None
         if fresh:
@@ -409,8 +458,21 @@ class Store:
         return "new"
 
     def complete(self, step: str, **attrs: Any) -> None:
-        """Mark ``step`` complete, after its last chunk is on disk."""
+        """Mark ``step`` complete, after its last chunk is on disk; then refresh the root's consolidated metadata
+        (every member's metadata in one document, which xarray reads in one go)."""
         self.root[step].attrs.update({**attrs, "complete": True, "finished": _now()})
+        self.consolidate()
+
+    def consolidate(self) -> None:
+        import warnings
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", zarr.errors.ZarrUserWarning)  # "not part of the v3 specification": xarray reads it
+                zarr.consolidate_metadata(DurableStore(self.path), zarr_format=3)
+        except (OSError, ValueError):  # a half-written member elsewhere: the next complete consolidates again
+            pass
+        self._root = None
 
     def remove(self, step: str) -> None:
         """Delete ``step`` and everything made from it."""
@@ -424,12 +486,37 @@ class Store:
                 fsync_path(folder.parent)
         self._root = None  # reopen: zarr caches what it has seen
 
-    @staticmethod
-    def array(group: zarr.Group, name: str, shape: tuple[int, ...], chunks: tuple[int, ...], dtype: str, fill: Any) -> zarr.Array:
-        """Create an array in a fresh step group, or reopen it when resuming."""
+    def array(self, group: zarr.Group, name: str, shape: tuple[int, ...], chunks: tuple[int, ...], dtype: str, fill: Any) -> zarr.Array:
+        """Create an array in a fresh step group (with its dimension names, and the coordinates of the
+        neuron and attribute dimensions it uses), or reopen it when resuming."""
         if name in group:
             return group[name]
-        return group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill, compressors=CODECS)
+        dims = dimensions(f"{group.path}/{name}", len(shape))
+        array = group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill, compressors=CODECS,
+                                   dimension_names=dims)  # fmt: skip
+        self._coordinates(group, dims)
+        return array
+
+    def _coordinates(self, group: zarr.Group, dims: tuple[str, ...]) -> None:
+        """``neuron`` (the L:i names) with ``layer``, and ``attribute`` with its ``unit``, as 1-D arrays beside the
+        data, so xarray opens each group with labelled coordinates (``ds.impact.sel(neuron="0:87")``)."""
+        if "rollout" not in self.root or group.path == "rollout" and "neuron_names" not in self.root["rollout"].attrs:
+            return
+        attrs = self.root["rollout"].attrs
+        values = {}
+        if "neuron" in dims and "neuron" not in group:
+            names = list(attrs["neuron_names"])
+            values["neuron"] = (np.array(names, dtype=np.dtypes.StringDType()), ("neuron",))
+            values["layer"] = (np.array([int(n.split(":")[0]) for n in names], np.int64), ("neuron",))
+        if "attribute" in dims and "attribute" not in group:
+            names, units = list(attrs["attribute_names"]), list(attrs["attribute_units"])
+            values["attribute"] = (np.array(names, dtype=np.dtypes.StringDType()), ("attribute",))
+            values["unit"] = (np.array(units, dtype=np.dtypes.StringDType()), ("attribute",))
+        for name, (data, dim) in values.items():
+            text = data.dtype.kind == "T"  # zarr's variable-length UTF-8 "string" (numpy's StringDType, not objects)
+            coord = group.create_array(name, shape=data.shape, chunks=data.shape, dtype=str if text else data.dtype, compressors=CODECS,
+                                       dimension_names=dim, fill_value="" if text else 0)  # fmt: skip
+            coord[...] = data
 
     def targets(self, step: str) -> list[str]:
         """Target names that have a ``locate`` or ``edit`` result."""
