@@ -262,7 +262,7 @@ def shared_control_plot(rows: list[dict], path: str | Path) -> Path:
 def course_plot(rows: list[dict], paths: list[np.ndarray], checkpoints, radius: float, path: str | Path) -> Path:
     """Table I from above: every episode's torso path, one panel per method, the checkpoints as circles
     (numbered), each path ending in a cross where the walker fell."""
-    fig, axes = plt.subplots(1, len(rows), figsize=(3.3 * len(rows), 3.4), squeeze=False, sharex=True, sharey=True)
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.3 * len(rows), 2.6), squeeze=False, sharex=True, sharey=True)
     for ax, row, runs in zip(axes[0], rows, paths):
         for e, xy in enumerate(runs):
             xy = xy[~np.isnan(xy).any(axis=1)]
@@ -274,7 +274,7 @@ def course_plot(rows: list[dict], paths: list[np.ndarray], checkpoints, radius: 
             ax.annotate(str(k + 1), (x, y), ha="center", va="center", fontsize=8, color="crimson")
         ax.plot(0, 0, "k^", ms=5)
         ax.set_title(f"{row['method']}\n{row['checkpoints']:.1f}/{row['checkpoints_total']} checkpoints, {row['success_rate']:.0%}", fontsize=8)
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("x (m)")
     axes[0][0].set_ylabel("y (m)")
     fig.tight_layout()

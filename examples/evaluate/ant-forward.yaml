@@ -6,6 +6,8 @@ policy: ant-forward
 rollout: {episodes: 6, steps: 200, seeds: [0, 1, 2]}
 repeats: 4
 behaviours:
+  - ../targets/turn_left_gentle.yaml
+  - ../targets/turn_right_gentle.yaml
   - ../targets/locomotion_turn_left.yaml
   - ../targets/locomotion_turn_right.yaml
   - ../targets/speed_up.yaml
@@ -30,9 +32,13 @@ methods:
 top: 10
 # tuned on 4 recorded episodes by the bounded search (at most 8 rounds), judged on 4 held-out ones
 edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 4}
-# Table I: a scripted commander steers the walker through a course with turns (xneuron_cli/shared_control.py).
+# Table I, as on ant-bodyframe (examples/evaluate/ant-bodyframe.yaml), for comparison: this walker sees its
+# absolute orientation and was rewarded for +x speed.
 course:
-  methods: [Policy Dissection, X-neuron w=1]
-  commands: {turn_left: locomotion_turn_left, turn_right: locomotion_turn_right}
+  methods: [X-neuron w=1, Policy Dissection]
+  commands: {turn_left: turn_left_gentle, turn_left_sharp: locomotion_turn_left, turn_right: turn_right_gentle,
+             turn_right_sharp: locomotion_turn_right, stop: stop}
+  tune: {start: 50, duration: end}
+  pid: {method: Policy Dissection}
   episodes: 10
   seed: 7
