@@ -49,7 +49,7 @@ reproduce-smoke: $(STAMP)
 
 # The precise-edits table: the edit search on every bundled and external policy (needs ../shared for the latter).
 precise-edits: $(STAMP)
-	$(BIN)/python -m xneuron_cli.precision examples/precision.yaml --out runs/precision --markdown docs/precise-edits.md
+	$(BIN)/python -m xneuron_cli.experiments.precision examples/precision.yaml --out runs/precision --markdown docs/precise-edits.md
 
 # Reproduces the bundled driving policy (docs/policies.md has the measured figures).
 train-driver: $(STAMP)
@@ -68,7 +68,7 @@ train-walker2d: $(STAMP)
 train-ant: $(STAMP)
 	$(TRAIN) --env gym:Ant-v5 --out xneuron_cli/policies/data/ant-forward.zip --checkpoints runs/checkpoints/ant
 
-# The body-frame walk-forward Ant (xneuron_cli/envs/ant_bodyframe.py): it cannot see which way it faces.
+# The body-frame walk-forward Ant (xneuron_cli/envs/mujoco/ant_bodyframe.py): it cannot see which way it faces.
 train-ant-bodyframe: $(STAMP)
 	$(TRAIN) --env gym:xneuron/AntBodyFrame-v0 --out xneuron_cli/policies/data/ant-bodyframe.zip --checkpoints runs/checkpoints/ant-bodyframe
 

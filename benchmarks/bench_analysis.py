@@ -21,12 +21,13 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from xneuron_cli.config import InterveneConfig, RolloutConfig, Target, validated
-from xneuron_cli.dissect import dissect
-from xneuron_cli.interpret import interpret, table
-from xneuron_cli.locate import locate
+from xneuron_cli.baselines.dissect import dissect
+from xneuron_cli.config import InterveneConfig, LocateConfig, RolloutConfig, Target, validated
+from xneuron_cli.method.interpret import interpret, table
+from xneuron_cli.method.locate import locate
+from xneuron_cli.method.rollout import _arrays
 from xneuron_cli.neurons import neuron_names
-from xneuron_cli.rollout import _arrays
+from xneuron_cli.sim.units import Runtime
 from xneuron_cli.store import Store
 
 ATTRIBUTES = ["vel_x", "vel_y", "vel_z", "ang_vel_x", "ang_vel_y", "ang_vel_z", "height", "roll", "pitch"] + [
@@ -40,8 +41,8 @@ def synthetic_store(path: Path, layers: list[int], episodes: int, steps: int, re
     n, m = sum(layers), len(ATTRIBUTES)
     store = Store(path)
     sizes = SimpleNamespace(attribute_names=ATTRIBUTES, observation_size=17, n_neurons=n, act_size=6)  # shapes only
-    config = validated(RolloutConfig, env="gym:Walker2d-v5", policy_fingerprint="synthetic", episodes=episodes, steps=steps)
-    group, _ = store.begin("rollout", config.model_dump())
+    config = validated(RolloutConfig, env="gym:Walker2d-v5", episodes=episodes, steps=steps)
+    group, _ = store.begin("rollout", config.stored("synthetic"))
     group.attrs.update({"env": "gym:Walker2d-v5", "attribute_names": ATTRIBUTES, "attribute_units": [""] * m,
                         "neuron_names": neuron_names(layers), "layer_sizes": layers, "policy": "synthetic"})  # fmt: skip
     arrays = _arrays(store, group, sizes, sizes, episodes, steps)
@@ -74,11 +75,11 @@ def bench(layers: list[int], episodes: int, steps: int, repeats: int) -> dict:
         target = Target(name="speed_up", delta={"vel_x": 1.0, "pitch": -0.1})
         result = {
             "neurons": sum(layers), "attributes": len(ATTRIBUTES), "S": episodes, "R": repeats, "T": steps,
-            "interpret_s": timed(lambda: interpret(store, force=True)),
+            "interpret_s": timed(lambda: interpret(store, Runtime(force=True))),
             "interpret_table_s": timed(lambda: table(store)),
-            "locate_s": timed(lambda: locate(store, target, force=True)),
-            "locate_set4_s": timed(lambda: locate(store, Target(name="set4", delta=target.delta), neurons=4, force=True)),
-            "dissect_s": timed(lambda: dissect(store, force=True)),
+            "locate_s": timed(lambda: locate(store, target, runtime=Runtime(force=True))),
+            "locate_set4_s": timed(lambda: locate(store, Target(name="set4", delta=target.delta), LocateConfig(neurons=4), Runtime(force=True))),
+            "dissect_s": timed(lambda: dissect(store, runtime=Runtime(force=True))),
         }  # fmt: skip
         result["interpret_plus_locate_s"] = result["interpret_s"] + result["interpret_table_s"] + result["locate_s"]
         result["load"] = ", ".join(f"{x:.2f}" for x in os.getloadavg())

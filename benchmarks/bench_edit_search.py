@@ -22,13 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
-from xneuron_cli.config import Target
-from xneuron_cli.edit import EditRunner, grid, neuron_candidate
-from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import intervene
-from xneuron_cli.locate import locate, target_vector
-from xneuron_cli.rollout import rollout
-from xneuron_cli.session import open_from_store
+from xneuron_cli.config import InterveneConfig, LocateConfig, RolloutConfig, Target
+from xneuron_cli.method.edit import neuron_candidate
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.locate import locate, target_vector
+from xneuron_cli.method.rollout import rollout
+from xneuron_cli.method.runner import EditRunner
+from xneuron_cli.method.search import grid
+from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.store import Store
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,10 +46,10 @@ def main() -> None:
     load_start = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(Path(tmp) / "ant")
-        rollout(store, "gym:Ant-v4", str(ANT), 4, 200, seed=0, env_kwargs={"use_contact_forces": True})
-        intervene(store, window=1, repeats=4)
+        rollout(store, RolloutConfig(env="gym:Ant-v4", env_kwargs={"use_contact_forces": True}, episodes=4, steps=200, seed=0), str(ANT))
+        intervene(store, InterveneConfig(window=1, repeats=4))
         interpret(store)
-        located, _ = locate(store, TARGET, top=1)
+        located, _ = locate(store, TARGET, LocateConfig(top=1))
         vector = target_vector(TARGET, store.group("rollout").attrs["attribute_names"], "gym:Ant-v4")
         cand = neuron_candidate(store, located["candidates"][0]["index"], vector, 1)
         values = grid(cand.bound, cand.sign) + [cand.estimate]

@@ -33,9 +33,11 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from xneuron_cli.intervene import intervene
-from xneuron_cli.rollout import rollout
-from xneuron_cli.session import open_from_store
+from xneuron_cli.config import InterveneConfig, RolloutConfig
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.rollout import rollout
+from xneuron_cli.sim.pair import open_from_store
+from xneuron_cli.sim.units import Runtime
 from xneuron_cli.store import Store
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,13 +132,14 @@ def profile_intervene(store: Store, window: int, repeats: int, workers: int) -> 
     """
     if workers != 1:
         return None
-    import xneuron_cli.intervene as iv
+    import xneuron_cli.method.intervene as iv
     from xneuron_cli.policies.base import Policy
+    from xneuron_cli.sim.snapshots import MomentSnapshots
 
     env, _ = open_from_store(store)
     timed = {
         "lockstep branches (wall)": (iv, "branches"),
-        "moment state reads / replay (moment_snapshot)": (iv, "moment_snapshot"),
+        "moment state reads / replay (MomentSnapshots.at)": (MomentSnapshots, "at"),
         "store writes + fsync (Store.sync)": (Store, "sync"),
         "lanes: policy forwards, by row (summed over lanes)": (Policy, "act"),
         "lanes: step_many, physics + obs + attributes (summed over lanes)": (type(env), "step_many"),
@@ -160,7 +163,7 @@ def profile_intervene(store: Store, window: int, repeats: int, workers: int) -> 
         setattr(owner, name, staticmethod(timer(label, originals[label])) if owner is Store else timer(label, originals[label]))
     try:
         start = time.perf_counter()
-        intervene(store, window=window, repeats=repeats, workers=1, force=True)
+        intervene(store, InterveneConfig(window=window, repeats=repeats), Runtime(workers=1, force=True))
         total = time.perf_counter() - start
     finally:
         for label, (owner, name) in timed.items():
@@ -183,14 +186,14 @@ def bench(
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(Path(tmp) / "bench")
         t = time.perf_counter()
-        rollout(store, env, policy, episodes, steps, seed=0, env_kwargs=kwargs, workers=workers)
+        rollout(store, RolloutConfig(env=env, env_kwargs=kwargs, episodes=episodes, steps=steps, seed=0), policy, Runtime(workers=workers))
         rollout_s = time.perf_counter() - t
         n = store.group("rollout")["activations"].shape[2]
         per_round = []
         for k in range(rounds):
             before = limit(store, workers)
             t = time.perf_counter()
-            intervene(store, window=window, repeats=repeats, workers=workers, force=k > 0)
+            intervene(store, InterveneConfig(window=window, repeats=repeats), Runtime(workers=workers, force=k > 0))
             wall = time.perf_counter() - t
             after = limit(store, workers)
             interventions = int(store.group("intervene").attrs["episodes_used"]) * repeats * n
@@ -222,8 +225,8 @@ def memory(workers: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(Path(tmp) / "mem")
         t = time.perf_counter()
-        rollout(store, "gym:Ant-v4", policy, 20, 1000, seed=0, env_kwargs=kwargs, workers=workers)
-        intervene(store, window=1, repeats=1, workers=workers)
+        rollout(store, RolloutConfig(env="gym:Ant-v4", env_kwargs=kwargs, episodes=20, steps=1000, seed=0), policy, Runtime(workers=workers))
+        intervene(store, InterveneConfig(window=1, repeats=1), Runtime(workers=workers))
         return {"S": 20, "T": 1000, "R": 1, "w": 1, "workers": workers, "seconds": time.perf_counter() - t,
                 "peak_rss_mb": peak_rss_mb(), "load_end": load()}  # fmt: skip
 

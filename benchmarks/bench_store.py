@@ -18,10 +18,11 @@ from pathlib import Path
 
 from zarr.storage import LocalStore
 
-import xneuron_cli.store as store_module
-from xneuron_cli.intervene import intervene
-from xneuron_cli.rollout import rollout
-from xneuron_cli.store import DurableStore, Store
+import xneuron_cli.store.zarr_store as store_module
+from xneuron_cli.config import InterveneConfig, RolloutConfig
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.rollout import rollout
+from xneuron_cli.store.zarr_store import DurableStore, Store
 
 ROOT = Path(__file__).resolve().parents[1]
 ANT = ROOT.parent / "shared" / "external-policies" / "pd_sac_ant.npz"
@@ -32,9 +33,9 @@ def one(durable: bool, tmp: Path) -> dict:
     try:
         store = Store(tmp / ("durable" if durable else "plain"))
         start = time.perf_counter()
-        rollout(store, "gym:Ant-v4", str(ANT), 4, 200, seed=0, env_kwargs={"use_contact_forces": True})
+        rollout(store, RolloutConfig(env="gym:Ant-v4", env_kwargs={"use_contact_forces": True}, episodes=4, steps=200, seed=0), str(ANT))
         middle = time.perf_counter()
-        intervene(store, window=1, repeats=4)
+        intervene(store, InterveneConfig(window=1, repeats=4))
         end = time.perf_counter()
     finally:
         store_module.DurableStore = DurableStore

@@ -9,8 +9,8 @@ activation, and the car turns left although the policy never changes lanes on it
 
 import sys
 
-from xneuron_cli.api import CommandedEnv
-from xneuron_cli.control import CommandsFile
+from xneuron_cli.commands.gym_env import CommandedEnv
+from xneuron_cli.commands.files import CommandsFile
 
 if len(sys.argv) > 1:
     commands = sys.argv[1]

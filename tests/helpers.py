@@ -1,4 +1,5 @@
-"""Test helpers: run the real CLI in a subprocess and snapshot a store's files."""
+"""Test helpers: the repository's paths, the external policies in ../shared, running the real CLI in a subprocess,
+and snapshotting a store's files."""
 
 from __future__ import annotations
 
@@ -7,6 +8,24 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "external-policies"
+TARGETS = ROOT / "examples" / "targets"
+ANT_KWARGS = {"use_contact_forces": True}
+
+
+def external_policy(name: str) -> Path:
+    """A policy from ../shared/external-policies; skipped when absent, failing under XNEURON_REQUIRE_SHARED=1."""
+    path = SHARED / name
+    if not path.exists():
+        reason = f"{path} is absent (it lives in the project's ../shared, not in a user's clone)"
+        if os.environ.get("XNEURON_REQUIRE_SHARED") == "1":
+            pytest.fail(reason + " and XNEURON_REQUIRE_SHARED=1")
+        pytest.skip(reason)
+    return path
 
 
 def cli(*args: str, check: bool = False, timeout: float = 600) -> subprocess.CompletedProcess:

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from xneuron_cli.api import CommandedEnv
-from xneuron_cli.control import CommandsFile
+from xneuron_cli.commands.gym_env import CommandedEnv
+from xneuron_cli.commands.files import CommandsFile
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.rollout import episode_seed, run_episode
-from xneuron_cli.session import open_pair
+from xneuron_cli.method.rollout import episode_seed, run_episode
+from xneuron_cli.sim.pair import open_pair
 
 # turn_left as `make demo` locates and fine-tunes it on the bundled policy (docs/method.md)
 COMMANDS = CommandsFile(commands={"turn_left": {"key": "left", "edits": [{"neuron": "0:87", "value": 7.634}]}})
@@ -58,7 +58,7 @@ def test_the_example_runs():
     import subprocess
     import sys
 
-    from conftest import ROOT
+    from helpers import ROOT
 
     proc = subprocess.run([sys.executable, str(ROOT / "examples" / "commanded_env.py")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
@@ -68,9 +68,8 @@ def test_the_example_runs():
 def test_scripted_play_video_changes_nothing_it_records(tmp_path):
     import imageio.v2 as imageio
 
-    from conftest import ROOT
-    from helpers import cli
-    from xneuron_cli.control import save_commands
+    from helpers import ROOT, cli
+    from xneuron_cli.commands.files import save_commands
 
     commands = tmp_path / "commands.yaml"
     save_commands(COMMANDS, commands)

@@ -1,4 +1,4 @@
-"""Lockstep MuJoCo branches stepped in C (``envs/mujoco_batch.py``), and branching from recorded states.
+"""Lockstep MuJoCo branches stepped in C (``envs/mujoco/batch.py``), and branching from recorded states.
 
 Both must give the bits the Python paths give: the C step against the thread path (and so against one branch
 at a time), a recorded state against replaying the episode up to it.
@@ -11,14 +11,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ANT_KWARGS
-from helpers import cli
+from helpers import ANT_KWARGS, cli
 
-from xneuron_cli.envs import mujoco_batch
-from xneuron_cli.intervene import branch, branches, intervene, intervene_moment, moment_snapshot
-from xneuron_cli.rollout import episode_seed, rollout, run_episode
-from xneuron_cli.session import open_pair, recorded_snapshot, replay
+from xneuron_cli.config import InterveneConfig, RolloutConfig
+from xneuron_cli.envs.mujoco import batch as mujoco_batch
+from xneuron_cli.method.intervene import intervene, intervene_moment
+from xneuron_cli.sim.branching import Edit, branch, branches
+from xneuron_cli.method.rollout import episode_seed, rollout, run_episode
+from xneuron_cli.sim.pair import open_pair
+from xneuron_cli.sim.snapshots import moment_snapshot, recorded_snapshot, replay
 from xneuron_cli.store import Store
+from xneuron_cli.sim.units import Runtime
 
 WALKER = "gym:Walker2d-v5"
 FALLING_WALKER = str(Path(__file__).parent / "data" / "walker2d-70k-falls.zip")
@@ -69,11 +72,11 @@ def test_c_step_equals_thread_path_bit_for_bit_on_ant_with_contact_forces(monkey
     magnitude = 10 * float(np.nanmean(np.abs(rec["activations"])))
     offsets = np.zeros((pol.n_neurons, pol.n_neurons), np.float32)
     np.fill_diagonal(offsets, magnitude)
-    fast = branches(env, pol, snap, offsets, 4)
+    fast = branches(env, pol, snap, Edit(offsets), 4).attributes
     assert env._fields  # the C path ran
     thread_path(monkeypatch)
     other, pol_other = open_pair("gym:Ant-v4", ANT_KWARGS, str(ant_npz))
-    slow = branches(other, pol_other, snap, offsets, 4)
+    slow = branches(other, pol_other, snap, Edit(offsets), 4).attributes
     assert other._fields == []
     assert np.abs(fast - fast[:1]).max() > 0  # the interventions changed something
     np.testing.assert_array_equal(fast, slow)
@@ -82,10 +85,10 @@ def test_c_step_equals_thread_path_bit_for_bit_on_ant_with_contact_forces(monkey
 def test_c_step_branches_that_end_hold_and_do_not_depend_on_lanes_or_threads(monkeypatch):
     require_c()
     env, pol, snap, offsets = falling_walker_moment()
-    got = branches(env, pol, snap, offsets, 8)
+    got = branches(env, pol, snap, Edit(offsets), 8).attributes
     ended = 0
     for row in range(len(offsets)):
-        want, was_ended = branch(env, pol, snap, offsets[row], 8, every_step=False)
+        want, _, was_ended = branch(env, pol, snap, Edit(offsets[row]), 8)
         np.testing.assert_array_equal(got[row], want)
         ended += was_ended
     assert ended >= 1
@@ -93,13 +96,13 @@ def test_c_step_branches_that_end_hold_and_do_not_depend_on_lanes_or_threads(mon
         monkeypatch.setenv("XNEURON_THREADS", threads)
         other, pol_other = open_pair(WALKER, {}, FALLING_WALKER)
         assert other.lanes == (1 if threads == "1" else 2)
-        np.testing.assert_array_equal(branches(other, pol_other, snap, offsets, 8), got)
+        np.testing.assert_array_equal(branches(other, pol_other, snap, Edit(offsets), 8).attributes, got)
 
 
 def test_without_a_compiler_lockstep_says_so_and_gives_the_same_bits(tmp_path, monkeypatch):
     require_c()
     env, pol, snap, offsets = falling_walker_moment()
-    want = branches(env, pol, snap, offsets, 6)
+    want = branches(env, pol, snap, Edit(offsets), 6).attributes
     monkeypatch.setenv("XNEURON_CACHE", str(tmp_path / "empty"))
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     mujoco_batch._load.cache_clear()
@@ -108,7 +111,7 @@ def test_without_a_compiler_lockstep_says_so_and_gives_the_same_bits(tmp_path, m
         assert "cannot run" in mujoco_batch.libraries()
         other, pol_other = open_pair(WALKER, {}, FALLING_WALKER)
         with pytest.warns(RuntimeWarning, match="slower thread path"):
-            got = branches(other, pol_other, snap, offsets, 6)
+            got = branches(other, pol_other, snap, Edit(offsets), 6).attributes
     finally:
         mujoco_batch._load.cache_clear()
     assert other._fields == []
@@ -138,10 +141,10 @@ def test_a_store_without_recorded_states_intervenes_to_the_same_arrays(tmp_path)
     stores = []
     for name in ("with", "without"):
         store = Store(tmp_path / name)
-        rollout(store, WALKER, FALLING_WALKER, episodes=2, steps=50, seed=4)
+        rollout(store, RolloutConfig(env=WALKER, episodes=2, steps=50, seed=4), FALLING_WALKER)
         if name == "without":
             del store.root["rollout"]["states"]
-        intervene(store, window=2, repeats=2, seed=1)
+        intervene(store, InterveneConfig(window=2, repeats=2, seed=1))
         stores.append(store)
     with_states, without = (s.group("intervene") for s in stores)
     assert np.abs(with_states["delta"][:]).max() > 0
@@ -153,15 +156,15 @@ def test_a_forced_rerun_in_the_same_process_uses_its_new_settings(tmp_path):
     """intervene's units keep the store's arrays open per process; a rerun with another magnitude must not
     reuse them."""
     store = Store(tmp_path / "run")
-    rollout(store, WALKER, FALLING_WALKER, episodes=1, steps=40, seed=2)
-    intervene(store, magnitude=1.0, window=1, repeats=2, seed=0)
+    rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=40, seed=2), FALLING_WALKER)
+    intervene(store, InterveneConfig(magnitude=1.0, window=1, repeats=2, seed=0))
     small = store.group("intervene")["delta"][:]
-    intervene(store, magnitude=8.0, window=1, repeats=2, seed=0, force=True)
+    intervene(store, InterveneConfig(magnitude=8.0, window=1, repeats=2, seed=0), Runtime(force=True))
     large = store.group("intervene")["delta"][:]
     assert store.group("intervene").attrs["magnitude"] == 8.0
     fresh = Store(tmp_path / "fresh")
-    rollout(fresh, WALKER, FALLING_WALKER, episodes=1, steps=40, seed=2)
-    intervene(fresh, magnitude=8.0, window=1, repeats=2, seed=0)
+    rollout(fresh, RolloutConfig(env=WALKER, episodes=1, steps=40, seed=2), FALLING_WALKER)
+    intervene(fresh, InterveneConfig(magnitude=8.0, window=1, repeats=2, seed=0))
     np.testing.assert_array_equal(large, fresh.group("intervene")["delta"][:])
     assert not np.array_equal(small, large)
 
@@ -181,9 +184,9 @@ def test_the_c_step_runs_on_the_envs_live_model():
     """An env that edits its model after the C step was set up (domain randomisation) is stepped with the edit."""
     require_c()
     env, pol, snap, offsets = falling_walker_moment()
-    before = branches(env, pol, snap, offsets, 4)
+    before = branches(env, pol, snap, Edit(offsets), 4).attributes
     env.model.body_mass[1] *= 1.5
-    heavier = branches(env, pol, snap, offsets, 4)
+    heavier = branches(env, pol, snap, Edit(offsets), 4).attributes
     assert not np.array_equal(before, heavier)
     for row in (0, 5, 39):
-        np.testing.assert_array_equal(heavier[row], branch(env, pol, snap, offsets[row], 4, every_step=False)[0])
+        np.testing.assert_array_equal(heavier[row], branch(env, pol, snap, Edit(offsets[row]), 4).attributes)

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 import xneuron_cli.envs  # noqa: F401  (registers xneuron/AntBodyFrame-v0)
-from xneuron_cli.envs.ant_bodyframe import rotation
-from xneuron_cli.shared_control import GradedCommander, HeadingPID, bearing_error, passed_checkpoints, travel_heading
+from xneuron_cli.config import InterveneConfig, RolloutConfig
+from xneuron_cli.envs.mujoco.ant_bodyframe import rotation
+from xneuron_cli.experiments.commanders import GradedCommander, HeadingPID, bearing_error, travel_heading
+from xneuron_cli.experiments.course import passed_checkpoints
 
 
 def _yaw_quat(yaw: float) -> np.ndarray:
@@ -104,16 +106,16 @@ def test_heading_pid_follows_the_original_law_and_keeps_its_bound():
 def test_heading_pid_shrinks_a_constant_heading_error_on_a_real_run(tmp_path):
     """ant-forward with a neuron whose held overwrite turns it (found by trying the strongest yaw neurons of the
     store's own effects), driven by the PID toward a bearing 0.6 rad to the left: the heading error shrinks."""
-    from xneuron_cli.edit import EditRunner
-    from xneuron_cli.interpret import interpret
-    from xneuron_cli.intervene import intervene
-    from xneuron_cli.rollout import rollout
-    from xneuron_cli.session import open_from_store
+    from xneuron_cli.method.runner import EditRunner
+    from xneuron_cli.method.interpret import interpret
+    from xneuron_cli.method.intervene import intervene
+    from xneuron_cli.method.rollout import rollout
+    from xneuron_cli.sim.pair import open_from_store
     from xneuron_cli.store import Store
 
     store = Store(tmp_path / "ant")
-    rollout(store, "gym:Ant-v5", "ant-forward", episodes=1, steps=80, seed=0)
-    intervene(store, window=4, repeats=4)
+    rollout(store, RolloutConfig(env="gym:Ant-v5", episodes=1, steps=80, seed=0), "ant-forward")
+    intervene(store, InterveneConfig(window=4, repeats=4))
     interpret(store)
     roll = store.group("rollout")
     m = roll.attrs["attribute_names"].index("yaw_rate")

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from xneuron_cli.dissect import spectra, stft
+from xneuron_cli.config import RolloutConfig
+from xneuron_cli.baselines.dissect import spectra, stft
+from xneuron_cli.sim.units import Runtime
 
 
 def test_stft_of_a_sinusoid_peaks_at_its_bin():
@@ -26,12 +28,12 @@ def test_matching_and_sign_on_signals_with_known_spectra():
 
 
 def test_distance_equals_a_direct_loop(tmp_path, walker_npz):
-    from xneuron_cli.dissect import dissect
-    from xneuron_cli.rollout import rollout
+    from xneuron_cli.baselines.dissect import dissect
+    from xneuron_cli.method.rollout import rollout
     from xneuron_cli.store import Store
 
     store = Store(tmp_path / "d")
-    rollout(store, "gym:Walker2d-v5", str(walker_npz), episodes=2, steps=64, seed=1)
+    rollout(store, RolloutConfig(env="gym:Walker2d-v5", episodes=2, steps=64, seed=1), str(walker_npz))
     result, status = dissect(store)
     assert status == "new" and len(result["matches"]) == len(store.group("rollout").attrs["attribute_names"]) == 20
     roll = store.group("rollout")
@@ -45,7 +47,7 @@ def test_distance_equals_a_direct_loop(tmp_path, walker_npz):
             count += sh.size
         assert store.group("dissect")["distance"][n, m] == pytest.approx(np.sqrt(total / count), rel=1e-9)
     assert dissect(store)[1] == "cached"
-    rollout(store, "gym:Walker2d-v5", str(walker_npz), episodes=1, steps=64, seed=1, force=True)
+    rollout(store, RolloutConfig(env="gym:Walker2d-v5", episodes=1, steps=64, seed=1), str(walker_npz), Runtime(force=True))
     assert "dissect" not in store.root  # a forced rollout drops what was made from it
 
 
@@ -75,7 +77,7 @@ def test_faithful_stft_equals_scipys_centred_stft():
     """The original's librosa.stft(n_fft=32) (hop 8, centred, zero-padded, periodic Hann): scipy's stft with
     the same settings is the same transform scaled by 1 / sum(window)."""
     signal = pytest.importorskip("scipy.signal")
-    from xneuron_cli.dissect import centred_stft
+    from xneuron_cli.baselines.dissect import centred_stft
 
     x = np.random.default_rng(3).normal(size=203)
     ours = centred_stft(x)
@@ -86,7 +88,7 @@ def test_faithful_stft_equals_scipys_centred_stft():
 
 
 def test_faithful_matching_on_signals_with_known_spectra():
-    from xneuron_cli.dissect import faithful_spectra
+    from xneuron_cli.baselines.dissect import faithful_spectra
 
     t = np.arange(120)
     fast, slow = np.sin(2 * np.pi * t / 8) + 0.5, np.sin(2 * np.pi * t / 32)

@@ -74,7 +74,9 @@ import highway_env  # sets PYGAME_HIDE_SUPPORT_PROMPT itself when imported: not 
 torch.set_num_threads(3)
 before = dict(os.environ)
 import xneuron_cli, numpy as np
+from xneuron_cli.config import InterveneConfig, RolloutConfig
 from xneuron_cli.policies import load_policy
+from xneuron_cli.sim.units import Runtime
 p = load_policy("metadrive-like", np.full(2, -1, np.float32), np.ones(2, np.float32))
 p.act(np.zeros(24, np.float32))
 import gymnasium as gym
@@ -107,7 +109,7 @@ def test_in_memory_models_get_the_same_hooks(tmp_path):
     import torch
     from stable_baselines3 import PPO
 
-    from xneuron_cli import Store, interpret, intervene, rollout
+    from xneuron_cli import InterveneConfig, RolloutConfig, Runtime, Store, interpret, intervene, rollout
     from xneuron_cli.policies import Policy, load_policy
 
     model = PPO("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs={"net_arch": [16]}, seed=0)
@@ -120,8 +122,8 @@ def test_in_memory_models_get_the_same_hooks(tmp_path):
     net = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
     wrapped = Policy.from_module(net, [-2.0], [2.0])
     store = Store(tmp_path / "mem")
-    rollout(store, "gym:Pendulum-v1", wrapped, 1, 12)
-    intervene(store, repeats=1, policy=wrapped)
+    rollout(store, RolloutConfig(env="gym:Pendulum-v1", episodes=1, steps=12), wrapped)
+    intervene(store, InterveneConfig(repeats=1), Runtime(policy=wrapped))
     interpret(store)
     assert store.group("interpret")["impact"].shape == (8,) and wrapped.neuron_names == [f"0:{k}" for k in range(8)]
 
@@ -129,8 +131,8 @@ def test_in_memory_models_get_the_same_hooks(tmp_path):
 def test_dissect_stft_and_locate_nnls_equal_scipys():
     signal = pytest.importorskip("scipy.signal")
     optimize = pytest.importorskip("scipy.optimize")
-    from xneuron_cli.dissect import stft
-    from xneuron_cli.locate import small_nnls
+    from xneuron_cli.baselines.dissect import stft
+    from xneuron_cli.method.locate import small_nnls
 
     x = np.random.default_rng(4).normal(size=150)
     ours = stft(x, 32)  # (frames, bins): Hann (numpy's symmetric), hop 16, not centred
@@ -147,11 +149,12 @@ def test_dissect_stft_and_locate_nnls_equal_scipys():
 
 
 def test_driving_traffic_equals_highway_envs_idm_vehicle_on_a_dense_scene():
-    """The scalar-math IDM/MOBIL copy (envs/driving.py ``_Traffic``) against highway-env's own ``IDMVehicle``,
+    """The scalar-math IDM/MOBIL copy (envs/driving/traffic.py ``_Traffic``) against highway-env's own ``IDMVehicle``,
     built with the same state on the same road: acceleration toward the same neighbours, and steering."""
     from highway_env.vehicle.behavior import IDMVehicle
 
-    from xneuron_cli.envs.driving import _Traffic, make_env
+    from xneuron_cli.envs.driving import make_env
+    from xneuron_cli.envs.driving.traffic import _Traffic
 
     env = make_env(density=6)
     env.reset(seed=3)

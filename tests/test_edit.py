@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from xneuron_cli.edit import (
-    Evaluation, best_of, bound_of, estimate, fine_tune, grid, heldout_seeds, projected_estimate, search, share,
+from xneuron_cli.method.runner import heldout_seeds
+from xneuron_cli.method.search import (
+    Evaluation, best_of, bound_of, estimate, fine_tune, grid, projected_estimate, search, share,
 )  # fmt: skip
-from xneuron_cli.rollout import episode_seed
+from xneuron_cli.method.rollout import episode_seed
 
 
 def test_estimate_is_i_times_target_norm_over_impact():

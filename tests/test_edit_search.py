@@ -8,15 +8,15 @@ import json
 import numpy as np
 import pytest
 
-from conftest import ANT_KWARGS
-from helpers import cli
-from xneuron_cli.config import Target
-from xneuron_cli.edit import EditRunner, edit
-from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import intervene
-from xneuron_cli.locate import ranking
-from xneuron_cli.rollout import rollout
-from xneuron_cli.session import open_from_store
+from helpers import ANT_KWARGS, cli
+from xneuron_cli.config import EditConfig, InterveneConfig, LocateConfig, RolloutConfig, Target
+from xneuron_cli.method.edit import edit
+from xneuron_cli.method.runner import EditRunner
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.locate import locate, ranking
+from xneuron_cli.method.rollout import rollout
+from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.store import Store
 
 FASTER = Target(name="faster", delta={"speed": 0.5})
@@ -25,8 +25,8 @@ FASTER = Target(name="faster", delta={"speed": 0.5})
 @pytest.fixture(scope="module")
 def walker(tmp_path_factory, walker_npz):
     store = Store(tmp_path_factory.mktemp("walker-edit") / "run")
-    rollout(store, "gym:Walker2d-v5", str(walker_npz), episodes=3, steps=60, seed=1)
-    intervene(store, window=1, repeats=2, seed=1)
+    rollout(store, RolloutConfig(env="gym:Walker2d-v5", episodes=3, steps=60, seed=1), str(walker_npz))
+    intervene(store, InterveneConfig(window=1, repeats=2, seed=1))
     interpret(store)
     return store
 
@@ -48,18 +48,19 @@ def _batched_equals_one_at_a_time(store: Store, neuron: int, values: list[float]
 
 def test_batched_grid_equals_one_at_a_time_on_ant(tmp_path, ant_npz):
     store = Store(tmp_path / "ant")
-    rollout(store, "gym:Ant-v4", str(ant_npz), episodes=2, steps=40, seed=0, env_kwargs=ANT_KWARGS)
+    rollout(store, RolloutConfig(env="gym:Ant-v4", env_kwargs=ANT_KWARGS, episodes=2, steps=40, seed=0), str(ant_npz))
     _batched_equals_one_at_a_time(store, 300, [0.5, 2.0, -4.0, 30.0], start=10, duration=25)
 
 
 def test_batched_grid_equals_one_at_a_time_on_driving(tmp_path):
     store = Store(tmp_path / "drive")
-    rollout(store, "metadrive-like", "metadrive-like", episodes=2, steps=40, seed=0)
+    rollout(store, RolloutConfig(env="metadrive-like", episodes=2, steps=40, seed=0), "metadrive-like")
     _batched_equals_one_at_a_time(store, 87, [1.0, 7.5, -3.0], start=10, duration=10)
 
 
 def test_the_search_stays_in_its_bound_and_judges_on_fresh_episodes(walker):
-    result, _ = edit(walker, FASTER, start=10, duration=20, episodes=2, heldout=3)
+    locate(walker, FASTER)
+    result, _ = edit(walker, FASTER, EditConfig(start=10, duration=20, episodes=2, heldout=3))
     bound = result["bound"]
     assert bound > 0 and all(abs(h["value"]) <= bound for h in result["history"])
     assert result["status"] in ("reached", "not_reached") and np.sign(result["value"]) == result["sign"]
@@ -70,8 +71,9 @@ def test_the_search_stays_in_its_bound_and_judges_on_fresh_episodes(walker):
 
 
 def test_an_unreachable_target_goes_down_the_ranking_and_says_so(walker):
-    result, _ = edit(walker, Target(name="faster_tiny", delta={"speed": 0.5}), start=10, duration=10, episodes=2,
-                     bound=1e-4, candidates=3, heldout=1, max_iterations=2)  # fmt: skip
+    tiny = Target(name="faster_tiny", delta={"speed": 0.5})
+    locate(walker, tiny)
+    result, _ = edit(walker, tiny, EditConfig(start=10, duration=10, episodes=2, bound=1e-4, candidates=3, heldout=1, max_iterations=2))
     assert result["status"] == "not_reached" and len(result["tried"]) == 3
     assert [t["rank"] for t in result["tried"]] == [1, 2, 3] and all(t["status"] == "not_reached" for t in result["tried"])
     assert [t["neuron"] for t in result["tried"]] == [c["neuron"] for c in ranking(walker, "faster_tiny", 3)["candidates"]]
@@ -95,14 +97,16 @@ def test_a_sustained_edit_runs_to_the_episodes_end(walker, tmp_path):
 
 
 def test_commands_from_a_sustained_edit_and_from_a_set(walker, tmp_path):
-    from xneuron_cli.control import SUSTAINED, CommandedAgent, commands_from_store
-    from xneuron_cli.locate import locate
-    from xneuron_cli.play import load_script
+    from xneuron_cli.commands.agent import SUSTAINED, CommandedAgent
+    from xneuron_cli.commands.files import commands_from_store
+    from xneuron_cli.commands.play import load_script
 
-    held, _ = edit(walker, Target(name="faster_long", delta={"speed": 0.3}), start=20, duration="end", heldout=1, max_iterations=2)
+    long = Target(name="faster_long", delta={"speed": 0.3})
+    locate(walker, long)
+    held, _ = edit(walker, long, EditConfig(start=20, duration="end", heldout=1, max_iterations=2))
     pair = Target(name="faster_pair", delta={"speed": 0.5})
-    locate(walker, pair, neurons=2)
-    together, _ = edit(walker, pair, start=10, duration=10, heldout=1, max_iterations=2)
+    locate(walker, pair, LocateConfig(neurons=2))
+    together, _ = edit(walker, pair, EditConfig(start=10, duration=10, heldout=1, max_iterations=2))
     commands = commands_from_store(walker, ["faster_long", "faster_pair"])
     sustained, short = commands.commands["faster_long"], commands.commands["faster_pair"]
     assert sustained.sustained and not short.sustained and held["duration"] == 40

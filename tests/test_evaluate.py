@@ -10,12 +10,14 @@ import pytest
 import yaml
 
 from helpers import cli, tree_digest
-from xneuron_cli.config import Success, load_target
-from xneuron_cli.dissect import spectra
+from xneuron_cli.config import SharedControl, Success, load_target
+from xneuron_cli.baselines.dissect import spectra
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.edit import EditRunner
-from xneuron_cli.evaluate import eq5_pool, evaluate, load_suite, passes, random_draws
-from xneuron_cli.session import open_from_store
+from xneuron_cli.method.runner import EditRunner
+from xneuron_cli.experiments.judging import passes
+from xneuron_cli.experiments.locating import eq5_pool, random_draws
+from xneuron_cli.experiments.suites import evaluate, load_suite
+from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.store import Store
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -233,7 +235,7 @@ def test_suite_errors_are_one_line(tmp_path):
 
 
 def test_markdown_of_several_suites_links_copied_plots_and_check_refuses_gaps(small, tmp_path):
-    from xneuron_cli.evaluate import check_filled, write_markdown
+    from xneuron_cli.experiments.tables import check_filled, write_markdown
 
     out, result = small
     preamble = tmp_path / "notes.md"
@@ -257,7 +259,7 @@ def test_markdown_of_several_suites_links_copied_plots_and_check_refuses_gaps(sm
 
 def test_shared_control_drives_with_each_methods_chosen_edits(small, tmp_path):
     """The commands each method drives with are its chosen candidates' edits, and the drive rows fill."""
-    from xneuron_cli.evaluate import chosen, evaluate_control, method_commands
+    from xneuron_cli.experiments.control import chosen, evaluate_control, method_commands
 
     out, result = small
     suite, _ = load_suite(suite_file(out.parent))
@@ -279,10 +281,10 @@ def test_shared_control_drives_with_each_methods_chosen_edits(small, tmp_path):
     assert [e.value for e in k2] == pytest.approx([scale * magnitude * c for c in located["coefficient"]])
 
     block = {"methods": ["Policy Dissection", "X-neuron w=1"], "commands": names, "densities": [0], "episodes": 1, "max_steps": 40}
-    suite = suite.model_copy(update={"shared_control": block})
+    suite = suite.model_copy(update={"shared_control": SharedControl(**block)})
     rows = evaluate_control(suite, "shared_control", stores, table, Store(tmp_path / "results"))
     assert [r["method"] for r in rows] == ["original", "Policy Dissection", "X-neuron w=1"]
     assert rows[0]["commands"] == 0 and all(r["episodes"] == 1 for r in rows)
-    bad = suite.model_copy(update={"shared_control": block | {"methods": ["PCA"]}})
+    bad = suite.model_copy(update={"shared_control": SharedControl(**(block | {"methods": ["PCA"]}))})
     with pytest.raises(XNeuronError, match="names method 'PCA'"):
         evaluate_control(bad, "shared_control", stores, table, Store(tmp_path / "results2"))

@@ -10,21 +10,21 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 import zarr
 
 from helpers import cli, tree_digest
-from xneuron_cli.config import load_target
-from xneuron_cli.dissect import dissect
-from xneuron_cli.edit import edit
+from xneuron_cli.config import DissectConfig, EditConfig, InterveneConfig, LocateConfig, RolloutConfig, load_target
+from xneuron_cli.baselines.dissect import dissect
+from xneuron_cli.method.edit import edit
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import intervene
-from xneuron_cli.locate import locate
-from xneuron_cli.rollout import rollout
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.locate import locate
+from xneuron_cli.method.rollout import rollout
 from xneuron_cli.store import Store
+from xneuron_cli.sim.units import Runtime
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET = ROOT / "examples" / "targets" / "turn_left.yaml"
@@ -35,12 +35,12 @@ def pipeline(path: Path, force_from: str | None = None) -> None:
     store = Store(path)
     target = load_target(TARGET)
     steps = [
-        ("rollout", lambda f: rollout(store, "metadrive-like", "metadrive-like", 2, 30, seed=0, force=f)),
-        ("intervene", lambda f: intervene(store, window=1, repeats=2, force=f)),
-        ("interpret", lambda f: interpret(store, force=f)),
-        ("locate", lambda f: locate(store, target, top=2, force=f)),
-        ("edit", lambda f: edit(store, target, start=10, duration=5, episodes=2, heldout=1, max_iterations=2, force=f)),
-        ("dissect", lambda f: dissect(store, window=8, force=f)),
+        ("rollout", lambda f: rollout(store, RolloutConfig(env="metadrive-like", episodes=2, steps=30, seed=0), "metadrive-like", Runtime(force=f))),
+        ("intervene", lambda f: intervene(store, InterveneConfig(window=1, repeats=2), Runtime(force=f))),
+        ("interpret", lambda f: interpret(store, Runtime(force=f))),
+        ("locate", lambda f: locate(store, target, LocateConfig(top=2), Runtime(force=f))),
+        ("edit", lambda f: edit(store, target, EditConfig(start=10, duration=5, episodes=2, heldout=1, max_iterations=2), Runtime(force=f))),
+        ("dissect", lambda f: dissect(store, DissectConfig(window=8), Runtime(force=f))),
     ]
     for name, run in steps:
         run(name == force_from)
@@ -72,7 +72,7 @@ def test_a_folder_with_only_xneuron_leftovers_is_a_fresh_store(tmp_path):
     (path / ".locks").mkdir(parents=True)
     (path / ".locks" / "rollout.lock").write_text("")
     (path / ".zarr.json.0123.xneuron-tmp").write_text("{")
-    rollout(Store(path), "metadrive-like", "metadrive-like", 1, 8)
+    rollout(Store(path), RolloutConfig(env="metadrive-like", episodes=1, steps=8), "metadrive-like")
     assert Store(path).has("rollout") and not (path / ".locks").exists()
     foreign = tmp_path / "foreign"
     foreign.mkdir()

@@ -5,7 +5,7 @@ import pytest
 
 from xneuron_cli.config import Target, load_target
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.locate import distances, rank, target_vector
+from xneuron_cli.method.locate import distances, rank, target_vector
 
 ATTRS = ["speed", "yaw_rate", "steering"]
 
@@ -60,7 +60,7 @@ def test_malformed_target_files(tmp_path, text, message):
 
 
 def test_shipped_targets_load():
-    from conftest import TARGETS
+    from helpers import TARGETS
 
     names = {p.stem for p in TARGETS.glob("*.yaml")}
     assert {"turn_left", "turn_right", "accelerate", "decelerate"} <= names
@@ -69,7 +69,7 @@ def test_shipped_targets_load():
 
 
 def test_signed_matching_uses_the_negated_target_when_nearer():
-    from xneuron_cli.locate import signed_distances
+    from xneuron_cli.method.locate import signed_distances
 
     pref = np.array([[0.0, -0.5, -0.5], [0.0, 0.5, 0.5], [1.0, 0.0, 0.0]])
     dist, sign = signed_distances(pref, np.array([0.0, 1.0, 1.0]))
@@ -78,7 +78,7 @@ def test_signed_matching_uses_the_negated_target_when_nearer():
 
 
 def test_small_nnls_and_greedy_set_by_hand():
-    from xneuron_cli.locate import select_set, small_nnls
+    from xneuron_cli.method.locate import select_set, small_nnls
 
     rows = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
     coef, residual = small_nnls(rows[[0, 1]], np.array([2.0, 3.0, 0.0]), signed=False)

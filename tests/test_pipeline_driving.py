@@ -8,30 +8,32 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import TARGETS
-from xneuron_cli.config import load_target
-from xneuron_cli.edit import edit
-from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import branch, branches, intervene
-from xneuron_cli.locate import locate
-from xneuron_cli.rollout import rollout, run_episode
-from xneuron_cli.session import open_pair, replay
+from helpers import TARGETS
+from xneuron_cli.config import InterveneConfig, RolloutConfig, load_target
+from xneuron_cli.method.edit import edit
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.sim.branching import Edit, branch, branches
+from xneuron_cli.method.locate import locate
+from xneuron_cli.method.rollout import rollout, run_episode
+from xneuron_cli.sim.pair import open_pair
+from xneuron_cli.sim.snapshots import replay
 from xneuron_cli.store import Store
 
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
     store = Store(tmp_path_factory.mktemp("drive") / "run")
-    rollout(store, "metadrive-like", "metadrive-like", episodes=4, steps=120, seed=0)
-    intervene(store, window=1, repeats=4)
+    rollout(store, RolloutConfig(env="metadrive-like", episodes=4, steps=120, seed=0), "metadrive-like")
+    intervene(store, InterveneConfig(window=1, repeats=4))
     interpret(store)
     return store
 
 
 def test_zero_intervention_is_exact_on_highway_env(tmp_path):
     store = Store(tmp_path / "zero")
-    rollout(store, "metadrive-like", "metadrive-like", episodes=1, steps=40, seed=7, env_kwargs={"density": 2})
-    intervene(store, magnitude=0.0, window=2, repeats=2)
+    rollout(store, RolloutConfig(env="metadrive-like", env_kwargs={"density": 2}, episodes=1, steps=40, seed=7), "metadrive-like")
+    intervene(store, InterveneConfig(magnitude=0.0, window=2, repeats=2))
     assert np.all(store.group("intervene")["delta"][:] == 0.0)
 
 
@@ -61,7 +63,9 @@ def test_located_neuron_turns_the_car_while_speed_holds(drive, name, sign):
 
 def test_accelerate_and_decelerate(drive):
     for name, sign in [("accelerate", +1), ("decelerate", -1)]:
-        result, _ = edit(drive, load_target(TARGETS / f"{name}.yaml"))
+        target = load_target(TARGETS / f"{name}.yaml")
+        locate(drive, target)
+        result, _ = edit(drive, target)
         assert sign * result["achieved_change"]["acceleration"] > 0.5
         assert abs(result["achieved_change"]["yaw_rate"]) < 0.05
 
@@ -73,7 +77,7 @@ def test_lockstep_equals_one_branch_at_a_time_on_highway_env():
     snap = replay(env, 5, rec["actions"], rec["observations"], 20, {20})[20]
     offsets = np.zeros((32, pol.n_neurons), np.float32)
     offsets[np.arange(32), np.arange(32) * 8] = 10 * float(np.nanmean(np.abs(rec["activations"])))
-    got = branches(env, pol, snap, offsets, 3)
+    got = branches(env, pol, snap, Edit(offsets), 3).attributes
     for row, offset in enumerate(offsets):
-        np.testing.assert_array_equal(got[row], branch(env, pol, snap, offset, 3, every_step=False)[0])
+        np.testing.assert_array_equal(got[row], branch(env, pol, snap, Edit(offset), 3).attributes)
     assert np.abs(got - rec["attributes"][20:23]).max() > 0  # the interventions did something

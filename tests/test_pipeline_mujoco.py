@@ -13,19 +13,21 @@ import numpy as np
 import pytest
 import zarr
 
-from conftest import ANT_KWARGS
-from helpers import cli, wait_until_done
-from xneuron_cli.edit import edit
+from helpers import ANT_KWARGS, cli, wait_until_done
+from xneuron_cli.method.edit import edit
 from xneuron_cli.envs import make_gym
-from xneuron_cli.envs.mujoco_env import termination_rule
+from xneuron_cli.envs.mujoco.env import termination_rule
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import branch, branches, intervene, intervene_moment
-from xneuron_cli.locate import locate
-from xneuron_cli.config import Target
-from xneuron_cli.rollout import episode_seed, rollout, run_episode
-from xneuron_cli.session import open_from_store, open_pair, replay
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene, intervene_moment
+from xneuron_cli.sim.branching import Edit, branch, branches
+from xneuron_cli.method.locate import locate
+from xneuron_cli.config import EditConfig, InterveneConfig, LocateConfig, RolloutConfig, Target
+from xneuron_cli.method.rollout import episode_seed, rollout, run_episode
+from xneuron_cli.sim.pair import open_from_store, open_pair
+from xneuron_cli.sim.snapshots import replay
 from xneuron_cli.store import Store
+from xneuron_cli.sim.units import Runtime
 
 WALKER = "gym:Walker2d-v5"
 #: A walker that falls (the first bundled walker2d-forward, 70,537 SAC steps): the tests of branches that end need one.
@@ -35,8 +37,8 @@ FALLING_WALKER = str(Path(__file__).parent / "data" / "walker2d-70k-falls.zip")
 @pytest.fixture(scope="module")
 def walker_store(tmp_path_factory, walker_npz):
     store = Store(tmp_path_factory.mktemp("walker") / "run")
-    rollout(store, WALKER, str(walker_npz), episodes=2, steps=40, seed=3)
-    intervene(store, window=2, repeats=2, seed=5)
+    rollout(store, RolloutConfig(env=WALKER, episodes=2, steps=40, seed=3), str(walker_npz))
+    intervene(store, InterveneConfig(window=2, repeats=2, seed=5))
     return store
 
 
@@ -78,32 +80,32 @@ def test_branched_delta_equals_an_independent_naive_rerun(walker_store):
 
 def test_zero_intervention_gives_exactly_zero(tmp_path, walker_npz):
     store = Store(tmp_path / "zero")
-    rollout(store, WALKER, str(walker_npz), episodes=1, steps=30, seed=1)
-    intervene(store, magnitude=0.0, window=3, repeats=3)
+    rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=30, seed=1), str(walker_npz))
+    intervene(store, InterveneConfig(magnitude=0.0, window=3, repeats=3))
     delta = store.group("intervene")["delta"][:]
     assert delta.shape == (1, 3, 512, 20) and np.all(delta == 0.0)
 
 
 def test_same_seed_same_arrays_bit_for_bit(tmp_path, walker_store, walker_npz):
     other = Store(tmp_path / "again")
-    rollout(other, WALKER, str(walker_npz), episodes=2, steps=40, seed=3)
-    intervene(other, window=2, repeats=2, seed=5)
+    rollout(other, RolloutConfig(env=WALKER, episodes=2, steps=40, seed=3), str(walker_npz))
+    intervene(other, InterveneConfig(window=2, repeats=2, seed=5))
     for step, name in [("rollout", "activations"), ("rollout", "attributes"), ("intervene", "delta"), ("intervene", "t0")]:
         np.testing.assert_array_equal(other.group(step)[name][:], walker_store.group(step)[name][:])
 
 
 def test_cache_hit_refusal_and_force(tmp_path, walker_npz):
     store = Store(tmp_path / "cache")
-    assert rollout(store, WALKER, str(walker_npz), episodes=1, steps=20) == "new"
-    assert rollout(store, WALKER, str(walker_npz), episodes=1, steps=20) == "cached"
-    assert intervene(store, window=1, repeats=1) == "new"
-    assert intervene(store, window=1, repeats=1) == "cached"
+    assert rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=20), str(walker_npz)) == "new"
+    assert rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=20), str(walker_npz)) == "cached"
+    assert intervene(store, InterveneConfig(window=1, repeats=1)) == "new"
+    assert intervene(store, InterveneConfig(window=1, repeats=1)) == "cached"
     with pytest.raises(XNeuronError, match=r"another config \(window: 1 stored, 2 now\).*--force"):
-        intervene(store, window=2, repeats=1)
+        intervene(store, InterveneConfig(window=2, repeats=1))
     with pytest.raises(XNeuronError, match="another config"):
-        rollout(store, WALKER, str(walker_npz), episodes=2, steps=20)
+        rollout(store, RolloutConfig(env=WALKER, episodes=2, steps=20), str(walker_npz))
     assert store.has("intervene")  # the refusal kept what was stored
-    assert rollout(store, WALKER, str(walker_npz), episodes=2, steps=20, force=True) == "new"
+    assert rollout(store, RolloutConfig(env=WALKER, episodes=2, steps=20), str(walker_npz), Runtime(force=True)) == "new"
     assert not store.has("intervene") and "intervene" not in store.root  # forced rollout dropped its dependents
     assert store.group("rollout")["activations"].shape[0] == 2
 
@@ -118,11 +120,11 @@ def test_store_refuses_unknown_format(tmp_path, walker_npz):
 def test_edit_of_one_step_equals_the_window_zero_intervention(tmp_path, walker_npz):
     """An edit on for one step at t0 with e = i is the same experiment as intervene with w = 0."""
     store = Store(tmp_path / "w0")
-    rollout(store, WALKER, str(walker_npz), episodes=1, steps=30, seed=2)
-    intervene(store, window=0, repeats=1)
+    rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=30, seed=2), str(walker_npz))
+    intervene(store, InterveneConfig(window=0, repeats=1))
     g = store.group("intervene")
     t0, magnitude = int(g["t0"][0, 0]), g.attrs["magnitude"]
-    result, _ = edit(store, neuron="1:10", value=magnitude, start=t0, duration=1, episodes=1)
+    result, _ = edit(store, None, EditConfig(neuron="1:10", value=magnitude, start=t0, duration=1, episodes=1))
     got = np.array(list(result["achieved_change"].values()))
     np.testing.assert_array_equal(got, g["delta"][0, 0, 256 + 10])
 
@@ -176,8 +178,8 @@ def test_cli_end_to_end_on_ant(tmp_path, ant_npz):
 
 def test_bipedal_walker_branches_by_exact_replay(tmp_path, bipedal_npz):
     store = Store(tmp_path / "biped")
-    rollout(store, "gym:BipedalWalker-v3", str(bipedal_npz), episodes=1, steps=12, seed=0)
-    intervene(store, magnitude=0.0, window=1, repeats=1)
+    rollout(store, RolloutConfig(env="gym:BipedalWalker-v3", episodes=1, steps=12, seed=0), str(bipedal_npz))
+    intervene(store, InterveneConfig(magnitude=0.0, window=1, repeats=1))
     assert np.all(store.group("intervene")["delta"][:] == 0.0)
     shutil.rmtree(tmp_path / "biped")
 
@@ -185,8 +187,8 @@ def test_bipedal_walker_branches_by_exact_replay(tmp_path, bipedal_npz):
 def test_walker_interpret_locate_edit(walker_store):
     interpret(walker_store)
     target = Target(name="speed_up", delta={"vel_x": 0.5})
-    top3, status = locate(walker_store, target, top=3)
-    top5, again = locate(walker_store, target, top=5)
+    top3, status = locate(walker_store, target, LocateConfig(top=3))
+    top5, again = locate(walker_store, target, LocateConfig(top=5))
     assert (status, again) == ("new", "cached")  # --top only trims the stored ranking
     assert top5["candidates"][:3] == top3["candidates"] and len(top5["candidates"]) == 5
     # the winner minimises the distance over the Eq. 5 candidates, computed here independently
@@ -197,7 +199,7 @@ def test_walker_interpret_locate_edit(walker_store):
     want[0] = 1.0
     dist = np.where(ok, ((pref - want) ** 2).sum(axis=1), np.inf)
     assert top3["candidates"][0]["index"] == int(np.argmin(dist))
-    result, _ = edit(walker_store, target, max_iterations=3, candidates=1)
+    result, _ = edit(walker_store, target, EditConfig(max_iterations=3, candidates=1))
     assert result["neuron"] == top3["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 3
     assert result["value"] in [h["value"] for h in result["history"]]
 
@@ -206,19 +208,19 @@ def test_a_moved_policy_file_is_named_and_can_be_passed_again(tmp_path, walker_n
     original = tmp_path / "walker.npz"
     shutil.copy(walker_npz, original)
     store = Store(tmp_path / "moved")
-    rollout(store, WALKER, str(original), episodes=1, steps=12)
+    rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=12), str(original))
     moved = tmp_path / "elsewhere.npz"
     original.rename(moved)
     with pytest.raises(XNeuronError, match=f"made with, {original}, is gone; pass --policy"):
-        intervene(store, window=1, repeats=1)
-    assert intervene(store, window=1, repeats=1, policy=str(moved), workers=2) == "new"
+        intervene(store, InterveneConfig(window=1, repeats=1))
+    assert intervene(store, InterveneConfig(window=1, repeats=1), Runtime(policy=str(moved), workers=2)) == "new"
     assert store.has("intervene")
 
 
 def test_normalized_and_signed_locate(tmp_path, walker_npz):
     store = Store(tmp_path / "norm")
-    rollout(store, WALKER, str(walker_npz), episodes=1, steps=30, seed=6)
-    intervene(store, window=1, repeats=2, normalize="std")
+    rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=30, seed=6), str(walker_npz))
+    intervene(store, InterveneConfig(window=1, repeats=2, normalize="std"))
     interpret(store)
     attrs = store.group("rollout")["attributes"][:]
     std = np.nanstd(attrs.reshape(-1, attrs.shape[-1]), axis=0)
@@ -231,21 +233,21 @@ def test_normalized_and_signed_locate(tmp_path, walker_npz):
     n = int(np.argmax(g["impact"][:] * (g["preference_factor"][:] > 0.1)))
     negated = Target(name="negated", delta=dict(zip(names, (-g["preference"][n] * g["scale"][:]).tolist())))
     plain, _ = locate(store, negated)
-    signed, _ = locate(store, Target(name="negated_signed", delta=negated.delta), signed=True)
+    signed, _ = locate(store, Target(name="negated_signed", delta=negated.delta), LocateConfig(signed=True))
     best = signed["candidates"][0]
     assert (best["index"], best["sign"]) == (n, -1) and best["distance"] == pytest.approx(0.0, abs=1e-12)
     assert plain["candidates"][0]["distance"] >= best["distance"] and "sign" not in plain["candidates"][0]
-    result, _ = edit(store, Target(name="negated_signed", delta=negated.delta), max_iterations=1, candidates=1)
+    result, _ = edit(store, Target(name="negated_signed", delta=negated.delta), EditConfig(max_iterations=1, candidates=1))
     assert result["neuron"] == best["neuron"] and result["estimate"] < 0
 
 
 def test_a_located_set_is_edited_together(walker_store):
     interpret(walker_store)
     target = Target(name="speed_up_set", delta={"vel_x": 0.5})
-    located, _ = locate(walker_store, target, neurons=2)
+    located, _ = locate(walker_store, target, LocateConfig(neurons=2))
     members = located["set"]["neurons"]
     assert 1 <= len(members) <= 2 and all(m["coefficient"] > 0 for m in members)
-    result, _ = edit(walker_store, target, max_iterations=2)
+    result, _ = edit(walker_store, target, EditConfig(max_iterations=2))
     assert result["neuron"] == ",".join(m["neuron"] for m in members) and result["estimate"] == 1.0
     magnitude = walker_store.group("intervene").attrs["magnitude"]
     want = {m["neuron"]: result["value"] * magnitude * m["coefficient"] for m in members}
@@ -278,17 +280,17 @@ def test_lockstep_branches_that_end_hold_and_do_not_depend_on_threads(monkeypatc
     snap = replay(env, roll["episode_seeds"][0], rec["actions"], rec["observations"], 201, {201})[201]
     offsets = np.zeros((24, pol.n_neurons), np.float32)
     offsets[np.arange(1, 24), np.arange(1, 24) * 21] = np.linspace(-20, 20, 23)
-    got = branches(env, pol, snap, offsets, 8)
+    got = branches(env, pol, snap, Edit(offsets), 8).attributes
     ended = 0
     for row, offset in enumerate(offsets):
-        want, was_ended = branch(env, pol, snap, offset, 8, every_step=False)
+        want, _, was_ended = branch(env, pol, snap, Edit(offset), 8)
         np.testing.assert_array_equal(got[row], want)
         ended += was_ended
     assert ended >= 1 and np.array_equal(got[0, 4:], np.repeat(got[0, 4:5], 4, axis=0))  # row 0 is the recording
     for threads in ("1", "3"):
         monkeypatch.setenv("XNEURON_THREADS", threads)
         other, pol_other = open_pair(WALKER, {}, FALLING_WALKER)
-        np.testing.assert_array_equal(branches(other, pol_other, snap, offsets, 8), got)
+        np.testing.assert_array_equal(branches(other, pol_other, snap, Edit(offsets), 8).attributes, got)
 
 
 @pytest.mark.parametrize("env_id, kwargs", [("Ant-v4", ANT_KWARGS), ("Ant-v5", {}), ("Walker2d-v5", {}), ("Hopper-v5", {}), ("HalfCheetah-v5", {})])

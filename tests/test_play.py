@@ -13,16 +13,15 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import TARGETS
-from helpers import cli
-from xneuron_cli.config import load_target
-from xneuron_cli.control import load_commands
-from xneuron_cli.edit import edit
-from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import intervene
-from xneuron_cli.locate import locate
-from xneuron_cli.play import LivePlayer, Setup, play_script
-from xneuron_cli.rollout import rollout
+from helpers import TARGETS, cli
+from xneuron_cli.config import EditConfig, InterveneConfig, RolloutConfig, load_target
+from xneuron_cli.commands.files import load_commands
+from xneuron_cli.method.edit import edit
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.locate import locate
+from xneuron_cli.commands.play import LivePlayer, Setup, play_script
+from xneuron_cli.method.rollout import rollout
 from xneuron_cli.store import Store
 
 DRIVE = "metadrive-like"
@@ -34,13 +33,13 @@ def drive(tmp_path_factory) -> tuple[Store, Path]:
     """A small store with fine-tuned turn_left / turn_right edits, and the commands file made from it by the CLI."""
     tmp = tmp_path_factory.mktemp("play")
     store = Store(tmp / "run", create=True)
-    rollout(store, DRIVE, DRIVE, episodes=2, steps=60, seed=0)
-    intervene(store, window=1, repeats=2)
+    rollout(store, RolloutConfig(env=DRIVE, episodes=2, steps=60, seed=0), DRIVE)
+    intervene(store, InterveneConfig(window=1, repeats=2))
     interpret(store)
     for name in ("turn_left", "turn_right"):
         target = load_target(TARGETS / f"{name}.yaml")
         locate(store, target)
-        edit(store, target, episodes=2, max_iterations=6)
+        edit(store, target, EditConfig(episodes=2, max_iterations=6))
     out = tmp / "commands.yaml"
     proc = cli("commands", "--store", store.path, "--from-edits", "turn_left", "turn_right", "--out", out, check=True)
     assert "[left] turn_left" in proc.stdout
@@ -180,7 +179,7 @@ COMMANDS = "commands:\n  a: {key: left, edits: [{neuron: '0:1', value: 1}]}\n  b
 )
 def test_bad_commands_and_scripts_are_one_line_errors(tmp_path, commands, entries, message):
     from xneuron_cli.errors import XNeuronError
-    from xneuron_cli.play import load_script
+    from xneuron_cli.commands.play import load_script
 
     (tmp_path / "c.yaml").write_text(commands)
     with pytest.raises(XNeuronError) as err:

@@ -15,8 +15,10 @@ import pytest
 import zarr
 
 from helpers import cli, wait_until_done
-from xneuron_cli.intervene import intervene
-from xneuron_cli.rollout import rollout
+from xneuron_cli.config import InterveneConfig, RolloutConfig
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.rollout import rollout
+from xneuron_cli.sim.units import Runtime
 from xneuron_cli.store import Store
 
 WALKER = "gym:Walker2d-v5"
@@ -34,15 +36,15 @@ def _arrays(store: Store) -> dict[str, np.ndarray]:
 def reference(tmp_path_factory, walker_npz):
     """One-process run of the reference store."""
     store = Store(tmp_path_factory.mktemp("ref") / "run")
-    rollout(store, WALKER, str(walker_npz), episodes=3, steps=30, seed=4, workers=1)
-    intervene(store, window=1, repeats=2, workers=1)
+    rollout(store, RolloutConfig(env=WALKER, episodes=3, steps=30, seed=4), str(walker_npz), Runtime(workers=1))
+    intervene(store, InterveneConfig(window=1, repeats=2), Runtime(workers=1))
     return _arrays(store)
 
 
 def test_local_worker_processes_give_identical_arrays(tmp_path, walker_npz, reference):
     store = Store(tmp_path / "local")
-    rollout(store, WALKER, str(walker_npz), episodes=3, steps=30, seed=4, workers=2)
-    intervene(store, window=1, repeats=2, workers=2)
+    rollout(store, RolloutConfig(env=WALKER, episodes=3, steps=30, seed=4), str(walker_npz), Runtime(workers=2))
+    intervene(store, InterveneConfig(window=1, repeats=2), Runtime(workers=2))
     for name, values in _arrays(store).items():
         np.testing.assert_array_equal(values, reference[name], err_msg=name)
 
@@ -86,7 +88,7 @@ def dask_cluster():
 def test_dask_scheduler_gives_identical_arrays_and_survives_a_killed_worker(tmp_path, walker_npz, reference, dask_cluster):
     address, workers = dask_cluster
     store = Store(tmp_path / "dask")
-    rollout(store, WALKER, str(walker_npz), episodes=3, steps=30, seed=4, scheduler=address)
+    rollout(store, RolloutConfig(env=WALKER, episodes=3, steps=30, seed=4), str(walker_npz), Runtime(scheduler=address))
     run = subprocess.Popen(
         [sys.executable, "-m", "xneuron_cli.cli", "intervene", "--store", str(store.path), "--window", "1", "--repeats", "2",
          "--scheduler", address],

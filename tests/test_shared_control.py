@@ -20,24 +20,20 @@ import numpy as np
 import pytest
 import torch
 
-from xneuron_cli.control import CommandedAgent, CommandsFile, load_commands
-from xneuron_cli.dissect import dissect, matches
+from xneuron_cli.commands.agent import CommandedAgent
+from xneuron_cli.commands.files import CommandsFile, load_commands
+from xneuron_cli.baselines.dissect import dissect, matches
 from xneuron_cli.envs import make_env
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.policies import load_policy
-from xneuron_cli.rollout import episode_seed, rollout
-from xneuron_cli.shared_control import (
-    DEFAULT_CHECKPOINTS,
-    DrivingCommander,
-    course,
-    course_episode,
-    dissection_commands,
-    drive,
-    heading,
-    lane_of,
-    travel_heading,
-)
+from xneuron_cli.method.rollout import episode_seed, rollout
+from xneuron_cli.config import CourseRun, DEFAULT_CHECKPOINTS, DissectConfig, DriveRun, RolloutConfig
+from xneuron_cli.experiments.commanders import DrivingCommander, heading, lane_of, travel_heading
+from xneuron_cli.experiments.control import dissection_commands
+from xneuron_cli.experiments.course import course, course_episode
+from xneuron_cli.experiments.shared_control import drive
 from xneuron_cli.store import Store
+from xneuron_cli.sim.units import Runtime
 
 POLICY_ZIP = "xneuron_cli/policies/data/metadrive-like.zip"
 
@@ -180,7 +176,7 @@ def test_commander_decelerates_when_no_lane_is_free(road):
 def test_drive_rows_are_filled_and_repeat(road):
     _, policy = road
     methods = {"original": None, "X-neuron": XN_DRIVE}
-    rows = drive(policy, methods, densities=[0, 6], obstacles=2, episodes=2, seed=0, max_steps=120)
+    rows = drive(policy, methods, DriveRun(densities=[0, 6], obstacles=2, episodes=2, seed=0, max_steps=120))
     keys = {"density", "method", "episodes", "successes", "success_rate", "total_cost", "time_s", "reward", "commands", "command_steps", "per_episode"}
     assert [(r["density"], r["method"]) for r in rows] == [(0, "original"), (0, "X-neuron"), (6, "original"), (6, "X-neuron")]
     for r in rows:
@@ -189,13 +185,13 @@ def test_drive_rows_are_filled_and_repeat(road):
         assert r["reward"] == pytest.approx(np.mean([e["reward"] for e in r["per_episode"]]))
         assert all(e["steps"] == 120 for e in r["per_episode"])
     assert all(r["commands"] == r["command_steps"] == 0 for r in rows if r["method"] == "original")
-    assert drive(policy, methods, densities=[0, 6], obstacles=2, episodes=2, seed=0, max_steps=120) == rows
+    assert drive(policy, methods, DriveRun(densities=[0, 6], obstacles=2, episodes=2, seed=0, max_steps=120)) == rows
 
 
 def test_each_method_drives_with_its_own_edits(road):
     """An episode with commands differs from the original's on the same seed; one without is the same."""
     _, policy = road
-    rows = drive(policy, {"original": None, "PD": PD_DRIVE, "XN": XN_DRIVE}, densities=[2], obstacles=2, episodes=3, max_steps=60)
+    rows = drive(policy, {"original": None, "PD": PD_DRIVE, "XN": XN_DRIVE}, DriveRun(densities=[2], obstacles=2, episodes=3, max_steps=60))
     original = rows[0]["per_episode"]
     commanded = 0
     for row in rows[1:]:
@@ -209,7 +205,7 @@ def test_each_method_drives_with_its_own_edits(road):
 def test_original_is_the_plain_policy(road):
     """The original method's episode is the policy alone, step for step (no edit ever reaches it)."""
     _, policy = road
-    row = drive(policy, {"original": None}, densities=[1], obstacles=2, episodes=1, seed=5, max_steps=80)[0]
+    row = drive(policy, {"original": None}, DriveRun(densities=[1], obstacles=2, episodes=1, seed=5, max_steps=80))[0]
     env = make_env("metadrive-like", {"density": 1, "obstacles": 2, "max_steps": 80})
     obs, total = env.reset(episode_seed(5, 0)), 0.0
     for _ in range(80):
@@ -222,19 +218,19 @@ def test_original_is_the_plain_policy(road):
 def test_drive_refuses_bad_methods(road):
     _, policy = road
     with pytest.raises(XNeuronError, match="CommandsFile"):
-        drive(policy, {"X-neuron": "runs/commands.yaml"}, densities=[0], episodes=1, max_steps=5)
+        drive(policy, {"X-neuron": "runs/commands.yaml"}, DriveRun(densities=[0], episodes=1, max_steps=5))
     with pytest.raises(XNeuronError, match="made for env gym:Ant-v5"):
-        drive(policy, {"X-neuron": XN_ANT}, densities=[0], episodes=1, max_steps=5)
+        drive(policy, {"X-neuron": XN_ANT}, DriveRun(densities=[0], episodes=1, max_steps=5))
     with pytest.raises(XNeuronError, match="densities must be traffic levels 0..6"):
-        drive(policy, {"original": None}, densities=[7], episodes=1, max_steps=5)
+        drive(policy, {"original": None}, DriveRun(densities=[7], episodes=1, max_steps=5))
 
 
 def test_dissection_commands_set_the_matched_neurons(road, tmp_path):
     store = Store(tmp_path / "run", create=True)
-    rollout(store, "metadrive-like", "metadrive-like", episodes=2, steps=40, seed=0, workers=1)
+    rollout(store, RolloutConfig(env="metadrive-like", episodes=2, steps=40, seed=0), "metadrive-like", Runtime(workers=1))
     with pytest.raises(XNeuronError, match="no dissect step"):
         dissection_commands(store)
-    dissect(store, window=16)
+    dissect(store, DissectConfig(window=16))
     cmds = dissection_commands(store, stds=2.0)
     acts = store.group("rollout")["activations"][:].reshape(-1, road[1].n_neurons)
     matched = {m["attribute"]: m for m in matches(store)["matches"]}
@@ -272,7 +268,7 @@ def test_course_counts_checkpoints_when_reached(ant):
 
 def test_course_rows(ant):
     _, policy = ant
-    rows = course(policy, {"original": None, "X-neuron": XN_ANT}, checkpoints=[(1.0, 0.0), (1.5, 1.0)], episodes=2, max_steps=120)
+    rows = course(policy, {"original": None, "X-neuron": XN_ANT}, CourseRun(checkpoints=[(1.0, 0.0), (1.5, 1.0)], episodes=2, max_steps=120))
     assert [r["method"] for r in rows] == ["original", "X-neuron"]
     for r in rows:
         assert r["episodes"] == len(r["per_episode"]) == 2 and r["checkpoints_total"] == 2
@@ -284,7 +280,7 @@ def test_course_rows(ant):
 
 def test_default_course_is_not_passed_by_the_walker_alone(ant):
     _, policy = ant
-    row = course(policy, {"original": None}, checkpoints=DEFAULT_CHECKPOINTS, episodes=3)[0]
+    row = course(policy, {"original": None}, CourseRun(checkpoints=DEFAULT_CHECKPOINTS, episodes=3))[0]
     assert row["success_rate"] == 0.0 and row["checkpoints"] < len(DEFAULT_CHECKPOINTS)
 
 
@@ -292,9 +288,9 @@ def test_course_refuses_bad_input(ant):
     _, policy = ant
     for bad in ([], [(1.0, "x")], [(1.0, 2.0, 3.0)]):
         with pytest.raises(XNeuronError, match="non-empty list of finite"):
-            course(policy, {"original": None}, checkpoints=bad, episodes=1)
+            course(policy, {"original": None}, CourseRun(checkpoints=bad, episodes=1))
     with pytest.raises(XNeuronError, match="no turn_left or turn_right"):
-        course(policy, {"X": commands("gym:Ant-v5", {"jump": ("0:1", 1.0, "add")})}, episodes=1, max_steps=5)
+        course(policy, {"X": commands("gym:Ant-v5", {"jump": ("0:1", 1.0, "add")})}, CourseRun(episodes=1, max_steps=5))
 
 
 def test_the_course_commander_steers_by_the_direction_of_travel_not_the_torso_yaw(ant):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from xneuron_cli.stats import bootstrap_difference, bootstrap_mean
+from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
 
 
 def test_mean_interval_brackets_the_mean_and_is_reproducible():

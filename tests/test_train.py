@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import TARGETS
-from helpers import cli
+from helpers import TARGETS, cli
 
-from xneuron_cli.config import load_target
-from xneuron_cli.edit import edit
-from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import intervene
-from xneuron_cli.locate import locate
-from xneuron_cli.rollout import rollout
+from xneuron_cli.config import EditConfig, InterveneConfig, LocateConfig, RolloutConfig, load_target
+from xneuron_cli.method.edit import edit
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.locate import locate
+from xneuron_cli.method.rollout import rollout
 from xneuron_cli.store import Store
 from xneuron_cli.training.locomotion import train
 
@@ -57,12 +56,12 @@ def test_report_and_the_file_are_what_was_evaluated(runs):
 
 def test_trained_policy_runs_through_the_pipeline(runs, tmp_path):
     store = Store(tmp_path / "run")
-    rollout(store, CHEETAH, str(runs["a"][0]), episodes=1, steps=40, seed=0)
-    intervene(store, window=1, repeats=1)
+    rollout(store, RolloutConfig(env=CHEETAH, episodes=1, steps=40, seed=0), str(runs["a"][0]))
+    intervene(store, InterveneConfig(window=1, repeats=1))
     interpret(store)
     target = load_target(TARGETS / "speed_up.yaml")
-    located, _ = locate(store, target, top=3)
-    result, _ = edit(store, target, max_iterations=2)
+    located, _ = locate(store, target, LocateConfig(top=3))
+    result, _ = edit(store, target, EditConfig(max_iterations=2))
     assert store.group("rollout")["activations"].shape == (1, 40, 512)
     assert result["tried"][0]["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 2
 

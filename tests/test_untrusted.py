@@ -199,7 +199,7 @@ def test_dask_over_tls_gives_the_same_arrays(tmp_path):
 
 
 def test_an_unencrypted_scheduler_off_this_machine_is_warned_of():
-    from xneuron_cli.parallel import security
+    from xneuron_cli.sim.units import security
 
     with pytest.warns(RuntimeWarning, match="anyone who reaches it can run code"):
         assert security("tcp://192.0.2.10:8786", None) is None

@@ -16,20 +16,20 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 from cdp import Browser
-from conftest import TARGETS
-from helpers import cli
+from helpers import TARGETS, cli
 from PIL import Image
 
-from xneuron_cli.config import load_target
-from xneuron_cli.edit import edit
-from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import intervene
-from xneuron_cli.locate import locate
-from xneuron_cli.plots import edit_plot, interpret_plots, radar
-from xneuron_cli.report import write_report
-from xneuron_cli.rollout import rollout
+from xneuron_cli.config import EditConfig, InterveneConfig, RolloutConfig, load_target
+from xneuron_cli.method.edit import edit
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.locate import locate
+from xneuron_cli.outputs.plots import edit_plot, interpret_plots, radar
+from xneuron_cli.outputs.report import write_report
+from xneuron_cli.method.rollout import rollout
 from xneuron_cli.store import Store
-from xneuron_cli.video import edit_frames, open_rendering, rollout_video
+from xneuron_cli.outputs.video import edit_frames, rollout_video
+from xneuron_cli.sim.pair import open_from_store
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ROLLOUT_ARRAYS = ("observations", "actions", "activations", "attributes", "rewards", "length", "episode_seeds")
@@ -38,12 +38,12 @@ ROLLOUT_ARRAYS = ("observations", "actions", "activations", "attributes", "rewar
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory) -> Store:
     store = Store(tmp_path_factory.mktemp("viz") / "run")
-    rollout(store, "metadrive-like", "metadrive-like", episodes=2, steps=50, seed=0)
-    intervene(store, window=1, repeats=2)
+    rollout(store, RolloutConfig(env="metadrive-like", episodes=2, steps=50, seed=0), "metadrive-like")
+    intervene(store, InterveneConfig(window=1, repeats=2))
     interpret(store)
     target = load_target(TARGETS / "turn_left.yaml")
     locate(store, target)
-    edit(store, target, start=12, duration=6, max_iterations=3)
+    edit(store, target, EditConfig(start=12, duration=6, max_iterations=3))
     return store
 
 
@@ -96,7 +96,7 @@ def test_edit_plot_of_the_stored_edit(drive, tmp_path):
 
 def test_rollout_video_leaves_the_recorded_arrays_bit_identical(drive, tmp_path):
     plain, filmed = Store(tmp_path / "plain"), tmp_path / "filmed"
-    rollout(plain, "metadrive-like", "metadrive-like", episodes=1, steps=20, seed=4)
+    rollout(plain, RolloutConfig(env="metadrive-like", episodes=1, steps=20, seed=4), "metadrive-like")
     video = tmp_path / "rollout.mp4"
     cli("rollout", "--env", "metadrive-like", "--policy", "metadrive-like", "--episodes", 1, "--steps", 20, "--seed", 4,
         "--store", filmed, "--video", video, check=True)  # fmt: skip
@@ -109,7 +109,7 @@ def test_rollout_video_leaves_the_recorded_arrays_bit_identical(drive, tmp_path)
 
 
 def test_edit_video_replays_the_stored_edit_exactly(drive, tmp_path):
-    env, policy = open_rendering(drive)
+    env, policy = open_from_store(drive, render=True)
     try:
         frames, attrs = edit_frames(drive, "edit/turn_left", env, policy)
     finally:
@@ -128,7 +128,7 @@ def test_edit_video_replays_the_stored_edit_exactly(drive, tmp_path):
 def test_edit_cli_video_and_plot_leave_the_edit_bit_identical_and_json_unchanged(drive, tmp_path):
     plain = Store(shutil.copytree(drive.path, tmp_path / "plain"))
     filmed = Store(shutil.copytree(drive.path, tmp_path / "filmed"))
-    edit(plain, None, neuron="0:3", value=2.0, start=12, duration=6)
+    edit(plain, None, EditConfig(neuron="0:3", value=2.0, start=12, duration=6))
     video, png = tmp_path / "edit.mp4", tmp_path / "edit.png"
     proc = cli("edit", "--store", filmed.path, "--neuron", "0:3", "--value", 2.0, "--start", 12, "--duration", 6,
                "--json", "--plot", png, "--video", video, check=True)  # fmt: skip
@@ -148,7 +148,7 @@ def test_edit_cli_video_and_plot_leave_the_edit_bit_identical_and_json_unchanged
 
 def test_mujoco_video_renders_off_screen(tmp_path, walker_npz):
     store = Store(tmp_path / "walker")
-    rollout(store, "gym:Walker2d-v5", str(walker_npz), episodes=1, steps=8, seed=0)
+    rollout(store, RolloutConfig(env="gym:Walker2d-v5", episodes=1, steps=8, seed=0), str(walker_npz))
     frames = imageio.mimread(rollout_video(store, tmp_path / "walker.mp4"))
     assert len(frames) == 9 and frames[0].shape == (480, 480, 3)
     assert np.asarray(frames[4], np.float64).std() > 10.0

@@ -6,15 +6,15 @@ import json
 
 import numpy as np
 import pytest
-from conftest import TARGETS
+from helpers import TARGETS
 
-from xneuron_cli.config import load_target
-from xneuron_cli.edit import edit
-from xneuron_cli.interpret import interpret
-from xneuron_cli.intervene import intervene
-from xneuron_cli.locate import locate
+from xneuron_cli.config import EditConfig, InterveneConfig, LocateConfig, RolloutConfig, load_target
+from xneuron_cli.method.edit import edit
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.locate import locate
 from xneuron_cli.policies import BUNDLED, DATA
-from xneuron_cli.rollout import rollout
+from xneuron_cli.method.rollout import rollout
 from xneuron_cli.store import Store
 from xneuron_cli.training.locomotion import EVAL_SEED0, evaluate
 
@@ -44,12 +44,12 @@ def test_bundled_policy_is_small_and_reaches_its_documented_return(name):
                                           ("ant-forward", "locomotion_turn_left")])  # fmt: skip
 def test_bundled_policy_runs_through_the_pipeline(tmp_path, name, target):
     store = Store(tmp_path / name)
-    rollout(store, BUNDLED[name][1], name, episodes=1, steps=50, seed=0)
-    intervene(store, window=1, repeats=2)
+    rollout(store, RolloutConfig(env=BUNDLED[name][1], episodes=1, steps=50, seed=0), name)
+    intervene(store, InterveneConfig(window=1, repeats=2))
     interpret(store)
     goal = load_target(TARGETS / f"{target}.yaml")
-    located, _ = locate(store, goal, top=3)
-    result, _ = edit(store, goal, max_iterations=2)
+    located, _ = locate(store, goal, LocateConfig(top=3))
+    result, _ = edit(store, goal, EditConfig(max_iterations=2))
     roll = store.group("rollout")
     assert roll["activations"].shape == (1, 50, 512) and np.nanmax(np.abs(roll["activations"][:])) <= 1.0
     assert np.any(store.group("intervene")["delta"][:] != 0.0)  # perturbing the neurons moves the body
@@ -61,7 +61,7 @@ def test_bundled_policy_runs_through_the_pipeline(tmp_path, name, target):
 
 def test_halfcheetah_forward_speed_is_read_in_the_torso_frame():
     """vel_x is the torso's own forward speed: on a level-ish run it tracks the world x velocity, not 0."""
-    from xneuron_cli.session import open_pair
+    from xneuron_cli.sim.pair import open_pair
 
     env, policy = open_pair("gym:HalfCheetah-v5", {}, "halfcheetah-forward")
     obs, speeds, world = env.reset(0), [], []

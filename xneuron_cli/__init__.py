@@ -1,16 +1,23 @@
 """xneuron: interpret, locate and edit the neurons of trained reinforcement-learning policies (X-neuron).
 
-The pipeline, one function per step (each reads and writes a :class:`Store`)::
+The pipeline, one function per step (each reads and writes a :class:`Store`, and takes its config model)::
 
-    from xneuron_cli import Store, rollout, intervene, interpret, locate, edit, load_target
+    from xneuron_cli import EditConfig, LocateConfig, RolloutConfig, Store, edit, interpret, intervene, load_target, locate, rollout
 
     store = Store("runs/drive")
-    rollout(store, "metadrive-like", "metadrive-like", episodes=4, steps=120)
+    rollout(store, RolloutConfig(env="metadrive-like", episodes=4, steps=120), "metadrive-like")
     intervene(store)
     interpret(store)
     target = load_target("turn_left")        # a file, or a bundled example target by name
-    locate(store, target)
-    result, _ = edit(store, target)
+    locate(store, target, LocateConfig(top=5))
+    result, _ = edit(store, target)          # result.edits: neuron -> the value added to it
+
+The package's folders, bottom up (each imports only from the ones before it; tests/test_layout.py checks it):
+``errors``/``neurons``/``config``/``version`` (leaves), ``store`` (the run store and its typed records), ``envs``,
+``policies``, ``sim`` (opening pairs, snapshots, the branching engine, work units), ``method`` (the paper's
+steps in order), ``baselines`` (Policy Dissection), ``outputs`` (plots, report, videos), ``commands`` (commands
+files, the commanded agent, ``xneuron play``), ``experiments`` (evaluation suites, control experiments,
+precision), ``training`` and ``cli``.
 
 Importing the package changes nothing in the process (no environment variables, no torch settings); it
 registers xneuron's gymnasium envs (``xneuron/MetaDriveLike-v0``, ``xneuron/AntBodyFrame-v0``). MuJoCo
@@ -23,27 +30,35 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__version__ = "0.2.0"
+from xneuron_cli.version import __version__
 
 #: The public API: name -> the module that defines it (imported on first use, so ``import xneuron_cli`` is cheap).
 _API = {
-    "Store": "xneuron_cli.store",
-    "rollout": "xneuron_cli.rollout",
-    "intervene": "xneuron_cli.intervene",
-    "interpret": "xneuron_cli.interpret",
-    "locate": "xneuron_cli.locate",
-    "edit": "xneuron_cli.edit",
-    "dissect": "xneuron_cli.dissect",
-    "evaluate": "xneuron_cli.evaluate",
+    "Store": "xneuron_cli.store.zarr_store",
+    "rollout": "xneuron_cli.method.rollout",
+    "intervene": "xneuron_cli.method.intervene",
+    "interpret": "xneuron_cli.method.interpret",
+    "locate": "xneuron_cli.method.locate",
+    "edit": "xneuron_cli.method.edit",
+    "dissect": "xneuron_cli.baselines.dissect",
+    "evaluate": "xneuron_cli.experiments.suites",
     "load_target": "xneuron_cli.config",
     "Target": "xneuron_cli.config",
+    "RolloutConfig": "xneuron_cli.config",
+    "InterveneConfig": "xneuron_cli.config",
+    "LocateConfig": "xneuron_cli.config",
+    "EditConfig": "xneuron_cli.config",
+    "DissectConfig": "xneuron_cli.config",
+    "Runtime": "xneuron_cli.sim.units",
+    "EditResult": "xneuron_cli.store.records",
+    "Edit": "xneuron_cli.sim.branching",
     "Policy": "xneuron_cli.policies",
     "load_policy": "xneuron_cli.policies",
     "trusting": "xneuron_cli.policies",
     "make_env": "xneuron_cli.envs",
     "Env": "xneuron_cli.envs",
-    "CommandedEnv": "xneuron_cli.api",
-    "CommandsFile": "xneuron_cli.control",
+    "CommandedEnv": "xneuron_cli.commands.gym_env",
+    "CommandsFile": "xneuron_cli.commands.files",
     "XNeuronError": "xneuron_cli.errors",
 }
 __all__ = [*_API, "__version__"]

@@ -8,10 +8,11 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
+import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from xneuron_cli.errors import XNeuronError
 
@@ -23,38 +24,57 @@ class _Config(BaseModel):
 
 
 class RolloutConfig(_Config):
+    """``rollout``: S episodes of T steps of ``env``, seeded. The policy is given beside it: the store keeps its
+    weights' fingerprint in the stored config (:meth:`stored`), so a moved file with the same weights still fits."""
+
     env: str
     env_kwargs: dict[str, Any] = {}
-    policy_fingerprint: str
-    episodes: int = Field(gt=0)
-    steps: int = Field(gt=1)
+    episodes: int = Field(default=4, gt=0, description="S: episodes to record")
+    steps: int = Field(default=200, gt=1, description="T: steps per episode")
     seed: int = Field(default=0, ge=0)
+
+    def stored(self, policy_fingerprint: str) -> dict[str, Any]:
+        """The config the rollout group keeps: this one with the policy's fingerprint."""
+        return {"env": self.env, "env_kwargs": dict(self.env_kwargs), "policy_fingerprint": policy_fingerprint,
+                "episodes": self.episodes, "steps": self.steps, "seed": self.seed}  # fmt: skip
 
 
 class InterveneConfig(_Config):
     magnitude: float | None = Field(default=None, description="intervention i; None: 10 x mean |activation|")
-    window: int = Field(default=1, ge=0)
-    repeats: int = Field(default=4, gt=0)
+    window: int = Field(default=1, ge=0, description="w: steps after t0 summed into the effect")
+    repeats: int = Field(default=4, gt=0, description="R: moments t0 per episode")
     seed: int = Field(default=0, ge=0)
     normalize: Literal["none", "std"] = Field(default="none", description="std: attributes in rollout std units")
 
 
 class LocateConfig(_Config):
-    target: dict[str, float]
+    """``locate``: the Eq. 5 thresholds, how many candidates to return, and the matching options. The target is
+    given beside it (the stored config keeps its ``delta``)."""
+
     alpha: float | None = Field(default=None, description="minimum I_n; None: 0.02 x max I_n")
-    beta: float = Field(default=0.1, ge=0, le=1)
-    top: int = Field(default=10, gt=0)
+    beta: float = Field(default=0.1, ge=0, le=1, description="minimum P_n")
+    top: int = Field(default=10, gt=0, description="candidates returned (the whole ranking is stored)")
     signed: bool = False
-    neurons: int = Field(default=1, ge=1, le=4)
+    neurons: int = Field(default=1, ge=1, le=4, description="also a set of up to K neurons edited together")
+
+    def stored(self, target: Target) -> dict[str, Any]:
+        """The config the locate group keeps (``top`` only trims what is returned)."""
+        return {"target": dict(target.delta), **self.model_dump(exclude={"top"})}
+
+
+PositiveInt = Annotated[int, Field(gt=0)]
 
 
 class EditConfig(_Config):
-    target: dict[str, float] | None
-    neuron: str
-    value: float | None = None
-    start: int = Field(ge=0)
-    duration: int = Field(gt=0)
-    episodes: int = Field(gt=0)
+    """``edit``: where the edit is on, how the value is searched, and on what it is judged. ``neuron`` and ``value``
+    given: that edit is applied as is; else the located candidates are searched. ``start``, ``duration`` and
+    ``episodes`` left None are resolved against the rollout (:meth:`resolved`)."""
+
+    neuron: str | None = Field(default=None, description="edit this neuron (L:i) instead of the located ones")
+    value: float | None = Field(default=None, description="apply this value as is (no search)")
+    start: int | None = Field(default=None, ge=0, description="the step the edit starts at; None: T/4")
+    duration: PositiveInt | Literal["end"] | None = Field(default=None, description="steps it stays on; None: 10; end: to the episodes' end")
+    episodes: PositiveInt | None = Field(default=None, description="tuning episodes; None: up to 8 of the rollout's")
     max_iterations: int = Field(default=8, gt=0, description="rounds of the search; the batched grid is one")
     tolerance: float = Field(default=0.1, gt=0)
     bound: float | None = Field(default=None, gt=0, description="largest |e|; None: 10 x max(i, q99 |h_n|)")
@@ -62,6 +82,18 @@ class EditConfig(_Config):
     candidates: int = Field(default=3, gt=0, description="located candidates tried down the ranking")
     heldout: int = Field(default=4, ge=0, description="fresh episodes the value is judged on")
     estimator: Literal["paper", "projected"] = "paper"
+
+    def stored(self, target: Target | None) -> dict[str, Any]:
+        """The config the edit group keeps (resolved first: every value is a number)."""
+        values = self.model_dump()
+        return {"target": dict(target.delta) if target else None, **values, "neuron": self.neuron or "located"}
+
+
+class DissectConfig(_Config):
+    """``dissect``: the STFT window of xneuron's reading, or ``faithful``: as metadriverse/policydissect computes it."""
+
+    window: int = Field(default=32, ge=4, description="STFT window (steps)")
+    faithful: bool = False
 
 
 class Criterion(_Config):
@@ -160,6 +192,84 @@ class Method(_Config):
     seeds: Literal["all", "first"] = Field(default="all", description="the suite's rollout seeds this row runs on")
 
 
+class DriveRun(_Config):
+    """How ``experiments.shared_control.drive`` runs (Fig. 3): traffic densities (0..6), obstacles per episode,
+    episodes per density (the same seeds for every method) and their length."""
+
+    densities: list[int] = Field(default=[0, 1, 2, 3, 4, 5, 6], min_length=1)
+    obstacles: int = Field(default=3, ge=0)
+    episodes: int = Field(default=3, gt=0)
+    seed: int = Field(default=0, ge=0)
+    max_steps: int = Field(default=800, gt=0)
+
+
+#: The default checkpoint course (m), sized from measurement of ant-forward (``experiments.course.course``).
+DEFAULT_CHECKPOINTS = ((8.0, 0.0), (14.0, -8.0), (22.0, -8.0))
+
+
+class CourseRun(_Config):
+    """How ``experiments.course.course`` runs (Table I): checkpoints taken in order, each reached within ``radius``
+    m; episodes (the same seeds for every method) of at most ``max_steps``; a pulsed turn's ``threshold`` (rad)
+    and the ``rest`` steps after it."""
+
+    checkpoints: list[tuple[float, float]] = Field(default=list(DEFAULT_CHECKPOINTS))
+    episodes: int = Field(default=10, gt=0)
+    seed: int = Field(default=0, ge=0)
+    max_steps: int = Field(default=1000, gt=0)
+    radius: float = Field(default=1.5, gt=0)
+    threshold: float = 0.3
+    rest: int = Field(default=10, ge=0)
+
+    @field_validator("checkpoints", mode="before")
+    @classmethod
+    def _pairs(cls, checkpoints: Any) -> list[tuple[float, float]]:
+        """The checkpoints as float pairs; a one-line error (an XNeuronError, which pydantic passes on) for anything else."""
+        try:
+            points = [(float(x), float(y)) for x, y in checkpoints]
+        except (TypeError, ValueError):
+            points = []
+        if not points or not all(np.isfinite(points).flat):
+            raise XNeuronError(f"checkpoints must be a non-empty list of finite (x, y) pairs in m, got {list(checkpoints)!r}")
+        return points
+
+
+class _Experiment(_Config):
+    """The methods a control experiment compares (the original policy first, always) and its commands: command name
+    -> the behaviour whose chosen candidate it applies."""
+
+    methods: list[str] = Field(min_length=1)
+    commands: dict[str, str] = Field(min_length=1)
+
+
+class SharedControl(DriveRun, _Experiment):
+    """A suite's ``shared_control`` block: the methods driven by the scripted driver, and how the drive runs."""
+
+
+class CourseTune(_Config):
+    """Re-tune each method's course commands as sustained edits on this window of the rollout."""
+
+    start: int = Field(ge=0)
+    duration: PositiveInt | Literal["end"] = "end"
+
+
+class CoursePid(_Config):
+    """A heading-PID row for ``method`` (Policy Dissection's tracking mode); gains None: the original's."""
+
+    method: str
+    kp: float | None = None
+    ki: float | None = None
+    kd: float | None = None
+
+
+class Course(CourseRun, _Experiment):
+    """A suite's ``course`` block: the methods steered through the course, how it runs, the optional sustained
+    re-tuning and PID row, and the method whose first episode is filmed."""
+
+    tune: CourseTune | None = None
+    pid: CoursePid | None = None
+    video: str | None = None
+
+
 class Suite(_Config):
     """An evaluation suite file, e.g. ``examples/evaluate/metadrive-like.yaml`` (docs/evaluate.md)."""
 
@@ -173,8 +283,8 @@ class Suite(_Config):
     methods: list[Method] = Field(min_length=1)
     top: int = Field(default=10, gt=0, description="candidates per method and behaviour")
     edit: SuiteEdit = SuiteEdit()
-    shared_control: dict[str, Any] | None = Field(default=None, description="kwargs of shared_control.drive")
-    course: dict[str, Any] | None = Field(default=None, description="kwargs of shared_control.course")
+    shared_control: SharedControl | None = Field(default=None, description="the drive experiment (Fig. 3)")
+    course: Course | None = Field(default=None, description="the checkpoint course (Table I)")
     paper: dict[str, dict[str, float]] | None = Field(default=None, description="the paper's success rates, by method and behaviour")
 
 

@@ -28,11 +28,3 @@ def flat_index(name: str, layer_sizes: Sequence[int]) -> int:
         raise XNeuronError(f"neuron {name!r} does not exist; this policy has {shape}")
     return sum(layer_sizes[:layer]) + unit
 
-
-def neuron_name(index: int, layer_sizes: Sequence[int]) -> str:
-    """The ``L:i`` name of a flat index."""
-    for layer, size in enumerate(layer_sizes):
-        if index < size:
-            return f"{layer}:{index}"
-        index -= size
-    raise XNeuronError(f"neuron index out of range; this policy has {sum(layer_sizes)} neurons")

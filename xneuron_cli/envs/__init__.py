@@ -33,7 +33,7 @@ def make_env(spec: str, kwargs: dict[str, Any] | None = None) -> Env:
         if kwargs.get("render_mode") and not os.environ.get("DISPLAY"):  # headless: pygame needs SDL's dummy driver
             os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
         from xneuron_cli.envs.driving import make_env as make_driving
-        from xneuron_cli.envs.driving_adapter import DrivingEnv
+        from xneuron_cli.envs.driving.adapter import DrivingEnv
 
         try:
             return DrivingEnv(make_driving(**kwargs), spec)
@@ -86,7 +86,7 @@ def _make_gym(spec: str, env_id: str, kwargs: dict[str, Any]) -> Env:
     gym_env = factory()
     try:
         if hasattr(gym_env, "model") and hasattr(gym_env, "data"):
-            from xneuron_cli.envs.mujoco_env import MujocoEnv
+            from xneuron_cli.envs.mujoco.env import MujocoEnv
 
             return MujocoEnv(gym_env, spec)
         gym_env.close()

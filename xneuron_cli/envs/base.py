@@ -7,9 +7,12 @@ counterfactual futures from a moment of a recorded episode without re-running th
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
+
+from xneuron_cli.errors import XNeuronError
 
 
 #: Attributes that are angles: their changes are taken modulo 2 pi, into (-pi, pi].
@@ -103,3 +106,29 @@ class Env:
             "observation_size": self.observation_size,
             "action_size": int(self.action_low.size),
         }
+
+    # -- pictures ------------------------------------------------------------------------------------------
+
+    def frame(self) -> np.ndarray:
+        """The current picture of the env as (H, W, 3) uint8 (an env made with ``render_mode="rgb_array"``); a
+        one-line error where it cannot render off-screen. Videos and the play window both take it from here."""
+        try:
+            image = self.env.render()
+        except Exception as exc:  # noqa: BLE001 -- GL back ends fail with many types; the message is what helps
+            gl = os.environ.get("MUJOCO_GL", "")
+            hint = f" (MUJOCO_GL={gl or 'unset'}; MuJoCo needs MUJOCO_GL=osmesa and `apt-get install libosmesa6`, or MUJOCO_GL=egl)"
+            text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise XNeuronError(f"cannot render {self.name}: {text}{hint if self.name.startswith('gym:') else ''}") from None
+        if image is None:
+            raise XNeuronError(f"{self.name} rendered nothing; it needs render_mode='rgb_array'")
+        return np.ascontiguousarray(np.asarray(image, np.uint8)[..., :3])
+
+    def real_time_fps(self) -> float | None:
+        """Steps per second of simulated time: the env's policy frequency (metadrive-like), else 1 / its step's
+        ``dt`` (MuJoCo); None where it says neither."""
+        inner = self.env
+        config = getattr(inner, "config", None)
+        if isinstance(config, dict) and "policy_frequency" in config:
+            return float(config["policy_frequency"])
+        dt = getattr(inner, "dt", None)
+        return float(1.0 / dt) if dt else None

@@ -3,9 +3,9 @@ only on its first ``gymnasium.make``)."""
 
 from __future__ import annotations
 
-#: The driving env (``xneuron_cli/envs/driving.py``), as ``--env metadrive-like`` runs it.
+#: The driving env (``xneuron_cli/envs/driving/``), as ``--env metadrive-like`` runs it.
 METADRIVE_LIKE = "xneuron/MetaDriveLike-v0"
-#: The body-frame walk-forward Ant (``xneuron_cli/envs/ant_bodyframe.py``).
+#: The body-frame walk-forward Ant (``xneuron_cli/envs/mujoco/ant_bodyframe.py``).
 ANT_BODYFRAME = "xneuron/AntBodyFrame-v0"
 
 
@@ -15,4 +15,4 @@ def register_envs() -> None:
     if METADRIVE_LIKE not in gym.registry:
         gym.register(METADRIVE_LIKE, entry_point="xneuron_cli.envs.driving:make_env")
     if ANT_BODYFRAME not in gym.registry:
-        gym.register(ANT_BODYFRAME, entry_point="xneuron_cli.envs.ant_bodyframe:AntBodyFrameEnv", max_episode_steps=1000)
+        gym.register(ANT_BODYFRAME, entry_point="xneuron_cli.envs.mujoco.ant_bodyframe:AntBodyFrameEnv", max_episode_steps=1000)

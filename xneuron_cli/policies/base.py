@@ -1,7 +1,10 @@
 """A policy as xneuron sees it: an MLP actor whose hidden units, after their activation, are the neurons.
 
-Interventions and edits are forward hooks on the activation modules: they add an offset to the
-activation and record it, and never touch the policy's own code (as in TransformerLens / nnsight).
+Interventions and edits are forward hooks on the activation modules: they add an offset to the activation
+(or overwrite it) and record it, as in TransformerLens / nnsight; the weights are never changed. One thing
+is replaced on the loaded modules: each Linear layer's ``forward`` is wrapped (:meth:`Policy._row_by_row`)
+so that a lockstep forward (``act(..., by_row=True)``) computes every row as a batch-1 call would; outside
+such a forward it is the layer's own ``forward``.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from xneuron_cli.errors import XNeuronError
 from xneuron_cli.neurons import neuron_names
 
 ACTIVATION_TYPES = (nn.Tanh, nn.ReLU, nn.ELU, nn.LeakyReLU, nn.GELU, nn.SiLU, nn.Sigmoid, nn.Softplus, nn.Mish)
@@ -28,8 +32,26 @@ def hidden_activations(modules: list[nn.Module]) -> list[nn.Module]:
     return [m for k, m in enumerate(modules[:last_linear]) if isinstance(m, ACTIVATION_TYPES)]
 
 
+def linears_of(modules: list[nn.Module]) -> list[nn.Module]:
+    """The Linear layers among ``modules``, in order (each gets the row-by-row forward of lockstep)."""
+    return [m for m in modules if isinstance(m, nn.Linear)]
+
+
+def sb3_actor_modules(sb3: nn.Module, path: Path) -> list[nn.Module]:
+    """The actor's layers in order: PPO/A2C's policy_net, SAC's latent_pi + mu, TD3's mu."""
+    if hasattr(sb3, "mlp_extractor"):
+        return [*sb3.mlp_extractor.policy_net, sb3.action_net]
+    actor = getattr(sb3, "actor", None)
+    if actor is not None and hasattr(actor, "latent_pi"):
+        return [*actor.latent_pi, actor.mu]
+    if actor is not None and isinstance(getattr(actor, "mu", None), nn.Sequential):
+        return list(actor.mu)
+    raise XNeuronError(f"{path}: {type(sb3).__name__} is not an MLP actor xneuron knows (PPO, A2C, SAC, TD3)")
+
+
 def file_fingerprint(path: Path) -> str:
-    """sha256 of the policy file: the store records it so a step run with other weights is refused."""
+    """sha256 of a file: of a policy file, the store records it so a step run with other weights is refused (a play
+    records its commands and script files' too)."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
@@ -170,8 +192,6 @@ class Policy:
         layers = [m for m in module.modules() if isinstance(m, (nn.Linear, *ACTIVATION_TYPES))]
         linears = [m for m in layers if isinstance(m, nn.Linear)]
         if not linears:
-            from xneuron_cli.errors import XNeuronError
-
             raise XNeuronError(f"{type(module).__name__} has no Linear layer; xneuron hooks MLP actors")
         low, high = np.asarray(action_low, np.float32), np.asarray(action_high, np.float32)
         post = squash_to_bounds(low, high) if squashed else clip_to_bounds(low, high)
@@ -184,17 +204,15 @@ class Policy:
     def from_sb3(cls, model) -> Policy:
         """Wrap an in-memory stable-baselines3 model (PPO, A2C, SAC, TD3 with an MLP actor), deterministic action,
         as ``load_policy`` wraps a saved one."""
-        from xneuron_cli.policies.loaders import _linears, _sb3_actor_modules
-
         sb3 = model.policy
         sb3.set_training_mode(False)
-        modules = _sb3_actor_modules(sb3, Path(f"<in-memory {type(model).__name__}>"))
+        modules = sb3_actor_modules(sb3, Path(f"<in-memory {type(model).__name__}>"))
         space = model.action_space
         post = squash_to_bounds(space.low, space.high) if sb3.squash_output else clip_to_bounds(space.low, space.high)
         digest = hashlib.sha256(b"".join(t.detach().cpu().numpy().tobytes() for t in sb3.state_dict().values())).hexdigest()
         return cls(hidden_activations(modules), lambda x: sb3._predict(x, deterministic=True), post,
                    int(np.prod(model.observation_space.shape)), int(space.shape[0]), f"sb3:{type(sb3).__name__}",
-                   f"<in-memory {type(model).__name__}>", digest, _linears(modules))  # fmt: skip
+                   f"<in-memory {type(model).__name__}>", digest, linears_of(modules))  # fmt: skip
 
     def describe(self) -> dict:
         """What the store records about the policy."""

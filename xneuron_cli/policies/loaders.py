@@ -32,6 +32,8 @@ from xneuron_cli.policies.base import (
     clip_to_bounds,
     file_fingerprint,
     hidden_activations,
+    linears_of,
+    sb3_actor_modules,
     squash_to_bounds,
 )
 
@@ -130,7 +132,7 @@ def load_sb3_safe(path: Path, low: np.ndarray, high: np.ndarray, activation: str
     post = squash_to_bounds(a_low, a_high) if squash else clip_to_bounds(a_low, a_high)
     return Policy(
         hidden_activations(layers), forward=forward, postprocess=post, obs_size=obs_size, act_size=act_size,
-        kind=f"sb3:{name.group(1)}", source=str(path), fingerprint=file_fingerprint(path), linears=_linears(layers),
+        kind=f"sb3:{name.group(1)}", source=str(path), fingerprint=file_fingerprint(path), linears=linears_of(layers),
     )  # fmt: skip
 
 
@@ -265,7 +267,7 @@ def load_sb3(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
     )
     _load_actor_weights(sb3, params["policy"], path)
     sb3.set_training_mode(False)
-    modules = _sb3_actor_modules(sb3, path)
+    modules = sb3_actor_modules(sb3, path)
     space = data["action_space"]
     post = squash_to_bounds(space.low, space.high) if sb3.squash_output else clip_to_bounds(space.low, space.high)
     if np.shape(low) != space.shape:
@@ -279,12 +281,8 @@ def load_sb3(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         kind=f"sb3:{policy_cls.__name__}",
         source=str(path),
         fingerprint=file_fingerprint(path),
-        linears=_linears(modules),
+        linears=linears_of(modules),
     )
-
-
-def _linears(modules: list[nn.Module]) -> list[nn.Module]:
-    return [m for m in modules if isinstance(m, nn.Linear)]
 
 
 #: State-dict keys the deterministic actor never reads; an actor-only zip (``xneuron train``) omits them.
@@ -298,18 +296,6 @@ def _load_actor_weights(sb3: nn.Module, state: dict, path: Path) -> None:
     if missing or result.unexpected_keys:
         bad = (missing or result.unexpected_keys)[0]
         raise XNeuronError(f"{path}: its weights do not fit its own policy class ({bad!r}); save it again with model.save()")
-
-
-def _sb3_actor_modules(sb3: nn.Module, path: Path) -> list[nn.Module]:
-    """The actor's layers in order: PPO/A2C's policy_net, SAC's latent_pi + mu, TD3's mu."""
-    if hasattr(sb3, "mlp_extractor"):
-        return [*sb3.mlp_extractor.policy_net, sb3.action_net]
-    actor = getattr(sb3, "actor", None)
-    if actor is not None and hasattr(actor, "latent_pi"):
-        return [*actor.latent_pi, actor.mu]
-    if actor is not None and isinstance(getattr(actor, "mu", None), nn.Sequential):
-        return list(actor.mu)
-    raise XNeuronError(f"{path}: {type(sb3).__name__} is not an MLP actor xneuron knows (PPO, A2C, SAC, TD3)")
 
 
 def load_rllib_npz(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
@@ -342,7 +328,7 @@ def load_rllib_npz(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         kind="rllib-npz",
         source=str(path),
         fingerprint=file_fingerprint(path),
-        linears=_linears(list(net)),
+        linears=linears_of(list(net)),
     )
 
 
@@ -388,5 +374,5 @@ def load_torchscript(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         kind="torchscript",
         source=str(path),
         fingerprint=file_fingerprint(path),
-        linears=_linears(layers),
+        linears=linears_of(layers),
     )

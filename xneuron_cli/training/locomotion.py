@@ -140,7 +140,7 @@ def summarise(episodes: list[dict], seeds: list[int]) -> dict:
 
 def evaluate(policy: str, env: str, env_kwargs: dict[str, Any] | None = None, episodes: int = 10) -> dict:
     """Evaluate a policy file (or bundled name) exactly as the pipeline loads it, over seeds 1000..1000+E-1."""
-    from xneuron_cli.session import open_pair
+    from xneuron_cli.sim.pair import open_pair
 
     xenv, pol = open_pair("gym:" + env_id(env), env_kwargs or {}, policy)
     seeds = list(range(EVAL_SEED0, EVAL_SEED0 + episodes))

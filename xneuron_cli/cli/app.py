@@ -1,0 +1,235 @@
+"""The ``xneuron`` app: its options, progress bars, messages and ``main`` (one-line errors, no tracebacks).
+
+The commands are in ``pipeline`` (the method's steps, ``report``, ``dissect``) and ``tools`` (``evaluate``,
+``envs``, ``policies``, ``train``, ``commands``, ``play``); each parses its flags into the step's config model,
+calls the library function and prints (its tables in ``tables``). Every step is a plain function of the library
+(``xneuron_cli.method.rollout.rollout`` and so on); tests call those directly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import warnings
+from contextlib import contextmanager
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+from pydantic import BaseModel
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from xneuron_cli.errors import XNeuronError
+
+app = typer.Typer(
+    add_completion=True,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+    help="Interpret, locate and edit the neurons of a trained RL policy (the X-neuron method).",
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from xneuron_cli.version import __version__
+
+        out.print(f"xneuron {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[Optional[bool], typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = None,
+) -> None:
+    """Interpret, locate and edit the neurons of a trained RL policy (the X-neuron method)."""
+
+
+out = Console()
+err = Console(stderr=True)
+
+
+def default(model: type[BaseModel], field: str) -> Any:
+    """The default of a config model's field: a flag's default is its model's (the one place it is written)."""
+    return model.model_fields[field].default
+
+
+class Normalize(str, Enum):
+    none = "none"
+    std = "std"
+
+
+class Estimator(str, Enum):
+    paper = "paper"
+    projected = "projected"
+
+
+class Algo(str, Enum):
+    ppo = "ppo"
+    sac = "sac"
+
+
+#: Where the steps read and write when no --store is given: each finds the one the step before it wrote.
+DEFAULT_STORE = Path("xneuron.zarr")
+StoreOpt = Annotated[Path, typer.Option("--store", help="Run store (a zarr directory); default ./xneuron.zarr.")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Replace this step (and the steps after it) if its config differs.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON for scripts.")]
+WorkersOpt = Annotated[
+    Optional[int], typer.Option("--workers", help="Local worker processes (default: 1 for MuJoCo envs, whose branches use every core in threads; else the number of cores).", min=1)
+]
+SchedulerOpt = Annotated[
+    Optional[str], typer.Option("--scheduler", help="Run the work units on a Dask scheduler, e.g. tcp://127.0.0.1:8786.")
+]
+TlsCaOpt = Annotated[Optional[Path], typer.Option("--tls-ca-file", help="With a tls:// scheduler: the CA certificate (PEM).")]
+TlsCertOpt = Annotated[Optional[Path], typer.Option("--tls-cert", help="With a tls:// scheduler: this client's certificate (PEM).")]
+TlsKeyOpt = Annotated[Optional[Path], typer.Option("--tls-key", help="With a tls:// scheduler: this client's private key (PEM).")]
+PlotDirOpt = Annotated[
+    Optional[Path], typer.Option("--plot-dir", help="Write radar charts of the top neurons and a heat map (PNG) into DIR.")
+]
+VideoOpt = Annotated[
+    Optional[Path],
+    typer.Option("--video", help="Write an mp4 to FILE.mp4: rollout's episode 0, or edit's first episode with and without the edit."),
+]
+TrustOpt = Annotated[
+    bool,
+    typer.Option("--trust-policy-code", help="Let the policy file run its own code (SB3's loader, TorchScript): only for files you trust."),
+]
+PolicyOverride = Annotated[
+    Optional[str], typer.Option("--policy", help="The rollout's policy file, if it has moved (same weights).")
+]
+
+
+class Bar:
+    """A rich progress bar whose total may be set once the work is known."""
+
+    def __init__(self, progress: Progress, description: str, total: int | None, unit: str) -> None:
+        self.progress, self.unit = progress, unit
+        self.task = progress.add_task(description, total=total)
+
+    def start(self, total: int, already: int = 0) -> None:
+        self.progress.update(self.task, total=total, completed=already)
+        if already:
+            out.print(f"resuming: {already} of {total} {self.unit} already done")
+
+    def __call__(self, n: int = 1) -> None:
+        self.progress.advance(self.task, n)
+
+
+@contextmanager
+def bar(description: str, total: int | None = None, unit: str = "units"):
+    columns = (
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
+    )  # fmt: skip
+    with Progress(*columns, console=err, transient=False, disable=not err.is_terminal) as p:
+        yield Bar(p, description, total, unit)
+
+
+def tls(ca: Path | None, cert: Path | None, key: Path | None) -> dict[str, str] | None:
+    given = {k: str(v) for k, v in (("ca_file", ca), ("cert", cert), ("key", key)) if v is not None}
+    return given or None
+
+
+def trust(flag: bool) -> None:
+    """``--trust-policy-code`` for the rest of this command (one command per process; else the environment
+    variable XNEURON_TRUST_POLICY_CODE decides)."""
+    if flag:
+        from xneuron_cli.policies.loaders import _TRUST
+
+        _TRUST.set(True)
+
+
+def status(step: str, status: str, store: Path) -> None:
+    if status == "cached":
+        out.print(f"{step}: cache hit, {store} already holds it with this config (use --force to recompute)")
+    elif status == "resumed":
+        out.print(f"{step}: resumed and completed in {store}")
+    else:
+        out.print(f"{step}: done, written to {store}")
+
+
+def open_store(path: Path, create: bool = False):
+    from xneuron_cli.store import Store
+
+    return Store(path, create=create)
+
+
+def notes(store) -> None:
+    for note in store.notes:
+        out.print(f"note: {note}")
+
+
+def print_json(value) -> None:
+    sys.stdout.write(json.dumps(value, indent=2) + "\n")
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None, _default=warnings.showwarning) -> None:
+    """xneuron's own warnings (e.g. the slower lockstep path) as one ``note:`` line; others as Python shows them."""
+    if "xneuron_cli" in str(filename):
+        err.print(f"note: {message}", markup=False, highlight=False, soft_wrap=True)
+    else:
+        _default(message, category, filename, lineno, file, line)
+
+
+def _damage_message() -> str:
+    """A chunk failed its checksum while a command read it: which step holds it, and how to recompute it."""
+    from xneuron_cli.store.zarr_store import Store
+
+    argv = sys.argv[1:]
+    path = argv[argv.index("--store") + 1] if "--store" in argv[:-1] else None
+    found = []
+    if path:
+        try:
+            found = Store(path, create=False).find_damage()
+        except (XNeuronError, OSError, ValueError):
+            found = []
+    if not found:
+        return "a chunk of a store failed its checksum (a damaged file); rerun the step that wrote it to recompute it"
+    step, array = found[0]
+    return (
+        f"{step} in {path} is damaged (a chunk of {array} fails its checksum); rerun `xneuron {step.split('/')[0]} --store {path} ...` "
+        "with its options to recompute the damaged part (the rest is kept)"
+    )
+
+
+def main() -> None:
+    """Console entry point: one-line errors, no tracebacks, non-zero exit.
+
+    The command (not the library) sets what a headless machine needs where it is unset: MuJoCo renders with
+    OSMesa off-screen (``apt-get install libosmesa6``; MUJOCO_GL=egl or glfw to use another), pygame with
+    SDL's dummy driver when there is no display."""
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # no pygame banner on stdout (--json stays parseable)
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    warnings.showwarning = _show_warning
+    try:
+        app()
+    except SystemExit as exc:
+        if exc.code == 130:  # typer's exit on Ctrl-C, which it leaves silent
+            err.print("interrupted; what was written is kept, rerun the same command to resume", soft_wrap=True)
+        raise
+    except XNeuronError as exc:
+        err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except (ValueError, RuntimeError) as exc:
+        from xneuron_cli.store.zarr_store import is_damage
+
+        if not is_damage(exc):
+            raise
+        err.print(f"error: {_damage_message()}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except OSError as exc:
+        from xneuron_cli.store.zarr_store import disk_full
+
+        if not disk_full(exc):
+            raise
+        err.print(
+            "error: no space left on the device holding the store; free space or use another --store, "
+            "then rerun the same command to resume (what was written is kept)",
+            markup=False, highlight=False, soft_wrap=True,
+        )  # fmt: skip
+        sys.exit(1)

@@ -1,0 +1,294 @@
+"""The pipeline's commands: ``rollout``, ``intervene``, ``interpret``, ``locate``, ``edit`` (the method in order), and
+``report`` and ``dissect`` on the same store. Each builds its step's config from the flags (the defaults are the
+config model's), calls the step and prints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from xneuron_cli.cli import tables
+from xneuron_cli.cli.app import (
+    DEFAULT_STORE, Estimator, ForceOpt, JsonOpt, Normalize, PlotDirOpt, PolicyOverride, SchedulerOpt, StoreOpt, TlsCaOpt,
+    TlsCertOpt, TlsKeyOpt, TrustOpt, VideoOpt, WorkersOpt, app, bar, default, err, notes, open_store, out, print_json, status,
+    tls, trust,
+)  # fmt: skip
+from xneuron_cli.config import DissectConfig, EditConfig, InterveneConfig, LocateConfig, RolloutConfig
+from xneuron_cli.errors import XNeuronError
+
+
+@app.command()
+def rollout(
+    env: Annotated[str, typer.Option(help="metadrive-like or gym:<ID>, e.g. gym:Walker2d-v5.")],
+    store: StoreOpt = DEFAULT_STORE,
+    policy: Annotated[
+        Optional[str], typer.Option(help="Bundled name, SB3 .zip, TorchScript .pt or RLlib actor .npz (default: the env's bundled policy).")
+    ] = None,
+    episodes: Annotated[int, typer.Option(help="S: episodes to record.")] = default(RolloutConfig, "episodes"),
+    steps: Annotated[int, typer.Option(help="T: steps per episode.")] = default(RolloutConfig, "steps"),
+    seed: Annotated[int, typer.Option(help="Seed of the episodes.")] = default(RolloutConfig, "seed"),
+    env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env, e.g. '{\"density\": 1}'.")] = None,
+    force: ForceOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+    video: VideoOpt = None,
+    trust_policy_code: TrustOpt = False,
+    activation: Annotated[Optional[str], typer.Option(help="The hidden activation of an SB3 zip that does not say it (e.g. Tanh).")] = None,
+    tls_ca_file: TlsCaOpt = None,
+    tls_cert: TlsCertOpt = None,
+    tls_key: TlsKeyOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Record neuron activations and kinematic attributes over S episodes of T steps."""
+    trust(trust_policy_code)
+    from xneuron_cli.config import parse_env_kwargs, validated
+    from xneuron_cli.method.rollout import rollout as run
+    from xneuron_cli.policies import default_policy
+    from xneuron_cli.sim.units import Runtime, default_workers
+    from xneuron_cli.store.records import ROLLOUT, RolloutInfo
+
+    config = validated(RolloutConfig, env=env, env_kwargs=parse_env_kwargs(env_kwargs), episodes=episodes, steps=steps, seed=seed)
+    policy = policy or default_policy(env)
+    st = open_store(store, create=True)
+    with bar("rollout (episodes)", episodes, unit="episodes") as progress:
+        runtime = Runtime(force=force, progress=progress, on_start=progress.start, workers=workers or default_workers(env),
+                          scheduler=scheduler, tls=tls(tls_ca_file, tls_cert, tls_key))  # fmt: skip
+        done = run(st, config, policy, runtime, activation)
+    info = RolloutInfo.read(st)
+    lengths = st.group(ROLLOUT)["length"][:]
+    wrote = None
+    if video is not None:
+        from xneuron_cli.outputs.video import rollout_video
+
+        wrote = str(rollout_video(st, video))
+    if as_json:
+        print_json({"status": done, "store": str(store), "env": env, "policy": info.policy, "episodes": len(lengths),
+                    "lengths": lengths.tolist(), "neurons": len(info.neuron_names), "attributes": info.attribute_names,
+                    "notes": st.notes, "video": wrote})  # fmt: skip
+        return
+    notes(st)
+    status("rollout", done, store)
+    out.print(
+        f"{env}: {len(lengths)} episodes, {int(lengths.min())}-{int(lengths.max())} steps, "
+        f"{len(info.neuron_names)} neurons, {len(info.attribute_names)} attributes"
+    )
+    if wrote:
+        out.print(f"wrote {wrote} (episode 0)", highlight=False)
+
+
+@app.command()
+def intervene(
+    store: StoreOpt = DEFAULT_STORE,
+    window: Annotated[int, typer.Option(help="w: steps after t0 summed into the effect.")] = default(InterveneConfig, "window"),
+    repeats: Annotated[int, typer.Option(help="R: moments t0 per episode.")] = default(InterveneConfig, "repeats"),
+    magnitude: Annotated[Optional[float], typer.Option(help="Intervention i (default: 10 x mean |activation|).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the moments t0.")] = default(InterveneConfig, "seed"),
+    normalize: Annotated[
+        Normalize, typer.Option(help="Attribute units for Eq. 1: none (raw) or std (each attribute's rollout std).")
+    ] = Normalize(default(InterveneConfig, "normalize")),
+    force: ForceOpt = False,
+    policy: PolicyOverride = None,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+    trust_policy_code: TrustOpt = False,
+    tls_ca_file: TlsCaOpt = None,
+    tls_cert: TlsCertOpt = None,
+    tls_key: TlsKeyOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Perturb each neuron for one step at random moments and record how the attributes deviate."""
+    trust(trust_policy_code)
+    from xneuron_cli.config import validated
+    from xneuron_cli.method.intervene import intervene as run
+    from xneuron_cli.sim.units import Runtime, default_workers
+    from xneuron_cli.store.records import InterveneInfo, RolloutInfo
+
+    config = validated(InterveneConfig, magnitude=magnitude, window=window, repeats=repeats, seed=seed, normalize=normalize.value)
+    st = open_store(store)
+    with bar("intervene (episode-moments)", unit="episode-moments") as progress:
+        runtime = Runtime(force=force, policy=policy, progress=progress, on_start=progress.start, scheduler=scheduler,
+                          workers=workers or default_workers(RolloutInfo.read(st).env), tls=tls(tls_ca_file, tls_cert, tls_key))  # fmt: skip
+        done = run(st, config, runtime)
+    info = InterveneInfo.read(st)
+    if as_json:
+        print_json({"status": done, "store": str(store), "magnitude": info.magnitude, "window": window, "repeats": repeats,
+                    "episodes_used": info.episodes_used, "notes": st.notes})  # fmt: skip
+        return
+    notes(st)
+    status("intervene", done, store)
+    out.print(f"intervention i = {info.magnitude:.4g}, window w = {window}, repeats R = {repeats}")
+
+
+@app.command()
+def interpret(
+    store: StoreOpt = DEFAULT_STORE,
+    top: Annotated[int, typer.Option(help="Rows to show.")] = 10,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+    plot: PlotDirOpt = None,
+) -> None:
+    """Compute each neuron's Impact Factor, Preference Vector and Preference Factor."""
+    from xneuron_cli.method.interpret import interpret as run
+    from xneuron_cli.method.interpret import table
+    from xneuron_cli.sim.units import Runtime
+
+    st = open_store(store)
+    done = run(st, Runtime(force=force))
+    rows = table(st)
+    if plot is not None:
+        from xneuron_cli.outputs.plots import interpret_plots
+
+        paths = interpret_plots(st, plot, top)
+        err.print(f"wrote {len(paths)} PNGs to {plot}", highlight=False)
+    if as_json:
+        print_json({"neurons": rows})
+        return
+    status("interpret", done, store)
+    out.print(tables.interpret_table(rows, top))
+
+
+@app.command()
+def locate(
+    target: Annotated[Path, typer.Option(help="Target YAML (name, optional env, delta per attribute), or a bundled target's name (turn_left).")],
+    store: StoreOpt = DEFAULT_STORE,
+    alpha: Annotated[Optional[float], typer.Option(help="Minimum Impact Factor (default: 0.02 x max I_n).")] = None,
+    beta: Annotated[float, typer.Option(help="Minimum Preference Factor.")] = default(LocateConfig, "beta"),
+    top: Annotated[int, typer.Option(help="Candidates to show.")] = default(LocateConfig, "top"),
+    signed: Annotated[bool, typer.Option("--signed", help="Also match the negated target (edited with a negative value).")] = False,
+    neurons: Annotated[int, typer.Option("--neurons", help="Also find a set of up to K (<= 4) neurons edited together.")] = default(
+        LocateConfig, "neurons"
+    ),
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Find the X-neuron whose preference best matches the target's change of attributes."""
+    from xneuron_cli.config import load_target, validated
+    from xneuron_cli.method.locate import locate as run
+    from xneuron_cli.sim.units import Runtime
+
+    goal = load_target(target)
+    config = validated(LocateConfig, alpha=alpha, beta=beta, top=top, signed=signed, neurons=neurons)
+    result, done = run(open_store(store), goal, config, Runtime(force=force))
+    if as_json:
+        print_json({k: result[k] for k in ("target", "candidates", "set") if k in result})
+        return
+    status(f"locate {goal.name}", done, store)
+    out.print(tables.locate_table(goal.name, result))
+    if "set" in result:
+        out.print(tables.set_sentence(result["set"]))
+
+
+@app.command()
+def edit(
+    store: StoreOpt = DEFAULT_STORE,
+    target: Annotated[Optional[Path], typer.Option(help="Target YAML or a bundled target's name; the X-neuron comes from `locate`.")] = None,
+    neuron: Annotated[Optional[str], typer.Option(help="Edit this neuron (L:i) instead of the located one.")] = None,
+    value: Annotated[Optional[float], typer.Option(help="Apply this edit value as is (no search).")] = None,
+    start: Annotated[Optional[int], typer.Option(help="Step the edit starts at (default: T/4).")] = None,
+    duration: Annotated[Optional[str], typer.Option(help="Steps the edit stays on (default: 10), or 'end': to the episodes' end.")] = None,
+    episodes: Annotated[Optional[int], typer.Option(help="Tuning episodes (default: up to 8 of the rollout's).")] = None,
+    max_iterations: Annotated[int, typer.Option(help="Search rounds per candidate (the batched grid is the first).")] = default(
+        EditConfig, "max_iterations"
+    ),
+    tolerance: Annotated[float, typer.Option(help="Reached when the achieved share of the target is within this of 1.")] = default(
+        EditConfig, "tolerance"
+    ),
+    bound: Annotated[Optional[float], typer.Option(help="Largest |e| searched (default: 10 x max(i, q99 |h_n|)).", min=0)] = None,
+    allow_flip: Annotated[bool, typer.Option("--allow-flip", help="Also search the sign opposite to the located one.")] = False,
+    candidates: Annotated[int, typer.Option(help="Located candidates to try down the ranking until one reaches the target.", min=1)] = default(
+        EditConfig, "candidates"
+    ),
+    heldout: Annotated[int, typer.Option(help="Fresh episodes (not used to tune) the value is judged on.", min=0)] = default(EditConfig, "heldout"),
+    estimator: Annotated[Estimator, typer.Option(help="Estimate put in the grid: paper (i|Δ|/I_n) or projected (i|Δ|²/<I_n,Δ>).")] = Estimator(
+        default(EditConfig, "estimator")
+    ),
+    force: ForceOpt = False,
+    policy: PolicyOverride = None,
+    as_json: JsonOpt = False,
+    plot: Annotated[Optional[Path], typer.Option("--plot", help="Write the attributes over time, edited vs not (PNG).")] = None,
+    video: VideoOpt = None,
+    trust_policy_code: TrustOpt = False,
+) -> None:
+    """Find the value added to the X-neuron so that the agent does the target: a bounded search, judged on held-out episodes.
+
+    The target's candidates are the ones `locate` found; where it has not been located yet, it is located first
+    with locate's defaults."""
+    trust(trust_policy_code)
+    from xneuron_cli.config import load_target, validated
+    from xneuron_cli.method.edit import edit as run
+    from xneuron_cli.method.edit import resolved
+    from xneuron_cli.method.locate import locate as run_locate
+    from xneuron_cli.sim.units import Runtime
+    from xneuron_cli.store.records import ROLLOUT, RolloutInfo, locate_step
+
+    goal = load_target(target) if target else None
+    if duration not in (None, "end") and not duration.isdigit():
+        raise XNeuronError(f"--duration {duration!r} is not a number of steps or 'end'")
+    held = duration if duration in (None, "end") else int(duration)
+    config = validated(EditConfig, neuron=neuron, value=value, start=start, duration=held, episodes=episodes, max_iterations=max_iterations,
+                       tolerance=tolerance, bound=bound, allow_flip=allow_flip, candidates=candidates, heldout=heldout,
+                       estimator=estimator.value)  # fmt: skip
+    st = open_store(store)
+    if goal is not None and neuron is None and not st.has(locate_step(goal.name)):
+        resolved(config, RolloutInfo.read(st), st.group(ROLLOUT)["length"].shape[0])  # a bad edit window: before anything is written
+        run_locate(st, goal, LocateConfig(top=candidates))  # `xneuron edit --target X` right after interpret locates X first
+    with bar("edit (search rounds)", max_iterations if value is None else 1) as progress:
+        result, done = run(st, goal, config, Runtime(force=force, policy=policy, progress=progress))
+    _edit_outputs(open_store(store), result, plot, video, policy)
+    if as_json:
+        keys = ("target", "status", "neuron", "index", "rank", "sign", "bound", "estimate", "estimates", "value", "iterations",
+                "evaluations", "share", "target_change", "achieved_change", "steady_change", "heldout_share", "heldout_change",
+                "heldout_steady_change", "heldout_ended", "heldout_episodes", "edits", "tried", "start", "duration")  # fmt: skip
+        print_json({k: result.to_json()[k] for k in keys})
+        return
+    status(f"edit {result.target or result.neuron}", done, store)
+    out.print(tables.edit_sentence(result), highlight=False, soft_wrap=True)
+    out.print(tables.edit_table(result))
+
+
+def _edit_outputs(st, result, plot: Path | None, video: Path | None, policy: str | None) -> None:
+    """The edit's PNG and mp4, if asked for; messages go to stderr so ``--json`` stays parseable."""
+    if plot is not None:
+        from xneuron_cli.outputs.plots import edit_plot
+
+        err.print(f"wrote {edit_plot(st, result.step, plot)}", highlight=False)
+    if video is not None:
+        from xneuron_cli.outputs.video import edit_video
+
+        err.print(f"wrote {edit_video(st, result.step, video, policy)}", highlight=False)
+
+
+@app.command()
+def report(
+    store: StoreOpt = DEFAULT_STORE,
+    out_file: Annotated[Path, typer.Option("--out", help="The HTML file to write.")] = Path("report.html"),
+    top: Annotated[int, typer.Option(help="Radar charts of this many neurons by Impact Factor.")] = 8,
+) -> None:
+    """Write one self-contained HTML report: summary, sortable neuron table, radar charts, locate and edit results."""
+    from xneuron_cli.outputs.report import write_report
+
+    path = write_report(open_store(store), out_file, top)
+    out.print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB); open it in a browser, it needs no network", highlight=False)
+
+
+@app.command()
+def dissect(
+    store: StoreOpt = DEFAULT_STORE,
+    window: Annotated[int, typer.Option(help="STFT window (steps).", min=4)] = default(DissectConfig, "window"),
+    faithful: Annotated[bool, typer.Option("--faithful", help="As metadriverse/policydissect computes it (docs/method.md).")] = False,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """The Policy Dissection baseline: match each attribute to the neuron with the nearest spectrum."""
+    from xneuron_cli.baselines.dissect import dissect as run
+    from xneuron_cli.config import validated
+    from xneuron_cli.sim.units import Runtime
+
+    result, done = run(open_store(store), validated(DissectConfig, window=window, faithful=faithful), Runtime(force=force))
+    if as_json:
+        print_json(result)
+        return
+    status("dissect", done, store)
+    out.print(tables.dissect_table(result))

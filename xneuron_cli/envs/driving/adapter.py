@@ -1,0 +1,62 @@
+"""The ``metadrive-like`` env (:mod:`xneuron_cli.envs.driving`) as an xneuron :class:`Env`.
+
+Lockstep branches are deep copies of the env, made once per process and reused, each restored from the
+snapshot (one unpickled copy of it each) and stepped in turn in this process: the simulator is pure Python, so
+threads would not run it in parallel, and ``intervene --workers`` already spreads moments over processes.
+What lockstep saves here is the policy: one batched forward per step instead of one per branch.
+"""
+
+from __future__ import annotations
+
+import copy
+import pickle
+from typing import Any
+
+import numpy as np
+
+from xneuron_cli.envs.base import Env
+
+
+class DrivingEnv(Env):
+    lockstep = True
+
+    def __init__(self, gym_env: Any, name: str) -> None:
+        from xneuron_cli.envs.driving.env import ATTRIBUTES
+
+        super().__init__(gym_env, name)
+        self.attribute_names = [n for n, _ in ATTRIBUTES]
+        self.attribute_units = [u for _, u in ATTRIBUTES]
+        self._copies: list[Any] = []
+
+    def attributes(self) -> np.ndarray:
+        return np.asarray(self.env.attributes(), np.float64)
+
+    def failed(self, info: dict) -> bool:
+        """A collision or leaving the road; reaching the destination also ends an episode but is no failure."""
+        return bool(info.get("cost", 0.0) > 0 or info.get("off_road", False))
+
+    def snapshot(self) -> Any:
+        return self.env.get_state()
+
+    def restore(self, state: Any) -> None:
+        self.env.set_state(state)
+
+    def restore_many(self, states: list[Any]) -> None:
+        while len(self._copies) < len(states):
+            self._copies.append(copy.deepcopy(self.env))
+        frozen: dict[int, bytes] = {}  # each distinct state pickled once; unpickling is a faster deep copy than deepcopy
+        for env, state in zip(self._copies, states):
+            if id(state) not in frozen:
+                frozen[id(state)] = pickle.dumps(state, pickle.HIGHEST_PROTOCOL)
+            env.set_state(pickle.loads(frozen[id(state)]), owned=True)
+
+    def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        obs = np.empty((len(rows), self.observation_size), np.float32)
+        done, failed = np.zeros(len(rows), bool), np.zeros(len(rows), bool)
+        attributes = np.empty((len(rows), len(self.attribute_names)))
+        for i, row in enumerate(rows):
+            env = self._copies[row]
+            o, _, terminated, truncated, info = env.step(actions[i])
+            obs[i], done[i], attributes[i] = np.asarray(o, np.float32).ravel(), terminated or truncated, env.attributes()
+            failed[i] = self.failed(info)
+        return obs, done, attributes, failed

@@ -1,0 +1,324 @@
+"""The locating comparison (the paper's Table II and Fig. 6): each method's top candidates per behaviour, tuned alone by
+the same bounded search on recorded episodes and judged by the behaviour's criteria on fresh held-out ones.
+
+A method is Policy Dissection (spectral matching; its edit overwrites the activation), X-neuron with a window
+and matching options (its edit adds to it), or random neurons from the Eq. 5 pool (the control); each runs on
+its own variant store (:func:`variant`) of every rollout seed it uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from xneuron_cli.baselines.dissect import nearest
+from xneuron_cli.config import LocateConfig, Method, Suite, Target
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.experiments.judging import check_criteria, passes
+from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
+from xneuron_cli.method.edit import neuron_candidate, set_candidate
+from xneuron_cli.method.interpret import attribute_scale
+from xneuron_cli.method.intervene import default_magnitude
+from xneuron_cli.method.locate import DEFAULT_ALPHA_SHARE, locate, target_vector
+from xneuron_cli.method.runner import EditRunner, heldout_seeds
+from xneuron_cli.method.search import Evaluation, SearchResult, best_of, bound_of, drive_many, fine_tune, searcher, share
+from xneuron_cli.sim.pair import open_from_store
+from xneuron_cli.sim.units import Progress
+from xneuron_cli.store import Store, to_jsonable
+from xneuron_cli.store.records import DISSECT, INTERPRET, ROLLOUT, InterveneInfo, LocatedSet, RolloutInfo
+
+
+@dataclass
+class Candidate:
+    neurons: list[int]
+    direction: np.ndarray  # (N,) per unit of the searched value
+    sign: int = 1
+    coefficients: list[tuple[int, float]] | None = None  # a located set's (index, c_n)
+
+
+def variant(method: Method) -> str:
+    """The run store a method is computed on (random neurons are drawn from the w = 1 store's Eq. 5 pool)."""
+    if method.kind == "dissect":
+        return "dissect-faithful" if method.faithful else "dissect"
+    window = 1 if method.kind == "random" else method.window
+    return f"w{window}" + ("-std" if method.normalize == "std" else "")
+
+
+def located_name(behaviour: Target, method: Method) -> str:
+    suffix = (".signed" if method.signed else "") + (f".k{method.neurons}" if method.neurons > 1 else "")
+    return behaviour.name + suffix
+
+
+def method_seeds(suite: Suite, method: Method) -> list[int]:
+    """The rollout seeds a method's row runs on: all of the suite's, or its first (``seeds: first``)."""
+    seeds = suite.rollout.all_seeds
+    return seeds[:1] if method.seeds == "first" else seeds
+
+
+def locating_step(method: Method, behaviour: Target, seed: int) -> str:
+    """The results store's group of one (method, behaviour, rollout seed) cell."""
+    return f"locating/{method.name}/{behaviour.name}/s{seed}"
+
+
+def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: int = 0) -> list[Candidate]:
+    """The method's top candidates for the behaviour, each with its edit direction (random: every draw's, in order)."""
+    roll = store.group(ROLLOUT)
+    info = RolloutInfo.of(roll)
+    n = len(info.neuron_names)
+    vector = target_vector(behaviour, info.attribute_names, info.env)
+    if method.kind == "dissect":
+        # Policy Dissection matches one attribute: the one the target asks most of, in rollout std units
+        scaled = np.abs(vector) / attribute_scale(roll["attributes"][:], "std")
+        m = int(np.argmax(scaled))
+        order, signs = nearest(store, m, top)
+        signs = signs * int(np.sign(vector[m]))
+        return [Candidate([int(j)], _one_hot(n, j), int(s)) for j, s in zip(order, signs)]
+    if method.kind == "random":
+        return [Candidate([j], _one_hot(n, j), s) for draw in random_draws(store, method, top, seed) for j, s in draw]
+    named = behaviour.model_copy(update={"name": located_name(behaviour, method)})
+    ranked, _ = locate(store, named, LocateConfig(top=top, signed=method.signed, neurons=method.neurons))
+    if method.neurons > 1:
+        members = ranked["set"]["neurons"]
+        magnitude = InterveneInfo.read(store).magnitude
+        direction = np.zeros(n)
+        for member in members:
+            direction[member["index"]] = magnitude * member["coefficient"]
+        return [Candidate([m["index"] for m in members], direction, 1, [(m["index"], m["coefficient"]) for m in members])]
+    return [Candidate([c["index"]], _one_hot(n, c["index"]), c.get("sign", 1)) for c in ranked["candidates"]]
+
+
+def eq5_pool(store: Store, alpha: float | None = None, beta: float = 0.1) -> np.ndarray:
+    """Every neuron that passes Eq. 5 (I_n > alpha, P_n > beta, locate's defaults): the pool random draws come from."""
+    interp = store.group(INTERPRET)
+    impact, pf = interp["impact"][:], interp["preference_factor"][:]
+    alpha = DEFAULT_ALPHA_SHARE * float(impact.max()) if alpha is None else alpha
+    return np.flatnonzero((impact > alpha) & (pf > beta))
+
+
+def random_draws(store: Store, method: Method, top: int, seed: int) -> list[list[tuple[int, int]]]:
+    """``method.draws`` draws of ``top`` distinct neurons, uniform over the Eq. 5 pool, each with a sign drawn
+    uniformly too (a random neuron carries no sign): the same draws for every behaviour of a rollout seed."""
+    pool = eq5_pool(store)
+    rng = np.random.default_rng([method.random_seed, seed])
+    draws = []
+    for _ in range(method.draws):
+        picked = rng.choice(pool, size=min(top, len(pool)), replace=False)
+        signs = rng.choice([-1, 1], size=len(picked))
+        draws.append([(int(j), int(s)) for j, s in zip(picked, signs)])
+    return draws
+
+
+def _one_hot(n: int, j: int) -> np.ndarray:
+    v = np.zeros(n)
+    v[int(j)] = 1.0
+    return v
+
+
+def _searches(store: Store, method: Method, behaviour: Target, cands: list[Candidate], suite: Suite) -> list[tuple]:
+    """Each candidate's bound, start value and search (a :func:`searcher` generator; None for the secant variant)."""
+    roll = store.group(ROLLOUT)
+    info = RolloutInfo.of(roll)
+    vector = target_vector(behaviour, info.attribute_names, info.env)
+    e, failure_ok = suite.edit, not behaviour.success.no_failure
+    out = []
+    for cand in cands:
+        if method.kind == "dissect":
+            magnitude = default_magnitude(info)
+            bound = e.bound or bound_of(magnitude, roll["activations"][:, :, cand.neurons[0]])
+            start = cand.sign * magnitude
+        elif method.neurons > 1:
+            members = LocatedSet([j for j, _ in cand.coefficients], [c for _, c in cand.coefficients], 0.0)
+            located = set_candidate(store, members, e.bound)
+            bound, start = located.bound, 1.0
+        else:
+            located = neuron_candidate(store, cand.neurons[0], vector, cand.sign, bound=e.bound)
+            bound, start = located.bound, located.estimate
+        steps = None if method.search == "secant" else searcher(vector, (cand.sign,), bound, e.tolerance, e.max_iterations, [start], failure_ok)
+        out.append((bound, start, steps))
+    return out
+
+
+def _tune(runner: EditRunner, cands: list[Candidate], searches: list[tuple], vector: np.ndarray, suite: Suite) -> list[SearchResult]:
+    """Every candidate's search on the tuning episodes: the bounded ones in lockstep (one batch per round for all
+    candidates), the secant variant one evaluation at a time, as it always ran."""
+    directions = np.stack([c.direction for c in cands])
+    bounded = [k for k, (_, _, steps) in enumerate(searches) if steps is not None]
+    results: list[SearchResult | None] = [None] * len(cands)
+
+    def rows(batch: list[tuple[int, float]]) -> list[Evaluation]:
+        values = [v for _, v in batch]
+        return runner.evaluate(values, directions[[bounded[k] for k, _ in batch]])
+
+    for k, result in zip(bounded, drive_many([searches[k][2] for k in bounded], rows)):
+        results[k] = result
+    for k, (_, start, steps) in enumerate(searches):
+        if steps is None:
+            runner.direction = cands[k].direction
+            history = fine_tune(runner, vector, start, suite.edit.max_iterations, suite.edit.tolerance)
+            best = best_of(history, vector)
+            status = "reached" if abs(share(best.change, vector) - 1.0) <= suite.edit.tolerance else "not_reached"
+            results[k] = SearchResult(status, best, history, len(history), None, {"share": share(best.change, vector)})
+    return results
+
+
+def _judge(runner: EditRunner, cands: list[Candidate], values: list[float], behaviour: Target, steps: int, names: list[str]) -> list[list[bool]]:
+    """Whether each candidate's edit passes the behaviour's criteria on each of the runner's episodes (one batch)."""
+    if not runner.snapshots:
+        return [[] for _ in cands]
+    traces, failed, _ = runner.run_many(values, np.stack([c.direction for c in cands]), steps)
+    base = runner.baselines[:, :steps]
+    return [[passes(traces[k, e], base[e], failed[k, e], behaviour.success, names) for e in range(len(runner.snapshots))]
+            for k in range(len(cands))]  # fmt: skip
+
+
+def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suite, seed: int) -> dict:
+    """One (method, behaviour, rollout seed) cell: every candidate searched on the tuning episodes and judged on
+    held-out episodes (fresh, never used to tune; the same for every method of this seed)."""
+    roll = store.group(ROLLOUT)
+    info = RolloutInfo.of(roll)
+    names, steps, lengths = info.attribute_names, info.steps, roll["length"][:]
+    e = suite.edit
+    judged = max(e.duration, behaviour.success.steps or e.duration)
+    if e.start + judged > steps:
+        raise XNeuronError(f"suite edit start {e.start} + {judged} judged steps runs past the {steps}-step episodes; shorten them")
+    usable = [s for s in range(len(lengths)) if lengths[s] >= e.start + judged][: e.episodes]
+    if not usable:
+        raise XNeuronError(f"no recorded episode lasts {e.start + judged} steps; use an earlier edit start in the suite")
+    vector = target_vector(behaviour, names, info.env)
+    env, policy = open_from_store(store)
+    try:
+        zeros = np.zeros(policy.n_neurons)
+        base = np.nanmean(roll["activations"][:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64) if method.kind == "dissect" else None
+        tuning = EditRunner.from_rollout(env, policy, roll, usable, e.start, e.duration, zeros, horizon=judged, base=base)
+        exclude = [int(x) for x in roll["episode_seeds"][:]]
+        held, held_seeds = EditRunner.fresh(env, policy, heldout_seeds(seed, 4 * e.heldout, exclude), e.start, e.duration, zeros,
+                                            e.heldout, horizon=judged, base=base)  # fmt: skip
+        cands = candidates(store, method, behaviour, suite.top, seed)
+        searches = _searches(store, method, behaviour, cands, suite)
+        outcomes = _tune(tuning, cands, searches, vector, suite)
+        values = [o.best.value for o in outcomes]
+        in_sample = _judge(tuning, cands, values, behaviour, judged, names)
+        held_out = _judge(held, cands, values, behaviour, judged, names)
+        held_changes = held.evaluate(values, np.stack([c.direction for c in cands])) if held.snapshots else [None] * len(cands)
+        std = attribute_scale(roll["attributes"][:], "std")  # once: every candidate's side effect is in these units
+    finally:
+        env.close()
+    unnamed = [m for m, a in enumerate(names) if a not in behaviour.delta]
+    share_of = behaviour.success.episodes_share
+    tried = []
+    for k, (cand, outcome) in enumerate(zip(cands, outcomes)):
+        best = outcome.best
+        tried.append({
+            "neurons": [info.neuron_names[j] for j in cand.neurons],
+            "sign": cand.sign,
+            "value": best.value,
+            "mode": "set" if method.kind == "dissect" else "add",
+            "base": float(base[cand.neurons[0]]) if base is not None else None,
+            "bound": searches[k][0],
+            "status": outcome.status,
+            "iterations": outcome.rounds,
+            "evaluations": len(outcome.history),
+            "share": share(best.change, vector),
+            "heldout_share": share(held_changes[k].change, vector) if held_changes[k] is not None else None,
+            "flipped": bool(np.sign(best.value) not in (0, cand.sign)),
+            "side_effect": float(np.mean(np.abs(best.change[unnamed]) / std[unnamed])) if unnamed else 0.0,
+            "episodes_passed": int(sum(held_out[k])),
+            "evoked": bool(held_out[k]) and bool(np.mean(held_out[k]) >= share_of),
+            "evoked_tuning": bool(np.mean(in_sample[k]) >= share_of),
+        })  # fmt: skip
+    draws = method.draws if method.kind == "random" else 1
+    per_draw = np.array([c["evoked"] for c in tried], float).reshape(draws, -1).mean(axis=1)
+    return {
+        "seed": seed,
+        "candidates": tried,
+        "success_rate": float(np.mean([c["evoked"] for c in tried])),
+        "success_rate_tuning": float(np.mean([c["evoked_tuning"] for c in tried])),
+        "draws": per_draw.tolist(),
+        "top1_evoked": tried[0]["evoked"],
+        "mean_iterations": float(np.mean([c["iterations"] for c in tried])),
+        "episodes": len(usable),
+        "heldout_episodes": len(held_seeds),
+        "heldout_seeds": held_seeds,
+    }
+
+
+def evaluate_locating(
+    suite: Suite, behaviours: list[Target], stores: dict[tuple[int, str], Store], results: Store, force: bool = False,
+    progress: Progress | None = None,
+) -> dict[str, dict[str, dict]]:  # fmt: skip
+    """``{method: {behaviour: cell}}``; each (method, behaviour, seed) is one cached group of ``results``, and a
+    cell pools its seeds (:func:`pool_cell`)."""
+    table: dict[str, dict[str, dict]] = {}
+    for method in suite.methods:
+        for behaviour in behaviours:
+            per_seed = []
+            for seed in method_seeds(suite, method):
+                store = stores[(seed, variant(method))]
+                made = RolloutInfo.read(store)
+                upstream = store.group(DISSECT if method.kind == "dissect" else INTERPRET).attrs["config"]
+                check_criteria(behaviour.success, made.attribute_names, behaviour.name)
+                step = locating_step(method, behaviour, seed)
+                config = {
+                    "method": method.model_dump(), "behaviour": behaviour.model_dump(), "edit": suite.edit.model_dump(),
+                    "top": suite.top, "rollout": made.config, "upstream": upstream,
+                }  # fmt: skip
+                with results.writing(step):
+                    _, status = results.begin(step, to_jsonable(config), force)
+                    if status != "cached":
+                        results.complete(step, result=to_jsonable(_locate_and_try(store, method, behaviour, suite, seed)))
+                per_seed.append(results.group(step).attrs["result"])
+                if progress:
+                    progress(1)
+            table.setdefault(method.name, {})[behaviour.name] = pool_cell(per_seed)
+    return table
+
+
+def pool_cell(per_seed: list[dict]) -> dict:
+    """A table cell from its seeds: the mean success rate over seeds and candidates with its bootstrap interval,
+    the seeds' own rates, and the first seed's candidates (the ones commands are made from)."""
+    groups = [[float(c["evoked"]) for c in r["candidates"]] for r in per_seed]
+    successes = [c for r in per_seed for c in r["candidates"] if c["evoked"]]
+    return {
+        "success_rate": bootstrap_mean(groups)["mean"],
+        "interval": bootstrap_mean(groups),
+        "success_rate_tuning": float(np.mean([r["success_rate_tuning"] for r in per_seed])),
+        "seed_rates": [r["success_rate"] for r in per_seed],
+        "seeds": [r["seed"] for r in per_seed],
+        "groups": groups,
+        "mean_iterations": float(np.mean([c["iterations"] for r in per_seed for c in r["candidates"]])),
+        "top1_evoked": float(np.mean([r["top1_evoked"] for r in per_seed])),
+        "flipped_share": float(np.mean([c["flipped"] for c in successes])) if successes else 0.0,
+        "candidates": per_seed[0]["candidates"],
+        "episodes": per_seed[0]["episodes"],
+        "heldout_episodes": per_seed[0]["heldout_episodes"],
+        "heldout_seeds": per_seed[0]["heldout_seeds"],
+    }
+
+
+def contrasts(suite: Suite, table: dict, behaviours: list[str]) -> list[dict]:
+    """X-neuron (the first X-neuron row) minus every Policy Dissection, random and secant row, per behaviour,
+    paired by seed, with bootstrap intervals."""
+    xs = [m for m in suite.methods if m.kind == "xneuron" and m.search == "bounded"]
+    if not xs:
+        return []
+    x = xs[0]
+    others = [m for m in suite.methods if m.kind in ("dissect", "random") or (m.kind == "xneuron" and m.search == "secant")]
+    rows = []
+    for other in others:
+        for b in behaviours:
+            a_cell, b_cell = table[x.name][b], table[other.name][b]
+            common = [s for s in a_cell["seeds"] if s in b_cell["seeds"]]
+            ga = [a_cell["groups"][a_cell["seeds"].index(s)] for s in common]
+            gb = [b_cell["groups"][b_cell["seeds"].index(s)] for s in common]
+            rows.append({"minuend": x.name, "subtrahend": other.name, "behaviour": b, "seeds": len(common)} | bootstrap_difference(ga, gb))
+    return rows
+
+
+def edit_text(candidate: dict) -> str:
+    """``= v`` for an overwrite, ``+= e`` for one neuron, ``x s`` (s times each neuron's ê_n) for a set."""
+    if candidate["mode"] == "set":
+        return f"= {candidate['value'] + candidate['base']:.3g}"
+    if len(candidate["neurons"]) > 1:
+        return f"x {candidate['value']:.3g} of ê"
+    return f"+= {candidate['value']:.3g}"

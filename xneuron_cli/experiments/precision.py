@@ -1,0 +1,204 @@
+"""Do edits land the asked change on episodes they were not tuned on? The table of docs/precise-edits.md.
+
+For every (policy, target) pair of a precision file (``examples/precision.yaml``): the ordinary pipeline
+(rollout, intervene, interpret, locate) on one run store per policy, then ``edit`` with its defaults (the
+bounded search, candidates down the ranking, held-out judging) and the pair's edit window, short (10
+steps) or sustained (to the episodes' end). Each row reports the status, the value against its bound, the
+share of the target on the tuning episodes and on the held-out ones, and held-out falls or crashes; the
+summary counts the pairs that meet the precise-edits bar, and compares the two estimates of e*.
+
+    make precise-edits   # python -m xneuron_cli.experiments.precision examples/precision.yaml --out runs/precision --markdown docs/precise-edits.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+
+from xneuron_cli.config import EditConfig, InterveneConfig, LocateConfig, RolloutConfig, _Config, load_target, read_model
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.method.edit import edit
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.locate import locate
+from xneuron_cli.method.rollout import rollout
+from xneuron_cli.store import Store, to_jsonable
+
+#: What a reached pair's held-out share must lie in (the issue's bar).
+HELDOUT_BAND = (0.75, 1.25)
+
+
+class PrecisionCase(_Config):
+    """One policy on its env, with the targets it is edited for and the edit window."""
+
+    policy: str
+    env: str
+    env_kwargs: dict[str, Any] = {}
+    targets: list[str] = Field(min_length=1, description="target files, relative to the precision file")
+    start: int = Field(default=50, ge=0)
+    duration: int | Literal["end"] = 10
+    steps: int | None = Field(default=None, gt=1, description="the rollout's steps for this policy (default: the file's)")
+    requires: str | None = Field(default=None, description="a path that must exist (../shared): the case is skipped without it")
+
+
+class PrecisionFile(_Config):
+    episodes: int = Field(default=4, gt=0)
+    steps: int = Field(default=200, gt=1)
+    seed: int = Field(default=0, ge=0)
+    window: int = Field(default=1, ge=0)
+    repeats: int = Field(default=4, gt=0)
+    cases: list[PrecisionCase] = Field(min_length=1)
+
+
+def run(path: str | Path, out: str | Path, require_shared: bool = False) -> dict:
+    """Every pair of the precision file, each run through the pipeline into ``out/<policy>``; the rows and summary."""
+    path, out = Path(path), Path(out)
+    spec = read_model(path, PrecisionFile, "precision file", "see examples/precision.yaml", "with cases: [...]")
+    rows, skipped, started = [], [], time.perf_counter()
+    for case in spec.cases:
+        if case.requires and not Path(case.requires).exists():
+            if require_shared:
+                raise XNeuronError(f"{case.requires} is absent (the precision file needs it for {case.policy})")
+            skipped.append(case.policy)
+            continue
+        steps = case.steps or spec.steps
+        name = Path(case.policy).stem + (f"-{Path(case.env).name}" if case.policy.endswith(".npz") else "") + f"-T{steps}"
+        store = Store(out / name.replace(":", "-"))
+        rollout(store, RolloutConfig(env=case.env, env_kwargs=case.env_kwargs, episodes=spec.episodes, steps=steps, seed=spec.seed),
+                case.policy)  # fmt: skip
+        intervene(store, InterveneConfig(window=spec.window, repeats=spec.repeats, seed=spec.seed))
+        interpret(store)
+        for target_file in case.targets:
+            target = load_target(path.parent / target_file)
+            suffix = "" if case.duration != "end" else ".sustained"
+            named = target.model_copy(update={"name": target.name + suffix})
+            locate(store, named, LocateConfig(top=3))
+            result, _ = edit(store, named, EditConfig(start=case.start, duration=case.duration))
+            rows.append(_row(case, target, result))
+    seconds = round(time.perf_counter() - started, 1)
+    return to_jsonable({"rows": rows, "summary": summarise(rows), "skipped": skipped, "seconds": seconds, "episodes": spec.episodes})
+
+
+def _row(case: PrecisionCase, target, result: dict) -> dict:
+    fall_ok = bool(target.success and not target.success.no_failure)
+    return {
+        "policy": case.policy, "env": case.env, "target": target.name, "start": result["start"], "duration": result["duration"],
+        "sustained": case.duration == "end", "status": result["status"], "rank": result["rank"], "tried": len(result["tried"]),
+        "neuron": result["neuron"], "value": result["value"], "bound": result["bound"], "share": result["share"],
+        "heldout_share": result["heldout_share"], "heldout_ended": result["heldout_ended"], "heldout_episodes": result["heldout_episodes"],
+        "fall_ok": fall_ok, "estimates": result["estimates"], "iterations": result["iterations"],
+    }  # fmt: skip
+
+
+def meets_bar(row: dict) -> bool:
+    """Reached on the tuning episodes, held-out share in the band, and no held-out fall or crash (unless asked for)."""
+    lo, hi = HELDOUT_BAND
+    held = row["heldout_share"]
+    return row["status"] == "reached" and held is not None and lo <= held <= hi and (row["fall_ok"] or not row["heldout_ended"])
+
+
+def summarise(rows: list[dict]) -> dict:
+    """The counts the precise-edits bar asks for, and how near each estimate lands to the value found (e*)."""
+    reached = [r for r in rows if r["status"] == "reached"]
+    estimates = {}
+    for kind in ("paper", "projected"):
+        errors = [abs(np.log(r["estimates"][kind] / r["value"])) for r in reached
+                  if kind in r["estimates"] and np.isfinite(r["estimates"][kind]) and r["estimates"][kind] * r["value"] > 0]  # fmt: skip
+        wrong_sign = sum(1 for r in reached if kind in r["estimates"] and r["estimates"][kind] * r["value"] <= 0)
+        estimates[kind] = {
+            "pairs": len(errors), "wrong_sign": wrong_sign,
+            "median_abs_log_ratio": float(np.median(errors)) if errors else None,
+            "within_factor_2": float(np.mean([e <= np.log(2) for e in errors])) if errors else None,
+        }  # fmt: skip
+    return {
+        "pairs": len(rows),
+        "reached": len(reached),
+        "within_bound": sum(abs(r["value"]) <= r["bound"] * (1 + 1e-12) for r in rows),
+        "heldout_in_band": sum(meets_bar(r) for r in rows),
+        "heldout_falls": sum(1 for r in reached if r["heldout_ended"] and not r["fall_ok"]),
+        "estimates": estimates,
+    }
+
+
+def markdown(result: dict, command: str) -> str:
+    rows, s = result["rows"], result["summary"]
+    lo, hi = HELDOUT_BAND
+    lines = [
+        "# Precise edits: the bounded search on every policy",
+        "",
+        f"Generated by `{command}` in {result['seconds'] / 60:.1f} min (2 cores). For each policy: a rollout of "
+        f"{result['episodes']} episodes (seed 0), intervene w = 1 with 4 moments per episode, interpret, locate (top 3); "
+        "then `xneuron edit` with its defaults: the search bounded by 10 x max(i, q99 |h_n|) on the located sign, up to "
+        f"3 candidates down the ranking, tuned on the {result['episodes']} recorded episodes and judged on 4 fresh "
+        "held-out episodes. Short edits last about half a second of simulated time (10 steps of the Ants, HalfCheetah "
+        "and the car, 50 of Walker2d, 25 of BipedalWalker); sustained ones (`.sustained`) run from the edit's start to "
+        "the episodes' end. The window column gives the steps. Share: the achieved change along the target, "
+        "<change, target> / |target|^2, over the edit window.",
+        "",
+        f"- pairs: **{s['pairs']}**; `reached` on the tuning episodes: **{s['reached']}** ({s['reached'] / max(s['pairs'], 1):.0%}); "
+        f"every returned |e| within its bound: **{s['within_bound']} of {s['pairs']}**",
+        f"- reached, held-out share in [{lo}, {hi}] and no held-out fall or crash: **{s['heldout_in_band']}** "
+        f"({s['heldout_in_band'] / max(s['pairs'], 1):.0%} of all pairs); reached pairs with a held-out fall or crash: {s['heldout_falls']}",
+    ]
+    if result["skipped"]:
+        lines.append(f"- skipped (their files are absent): {', '.join(result['skipped'])}")
+    lines += [
+        "",
+        "| policy | env | target | window | status | candidate | neuron | e | bound | share (tuning) | share (held-out) | held-out falls |",
+        "| --- | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        held = "—" if r["heldout_share"] is None else f"{r['heldout_share']:.2f}"
+        window = f"{r['start']}-{r['start'] + r['duration'] - 1}"
+        lines.append(
+            f"| `{Path(r['policy']).name}` | `{r['env']}` | {r['target']} | {window} | {r['status']} | {r['rank']} of {r['tried']} | "
+            f"{r['neuron']} | {r['value']:+.3g} | {r['bound']:.3g} | {r['share']:.2f} | {held} | {r['heldout_ended']}/{r['heldout_episodes']} |"
+        )
+    e = s["estimates"]
+    lines += [
+        "",
+        "## The estimate of e*",
+        "",
+        "On the reached pairs, how far each estimate lands from the value the search found (|log(ê / e*)|: 0 is exact, "
+        "0.69 a factor of 2), over the pairs where the estimate has the sign of e*:",
+        "",
+        "| estimate | pairs | median abs log ratio | within a factor of 2 | wrong sign |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for kind, label in (("paper", "paper: i ‖Δ‖ / I_n"), ("projected", "projected: i ‖Δ‖² / ⟨I_n, Δ⟩")):
+        k = e[kind]
+        median = "—" if k["median_abs_log_ratio"] is None else f"{k['median_abs_log_ratio']:.2f}"
+        within = "—" if k["within_factor_2"] is None else f"{k['within_factor_2']:.0%}"
+        lines.append(f"| {label} | {k['pairs']} | {median} | {within} | {k['wrong_sign']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m xneuron_cli.experiments.precision", description=__doc__.splitlines()[0])
+    parser.add_argument("precision", type=Path, help="a precision file, e.g. examples/precision.yaml")
+    parser.add_argument("--out", type=Path, required=True, help="directory for the run stores")
+    parser.add_argument("--markdown", type=Path, help="write the table here (e.g. docs/precise-edits.md)")
+    args = parser.parse_args(argv)
+    import os
+    import sys
+
+    try:
+        result = run(args.precision, args.out, os.environ.get("XNEURON_REQUIRE_SHARED") == "1")
+    except XNeuronError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if args.markdown:
+        command = "python -m xneuron_cli.experiments.precision " + " ".join(sys.argv[1:] if argv is None else argv)
+        args.markdown.write_text(markdown(result, command))
+    s = result["summary"]
+    print(f"{s['reached']} of {s['pairs']} pairs reached; {s['heldout_in_band']} also held out within {HELDOUT_BAND}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,99 @@
+"""Fig. 3: shared control across traffic densities. The scripted driver (:class:`~xneuron_cli.experiments.commanders.
+DrivingCommander`) stands in for the human and gives behavioural commands; each method turns them into its own neuron
+edits.
+
+The paper compares the original policy, Policy Dissection and X-neuron when a human gives behavioural commands
+(Fig. 3: driving across seven traffic densities with obstacles; Table I, :mod:`xneuron_cli.experiments.course`: a
+walk-forward quadruped through a course with turns). Here a deterministic commander plays the human, so the same
+inputs give the same rows and every method meets the same situations. A method is a
+:class:`~xneuron_cli.commands.files.CommandsFile` (its edits add or set activations) or ``None``: the original
+policy, which gets no commands at all (0 commands issued).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from xneuron_cli.commands.agent import CommandedAgent
+from xneuron_cli.commands.files import CommandsFile
+from xneuron_cli.config import DriveRun
+from xneuron_cli.envs import Env, make_env
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.experiments.commanders import CommandCount, DriveRules, DrivingCommander, agents
+from xneuron_cli.method.rollout import episode_seed
+from xneuron_cli.policies import Policy
+from xneuron_cli.sim.pair import fit_policy
+
+DRIVE_ENV = "metadrive-like"
+
+
+def _step(agent: CommandedAgent | None, policy: Policy, obs: np.ndarray, command: str | None) -> np.ndarray:
+    """The action: the plain policy's (no agent), else the agent's with ``command`` on for this one step."""
+    if agent is None:
+        return policy.act(obs)[0]
+    if command:
+        agent.trigger(command, steps=1)
+    else:
+        agent.cancel()
+    return agent.act(obs)
+
+
+def drive_episode(env: Env, policy: Policy, agent: CommandedAgent | None, seed: int, rules: DriveRules | None = None) -> dict:
+    """One episode to the env's own end (destination, off road, its ``max_steps``); the commander acts if ``agent``."""
+    commander = DrivingCommander(agent.names if agent else (), rules or DriveRules())
+    obs, count, reward, steps = env.reset(seed), CommandCount(), 0.0, 0
+    while True:
+        command = commander(env.env) if agent else None
+        count.add(command)
+        obs, r, done, info = env.step(_step(agent, policy, obs, command))
+        reward, steps = reward + r, steps + 1
+        if done:
+            break
+    return {
+        "seed": seed, "success": bool(info["success"]), "total_cost": float(info["total_cost"]),
+        "crashes": int(info["crashes"]), "off_road": bool(info["off_road"]), "steps": steps,
+        "time_s": steps / env.env.config["policy_frequency"], "reward": reward,
+        "commands": count.onsets, "command_steps": count.steps, "lane_changes": int(info["lane_changes"]),
+    }  # fmt: skip
+
+
+def drive(policy: Policy | str, methods: Mapping[str, CommandsFile | None], run: DriveRun | None = None,
+          rules: DriveRules | None = None) -> list[dict]:  # fmt: skip
+    """Fig. 3: one row per (density, method), every method on the same episode seeds (``episode_seed``).
+
+    Row: ``success_rate``, mean ``total_cost`` (collisions + off road), ``time_s`` the mean time to the
+    destination over the successful episodes only (None if none succeeded), mean ``reward``, mean
+    ``commands`` issued (onsets) and ``command_steps``, and each episode's figures in ``per_episode``.
+    """
+    from xneuron_cli.envs.driving import DENSITY_HEADWAY  # highway-env: only when driving
+
+    run = run or DriveRun()
+    if any(d not in range(len(DENSITY_HEADWAY)) for d in run.densities):
+        raise XNeuronError(f"densities must be traffic levels 0..{len(DENSITY_HEADWAY) - 1}, got {run.densities}")
+    rows = []
+    for density in run.densities:
+        env = make_env(DRIVE_ENV, {"density": int(density), "obstacles": int(run.obstacles), "max_steps": int(run.max_steps)})
+        try:
+            pol = fit_policy(env, policy)
+            for method, agent in agents(pol, methods, DRIVE_ENV).items():
+                runs = [drive_episode(env, pol, agent, episode_seed(run.seed, e), rules) for e in range(run.episodes)]
+                rows.append({"density": int(density), "method": method, **_drive_means(runs)})
+        finally:
+            env.close()
+    return rows
+
+
+def _drive_means(runs: list[dict]) -> dict:
+    times = [r["time_s"] for r in runs if r["success"]]
+    mean = lambda k: float(np.mean([r[k] for r in runs]))
+    return {
+        "episodes": len(runs), "successes": len(times), "success_rate": len(times) / len(runs),
+        "total_cost": mean("total_cost"), "time_s": float(np.mean(times)) if times else None,
+        "reward": mean("reward"), "commands": mean("commands"), "command_steps": mean("command_steps"),
+        "per_episode": runs,
+    }  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------- course

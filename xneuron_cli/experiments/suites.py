@@ -1,0 +1,123 @@
+"""``evaluate``: the paper's comparisons, rerun on any policy from a suite file (docs/evaluate.md).
+
+A suite file names an env, a policy, a rollout, behaviours (target files with a ``success`` block) and
+methods: Policy Dissection, and X-neuron with a window w and matching options. Each method gets its own
+run store (``OUT/stores/<variant>``) made by the ordinary pipeline steps; then, for each behaviour, its
+top candidates are fine-tuned alone with the same search budget and judged by the behaviour's criteria
+(:mod:`~xneuron_cli.experiments.locating`: the locating success of the paper's Table II, and its fine-tuning
+cost, Fig. 6). X-neuron's edit adds to the activation; Policy Dissection's overwrites it, as that method does.
+A suite may also hold the control experiments (:mod:`~xneuron_cli.experiments.control`: shared control, Fig. 3;
+the checkpoint course, Table I). Results go to the store ``OUT/results``, one group per (method, behaviour,
+seed), so a rerun is a cache hit and a killed run resumes at the next group; the tables to ``OUT/results.md``
+(:mod:`~xneuron_cli.experiments.tables`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from xneuron_cli.baselines.dissect import dissect
+from xneuron_cli.config import DissectConfig, InterveneConfig, RolloutConfig, Suite, Target, load_target, read_model
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.experiments.control import KINDS, course_paths, evaluate_control
+from xneuron_cli.experiments.locating import contrasts, evaluate_locating, method_seeds, variant
+from xneuron_cli.experiments.tables import control_markdown, markdown, plot_results
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.rollout import rollout
+from xneuron_cli.sim.units import Progress
+from xneuron_cli.store import Store, to_jsonable
+from xneuron_cli.store.records import RolloutInfo
+
+
+def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
+    """A suite file and its behaviours, each of which must say how success is judged."""
+    path = Path(path)
+    shape = "with env, policy, behaviours and methods; see examples/evaluate/"
+    suite = read_model(path, Suite, "suite file", "see examples/evaluate/ for the format", shape)
+    names = [m.name for m in suite.methods]
+    if len(set(names)) != len(names):
+        raise XNeuronError(f"{path}: two methods are both named {next(n for n in names if names.count(n) > 1)!r}; name each once")
+    behaviours = [load_target(path.parent / b) for b in suite.behaviours]
+    for b in behaviours:
+        if b.success is None:
+            raise XNeuronError(f"behaviour {b.name} has no success block, so evaluate cannot judge it; add one (docs/evaluate.md)")
+    return suite, behaviours
+
+
+def prepare(suite: Suite, out: Path, progress: Progress | None = None) -> dict[tuple[int, str], Store]:
+    """Every (rollout seed, variant) store the methods need, made (or found cached) by the ordinary pipeline steps."""
+    stores: dict[tuple[int, str], Store] = {}
+    for method in suite.methods:
+        for seed in method_seeds(suite, method):
+            key = (seed, variant(method))
+            if key in stores:
+                continue
+            store = Store(out / "stores" / f"s{seed}" / key[1])
+            r = suite.rollout
+            rollout(store, RolloutConfig(env=suite.env, env_kwargs=suite.env_kwargs, episodes=r.episodes, steps=r.steps, seed=seed),
+                    suite.policy)  # fmt: skip
+            if method.kind == "dissect":
+                dissect(store, DissectConfig(faithful=method.faithful))
+            else:
+                window = 1 if method.kind == "random" else method.window
+                intervene(store, InterveneConfig(window=window, repeats=suite.repeats, seed=seed, normalize=method.normalize))
+                interpret(store)
+            stores[key] = store
+            if progress:
+                progress(1)
+    return stores
+
+
+# -- the whole suite -----------------------------------------------------------------------------------
+
+
+def evaluate(
+    suite_path: str | Path, out: str | Path, force: bool = False, progress: Progress | None = None, smoke: bool = False
+) -> dict:
+    """Run a suite into ``out`` (variant stores, the results store, ``results.md`` and PNG plots).
+
+    ``smoke`` runs the same suite at the sizes of :func:`reduced`, to check quickly that every table fills.
+    """
+    suite, behaviours = load_suite(suite_path)
+    if smoke:
+        suite = reduced(suite)
+    out = Path(out)
+    started = time.perf_counter()
+    stores = prepare(suite, out, progress)
+    results = Store(out / "results")
+    table = evaluate_locating(suite, behaviours, stores, results, force, progress)
+    first = {variant: store for (seed, variant), store in stores.items() if seed == suite.rollout.all_seeds[0]}
+    video = out / "img" / f"{suite.name}-course.mp4"
+    control = {kind: evaluate_control(suite, kind, first, table, results, force, video, behaviours) for kind in KINDS}
+    neurons = len(RolloutInfo.read(next(iter(stores.values()))).neuron_names)
+    diffs = contrasts(suite, table, [b.name for b in behaviours])
+    paths = course_paths(results, control["course"]) if control["course"] else None
+    images = plot_results(suite, behaviours, table, out / "img", control["shared_control"], control["course"], paths)
+    seconds = time.perf_counter() - started
+    text = markdown(suite, behaviours, table, neurons, images, out, diffs) + control_markdown(suite, control)
+    (out / "results.md").write_text(text)
+    summary = {"suite": suite.name, "neurons": neurons, "locating": table, "contrasts": diffs, "images": [str(p) for p in images],
+               "out": str(out), "seconds": round(seconds, 1)}  # fmt: skip
+    return to_jsonable(summary | {k: v for k, v in control.items() if v is not None})
+
+
+def reduced(suite: Suite) -> Suite:
+    """The suite at smoke-test sizes: 2 short episodes, 1 moment each, 2 candidates on 1 episode judged on 1
+    held-out one, 4 search rounds, 2 rollout seeds (so every interval fills); shared control at densities 0 and 6
+    and the course, 1 episode of 150 steps each."""
+    steps = min(suite.rollout.steps, 100)
+    edit = suite.edit.model_copy(
+        update={"start": min(suite.edit.start, steps // 2), "episodes": 1, "heldout": 1, "max_iterations": min(suite.edit.max_iterations, 4)}
+    )
+    seeds = suite.rollout.all_seeds[:2]
+    rollout_ = suite.rollout.model_copy(update={"episodes": min(suite.rollout.episodes, 2), "steps": steps, "seeds": seeds})
+    methods = [m.model_copy(update={"draws": min(m.draws, 2)}) for m in suite.methods]
+    control = {}
+    if suite.shared_control:
+        control["shared_control"] = suite.shared_control.model_copy(update={"densities": [0, 6], "episodes": 1, "max_steps": 150})
+    if suite.course:
+        control["course"] = suite.course.model_copy(update={"episodes": 1, "max_steps": 150})
+    sizes = {"name": suite.name + "-smoke", "rollout": rollout_, "repeats": 1, "top": min(suite.top, 2), "edit": edit, "methods": methods}
+    return suite.model_copy(update=sizes | control)

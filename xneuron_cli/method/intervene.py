@@ -1,0 +1,170 @@
+"""Step 2, ``intervene``: the causal effect of a one-step intervention on each neuron.
+
+For each episode s, R moments t0 are drawn (seeded). At each t0 the simulator's exact state is restored
+and, for each neuron n, the intervention i is added to h_n at t0 only; the env then runs on with the
+unedited policy and ``delta[s, r, n, m] = sum_{t=t0}^{t0+w} (â_{n,m}^t - a_m^t)`` is recorded against the
+rollout's own attributes. A zero intervention therefore gives exactly zero.
+(episode, moment) pairs are the unit of work: each writes its own chunk and is marked done after it, so an
+interrupted run resumes where it stopped.
+
+On envs that support it (MuJoCo, metadrive-like) the N branches of a moment run in lockstep
+(:func:`~xneuron_cli.sim.branching.branches`), which gives the same ``delta`` as one branch at a time bit for bit;
+``Runtime(lockstep=False)`` keeps the one-branch path.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from xneuron_cli.config import InterveneConfig
+from xneuron_cli.envs import Env
+from xneuron_cli.envs.base import attribute_change
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.policies import Policy
+from xneuron_cli.sim.branching import Edit, Lanes, branch, branches
+from xneuron_cli.sim.pair import open_from_store
+from xneuron_cli.sim.snapshots import MomentSnapshots, moment_snapshot
+from xneuron_cli.sim.units import Runtime, check_scheduler, current, keep_opened, open_cached, run_units
+from xneuron_cli.store import Store
+from xneuron_cli.store.records import INTERVENE, ROLLOUT, InterveneInfo, RolloutInfo
+
+#: The default intervention is this many times the mean |activation| of the rollout (the paper: "an order
+#: of magnitude larger than activation values").
+DEFAULT_MAGNITUDE_FACTOR = 10.0
+
+
+def draw_moments(seed: int, episode: int, length: int, window: int, repeats: int) -> np.ndarray:
+    """R sorted moments t0 in [0, length - 1 - window], distinct when the episode allows it."""
+    valid = length - window
+    rng = np.random.default_rng([seed, episode])
+    return np.sort(rng.choice(valid, size=repeats, replace=repeats > valid)).astype(np.int64)
+
+
+def default_magnitude(rollout: RolloutInfo) -> float:
+    """The intervention i when none is given: ``DEFAULT_MAGNITUDE_FACTOR`` x the rollout's mean |activation|."""
+    return DEFAULT_MAGNITUDE_FACTOR * rollout.mean_abs_activation
+
+
+def intervene_moment(env: Env, policy: Policy, rollout, s: int, t0: int, magnitude: float, window: int, lockstep: bool = True,
+                     snapshot: tuple | None = None, lanes: Lanes | None = None) -> np.ndarray:  # fmt: skip
+    """``delta[s, r]`` for one moment: the ``(N, M)`` window sums of attribute deviations, one branch per neuron.
+
+    ``snapshot`` is the moment's ``(state, obs)`` if the caller has it (else it is read or replayed)."""
+    snapshot = snapshot if snapshot is not None else moment_snapshot(env, rollout, s, t0)
+    baseline = rollout["attributes"][s, t0 : t0 + window + 1]
+    n = policy.n_neurons
+    if lockstep and env.lockstep:
+        offsets = np.zeros((n, n), np.float32)
+        np.fill_diagonal(offsets, magnitude)
+        attributes = branches(env, policy, snapshot, Edit(offsets), window + 1, lanes).attributes
+        return attribute_change(attributes, baseline, env.attribute_names).sum(axis=1)
+    delta = np.empty((n, len(env.attribute_names)))
+    offset = np.zeros(n, np.float32)
+    for j in range(n):
+        offset[j] = magnitude
+        attributes = branch(env, policy, snapshot, Edit(offset), window + 1).attributes
+        delta[j] = attribute_change(attributes, baseline, env.attribute_names).sum(axis=0)
+        offset[j] = 0.0
+    return delta
+
+
+def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
+    """Intervene at moment r of episode s and write ``delta[s, r]`` and ``t0[s, r]`` (runs in any process)."""
+    s, r = unit
+    run = InterveneRun.current(store_path)
+    made, info = run.rollout_info, run.info
+    t0 = int(draw_moments(info.seed, s, int(run.lengths[s]), info.window, info.repeats)[r])
+    env, pol = open_cached(made.env, made.env_kwargs, info.policy_path, made.policy_fingerprint, made.policy_activation)
+    episode = run.episode(s)  # episode s as the only episode (index 0)
+    snapshot = run.snapshots.at(env, episode, 0, t0, (*run.key, s))
+    run.delta[s, r] = intervene_moment(env, pol, episode, 0, t0, info.magnitude, info.window, info.lockstep, snapshot, run.lanes)
+    run.t0[s, r] = t0
+    Store.sync(run.delta, (s, r))
+    Store.sync(run.t0, (s, r))
+    return unit
+
+
+class InterveneRun:
+    """What the units of one intervene run share in a process: the configs and output arrays, the rollout's arrays of
+    the latest episodes (an episode's moments run one after another), the latest replayed snapshot of each episode
+    (the next, later moment replays from it), and the threads of lockstep lanes."""
+
+    EPISODES_KEPT = 2
+    NAMES = ("episode_seeds", "actions", "observations", "attributes", "states")
+
+    def __init__(self, store_path: str) -> None:
+        store = Store(store_path, create=False)
+        self.rollout, group = store.root[ROLLOUT], store.root[INTERVENE]
+        self.rollout_info, self.info = RolloutInfo.of(self.rollout), InterveneInfo.of(group)
+        self.lengths = self.rollout["length"][:]
+        self.delta, self.t0 = group["delta"], group["t0"]
+        self.names = [n for n in self.NAMES if n in self.rollout]
+        self.episodes: dict[int, dict[str, np.ndarray]] = {}
+        self.key = (store_path, json.dumps(self.rollout_info.config, sort_keys=True))  # + the episode: a snapshot's key
+        self.snapshots = MomentSnapshots()
+        self.lanes = Lanes()
+
+    @classmethod
+    def current(cls, store_path: str) -> InterveneRun:
+        """This process's run of the store, made anew when either group's metadata differs from when it was opened (a
+        forced rerun, another config): the two ``zarr.json`` files, read whole, are its key."""
+        key = (store_path, *(Path(store_path, g, "zarr.json").read_bytes() for g in (ROLLOUT, INTERVENE)))
+        return current("intervene", key, lambda: cls(store_path))
+
+    def episode(self, s: int) -> dict[str, np.ndarray]:
+        if s not in self.episodes:
+            if len(self.episodes) >= self.EPISODES_KEPT:
+                self.episodes.pop(next(iter(self.episodes)))
+            self.episodes[s] = {n: self.rollout[n][s : s + 1] for n in self.names}
+        return self.episodes[s]
+
+
+def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runtime | None = None) -> str:
+    """Fill ``store/intervene``. Returns ``"cached"``, ``"resumed"`` or ``"new"``.
+
+    The work units are (episode, moment) pairs, run here, in ``runtime.workers`` local processes or on a Dask
+    ``runtime.scheduler``; each writes its own chunks, so the arrays are the same bit for bit wherever they ran.
+    ``runtime.lockstep`` is recorded in the group's attributes, not its config: both paths give the same deltas bit
+    for bit, so a rerun with the other setting is a cache hit.
+    """
+    config, rt = config or InterveneConfig(), runtime or Runtime()
+    window, repeats = config.window, config.repeats
+    rollout = store.group(ROLLOUT)
+    made = RolloutInfo.of(rollout)
+    lengths = rollout["length"][:]
+    if window >= made.steps:
+        raise XNeuronError(f"--window {window} is not shorter than the episodes ({made.steps} steps); use a window below {made.steps}")
+    usable = lengths > window
+    if not usable.any():
+        raise XNeuronError(f"every episode ends within {window} steps; use a smaller --window or longer episodes")
+    check_scheduler(rt.scheduler, rt.tls)
+    env, pol = open_from_store(store, rt.policy)  # fail early on a moved or changed policy
+    keep_opened(made.env, made.env_kwargs, pol, (env, pol))
+    with store.writing(INTERVENE):
+        group, status = store.begin(INTERVENE, config.model_dump(), rt.force, units=("done", 2))
+        if status == "cached":
+            return status
+        resolved = config.magnitude if config.magnitude is not None else default_magnitude(made)
+        # units open the policy from here: the rollout's own path, or the --policy given for a moved file
+        if status == "new":
+            group.attrs["lockstep"] = bool(rt.lockstep)
+        group.attrs.update({"magnitude": float(resolved), "policy_path": pol.source})
+        s_count, n, m = len(lengths), pol.n_neurons, len(made.attribute_names)
+        store.array(group, "delta", (s_count, repeats, n, m), (1, 1, n, m), "float64", np.nan)
+        store.array(group, "t0", (s_count, repeats), (1, 1), "int64", -1)
+        done = store.array(group, "done", (s_count, repeats), (1, 1), "bool", False)
+        finished = done[:]
+        units = [(s, r) for s in range(s_count) if usable[s] for r in range(repeats)]
+        todo = [u for u in units if not finished[u]]
+        if rt.on_start:
+            rt.on_start(total=len(units), already=len(units) - len(todo))
+        for s, r in run_units(intervene_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls):
+            done[s, r] = True
+            Store.sync(done, (s, r))
+            if rt.progress:
+                rt.progress(1)
+        store.complete(INTERVENE, magnitude=float(resolved), episodes_used=int(usable.sum()))
+    return "resumed" if status == "resume" else "new"

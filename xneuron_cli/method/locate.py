@@ -1,0 +1,164 @@
+"""Step 4, ``locate``: the X-neuron whose preference best matches a desired change of attributes.
+
+Candidates are {n : I_n > alpha, P_n > beta} (Eq. 5); among them the X-neuron minimises
+sum_m (P_{n,m} - t_m)^2 with t = delta_target / sum_j |delta_target_j|. Attributes the target does not
+name want no change.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from xneuron_cli.config import LocateConfig, Target
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.method.interpret import scale_of
+from xneuron_cli.sim.units import Runtime
+from xneuron_cli.store import Store, to_jsonable
+from xneuron_cli.store.records import INTERPRET, LocatedSet, LocateInfo, RolloutInfo, locate_step
+
+#: Default alpha, as a share of the largest Impact Factor: the paper gives no value, and I_n carries the
+#: attributes' units, so an absolute default could not fit every env. docs/method.md says why 0.02.
+DEFAULT_ALPHA_SHARE = 0.02
+
+
+def target_vector(target: Target, attribute_names: list[str], env: str) -> np.ndarray:
+    """The target's desired change in the store's attribute order; unnamed attributes want 0."""
+    if target.env and target.env != env:
+        raise XNeuronError(f"target {target.name} is for env {target.env} but the store's env is {env}; use a target for {env}")
+    unknown = [a for a in target.delta if a not in attribute_names]
+    if unknown:
+        shown = ", ".join(attribute_names[:12]) + (", ..." if len(attribute_names) > 12 else "")
+        raise XNeuronError(f"target {target.name} names unknown attribute {unknown[0]!r}; {env} has: {shown}")
+    vector = np.array([target.delta.get(a, 0.0) for a in attribute_names])
+    if not np.abs(vector).sum() > 0:
+        raise XNeuronError(f"target {target.name} asks for no change at all; give at least one non-zero delta")
+    return vector
+
+
+def distances(pref: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """sum_m (P_{n,m} - t_m)^2 for every neuron, t the L1-normalised target."""
+    t = target / np.abs(target).sum()
+    return ((pref - t) ** 2).sum(axis=1)
+
+
+def signed_distances(pref: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distances to the target and to its negative; a neuron nearer the negative is used with a negative edit."""
+    plus, minus = distances(pref, target), distances(pref, -target)
+    return np.minimum(plus, minus), np.where(minus < plus, -1, 1).astype(np.int8)
+
+
+#: Candidates (nearest single-neuron matches first) searched for a multi-neuron set.
+SET_POOL = 64
+
+
+def small_nnls(rows: np.ndarray, target: np.ndarray, signed: bool) -> tuple[np.ndarray, float]:
+    """``coef`` minimising ||coef @ rows - target|| with coef >= 0 (any sign if ``signed``).
+
+    Exact for the few rows a set has (at most 4): every support is solved by least squares and the
+    best feasible one kept.
+    """
+    k = len(rows)
+    best, best_residual = np.zeros(k), float(np.linalg.norm(target))
+    for mask in range(1, 2**k):
+        support = [j for j in range(k) if mask >> j & 1]
+        x, *_ = np.linalg.lstsq(rows[support].T, target, rcond=None)
+        if not signed and (x < 0).any():
+            continue
+        residual = float(np.linalg.norm(x @ rows[support] - target))
+        if residual < best_residual - 1e-15:
+            best, best_residual = np.zeros(k), residual
+            best[support] = x
+    return best, best_residual
+
+
+def select_set(effect: np.ndarray, pool: np.ndarray, target: np.ndarray, k: int, signed: bool) -> tuple[list[int], np.ndarray, float]:
+    """Greedy forward selection of up to ``k`` neurons whose combined effect best fits ``target``.
+
+    Under the linear response an edit e_n held on every step moves the attributes by about
+    (e_n / i) I_{n,.}, so ``target ~ sum_n c_n I_{n,.}`` with c_n = e_n / i; each step adds the neuron
+    that lowers the (non-negative) least-squares residual most, and stops when none does.
+    """
+    chosen: list[int] = []
+    coef, residual = np.zeros(0), float(np.linalg.norm(target))
+    for _ in range(k):
+        trials = []
+        for n in pool:
+            if n in chosen:
+                continue
+            c, r = small_nnls(effect[[*chosen, n]], target, signed)
+            if c[-1] != 0:
+                trials.append((r, int(n), c))
+        if not trials:
+            break
+        r, n, c = min(trials, key=lambda t: (t[0], t[1]))
+        if chosen and r >= residual - 1e-12:
+            break
+        chosen, coef, residual = [*chosen, n], c, r
+    return chosen, coef, residual
+
+
+def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: float, beta: float) -> np.ndarray:
+    """Eq. 5 candidates, nearest first (ties broken by the smaller flat index)."""
+    candidates = np.flatnonzero((impact > alpha) & (pref_factor > beta))
+    return candidates[np.argsort(dist[candidates], kind="stable")]
+
+
+def locate(store: Store, target: Target, config: LocateConfig | None = None, runtime: Runtime | None = None) -> tuple[dict, str]:
+    """Rank the X-neuron candidates for ``target`` into ``store/locate/<name>``; return the top ``config.top`` and status.
+
+    The whole ranking is stored, so ``top`` only decides how much of it is returned. ``signed`` also matches each
+    neuron's preference against the negated target (the neuron is then edited negatively). ``neurons`` > 1 also
+    finds the set of up to that many neurons whose combined effect fits the target.
+    """
+    config = config or LocateConfig()
+    interp, info = store.group(INTERPRET), RolloutInfo.read(store)
+    vector = target_vector(target, info.attribute_names, info.env)
+    step = locate_step(target.name)
+    with store.writing(step):
+        group, status = store.begin(step, {**config.stored(target), "interpret": interp.attrs["config"]}, (runtime or Runtime()).force)
+        if status != "cached":
+            _rank_into(store, step, group, target, vector / scale_of(store), config)
+    return ranking(store, target.name, config.top), status
+
+
+def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarray, config: LocateConfig) -> None:
+    """``vector`` is the target in the units interpret used (raw, or rollout std)."""
+    interp = store.group(INTERPRET)
+    imp, pf, pref = interp["impact"][:], interp["preference_factor"][:], interp["preference"][:]
+    alpha, beta = (DEFAULT_ALPHA_SHARE * float(imp.max()) if config.alpha is None else config.alpha), config.beta
+    dist, sign = signed_distances(pref, vector) if config.signed else (distances(pref, vector), np.ones(len(pref), np.int8))
+    ranked = rank(imp, pf, dist, alpha, beta)
+    if ranked.size == 0:
+        store.remove(step)
+        raise XNeuronError(
+            f"no neuron has I_n > {alpha:.4g} and P_n > {beta}; lower --alpha or --beta "
+            f"(the largest I_n is {imp.max():.4g}, the largest P_n {pf.max():.3g})"
+        )
+    store.array(group, "ranking", ranked.shape, ranked.shape, "int64", -1)[...] = ranked
+    store.array(group, "distance", dist.shape, dist.shape, "float64", np.nan)[...] = dist
+    store.array(group, "sign", sign.shape, sign.shape, "int8", 1)[...] = sign
+    chosen = None
+    if config.neurons > 1:
+        index, coef, residual = select_set(interp["effect"][:], ranked[:SET_POOL], vector, config.neurons, config.signed)
+        chosen = LocatedSet(index, coef.tolist(), residual / float(np.linalg.norm(vector)))
+    located = LocateInfo({}, alpha, beta, int(ranked.size), dict(target.delta), config.signed, chosen)
+    store.complete(step, **located.attrs())
+
+
+def ranking(store: Store, name: str, top: int) -> dict:
+    """The stored ranking for target ``name``, best first, as ``locate --json`` prints it."""
+    located, interp = LocateInfo.read(store, name), store.group(INTERPRET)
+    group = store.group(locate_step(name))
+    names = RolloutInfo.read(store).neuron_names
+    ranked, dist = group["ranking"][:top], group["distance"][:]
+    imp, pf = interp["impact"][:], interp["preference_factor"][:]
+    sign = group["sign"][:]
+    candidates = [
+        {"neuron": names[n], "index": int(n), "distance": dist[n], "impact": imp[n], "preference_factor": pf[n]}
+        | ({"sign": int(sign[n])} if located.signed else {})
+        for n in ranked
+    ]
+    result = {"target": name, "alpha": located.alpha, "beta": located.beta, "n_candidates": located.n_candidates, "candidates": candidates}
+    if located.set:
+        result["set"] = {"neurons": located.set.members(names), "relative_residual": located.set.residual}
+    return to_jsonable(result)

@@ -1,0 +1,345 @@
+"""What each step keeps in its group's attributes, typed: the one place that names the steps and their attributes.
+
+A step group holds its config (``attrs["config"]``, compared on every rerun), whether it is complete, and the
+record below; arrays hold everything else (docs/store.md). Readers take a record (``RolloutInfo.read(store)``)
+instead of looking attribute names up; writers make one and write its ``attrs()``. Records read stores written
+before a field existed (the field then has its old meaning's value).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import zarr
+
+
+class Store(Protocol):
+    """What a record reads from: a :class:`~xneuron_cli.store.zarr_store.Store` (its complete step groups)."""
+
+    def group(self, step: str) -> zarr.Group: ...
+
+# -- the steps -------------------------------------------------------------------------------------------
+
+ROLLOUT, INTERVENE, INTERPRET, DISSECT = "rollout", "intervene", "interpret", "dissect"
+LOCATE, EDIT = "locate", "edit"
+#: The pipeline's steps in order: each is made from the ones before it.
+PIPELINE = (ROLLOUT, INTERVENE, INTERPRET, LOCATE, EDIT)
+
+
+def locate_step(target: str) -> str:
+    """The group of a target's ranking."""
+    return f"{LOCATE}/{target}"
+
+
+def edit_step(name: str) -> str:
+    """The group of an edit: its target's name, or :func:`manual_name` of a given neuron."""
+    return f"{EDIT}/{name}"
+
+
+def manual_name(neuron: str) -> str:
+    """The name of an edit given by neuron and value (``0:3`` -> ``manual-0-3``)."""
+    return "manual-" + neuron.replace(":", "-")
+
+
+# -- JSON ------------------------------------------------------------------------------------------------
+
+
+def to_jsonable(value: Any) -> Any:
+    """numpy scalars and arrays, and records, as plain JSON values, for zarr attributes and ``--json`` output."""
+    if isinstance(value, Record):
+        return value.to_json()
+    if isinstance(value, dict):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class Record:
+    """A dataclass record, also readable as the JSON mapping it is stored as (``result["value"]``)."""
+
+    def keys(self) -> list[str]:
+        return [f.name for f in fields(self)]  # type: ignore[arg-type]
+
+    def __getitem__(self, key: str) -> Any:
+        if key not in self.keys():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return getattr(self, key) if key in self.keys() else default
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: to_jsonable(getattr(self, k)) for k in self.keys()}
+
+
+# -- rollout ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RolloutInfo(Record):
+    """The rollout: its stored config (env, env_kwargs, policy_fingerprint, episodes, steps, seed), the policy it ran
+    (``policy``: a bundled name or an absolute path; ``policy_activation``: the activation given for an SB3 zip that
+    does not state it), what the env measures and what the policy's neurons are called."""
+
+    config: dict[str, Any]
+    policy: str
+    attribute_names: list[str]
+    attribute_units: list[str]
+    neuron_names: list[str]
+    layer_sizes: list[int]
+    policy_info: dict[str, Any] = field(default_factory=dict)
+    env_info: dict[str, Any] = field(default_factory=dict)
+    policy_activation: str | None = None
+    mean_abs_activation: float | None = None  # mean |h| over the whole rollout, once it is complete
+
+    @property
+    def env(self) -> str:
+        return self.config["env"]
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        return self.config["env_kwargs"]
+
+    @property
+    def policy_fingerprint(self) -> str:
+        return self.config["policy_fingerprint"]
+
+    @property
+    def episodes(self) -> int:
+        return int(self.config["episodes"])
+
+    @property
+    def steps(self) -> int:
+        return int(self.config["steps"])
+
+    @property
+    def seed(self) -> int:
+        return int(self.config["seed"])
+
+    @classmethod
+    def of(cls, group: zarr.Group) -> RolloutInfo:
+        a = group.attrs
+        return cls(
+            dict(a["config"]), a.get("policy", ""), list(a["attribute_names"]), list(a["attribute_units"]),
+            list(a["neuron_names"]), list(a["layer_sizes"]), dict(a.get("policy_info", {})), dict(a.get("env_info", {})),
+            a.get("policy_activation"), a.get("mean_abs_activation"),
+        )  # fmt: skip
+
+    @classmethod
+    def read(cls, store: Store) -> RolloutInfo:
+        return cls.of(store.group(ROLLOUT))
+
+    def attrs(self) -> dict[str, Any]:
+        """What rollout writes when it begins (the config is the store's; the mean when it completes)."""
+        return {
+            "policy": self.policy, "policy_info": self.policy_info, "env": self.env, "env_info": self.env_info,
+            "attribute_names": self.attribute_names, "attribute_units": self.attribute_units,
+            "neuron_names": self.neuron_names, "layer_sizes": self.layer_sizes, "policy_activation": self.policy_activation,
+        }  # fmt: skip
+
+
+# -- intervene -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InterveneInfo(Record):
+    """The intervention: its stored config, the magnitude i used (resolved from the default rule), the policy file
+    its units opened (the rollout's, or the ``--policy`` of a moved file), whether the branches ran in lockstep
+    (either way the same deltas bit for bit) and the episodes long enough for the window."""
+
+    config: dict[str, Any]
+    magnitude: float
+    policy_path: str
+    lockstep: bool = True
+    episodes_used: int | None = None
+
+    @property
+    def window(self) -> int:
+        return int(self.config["window"])
+
+    @property
+    def repeats(self) -> int:
+        return int(self.config["repeats"])
+
+    @property
+    def seed(self) -> int:
+        return int(self.config["seed"])
+
+    @property
+    def normalize(self) -> str:
+        return self.config.get("normalize", "none")
+
+    @classmethod
+    def of(cls, group: zarr.Group) -> InterveneInfo:
+        a = group.attrs
+        return cls(dict(a["config"]), float(a["magnitude"]), a.get("policy_path", ""), bool(a.get("lockstep", True)), a.get("episodes_used"))
+
+    @classmethod
+    def read(cls, store: Store) -> InterveneInfo:
+        return cls.of(store.group(INTERVENE))
+
+
+# -- locate ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LocatedSet(Record):
+    """A set of neurons edited together: flat indices, each one's coefficient c_n = e_n / i (its edit per unit of the
+    intervention), and the fit's residual relative to the target."""
+
+    index: list[int]
+    coefficient: list[float]
+    residual: float
+
+    def members(self, neuron_names: list[str]) -> list[dict[str, Any]]:
+        """``{neuron, index, coefficient}`` of each member, as ``locate --json`` prints them."""
+        return [{"neuron": neuron_names[n], "index": int(n), "coefficient": c} for n, c in zip(self.index, self.coefficient)]
+
+
+@dataclass(frozen=True)
+class LocateInfo(Record):
+    """A target's ranking: the Eq. 5 thresholds used, whether the negated target was matched too, how many neurons
+    passed, the target's delta, and the located set (``--neurons K``)."""
+
+    config: dict[str, Any]
+    alpha: float
+    beta: float
+    n_candidates: int
+    target_delta: dict[str, float]
+    signed: bool = False
+    set: LocatedSet | None = None
+
+    @classmethod
+    def of(cls, group: zarr.Group) -> LocateInfo:
+        a = group.attrs
+        located = a.get("set")
+        chosen = LocatedSet([int(n) for n in located["index"]], list(located["coefficient"]), float(located["residual"])) if located else None
+        return cls(dict(a["config"]), a["alpha"], a["beta"], a["n_candidates"], dict(a["target_delta"]), bool(a.get("signed", False)), chosen)
+
+    @classmethod
+    def read(cls, store: Store, target: str) -> LocateInfo:
+        return cls.of(store.group(locate_step(target)))
+
+    def attrs(self) -> dict[str, Any]:
+        """What locate writes when it completes."""
+        extra = {"set": self.set.to_json()} if self.set else {}
+        return {"alpha": self.alpha, "beta": self.beta, "signed": self.signed, "n_candidates": self.n_candidates,
+                "target_delta": self.target_delta, **extra}  # fmt: skip
+
+
+# -- edit ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EditResult(Record):
+    """What ``edit`` found (or applied), as ``edit --json`` prints it and ``edit/<name>`` keeps it.
+
+    ``edits`` is the edit itself, neuron -> the value added to it while the edit is on: what videos, commands and
+    plays apply. For one neuron it is ``{neuron: value}``; for a located set (``neuron`` ``"0:3,1:5"``, ``value``
+    the common scale of the members' linear estimates) each member's own value. The rest says how it was found and
+    judged: ``status`` (reached, not_reached or applied), the candidate (``rank`` of those ``tried``), its ``sign``
+    and ``bound``, the estimates, the search's ``iterations`` (rounds) and ``evaluations``, the ``share`` of the target
+    achieved and the changes on the tuning episodes and on fresh held-out ones, and ``context``: the steps before
+    and after the edit that ``context_*`` arrays hold."""
+
+    target: str | None
+    status: str
+    neuron: str
+    index: int
+    rank: int
+    sign: int
+    bound: float
+    estimate: float | None
+    estimator: str
+    estimates: dict[str, float]
+    value: float
+    iterations: int
+    evaluations: int
+    share: float | None
+    target_change: dict[str, float] | None
+    achieved_change: dict[str, float]
+    steady_change: dict[str, float]
+    start: int
+    duration: int
+    episodes: int
+    ended_during_edit: int
+    failed_during_edit: int
+    heldout_episodes: int
+    heldout_seeds: list[int]
+    heldout_share: float | None
+    heldout_change: dict[str, float] | None
+    heldout_steady_change: dict[str, float] | None
+    heldout_ended: int | None
+    tried: list[dict[str, Any]]
+    history: list[dict[str, Any]]
+    edits: dict[str, float]
+    context: dict[str, int] = field(default_factory=lambda: {"before": 0, "after": 0})
+
+    @property
+    def name(self) -> str:
+        """The edit's name in the store: its target's, or ``manual-L-i`` for a given neuron."""
+        return self.target or manual_name(self.neuron)
+
+    @property
+    def step(self) -> str:
+        return edit_step(self.name)
+
+    def label(self) -> str:
+        """The edit in words: ``neuron 0:87 + 7.63``, or each member of a set with its own value."""
+        if len(self.edits) == 1 and self.neuron in self.edits:
+            return f"neuron {self.neuron} + {self.value:.3g}"
+        return "neurons " + ", ".join(f"{n} + {v:.3g}" for n, v in self.edits.items())
+
+    def with_context(self, before: int, after: int) -> EditResult:
+        return replace(self, context={"before": int(before), "after": int(after)})
+
+    @classmethod
+    def from_json(cls, value: dict[str, Any]) -> EditResult:
+        """A stored result; one from before ``edits`` existed is the edit of its one neuron."""
+        value = dict(value)
+        value.setdefault("edits", {value["neuron"]: value["value"]})
+        value.setdefault("context", {"before": 0, "after": 0})
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in value.items() if k in known})
+
+    @classmethod
+    def read(cls, store: Store, name: str) -> EditResult:
+        return cls.from_json(store.group(edit_step(name)).attrs["result"])
+
+
+# -- dissect ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DissectInfo(Record):
+    """Policy Dissection's matching: its stored config (window, faithful) and, faithful, the trace each attribute
+    was matched by (the attribute, or the observation dimension the original used for it)."""
+
+    config: dict[str, Any]
+    traces: list[str] | None = None
+
+    @property
+    def window(self) -> int:
+        return int(self.config["window"])
+
+    @property
+    def faithful(self) -> bool:
+        return bool(self.config.get("faithful", False))
+
+    @classmethod
+    def of(cls, group: zarr.Group) -> DissectInfo:
+        traces = group.attrs.get("traces")
+        return cls(dict(group.attrs["config"]), list(traces) if traces is not None else None)
+
+    @classmethod
+    def read(cls, store: Store) -> DissectInfo:
+        return cls.of(store.group(DISSECT))

@@ -1,0 +1,545 @@
+"""The zarr v3 run store: one directory per run, one group per pipeline step (layout in docs/store.md).
+
+Each step group records its full config in ``attrs["config"]`` and sets ``attrs["complete"]`` only after its
+last chunk is written. Rerunning a step with the same config is a cache hit; with another config it is
+refused unless forced, and forcing replaces that step and every step after it.
+
+Faults (docs/store.md, "Guarantees"): every file is written to a temporary name in its folder, fsynced and
+renamed over the target, the folder fsynced (:class:`DurableStore`), so no reader sees half a file and a
+finished write survives a power loss. Every chunk carries a crc32c checksum, so a damaged chunk is never
+read as data: the step that wrote it finds it when rerun and recomputes those units. A step whose metadata
+cannot be read is reported in one line with the command that recomputes it; the steps before it are kept.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import errno
+import fcntl
+import json
+import os
+import shutil
+import socket
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
+from zarr.storage import LocalStore
+
+from xneuron_cli.errors import XNeuronError
+from xneuron_cli.store.records import DISSECT, EDIT, LOCATE, PIPELINE, ROLLOUT
+from xneuron_cli.version import __version__
+
+FORMAT_VERSION = 1
+#: The command that (re)makes each step, for messages that tell the user what to run.
+COMMANDS = {step: f"xneuron {step} --store {{store}}" for step in (*PIPELINE, DISSECT)}
+
+
+def _top(step: str) -> str:
+    return step.split("/")[0]
+
+
+def dependents(step: str) -> list[str]:
+    """The steps made from ``step``; ``locate/<t>`` feeds ``edit/<t>`` only."""
+    top = _top(step)
+    if top == LOCATE:
+        return [f"{EDIT}/{step.split('/', 1)[1]}"]
+    after = list(PIPELINE[PIPELINE.index(top) + 1 :]) if top in PIPELINE else []
+    return [*after, DISSECT] if top == ROLLOUT else after
+
+
+def _diff(stored: dict, wanted: dict) -> str:
+    keys = sorted(set(stored) | set(wanted))
+    parts = [f"{k}: {stored.get(k)!r} stored, {wanted.get(k)!r} now" for k in keys if stored.get(k) != wanted.get(k)]
+    return "; ".join(parts[:3]) + ("; ..." if len(parts) > 3 else "")
+
+
+#: Temporary files the store writes before a rename (``.<name>.<hex>.tmp``): a kill may leave one behind.
+TMP_SUFFIX = ".xneuron-tmp"
+
+
+def fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def durable_write(path: Path, data: bytes | memoryview) -> int:
+    """Write ``path`` whole or not at all: a temporary file in the same folder, fsynced, renamed over it, the
+    folder fsynced (a rename is atomic on POSIX; the fsyncs make it outlive a power loss)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}{TMP_SUFFIX}")
+    try:
+        with open(tmp, "wb") as handle:
+            written = handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_path(path.parent)
+    return written
+
+
+class DurableStore(LocalStore):
+    """zarr's local store with every write made by :func:`durable_write`."""
+
+    async def _set(self, key: str, value: Any, exclusive: bool = False) -> None:
+        import asyncio
+
+        if not self._is_open:
+            await self._open()
+        self._check_writable()
+        path = self.root / key
+        if exclusive and path.exists():
+            raise FileExistsError(path)
+        await asyncio.to_thread(durable_write, path, value.as_buffer_like())
+
+    def set_sync(self, key: str, value: Any) -> None:
+        self._ensure_open_sync()
+        self._check_writable()
+        durable_write(self.root / key, value.as_buffer_like())
+
+
+#: Every array's dimension names (zarr v3 ``dimension_names``), by step and array; ``*`` stands for a target or
+#: any name. The one place the layout's dimensions are written down (docs/store.md lists the same).
+DIMENSIONS = {
+    "rollout/observations": ("episode", "step", "observation"),
+    "rollout/actions": ("episode", "step", "action"),
+    "rollout/activations": ("episode", "step", "neuron"),
+    "rollout/attributes": ("episode", "step", "attribute"),
+    "rollout/rewards": ("episode", "step"),
+    "rollout/states": ("episode", "step", "state"),
+    "rollout/length": ("episode",),
+    "rollout/episode_seeds": ("episode",),
+    "rollout/done": ("episode",),
+    "intervene/delta": ("episode", "moment", "neuron", "attribute"),
+    "intervene/t0": ("episode", "moment"),
+    "intervene/done": ("episode", "moment"),
+    "interpret/effect": ("neuron", "attribute"),
+    "interpret/impact": ("neuron",),
+    "interpret/preference": ("neuron", "attribute"),
+    "interpret/preference_factor": ("neuron",),
+    "interpret/scale": ("attribute",),
+    "locate/*/ranking": ("rank",),
+    "locate/*/distance": ("neuron",),
+    "locate/*/sign": ("neuron",),
+    "dissect/distance": ("neuron", "attribute"),
+    "dissect/sign": ("neuron", "attribute"),
+    "dissect/dominant_bin": ("attribute",),
+    "edit/*/trace_edited": ("edit_episode", "edit_step", "attribute"),
+    "edit/*/trace_baseline": ("edit_episode", "edit_step", "attribute"),
+    "edit/*/context_edited": ("edit_episode", "context_step", "attribute"),
+    "edit/*/context_baseline": ("edit_episode", "context_step", "attribute"),
+    "course/paths_*": ("course_episode", "course_step", "xy"),
+}
+#: Coordinate arrays written beside the data in every group that has the dimension.
+COORDINATES = ("neuron", "layer", "attribute", "unit")
+
+
+def dimensions(path: str, ndim: int) -> tuple[str, ...]:
+    """The dimension names of the array at ``path`` (``step/.../name``) in the layout, else generic ones."""
+    parts = path.strip("/").split("/")
+    for pattern, dims in DIMENSIONS.items():
+        keys = pattern.split("/")
+        if len(keys) == len(parts) and all(k == p or k == "*" or (k.endswith("*") and p.startswith(k[:-1])) for k, p in zip(keys, parts)):
+            if len(dims) == ndim:
+                return dims
+    return tuple(f"{parts[-1]}_{k}" for k in range(ndim))
+
+
+#: New arrays: zarr's default compression, then a crc32c of every chunk (a damaged chunk fails to decode).
+CODECS = (ZstdCodec(level=0, checksum=False), Crc32cCodec())
+
+
+def is_damage(exc: BaseException) -> bool:
+    """Whether an error is zarr failing to decode a chunk or parse metadata (a damaged file)."""
+    text = str(exc)
+    return isinstance(exc, (ValueError, RuntimeError)) and (
+        "checksum do not match" in text or "decompression error" in text or isinstance(exc, json.JSONDecodeError)
+    )
+
+
+def _leftovers_only(path: Path) -> bool:
+    """Whether a folder holds nothing but what xneuron makes before a store's root metadata (a kill between
+    the two): old in-store locks and temporary files."""
+    return all(p.name == ".locks" or p.name.endswith(TMP_SUFFIX) for p in path.iterdir())
+
+
+class Store:
+    """A run store on disk. ``Store(path)`` opens or creates it; a foreign or newer store is refused."""
+
+    def __init__(self, path: str | Path, create: bool = True) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not self.path.is_dir():
+            raise XNeuronError(f"store {self.path} is a file, not a directory; pass a new or existing store directory")
+        fresh = not (self.path / "zarr.json").exists()
+        if fresh and self.path.exists() and any(self.path.iterdir()) and not _leftovers_only(self.path):
+            raise XNeuronError(f"{self.path} is a non-empty directory that is not an xneuron store; pass another --store")
+        if fresh and not create:
+            raise XNeuronError(f"no store at {self.path}; make one with `xneuron rollout --store {self.path} ...`")
+        self._root: zarr.Group | None = None
+        self.notes: list[str] = []
+        self._held: set[str] = set()
+        if not fresh:
+            self._open()
+
+    def _open(self) -> zarr.Group:
+        """Open the store, creating it on first write: a command that fails early leaves no empty store behind."""
+        if self._root is not None:
+            return self._root
+        fresh = not (self.path / "zarr.json").exists()
+        if not fresh:
+            self._repair_root()
+        try:
+            # consolidated metadata is written for readers such as xarray (:meth:`complete`); xneuron reads the
+            # members themselves, which are always current
+            self._root = zarr.open_group(store=DurableStore(self.path), mode="a", zarr_format=3, use_consolidated=False)
+        except (OSError, ValueError) as exc:
+            raise XNeuronError(f"cannot open store {self.path}: {exc}") from None
+        if fresh:
+            self._root.attrs.update({"xneuron_format": FORMAT_VERSION, "xneuron_version": __version__})
+        version = self._root.attrs.get("xneuron_format")
+        if version != FORMAT_VERSION:
+            raise XNeuronError(
+                f"{self.path} has store format {version!r}, this xneuron reads format {FORMAT_VERSION}; "
+                "use the xneuron version that made it or rerun the pipeline into a new store"
+            )
+        return self._root
+
+    def _repair_root(self) -> None:
+        """A root ``zarr.json`` that does not parse (a torn write, a power loss) holds nothing but the store's
+        format, which is rewritten; every step below it is intact and kept."""
+        meta = self.path / "zarr.json"
+        try:
+            json.loads(meta.read_bytes())
+            return
+        except (ValueError, UnicodeDecodeError):
+            pass
+        attrs = {"xneuron_format": FORMAT_VERSION, "xneuron_version": __version__}
+        durable_write(meta, json.dumps({"zarr_format": 3, "node_type": "group", "attributes": attrs}).encode())
+        self.notes.append(f"repaired the unreadable root metadata of {self.path} (its steps are kept)")
+
+    def _repair_parents(self, step: str) -> None:
+        """The folders between the root and a nested step (``locate`` of ``locate/turn_left``) are plain groups
+        with no attributes of xneuron's: one whose metadata does not parse is rewritten (nothing is lost)."""
+        parts = step.split("/")[:-1]
+        for k in range(1, len(parts) + 1):
+            meta = self.path.joinpath(*parts[:k], "zarr.json")
+            if not meta.exists():
+                return
+            try:
+                json.loads(meta.read_bytes())
+            except (ValueError, UnicodeDecodeError):
+                durable_write(meta, json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {}}).encode())
+                self._root = None
+                self.notes.append(f"repaired the unreadable metadata of {'/'.join(parts[:k])} in {self.path}")
+
+    @property
+    def root(self) -> zarr.Group:
+        return self._open()
+
+    def _step_group(self, step: str) -> zarr.Group | None:
+        """``step``'s group (None if there is none), or a one-line error when its metadata is damaged."""
+        if not (self.path / "zarr.json").exists():
+            return None
+        self._repair_parents(step)
+        try:
+            if step not in self.root:
+                return None
+            group = self.root[step]
+            for _ in group.members(max_depth=None):  # every array's metadata below it parses
+                pass
+            return group
+        except (ValueError, UnicodeDecodeError) as exc:
+            if not is_damage(exc) and not isinstance(exc, UnicodeDecodeError):
+                raise
+            raise self.damaged(step, "its metadata cannot be read") from None
+
+    def damaged(self, step: str, what: str) -> XNeuronError:
+        return XNeuronError(
+            f"{step} in {self.path} is damaged ({what}); `{self.command(step)} --force ...` recomputes it and the steps after "
+            "it, and keeps the steps before it"
+        )
+
+    # -- writers ---------------------------------------------------------------------------------------
+
+    def _lock_path(self, step: str) -> Path:
+        """Locks live beside the store (``.<name>.locks/``), not inside it: zarr and xarray see only the store."""
+        return self.path.parent / f".{self.path.name}.locks" / f"{step.replace('/', '__')}.lock"
+
+    @contextmanager
+    def writing(self, step: str) -> Iterator[None]:
+        """Hold ``step``'s write lock: a second writer is refused with the holder named.
+
+        An flock is released by the kernel when its holder dies, so a lock left by a killed process is
+        simply taken over; the note says whose it was.
+        """
+        self.path.mkdir(parents=True, exist_ok=True)
+        if not os.access(self.path, os.W_OK):
+            raise XNeuronError(f"store {self.path} is read-only; pass a writable --store (or copy it elsewhere)")
+        lock_path = self._lock_path(step)
+        lock_path.parent.mkdir(exist_ok=True)
+        handle = open(lock_path, "a+")  # noqa: SIM115 -- held open for the whole write
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = _holder(handle.read())
+            handle.close()
+            raise XNeuronError(
+                f"{step} in {self.path} is being written by pid {holder.get('pid', '?')} on {holder.get('host', '?')} "
+                f"since {holder.get('since', '?')}; wait for it to finish or stop it"
+            ) from None
+        handle.seek(0)
+        previous = _holder(handle.read())
+        if previous.get("pid") and previous.get("pid") != os.getpid():
+            self.notes.append(f"took over the {step} lock left by pid {previous['pid']} on {previous.get('host')}, which no longer runs")
+        handle.seek(0)
+        handle.truncate()
+        handle.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": _now()}))
+        handle.flush()
+        self._held.add(step)
+        self._sweep(step)
+        shutil.rmtree(self.path / ".locks", ignore_errors=True)  # where earlier versions kept their locks
+        try:
+            yield
+        finally:
+            self._held.discard(step)
+            handle.seek(0)
+            handle.truncate()
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            handle.close()
+
+    def _sweep(self, step: str) -> None:
+        """Delete the temporary files a killed writer of ``step`` left (only its lock holder may: another
+        writer's temporary file is never touched)."""
+        folder = self.path / step
+        if folder.is_dir():
+            for tmp in folder.rglob(f"*{TMP_SUFFIX}"):
+                tmp.unlink(missing_ok=True)
+        for tmp in self.path.glob(f".zarr.json.*{TMP_SUFFIX}"):
+            tmp.unlink(missing_ok=True)
+
+    def _assert_not_written(self, step: str) -> None:
+        """Refuse to delete a step another process is writing."""
+        lock_path = self._lock_path(step)
+        if step in self._held or not lock_path.exists():
+            return
+        with open(lock_path, "a+") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(handle, fcntl.LOCK_UN)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = _holder(handle.read())
+                raise XNeuronError(
+                    f"cannot replace {step} in {self.path}: pid {holder.get('pid', '?')} on {holder.get('host', '?')} "
+                    "is writing it; wait for it to finish"
+                ) from None
+
+    @staticmethod
+    def sync(array: zarr.Array, index: tuple[int, ...]) -> None:
+        """fsync the chunk holding ``array[index]`` (chunks are one unit each) so a done mark never outruns its data.
+
+        A store opened by :class:`Store` already fsyncs every file it writes; this covers arrays of a zarr
+        store opened another way."""
+        if isinstance(array.store_path.store, DurableStore):
+            return
+        chunk = [str(i // c) for i, c in zip(index, array.chunks)] + ["0"] * (array.ndim - len(index))
+        path = Path(array.store_path.store.root) / array.path / "c" / Path(*chunk)
+        for target in (path, path.parent):
+            if target.exists():
+                fsync_path(target)
+
+    def command(self, step: str) -> str:
+        return COMMANDS[_top(step)].format(store=self.path)
+
+    def has(self, step: str) -> bool:
+        if self._root is None and not (self.path / "zarr.json").exists():
+            return False
+        group = self._step_group(step)
+        return group is not None and bool(group.attrs.get("complete"))
+
+    def group(self, step: str) -> zarr.Group:
+        """A complete step's group, or a one-line error saying which command makes, resumes or repairs it."""
+        group = self._step_group(step)
+        if group is None:
+            raise XNeuronError(f"{self.path} has no {step} yet; run `{self.command(step)} ...` first")
+        if not group.attrs.get("complete"):
+            raise XNeuronError(f"{step} in {self.path} is incomplete; rerun the same `{self.command(step)} ...` to resume it")
+        return group
+
+    def begin(self, step: str, config: dict[str, Any], force: bool = False, units: tuple[str, int] | None = None) -> tuple[zarr.Group, str]:
+        """Open ``step`` for writing. Returns the group and ``"cached"``, ``"resume"`` or ``"new"``.
+
+        ``--force`` replaces a step even when its metadata is damaged (its folder is deleted outright). A step
+        rerun with its own config has its chunks checked first: with ``units`` (``(done array, unit axes)``:
+        the step resumes by units), the units whose chunks are damaged are marked undone and the step
+        resumes; otherwise a damaged step is recomputed (the steps after it stay: the same config gives the
+        same arrays)."""
+        status = self._begin(step, config, force)
+        group = self.root[step]
+        if status == "new":
+            return group, status
+        damaged = self.damaged_chunks(group)
+        if not damaged:
+            return group, status
+        if units is None:
+            shutil.rmtree(self.path / step)
+            self._root = None
+            self.notes.append(f"recomputing {step}: {len(damaged)} of its chunks were damaged")
+            group = self.root.create_group(step)
+            group.attrs.update({"config": config, "complete": False, "started": _now()})
+            return group, "new"
+        done_name, axes = units
+        bad = {index[:axes] for _, index in damaged}
+        done = group[done_name] if done_name in group else None
+        if done is not None:
+            for unit in bad:
+                done[unit] = False
+        group.attrs["complete"] = False
+        self.notes.append(f"recomputing {len(bad)} unit(s) of {step} whose chunks were damaged")
+        return group, "resume"
+
+    def damaged_chunks(self, group: zarr.Group) -> list[tuple[str, tuple[int, ...]]]:
+        """Every chunk of ``group``'s arrays that fails to decode (checksum, truncation): ``(array, chunk index)``."""
+        bad = []
+        for name, array in group.arrays():
+            for index in np.ndindex(*array.cdata_shape):
+                try:
+                    array.blocks[index]
+                except (ValueError, RuntimeError) as exc:
+                    if not is_damage(exc) and "size" not in str(exc):
+                        raise
+                    bad.append((name, index))
+        return bad
+
+    def find_damage(self) -> list[tuple[str, str]]:
+        """Every step holding a chunk that fails to decode, with one such array: ``(step, array)``."""
+        found = []
+        for top in (*PIPELINE, DISSECT):
+            names = [f"{top}/{t}" for t in self.targets(top)] if top in (LOCATE, EDIT) else [top]
+            for step in names:
+                group = self._step_group(step) if step in self.root else None
+                bad = self.damaged_chunks(group) if group is not None else []
+                if bad:
+                    found.append((step, bad[0][0]))
+        return found
+
+    def _begin(self, step: str, config: dict[str, Any], force: bool = False) -> str:
+        try:
+            group = self._step_group(step)
+        except XNeuronError:
+            if not force:
+                raise
+            group = None
+            self.remove(step)
+        if group is not None:
+            stored = group.attrs.get("config")
+            if stored == config and not force:
+                return "cached" if group.attrs.get("complete") else "resume"
+            if not force:
+                raise XNeuronError(
+                    f"{step} in {self.path} was made with another config ({_diff(stored or {}, config)}); "
+                    "pass --force to replace it and the steps after it, or use another --store"
+                )
+        self.remove(step)
+        group = self.root.create_group(step)
+        group.attrs.update({"config": config, "complete": False, "started": _now()})
+        return "new"
+
+    def complete(self, step: str, **attrs: Any) -> None:
+        """Mark ``step`` complete, after its last chunk is on disk; then refresh the root's consolidated metadata
+        (every member's metadata in one document, which xarray reads in one go)."""
+        self.root[step].attrs.update({**attrs, "complete": True, "finished": _now()})
+        self.consolidate()
+
+    def consolidate(self) -> None:
+        import warnings
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", zarr.errors.ZarrUserWarning)  # "not part of the v3 specification": xarray reads it
+                zarr.consolidate_metadata(DurableStore(self.path), zarr_format=3)
+        except (OSError, ValueError):  # a half-written member elsewhere: the next complete consolidates again
+            pass
+        self._root = None
+
+    def remove(self, step: str) -> None:
+        """Delete ``step`` and everything made from it."""
+        names = [*dependents(step), step]
+        for name in names:
+            self._assert_not_written(name)
+        for name in names:
+            folder = self.path / name
+            if folder.is_dir():  # by the file system: a step with damaged metadata cannot be deleted through zarr
+                shutil.rmtree(folder)
+                fsync_path(folder.parent)
+        self._root = None  # reopen: zarr caches what it has seen
+
+    def array(self, group: zarr.Group, name: str, shape: tuple[int, ...], chunks: tuple[int, ...], dtype: str, fill: Any) -> zarr.Array:
+        """Create an array in a fresh step group (with its dimension names, and the coordinates of the
+        neuron and attribute dimensions it uses), or reopen it when resuming."""
+        if name in group:
+            return group[name]
+        dims = dimensions(f"{group.path}/{name}", len(shape))
+        array = group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill, compressors=CODECS,
+                                   dimension_names=dims)  # fmt: skip
+        self._coordinates(group, dims)
+        return array
+
+    def _coordinates(self, group: zarr.Group, dims: tuple[str, ...]) -> None:
+        """``neuron`` (the L:i names) with ``layer``, and ``attribute`` with its ``unit``, as 1-D arrays beside the
+        data, so xarray opens each group with labelled coordinates (``ds.impact.sel(neuron="0:87")``)."""
+        if ROLLOUT not in self.root or group.path == ROLLOUT and "neuron_names" not in self.root[ROLLOUT].attrs:
+            return
+        attrs = self.root[ROLLOUT].attrs
+        values = {}
+        if "neuron" in dims and "neuron" not in group:
+            names = list(attrs["neuron_names"])
+            values["neuron"] = (np.array(names, dtype=np.dtypes.StringDType()), ("neuron",))
+            values["layer"] = (np.array([int(n.split(":")[0]) for n in names], np.int64), ("neuron",))
+        if "attribute" in dims and "attribute" not in group:
+            names, units = list(attrs["attribute_names"]), list(attrs["attribute_units"])
+            values["attribute"] = (np.array(names, dtype=np.dtypes.StringDType()), ("attribute",))
+            values["unit"] = (np.array(units, dtype=np.dtypes.StringDType()), ("attribute",))
+        for name, (data, dim) in values.items():
+            text = data.dtype.kind == "T"  # zarr's variable-length UTF-8 "string" (numpy's StringDType, not objects)
+            coord = group.create_array(name, shape=data.shape, chunks=data.shape, dtype=str if text else data.dtype, compressors=CODECS,
+                                       dimension_names=dim, fill_value="" if text else 0)  # fmt: skip
+            coord[...] = data
+
+    def targets(self, step: str) -> list[str]:
+        """Target names that have a ``locate`` or ``edit`` result."""
+        return sorted(self.root[step].group_keys()) if step in self.root else []
+
+
+def _holder(text: str) -> dict:
+    try:
+        value = json.loads(text) if text.strip() else {}
+    except json.JSONDecodeError:
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Whether an error (or its cause) is the disk running out of space."""
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+

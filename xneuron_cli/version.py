@@ -1,0 +1,3 @@
+"""The version of xneuron: the store records it beside its format."""
+
+__version__ = "0.2.0"
