@@ -1,0 +1,145 @@
+"""The package's layout holds its rule: imports only go down the layer order, and no modules import each other.
+
+Every module's imports are read from its source (``ast``: lazy imports inside functions and ``TYPE_CHECKING`` blocks
+count too). A module's layer is its folder under ``xneuron_cli/`` (``method`` for ``xneuron_cli/method/edit.py``), or
+the leaf module itself at the top (``errors``); the package's own ``__init__``/``__main__`` (the public API, ``python
+-m xneuron_cli``) sits above everything.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "xneuron_cli"
+ROOT = "xneuron_cli"
+
+#: Bottom to top: a module may import from its own layer and the layers before it, never from one after it.
+LAYERS = (
+    "errors",  # the one exception type users see
+    "version",  # the version the store records
+    "neurons",  # L:i names
+    "config",  # every config and file format, as pydantic models
+    "store",  # the zarr run store and the typed records of each step
+    "envs",  # environments: attributes, snapshots, lockstep branches (mujoco/, driving/)
+    "policies",  # loading policies, hooked neurons
+    "sim",  # opening env and policy, snapshots and replays, the branching engine, work units
+    "method",  # the paper in order: rollout, intervene, interpret, locate, edit
+    "baselines",  # Policy Dissection
+    "outputs",  # plots, the HTML report, videos
+    "commands",  # commands files, the commanded agent, play, the gym env
+    "experiments",  # evaluation suites, judging, tables, stats, commanders, control experiments, precision
+    "training",  # training the bundled policies
+    "cli",  # the xneuron command
+    ROOT,  # the package itself: the public API (__init__) and python -m xneuron_cli (__main__)
+)
+
+
+def modules() -> dict[str, Path]:
+    """Every module of the package by dotted name (a package by its own name)."""
+    found = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        found[".".join(parts)] = path
+    return found
+
+
+def layer(module: str) -> str:
+    parts = module.split(".")
+    return ROOT if len(parts) == 1 or parts[1] == "__main__" else parts[1]
+
+
+def imports(module: str, path: Path, known: dict[str, Path]) -> set[str]:
+    """The package's modules ``module`` imports, wherever in its source the import is."""
+    package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative: from the package, up level - 1
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*anchor, base] if base else anchor)
+            names = [f"{base}.{alias.name}" if f"{base}.{alias.name}" in known else base for alias in node.names]
+        else:
+            continue
+        for name in names:
+            if name == ROOT or name.startswith(ROOT + "."):
+                while name not in known and "." in name:  # import a.b.c of module a.b: the module a.b
+                    name = name.rsplit(".", 1)[0]
+                out.add(name)
+    out.discard(module)
+    return out
+
+
+def graph() -> dict[str, set[str]]:
+    known = modules()
+    return {module: imports(module, path, known) for module, path in known.items()}
+
+
+def test_every_folder_and_leaf_module_has_a_layer():
+    assert {layer(m) for m in modules()} <= set(LAYERS), sorted({layer(m) for m in modules()} - set(LAYERS))
+
+
+def test_imports_only_go_down():
+    order = {name: k for k, name in enumerate(LAYERS)}
+    upward = sorted(
+        f"{module} ({layer(module)}) imports {target} ({layer(target)})"
+        for module, targets in graph().items()
+        for target in targets
+        if order[layer(target)] > order[layer(module)]
+    )
+    assert not upward, "imports that go up the layer order:\n" + "\n".join(upward)
+
+
+def test_no_module_imports_itself_through_others():
+    edges = graph()
+    index, low, stack, on_stack, cycles = {}, {}, [], set(), []
+
+    def visit(node: str) -> None:  # Tarjan's strongly connected components
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for nxt in sorted(edges.get(node, ())):
+            if nxt not in index:
+                visit(nxt)
+                low[node] = min(low[node], low[nxt])
+            elif nxt in on_stack:
+                low[node] = min(low[node], index[nxt])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                member = stack.pop()
+                on_stack.discard(member)
+                component.append(member)
+                if member == node:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for node in sorted(edges):
+        if node not in index:
+            visit(node)
+    assert not cycles, f"modules that import each other: {cycles}"
+
+
+@pytest.mark.parametrize(
+    "source, expected",
+    [
+        ("from xneuron_cli.store import Store", {"xneuron_cli.store"}),
+        ("from xneuron_cli.store import records", {"xneuron_cli.store.records"}),
+        ("import xneuron_cli.store.zarr_store as z", {"xneuron_cli.store.zarr_store"}),
+        ("def f():\n    from xneuron_cli.cli.app import main", {"xneuron_cli.cli.app"}),
+        ("from . import records", {"xneuron_cli.store.records"}),
+        ("import numpy", set()),
+    ],
+)
+def test_the_checker_reads_every_kind_of_import(tmp_path, source, expected):
+    path = tmp_path / "m.py"
+    path.write_text(source + "\n")
+    assert imports("xneuron_cli.store.m", path, modules()) == expected
