@@ -75,7 +75,7 @@ def test_torchscript_mlp_is_rebuilt_with_the_same_outputs(tmp_path):
     net = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 4), torch.nn.Tanh(), torch.nn.Linear(4, 1))
     path = tmp_path / "p.pt"
     torch.jit.script(net).save(str(path))
-    policy = load_policy(str(path), np.array([-2.0]), np.array([2.0]))
+    policy = load_policy(str(path), np.array([-2.0]), np.array([2.0]), trust=True)  # TorchScript is a program: trusted here
     assert policy.layer_sizes == [8, 4] and policy.kind == "torchscript"
     obs = np.random.default_rng(4).normal(size=(5, 3)).astype(np.float32)
     with torch.no_grad():
@@ -95,7 +95,7 @@ def test_torchscript_that_is_not_a_plain_mlp_is_refused(tmp_path):
     path = tmp_path / "skip.pt"
     torch.jit.script(Skip()).save(str(path))
     with pytest.raises(XNeuronError, match="not a plain MLP"):
-        load_policy(str(path), -np.ones(3), np.ones(3))
+        load_policy(str(path), -np.ones(3), np.ones(3), trust=True)
 
 
 @pytest.mark.parametrize(
@@ -106,7 +106,7 @@ def test_unreadable_files_get_one_line_errors(tmp_path, content, suffix, message
     path = tmp_path / f"p{suffix}"
     path.write_bytes(content)
     with pytest.raises(XNeuronError, match=message):
-        load_policy(str(path), -np.ones(2), np.ones(2))
+        load_policy(str(path), -np.ones(2), np.ones(2), trust=True)
 
 
 def test_unknown_policy_name():
