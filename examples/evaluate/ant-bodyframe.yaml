@@ -1,5 +1,5 @@
 # Table I on a body-frame walk-forward quadruped (`make reproduce`; docs/evaluate.md): the bundled ant-bodyframe
-# never sees which way it faces (xneuron_cli/envs/ant_bodyframe.py), as the paper's ANYmal, and was rewarded
+# never sees which way it faces (xneuron_cli/envs/mujoco/ant_bodyframe.py), as the paper's ANYmal, and was rewarded
 # for walking forward only. The graded turns and stop are located, tuned as sustained edits and held by the
 # course's commander.
 name: ant-bodyframe

@@ -39,7 +39,7 @@ paper:
   X-neuron w=2: {turn_left: 0.9, turn_right: 0.8, accelerate: 1.0, decelerate: 0.8}
   X-neuron w=4: {turn_left: 0.4, turn_right: 1.0, accelerate: 1.0, decelerate: 0.9}
   X-neuron w=8: {turn_left: 0.2, turn_right: 1.0, accelerate: 0.8, decelerate: 0.5}
-# Fig. 3: a scripted commander drives with each method's edits (xneuron_cli/shared_control.py).
+# Fig. 3: a scripted commander drives with each method's edits (xneuron_cli/experiments/commanders.py).
 shared_control:
   methods: [Policy Dissection, X-neuron w=1]
   commands: {turn_left: turn_left, turn_right: turn_right, accelerate: accelerate, decelerate: decelerate}
