@@ -59,7 +59,7 @@ def _edits(store: Store, method: Method, behaviour: str, c: dict) -> list[dict]:
         return [{"neuron": c["neurons"][0], "value": c["value"] + c["base"], "mode": "set"}]
     if len(c["neurons"]) == 1:
         return [{"neuron": c["neurons"][0], "value": c["value"]}]
-    located = LocateInfo.read(store, f"{behaviour}{'.signed' if method.signed else ''}.k{method.neurons}").set
+    located = LocateInfo.read(store, located_name(behaviour, method)).set
     magnitude, names = InterveneInfo.read(store).magnitude, RolloutInfo.read(store).neuron_names
     return [{"neuron": names[j], "value": c["value"] * magnitude * k} for j, k in zip(located.index, located.coefficient)]
 
@@ -117,7 +117,7 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
         target = next(b for b in behaviours if b.name == behaviour)
         c = chosen(table[method.name][behaviour])
         if method.kind == "xneuron" and method.neurons == 1:
-            located = target.model_copy(update={"name": f"{located_name(target, method)}.course"})
+            located = target.model_copy(update={"name": f"{located_name(target.name, method)}.course"})
             locate(store, located, LocateConfig(top=3, signed=method.signed))
             result, _ = edit(store, located, EditConfig(start=tune.start, duration=tune.duration))
             edits = [{"neuron": n, "value": v} for n, v in result.edits.items()]
@@ -137,7 +137,7 @@ def _tuned_value(suite: Suite, method: Method, store: Store, target: Target, c: 
     info = RolloutInfo.read(store)
     start = tune.start
     duration = info.steps - start if tune.duration == "end" else int(tune.duration)
-    step = f"course-tuning/{method.name}/{target.name}"
+    step = course_tuning_step(method, target)
     config = {"candidate": c, "tune": {"start": start, "duration": duration}, "rollout": info.config}
     if results is not None:
         with results.writing(step):
@@ -179,6 +179,11 @@ def _search_one(suite: Suite, method: Method, store: Store, target: Target, c: d
     finally:
         env.close()
     return outcome.best.value, outcome.status
+
+
+def course_tuning_step(method: Method, target: Target) -> str:
+    """The results store's group of one method's sustained re-tuning for one behaviour."""
+    return f"course-tuning/{method.name}/{target.name}"
 
 
 def evaluate_control(

@@ -45,9 +45,10 @@ def variant(method: Method) -> str:
     return f"w{window}" + ("-std" if method.normalize == "std" else "")
 
 
-def located_name(behaviour: Target, method: Method) -> str:
+def located_name(behaviour: str, method: Method) -> str:
+    """The name a behaviour is located under for a method (its matching options in the name: each is its own ranking)."""
     suffix = (".signed" if method.signed else "") + (f".k{method.neurons}" if method.neurons > 1 else "")
-    return behaviour.name + suffix
+    return behaviour + suffix
 
 
 def method_seeds(suite: Suite, method: Method) -> list[int]:
@@ -76,7 +77,7 @@ def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: 
         return [Candidate([int(j)], _one_hot(n, j), int(s)) for j, s in zip(order, signs)]
     if method.kind == "random":
         return [Candidate([j], _one_hot(n, j), s) for draw in random_draws(store, method, top, seed) for j, s in draw]
-    named = behaviour.model_copy(update={"name": located_name(behaviour, method)})
+    named = behaviour.model_copy(update={"name": located_name(behaviour.name, method)})
     ranked, _ = locate(store, named, LocateConfig(top=top, signed=method.signed, neurons=method.neurons))
     if method.neurons > 1:
         members = ranked["set"]["neurons"]

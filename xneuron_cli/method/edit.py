@@ -145,7 +145,7 @@ def edit(store: Store, target: Target | None, config: EditConfig | None = None, 
     with store.writing(step):
         group, status = store.begin(step, {**config.stored(target), "intervene": upstream}, rt.force)
         if status == "cached":
-            return EditResult.from_json(group.attrs["result"]), status
+            return EditResult.of(group), status
         env, pol = open_from_store(store, rt.policy)
         try:
             result, runner, chosen = _edit_with(store, env, pol, tried_candidates, vector, usable[: config.episodes], config,

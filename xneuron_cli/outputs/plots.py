@@ -141,7 +141,7 @@ def interpret_plots(store: Store, out_dir: str | Path, top: int = 10) -> list[Pa
 def edit_traces(store: Store, step: str) -> dict:
     """The traces of an edit for plotting: stored context (before, window, after) or, for older stores, the window."""
     group = store.group(step)
-    result = EditResult.from_json(group.attrs["result"])
+    result = EditResult.of(group)
     if "context_edited" in group:
         edited, baseline = group["context_edited"][:], group["context_baseline"][:]
         before = int(result.context["before"])

@@ -100,7 +100,7 @@ def edit_frames(store: Store, step: str, env: Env, policy: Policy) -> tuple[list
     ``duration`` steps and off for ``after``, while the unedited side replays the recording. Returns the
     frames and the edited branch's attributes (duration + after, M), which equal the stored context.
     """
-    rollout, result = store.group(ROLLOUT), EditResult.from_json(store.group(step).attrs["result"])
+    rollout, result = store.group(ROLLOUT), EditResult.of(store.group(step))
     start, duration = result.start, result.duration
     before, after = result.context["before"], result.context["after"]
     s = _first_episode(rollout, start + duration)

@@ -312,8 +312,12 @@ class EditResult(Record):
         return cls(**{k: v for k, v in value.items() if k in known})
 
     @classmethod
+    def of(cls, group: zarr.Group) -> EditResult:
+        return cls.from_json(group.attrs["result"])
+
+    @classmethod
     def read(cls, store: Store, name: str) -> EditResult:
-        return cls.from_json(store.group(edit_step(name)).attrs["result"])
+        return cls.of(store.group(edit_step(name)))
 
 
 # -- dissect ---------------------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.store.records import DISSECT, EDIT, LOCATE, PIPELINE, ROLLOUT
+from xneuron_cli.store.records import DISSECT, EDIT, LOCATE, PIPELINE, ROLLOUT, RolloutInfo
 from xneuron_cli.version import __version__
 
 FORMAT_VERSION = 1
@@ -502,14 +502,14 @@ class Store:
         data, so xarray opens each group with labelled coordinates (``ds.impact.sel(neuron="0:87")``)."""
         if ROLLOUT not in self.root or group.path == ROLLOUT and "neuron_names" not in self.root[ROLLOUT].attrs:
             return
-        attrs = self.root[ROLLOUT].attrs
+        info = RolloutInfo.of(self.root[ROLLOUT])
         values = {}
         if "neuron" in dims and "neuron" not in group:
-            names = list(attrs["neuron_names"])
+            names = info.neuron_names
             values["neuron"] = (np.array(names, dtype=np.dtypes.StringDType()), ("neuron",))
             values["layer"] = (np.array([int(n.split(":")[0]) for n in names], np.int64), ("neuron",))
         if "attribute" in dims and "attribute" not in group:
-            names, units = list(attrs["attribute_names"]), list(attrs["attribute_units"])
+            names, units = info.attribute_names, info.attribute_units
             values["attribute"] = (np.array(names, dtype=np.dtypes.StringDType()), ("attribute",))
             values["unit"] = (np.array(units, dtype=np.dtypes.StringDType()), ("attribute",))
         for name, (data, dim) in values.items():
