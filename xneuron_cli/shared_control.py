@@ -33,12 +33,16 @@ A command the method lacks is never given. "Commands issued" counts command onse
 command differs from the previous step's and is not none), the paper's human involvement; a closed-loop
 lane change held over many steps is one command.
 
-Course commander (a MuJoCo walker, e.g. ``gym:Ant-v5`` with ``ant-forward``): checkpoints (x, y) are
-taken in order, each reached when the torso is within ``radius`` of it. When the bearing to the next
-checkpoint differs from the walker's direction of travel (over the last second, :func:`travel_heading`)
-by more than ``threshold`` it commands ``turn_left`` or ``turn_right`` (``locomotion_turn_left``/``_right``
-also accepted) for the command's hold, then waits ``rest`` steps before deciding again (see
-:class:`CourseCommander`).
+Course (Table I; a MuJoCo walker with a free root joint, e.g. ``ant-bodyframe``): checkpoints (x, y) are
+taken in order, each reached when the torso is within ``radius`` of it (:func:`passed_checkpoints`). The
+commander compares the bearing to the next checkpoint with the walker's direction of travel (over the last
+second, :func:`travel_heading`). A method whose turn commands are sustained is steered by
+:class:`GradedCommander`: no command within 0.15 rad, the gentle turn (``turn_left``/``turn_right``) up
+to 0.6 rad, the sharp one (``turn_left_sharp``/``turn_right_sharp``) beyond, each held while the error
+asks for it, as the paper's human chose among X-neurons of different yaw rates. Pulsed commands are
+steered by :class:`CourseCommander` (a pulse of the command's hold, then ``rest`` steps). Policy
+Dissection's tracking mode is :class:`HeadingPID`: a PID on the heading error overwrites its turning
+neuron every step (metadriverse/policydissect's tracking experiment).
 """
 
 from __future__ import annotations
@@ -61,7 +65,6 @@ from xneuron_cli.store import Store
 
 DRIVE_ENV = "metadrive-like"
 COURSE_ENV = "gym:Ant-v5"
-METHODS = ("original", "Policy Dissection", "X-neuron")
 DRIVE_COMMANDS = ("turn_left", "turn_right", "accelerate", "decelerate")
 #: Course command roles, each with the names a commands file may give it (``xneuron commands --from-edits``
 #: names a command after its edit): a gentle and a sharp turn to each side, and stop.
@@ -82,7 +85,6 @@ DISSECTION_DRIVE = {
     "accelerate": ("acceleration", 1),
     "decelerate": ("acceleration", -1),
 }
-DISSECTION_COURSE = {"turn_left": ("ang_vel_z", 1), "turn_right": ("ang_vel_z", -1)}
 
 
 def dissection_commands(
