@@ -39,7 +39,7 @@ demo: $(STAMP)
 
 # The paper's comparisons (docs/evaluate.md) regenerated into docs/results.md, with plots in docs/img/results.
 # pd-sac-ant.yaml needs ../shared (the Policy Dissection policies). A rerun is a cache hit.
-SUITES := examples/evaluate/metadrive-like.yaml examples/evaluate/ant-forward.yaml examples/evaluate/pd-sac-ant.yaml
+SUITES := examples/evaluate/metadrive-like.yaml examples/evaluate/ant-forward.yaml examples/evaluate/ant-bodyframe.yaml examples/evaluate/pd-sac-ant.yaml
 reproduce: $(STAMP)
 	$(BIN)/xneuron evaluate $(SUITES) --out-dir runs/reproduce --markdown docs/results.md --preamble docs/results-notes.md
 
@@ -68,9 +68,17 @@ train-walker2d: $(STAMP)
 train-ant: $(STAMP)
 	$(TRAIN) --env gym:Ant-v5 --out xneuron_cli/policies/data/ant-forward.zip --checkpoints runs/checkpoints/ant
 
-# The body-frame walk-forward Ant (xneuron_cli/envs/ant_bodyframe.py): it cannot see which way it faces.
+# The body-frame walk-forward Ant (xneuron_cli/envs/ant_bodyframe.py): it cannot see which way it faces. It was
+# trained in three phases (docs/policies.md says why), each resumed from the last one's model without its replay
+# buffer, since the reward changed between them; the steps are where each phase was stopped.
+AB := runs/checkpoints/ant-bodyframe
+TRAIN_AB := $(BIN)/xneuron train --algo sac --seed 0 --eval-every 10000 --eval-episodes 5 --env gym:xneuron/AntBodyFrame-v0
 train-ant-bodyframe: $(STAMP)
-	$(TRAIN) --env gym:xneuron/AntBodyFrame-v0 --out xneuron_cli/policies/data/ant-bodyframe.zip --checkpoints runs/checkpoints/ant-bodyframe
+	$(TRAIN_AB) --env-kwargs '{"heading_reward": "current", "yaw_rate_cost_weight": 0.25}' --steps 101637 --out runs/ant-bodyframe-1.zip --checkpoints $(AB)-1
+	mkdir -p $(AB)-1-model && cp $(AB)-1/last.zip $(AB)-1-model/
+	$(TRAIN_AB) --env-kwargs '{"heading_reward": "current", "straight_weight": 0.5}' --steps 95139 --resume $(AB)-1-model --out runs/ant-bodyframe-2.zip --checkpoints $(AB)-2
+	mkdir -p $(AB)-2-model && cp $(AB)-2/last.zip $(AB)-2-model/
+	$(TRAIN_AB) --steps 241931 --resume $(AB)-2-model --out xneuron_cli/policies/data/ant-bodyframe.zip --checkpoints $(AB)
 
 clean:
 	rm -rf $(DEMO) $(DEMO).commands.yaml $(DEMO).plays runs/reproduce .pytest_cache

@@ -18,7 +18,7 @@ from xneuron_cli.rollout import rollout
 from xneuron_cli.store import Store
 from xneuron_cli.training.locomotion import EVAL_SEED0, evaluate
 
-ZOO = ["halfcheetah-forward", "walker2d-forward", "ant-forward"]
+ZOO = ["halfcheetah-forward", "walker2d-forward", "ant-forward", "ant-bodyframe"]
 #: A bundled policy's return on seed 1000 must match the documented one to within this share (it is
 #: deterministic on one machine; the slack is for other CPUs' floating point in MuJoCo and torch).
 RETURN_TOLERANCE = 0.02
@@ -38,10 +38,12 @@ def test_bundled_policy_is_small_and_reaches_its_documented_return(name):
     assert got["returns"][0] == pytest.approx(doc["returns"][0], rel=RETURN_TOLERANCE, abs=5.0)
     if doc["mean_distance_x"] > 10:  # documented as walking forward: it does so on this seed too
         assert got["mean_distance_x"] > 0
+    if name == "ant-bodyframe":  # its quality target: >= 1.5 m/s along its own heading, no falls in 1000 steps
+        assert doc["mean_forward_speed"] >= 1.5 and doc["falls"] == 0 and got["mean_forward_speed"] >= 1.5 and not got["falls"]
 
 
 @pytest.mark.parametrize("name, target", [("halfcheetah-forward", "speed_up"), ("walker2d-forward", "stop"),
-                                          ("ant-forward", "locomotion_turn_left")])  # fmt: skip
+                                          ("ant-forward", "locomotion_turn_left"), ("ant-bodyframe", "turn_left_gentle")])  # fmt: skip
 def test_bundled_policy_runs_through_the_pipeline(tmp_path, name, target):
     store = Store(tmp_path / name)
     rollout(store, BUNDLED[name][1], name, episodes=1, steps=50, seed=0)

@@ -418,9 +418,12 @@ def evaluate(
     images = plot_results(suite, behaviours, table, out / "img", control["shared_control"], control["course"], paths)
     seconds = time.perf_counter() - started
     text = markdown(suite, behaviours, table, neurons, images, out, diffs) + control_markdown(suite, control)
+    videos = [video] if control["course"] and video.exists() and (suite.course or {}).get("video") else []
+    for v in videos:
+        text += f"A course episode of {suite.course['video']}, filmed: [{v.name}]({v.relative_to(out).as_posix()}).\n"
     (out / "results.md").write_text(text)
     summary = {"suite": suite.name, "neurons": neurons, "locating": table, "contrasts": diffs, "images": [str(p) for p in images],
-               "out": str(out), "seconds": round(seconds, 1)}  # fmt: skip
+               "videos": [str(v) for v in videos], "out": str(out), "seconds": round(seconds, 1)}  # fmt: skip
     return to_jsonable(summary | {k: v for k, v in control.items() if v is not None})
 
 
@@ -478,7 +481,7 @@ def write_markdown(summaries: list[dict], path: str | Path, preamble: str | Path
     parts = [Path(preamble).read_text().rstrip() + "\n"] if preamble else []
     for summary in summaries:
         section = Path(summary["out"], "results.md").read_text()
-        for image in map(Path, summary["images"]):
+        for image in map(Path, summary["images"] + summary.get("videos", [])):
             (images / image.name).write_bytes(image.read_bytes())
             section = section.replace(f"]({image.relative_to(summary['out']).as_posix()})", f"](img/results/{image.name})")
         parts.append(section)

@@ -596,6 +596,9 @@ def course_episode(
         if frames is not None and (len(path) - 1) % every == 0:
             from xneuron_cli.video import frame
 
+            viewer = getattr(getattr(env.env, "mujoco_renderer", None), "viewer", None)
+            if viewer is not None:  # follow the walker
+                viewer.cam.lookat[:] = env.env.data.qpos[:3]
             frames.append(frame(env))
         reached += _reached(path[-1], len(path) - 1, checkpoints[len(reached)], radius)
         if done:
@@ -674,7 +677,10 @@ def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, 
     """The episode rerun in an env that renders, every other step filmed, the method and checkpoints captioned."""
     from xneuron_cli.video import caption, fps, write_mp4
 
-    sim = make_env(env, {**env_kwargs, "render_mode": "rgb_array"})
+    # seen from behind and above, the camera's look-at moved onto the torso at every frame (course_episode):
+    # the course is tens of metres long, and gymnasium's renderer resets any tracking camera to a free one
+    camera = {"distance": 9.0, "elevation": -35.0, "azimuth": 180.0}
+    sim = make_env(env, {**env_kwargs, "render_mode": "rgb_array", "default_camera_config": camera})
     try:
         frames: list = []
         run = course_episode(sim, policy, agent, seed, checkpoints, radius, max_steps, threshold, method, rest, frames, every=2)

@@ -36,6 +36,11 @@ BUNDLED: dict[str, tuple[str, str, str]] = {
         "gym:Ant-v5",
         "SAC 2x256 tanh, default Ant-v5 reward (no turning term): walks forward (make train-ant)",
     ),
+    "ant-bodyframe": (
+        "ant-bodyframe.zip",
+        "gym:xneuron/AntBodyFrame-v0",
+        "SAC 2x256 tanh; sees only body-frame quantities (no heading), rewarded for walking forward (make train-ant-bodyframe)",
+    ),
 }
 
 
