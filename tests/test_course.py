@@ -83,11 +83,29 @@ def test_graded_commander_picks_the_turn_by_the_bearing_error():
     names = {"turn_left": "L", "turn_left_sharp": "LL", "turn_right": "R", "turn_right_sharp": "RR"}
     c = GradedCommander(names, threshold=0.15, sharp=0.6)
     assert (c.want(0.1), c.want(0.3), c.want(1.0), c.want(-0.3), c.want(-2.0)) == (None, "L", "LL", "R", "RR")
-    only_gentle = GradedCommander({"turn_left": "L"})
-    assert only_gentle.want(1.0) == "L" and only_gentle.want(-1.0) is None
+    only_left = GradedCommander({"turn_left": "L"})
+    assert only_left.want(1.0) == "L" and only_left.want(-1.0) == "L"  # the long way round
+    assert GradedCommander({}).want(1.0) is None
     assert bearing_error(np.zeros(2), 0.0, (0.0, 5.0)) == pytest.approx(math.pi / 2)
     # across the -pi/pi seam: the bearing just below -pi, the yaw 3 rad: a small left turn, not a full circle
     assert bearing_error(np.zeros(2), 3.0, (-1.0, -0.01)) == pytest.approx(math.atan2(-0.01, -1.0) - 3.0 + 2 * math.pi)
+
+
+def test_graded_commander_holds_a_turn_at_most_max_hold_steps_then_rests():
+    from xneuron_cli.control import CommandsFile, CommandedAgent
+    from xneuron_cli.policies import load_policy
+
+    policy = load_policy("ant-bodyframe", -np.ones(8, np.float32), np.ones(8, np.float32))
+    commands = CommandsFile(commands={"turn_left": {"key": "a", "sustained": True, "edits": [{"neuron": "0:1", "value": 1.0}]}})
+    agent, c = CommandedAgent(policy, commands), GradedCommander({"turn_left": "turn_left"}, max_hold=30, rest=5)
+    on = []
+    for _ in range(80):  # the checkpoint far to the left all along
+        c.step(agent, np.zeros(2), 0.0, (0.0, 100.0))
+        on.append(agent.active is not None)
+        agent.act(np.zeros(26, np.float32))
+    runs = "".join("1" if x else "0" for x in on)
+    assert runs.startswith("1" * 30 + "0" * 5 + "1")  # held 30, rested 5, turned again
+    assert "1" * 31 not in runs
 
 
 def test_heading_pid_follows_the_original_law_and_keeps_its_bound():

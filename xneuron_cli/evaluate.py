@@ -738,6 +738,9 @@ def _control_methods(suite: Suite, block: dict, stores: dict[str, Store], table:
             methods[name] = sustained_commands(suite, method, store, table, names, tune, results, force)
         else:
             methods[name] = method_commands(suite, method, store, table, names)
+    if tune:  # a held turn stays on at most the window it was tuned for
+        steps = suite.rollout.steps
+        kwargs.setdefault("max_hold", steps - int(tune["start"]) if tune.get("duration", "end") == "end" else int(tune["duration"]))
     if pid:
         method = by_name[pid["method"]]
         methods[f"{pid['method']} (PID)"] = heading_pid(suite, method, stores[_variant(method)], table, names, pid)
@@ -765,7 +768,7 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
     """``method``'s course commands re-tuned as sustained edits on the window ``tune`` (see :func:`_control_methods`)."""
     roll = store.group("rollout")
     keys = assign_keys(list(names), {})
-    commands = {}
+    commands, reached = {}, {}
     for command, behaviour in names.items():
         if behaviour not in table[method.name]:
             raise XNeuronError(f"suite {suite.name}: command {command} names behaviour {behaviour!r}, which the suite does not evaluate")
@@ -776,14 +779,19 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
             locate(store, located, top=3, signed=method.signed)
             result, _ = edit_step(store, located, start=int(tune["start"]), duration=tune.get("duration", "end"))
             edits = [{"neuron": n, "value": v} for n, v in result["edits"].items()]
-            text = ", ".join(f"{n} += {v:.3g}" for n, v in result["edits"].items()) + f" ({result['status']})"
+            status = result["status"]
+            text = ", ".join(f"{n} += {v:.3g}" for n, v in result["edits"].items()) + f" ({status})"
         else:
             value, status = _tuned_value(suite, method, store, target, c, tune, results, force)
             c = c | {"value": value}
             edits, text = _edits(store, method, behaviour, c), f"{', '.join(c['neurons'])}, {_edit_text(c)} ({status})"
         commands[command] = {"key": keys[command], "sustained": True, "edits": edits, "description": f"{method.name}: {behaviour}, {text}"}
+        reached[command] = status == "reached"
+    # a command whose tuning did not reach its target is left out (a human would not use a turn that does not
+    # turn), unless none reached: then all are kept, so the row still runs
+    usable = {k: v for k, v in commands.items() if reached[k]}
     config = roll.attrs["config"]
-    return CommandsFile(env=config["env"], policy_fingerprint=config["policy_fingerprint"], commands=commands)
+    return CommandsFile(env=config["env"], policy_fingerprint=config["policy_fingerprint"], commands=usable or commands)
 
 
 def load_suite_behaviours(suite: Suite) -> list[Target]:

@@ -455,24 +455,42 @@ def bearing_error(xy: np.ndarray, yaw: float, target: Sequence[float]) -> float:
 class GradedCommander:
     """Steer with sustained graded turns by the bearing error to the next checkpoint, as the paper's human
     chose among turns of different yaw rates: none within ``threshold`` rad, the gentle turn up to ``sharp``,
-    the sharp one beyond it (the other where a method has only one); a command stays on at least
-    ``min_steps`` before the commander may change it (no chattering on the threshold)."""
+    the sharp one beyond it (the other where a method has only one). A method with turns to one side only
+    turns that way round (the long way: 300 degrees left for 60 right). A command stays on at least
+    ``min_steps`` before the commander may change it (no chattering on the threshold), and at most
+    ``max_hold`` steps at a time (the window its edit was tuned for; then ``rest`` steps without an edit):
+    held far longer than it was tuned for, an edit drives the network outside anything it was judged on."""
 
     names: dict[str, str]  # role (COURSE_ALIASES) -> the command's name in the method's file
     threshold: float = 0.15
     sharp: float = 0.6
     min_steps: int = 10
+    max_hold: int = 10**9
+    rest: int = 10
     since: int = 10**9
+    resting: int = 0
 
     def want(self, off: float) -> str | None:
-        side = "left" if off > 0 else "right"
         if abs(off) <= self.threshold:
             return None
-        order = (f"turn_{side}_sharp", f"turn_{side}") if abs(off) > self.sharp else (f"turn_{side}", f"turn_{side}_sharp")
-        return next((self.names[r] for r in order if r in self.names), None)
+        for side in (("left", "right") if off > 0 else ("right", "left")):
+            order = (f"turn_{side}_sharp", f"turn_{side}") if abs(off) > self.sharp else (f"turn_{side}", f"turn_{side}_sharp")
+            found = next((self.names[r] for r in order if r in self.names), None)
+            if found:
+                return found
+        return None
 
     def step(self, agent: CommandedAgent, xy: np.ndarray, yaw: float, target: Sequence[float]) -> None:
         self.since += 1
+        if self.resting:
+            self.resting -= 1
+            if not self.resting:
+                self.since = 10**9  # rested: free to turn again at once
+            return
+        if agent.active is not None and self.since >= self.max_hold:
+            agent.cancel()
+            self.since, self.resting = 0, self.rest - 1  # this step is the first of the rest
+            return
         name = self.want(bearing_error(xy, yaw, target))
         if name == agent.active or self.since < self.min_steps:
             return
@@ -559,6 +577,7 @@ def course_episode(
     rest: int = 10,
     frames: list | None = None,
     every: int = 2,
+    max_hold: int = 10**9,
 ) -> dict:
     """One episode: until every checkpoint is passed, the body falls (the env ends it) or ``max_steps``.
 
@@ -572,7 +591,7 @@ def course_episode(
     if isinstance(agent, CommandedAgent):
         names = _course_names(agent, method)
         held = any(agent.commands.commands[n].sustained for n in names.values())
-        commander = GradedCommander(names) if held else CourseCommander(names, threshold, rest)
+        commander = GradedCommander(names, max_hold=max_hold, rest=rest) if held else CourseCommander(names, threshold, rest)
         agent.cancel()
     elif isinstance(agent, HeadingPID):
         agent.reset()
@@ -624,6 +643,7 @@ def course(
     env: str = COURSE_ENV,
     env_kwargs: dict | None = None,
     video: tuple[str, str | Path] | None = None,
+    max_hold: int = 10**9,
 ) -> list[dict]:
     """Table I: one row per method over the same episode seeds.
 
@@ -660,7 +680,8 @@ def course(
         for method in methods:
             agent = agents[method]
             runs = [
-                course_episode(sim, pol, agent, episode_seed(seed, e), checkpoints, radius, max_steps, threshold, method, rest)
+                course_episode(sim, pol, agent, episode_seed(seed, e), checkpoints, radius, max_steps, threshold, method, rest,
+                               max_hold=max_hold)  # fmt: skip
                 for e in range(episodes)
             ]
             rows.append({"method": method, **_course_means(runs, len(checkpoints)), "paths": [r["path"] for r in runs]})
@@ -668,12 +689,12 @@ def course(
         sim.close()
     if video is not None:
         _course_video(pol, agents[video[0]], env, env_kwargs or {}, episode_seed(seed, 0), checkpoints, radius, max_steps,
-                      threshold, video[0], rest, video[1])  # fmt: skip
+                      threshold, video[0], rest, video[1], max_hold)  # fmt: skip
     return rows
 
 
 def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, checkpoints, radius: float, max_steps: int,
-                  threshold: float, method: str, rest: int, path: str | Path) -> Path:  # fmt: skip
+                  threshold: float, method: str, rest: int, path: str | Path, max_hold: int = 10**9) -> Path:  # fmt: skip
     """The episode rerun in an env that renders, every other step filmed, the method and checkpoints captioned."""
     from xneuron_cli.video import caption, fps, write_mp4
 
@@ -683,7 +704,8 @@ def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, 
     sim = make_env(env, {**env_kwargs, "render_mode": "rgb_array", "default_camera_config": camera})
     try:
         frames: list = []
-        run = course_episode(sim, policy, agent, seed, checkpoints, radius, max_steps, threshold, method, rest, frames, every=2)
+        run = course_episode(sim, policy, agent, seed, checkpoints, radius, max_steps, threshold, method, rest, frames, every=2,
+                             max_hold=max_hold)  # fmt: skip
         rate = max(fps(sim) // 2, 5)
     finally:
         sim.close()
