@@ -210,7 +210,8 @@ DEFAULT_CHECKPOINTS = ((8.0, 0.0), (14.0, -8.0), (22.0, -8.0))
 class CourseRun(_Config):
     """How ``experiments.course.course`` runs (Table I): checkpoints taken in order, each reached within ``radius``
     m; episodes (the same seeds for every method) of at most ``max_steps``; a pulsed turn's ``threshold`` (rad)
-    and the ``rest`` steps after it."""
+    and the ``rest`` steps after it; a sustained turn's longest hold ``max_hold`` (steps; None: unlimited, or in a
+    suite's course block with ``tune``, the tuned window)."""
 
     checkpoints: list[tuple[float, float]] = Field(default=list(DEFAULT_CHECKPOINTS))
     episodes: int = Field(default=10, gt=0)
@@ -219,6 +220,7 @@ class CourseRun(_Config):
     radius: float = Field(default=1.5, gt=0)
     threshold: float = 0.3
     rest: int = Field(default=10, ge=0)
+    max_hold: PositiveInt | None = None
 
     @field_validator("checkpoints", mode="before")
     @classmethod

@@ -27,13 +27,16 @@ A command the method lacks is never given. "Commands issued" counts command onse
 command differs from the previous step's and is not none), the paper's human involvement; a closed-loop
 lane change held over many steps is one command.
 
-Course commander (a MuJoCo walker, e.g. ``gym:Ant-v5`` with ``ant-forward``): checkpoints (x, y) are
-taken in order, each reached when the torso is within ``radius`` of it. When the bearing to the next
-checkpoint differs from the walker's direction of travel (over the last second, :func:`travel_heading`)
-by more than ``threshold`` it commands ``turn_left`` or ``turn_right`` (``locomotion_turn_left``/``_right``
-also accepted) for the command's hold, then waits ``rest`` steps before deciding again (see
-:class:`CourseCommander`). :class:`GradedCommander` holds graded sustained turns by the bearing error instead; :class:`HeadingPID` is Policy
-Dissection's tracking mode, a PID on the heading error overwriting its turning neuron every step.
+Course (Table I; a MuJoCo walker with a free root joint, e.g. ``ant-bodyframe``): checkpoints (x, y) are
+taken in order, each reached when the torso is within ``radius`` of it. The commander compares the bearing
+to the next checkpoint with the walker's direction of travel (over the last second, :func:`travel_heading`).
+A method whose turn commands are sustained is steered by :class:`GradedCommander`: no command within
+0.15 rad, the gentle turn (``turn_left``/``turn_right``) up to 0.6 rad, the sharp one
+(``turn_left_sharp``/``turn_right_sharp``) beyond, each held while the error asks for it (at most the window
+it was tuned for), as the paper's human chose among X-neurons of different yaw rates. Pulsed commands are
+steered by :class:`CourseCommander` (a pulse of the command's hold, then ``rest`` steps). Policy
+Dissection's tracking mode is :class:`HeadingPID`: a PID on the heading error overwrites its turning
+neuron every step (metadriverse/policydissect's tracking experiment).
 """
 
 from __future__ import annotations
@@ -284,24 +287,42 @@ def bearing_error(xy: np.ndarray, yaw: float, target: Sequence[float]) -> float:
 class GradedCommander:
     """Steer with sustained graded turns by the bearing error to the next checkpoint, as the paper's human
     chose among turns of different yaw rates: none within ``threshold`` rad, the gentle turn up to ``sharp``,
-    the sharp one beyond it (the other where a method has only one); a command stays on at least
-    ``min_steps`` before the commander may change it (no chattering on the threshold)."""
+    the sharp one beyond it (the other where a method has only one). A method with turns to one side only
+    turns that way round (the long way: 300 degrees left for 60 right). A command stays on at least
+    ``min_steps`` before the commander may change it (no chattering on the threshold), and at most
+    ``max_hold`` steps at a time (the window its edit was tuned for; then ``rest`` steps without an edit):
+    held far longer than it was tuned for, an edit drives the network outside anything it was judged on."""
 
     names: dict[str, str]  # role (COURSE_ALIASES) -> the command's name in the method's file
     threshold: float = 0.15
     sharp: float = 0.6
     min_steps: int = 10
+    max_hold: int = 10**9
+    rest: int = 10
     since: int = 10**9
+    resting: int = 0
 
     def want(self, off: float) -> str | None:
-        side = "left" if off > 0 else "right"
         if abs(off) <= self.threshold:
             return None
-        order = (f"turn_{side}_sharp", f"turn_{side}") if abs(off) > self.sharp else (f"turn_{side}", f"turn_{side}_sharp")
-        return next((self.names[r] for r in order if r in self.names), None)
+        for side in (("left", "right") if off > 0 else ("right", "left")):
+            order = (f"turn_{side}_sharp", f"turn_{side}") if abs(off) > self.sharp else (f"turn_{side}", f"turn_{side}_sharp")
+            found = next((self.names[r] for r in order if r in self.names), None)
+            if found:
+                return found
+        return None
 
     def step(self, agent: CommandedAgent, xy: np.ndarray, yaw: float, target: Sequence[float]) -> None:
         self.since += 1
+        if self.resting:
+            self.resting -= 1
+            if not self.resting:
+                self.since = 10**9  # rested: free to turn again at once
+            return
+        if agent.active is not None and self.since >= self.max_hold:
+            agent.cancel()
+            self.since, self.resting = 0, self.rest - 1  # this step is the first of the rest
+            return
         name = self.want(bearing_error(xy, yaw, target))
         if name == agent.active or self.since < self.min_steps:
             return

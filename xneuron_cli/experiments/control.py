@@ -40,7 +40,7 @@ def method_commands(suite: Suite, method: Method, store: Store, table: dict, nam
     """A commands file of ``method``'s edits: command name -> the behaviour whose chosen candidate it applies."""
     info = RolloutInfo.read(store)
     keys = assign_keys(list(names), {})
-    commands = {}
+    commands, reached = {}, {}
     for command, behaviour in names.items():
         if behaviour not in table[method.name]:
             raise XNeuronError(f"suite {suite.name}: command {command} names behaviour {behaviour!r}, which the suite does not evaluate")
@@ -110,7 +110,7 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
     """``method``'s course commands re-tuned as sustained edits on the window ``tune`` (see :func:`_control_methods`)."""
     info = RolloutInfo.read(store)
     keys = assign_keys(list(names), {})
-    commands = {}
+    commands, reached = {}, {}
     for command, behaviour in names.items():
         if behaviour not in table[method.name]:
             raise XNeuronError(f"suite {suite.name}: command {command} names behaviour {behaviour!r}, which the suite does not evaluate")
@@ -120,14 +120,18 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
             located = target.model_copy(update={"name": f"{located_name(target.name, method)}.course"})
             locate(store, located, LocateConfig(top=3, signed=method.signed))
             result, _ = edit(store, located, EditConfig(start=tune.start, duration=tune.duration))
-            edits = [{"neuron": n, "value": v} for n, v in result.edits.items()]
-            text = ", ".join(f"{n} += {v:.3g}" for n, v in result.edits.items()) + f" ({result.status})"
+            edits, status = [{"neuron": n, "value": v} for n, v in result.edits.items()], result.status
+            text = ", ".join(f"{n} += {v:.3g}" for n, v in result.edits.items()) + f" ({status})"
         else:
             value, status = _tuned_value(suite, method, store, target, c, tune, results, force)
             c = c | {"value": value}
             edits, text = _edits(store, method, behaviour, c), f"{', '.join(c['neurons'])}, {edit_text(c)} ({status})"
         commands[command] = {"key": keys[command], "sustained": True, "edits": edits, "description": f"{method.name}: {behaviour}, {text}"}
-    return CommandsFile(env=info.env, policy_fingerprint=info.policy_fingerprint, commands=commands)
+        reached[command] = status == "reached"
+    # a command whose tuning did not reach its target is left out (a human would not use a turn that does not
+    # turn), unless none reached: then all are kept, so the row still runs
+    usable = {k: v for k, v in commands.items() if reached[k]}
+    return CommandsFile(env=info.env, policy_fingerprint=info.policy_fingerprint, commands=usable or commands)
 
 
 def _tuned_value(suite: Suite, method: Method, store: Store, target: Target, c: dict, tune: CourseTune, results: Store | None,
@@ -197,6 +201,9 @@ def evaluate_control(
     if block is None:
         return None
     methods = _control_methods(suite, block, stores, table, behaviours or [], results, force)
+    if isinstance(block, Course) and block.tune and block.max_hold is None:  # a held turn stays on at most its tuned window
+        window = suite.rollout.steps - block.tune.start if block.tune.duration == "end" else block.tune.duration
+        block = block.model_copy(update={"max_hold": window})
     described = {k: v.model_dump() if hasattr(v, "model_dump") else (vars(v) if v is not None else None) for k, v in methods.items()}
     config = {"block": block.model_dump(exclude_unset=True), "commands": described, "policy": suite.policy}
     with results.writing(kind):

@@ -60,6 +60,7 @@ def course_episode(
     rest: int = 10,
     frames: list | None = None,
     every: int = 2,
+    max_hold: int | None = None,
 ) -> dict:
     """One episode: until every checkpoint is passed, the body falls (the env ends it) or ``max_steps``.
 
@@ -73,7 +74,7 @@ def course_episode(
     if isinstance(agent, CommandedAgent):
         names = _course_names(agent, method)
         held = any(agent.commands.commands[n].sustained for n in names.values())
-        commander = GradedCommander(names) if held else CourseCommander(names, threshold, rest)
+        commander = GradedCommander(names, max_hold=max_hold or 10**9, rest=rest) if held else CourseCommander(names, threshold, rest)
         agent.cancel()
     elif isinstance(agent, HeadingPID):
         agent.reset()
@@ -95,6 +96,9 @@ def course_episode(
         reward += r
         path.append(position(env))
         if frames is not None and (len(path) - 1) % every == 0:
+            viewer = getattr(getattr(env.env, "mujoco_renderer", None), "viewer", None)
+            if viewer is not None:  # follow the walker
+                viewer.cam.lookat[:] = env.env.data.qpos[:3]
             frames.append(env.frame())
         reached += _reached(path[-1], len(path) - 1, checkpoints[len(reached)], radius)
         if done:
@@ -143,7 +147,8 @@ def course(policy: Policy | str, methods: Mapping[str, CommandsFile | HeadingPID
         for method in methods:
             agent = steered[method]
             runs = [
-                course_episode(sim, pol, agent, episode_seed(run.seed, e), checkpoints, radius, max_steps, threshold, method, rest)
+                course_episode(sim, pol, agent, episode_seed(run.seed, e), checkpoints, radius, max_steps, threshold, method, rest,
+                               max_hold=run.max_hold)  # fmt: skip
                 for e in range(run.episodes)
             ]
             rows.append({"method": method, **_course_means(runs, len(checkpoints)), "paths": [r["path"] for r in runs]})
@@ -151,19 +156,23 @@ def course(policy: Policy | str, methods: Mapping[str, CommandsFile | HeadingPID
         sim.close()
     if video is not None:
         _course_video(pol, steered[video[0]], env, env_kwargs or {}, episode_seed(run.seed, 0), checkpoints, radius, max_steps,
-                      threshold, video[0], rest, video[1])  # fmt: skip
+                      threshold, video[0], rest, video[1], run.max_hold)  # fmt: skip
     return rows
 
 
 def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, checkpoints, radius: float, max_steps: int,
-                  threshold: float, method: str, rest: int, path: str | Path) -> Path:  # fmt: skip
+                  threshold: float, method: str, rest: int, path: str | Path, max_hold: int | None = None) -> Path:  # fmt: skip
     """The episode rerun in an env that renders, every other step filmed, the method and checkpoints captioned."""
     from xneuron_cli.outputs.video import caption, fps, write_mp4
 
-    sim = make_env(env, {**env_kwargs, "render_mode": "rgb_array"})
+    # seen from behind and above, the camera's look-at moved onto the torso at every frame (course_episode):
+    # the course is tens of metres long, and gymnasium's renderer resets any tracking camera to a free one
+    camera = {"distance": 9.0, "elevation": -35.0, "azimuth": 180.0}
+    sim = make_env(env, {**env_kwargs, "render_mode": "rgb_array", "default_camera_config": camera})
     try:
         frames: list = []
-        run = course_episode(sim, policy, agent, seed, checkpoints, radius, max_steps, threshold, method, rest, frames, every=2)
+        run = course_episode(sim, policy, agent, seed, checkpoints, radius, max_steps, threshold, method, rest, frames, every=2,
+                             max_hold=max_hold)  # fmt: skip
         rate = max(fps(sim) // 2, 5)
     finally:
         sim.close()

@@ -46,7 +46,7 @@ def write_markdown(summaries: list[dict], path: str | Path, preamble: str | Path
     parts = [Path(preamble).read_text().rstrip() + "\n"] if preamble else []
     for summary in summaries:
         section = Path(summary["out"], "results.md").read_text()
-        for image in map(Path, summary["images"]):
+        for image in map(Path, summary["images"] + summary.get("videos", [])):
             (images / image.name).write_bytes(image.read_bytes())
             section = section.replace(f"]({image.relative_to(summary['out']).as_posix()})", f"](img/results/{image.name})")
         parts.append(section)
