@@ -99,7 +99,8 @@ def test_cli_conventions(tmp_path):
                          "--algo", "foo", "--steps", "1", "--out", "x.zip"], "ppo")):  # fmt: skip
         proc = run(*args, cwd=tmp_path, check=False)
         if choice:
-            assert proc.returncode == 2 and choice in proc.stderr, proc.stderr
+            lines = [line for line in proc.stderr.splitlines() if line.strip()]
+            assert proc.returncode == 2 and choice in proc.stderr and len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
     assert "--install-completion" in run("--help", cwd=tmp_path).stdout
     assert (ROOT / "xneuron_cli" / "py.typed").exists()
 

@@ -171,12 +171,23 @@ SUITE = {
 }  # fmt: skip
 
 
-def _storm(tmp: Path, args: list, kills: int, rng: random.Random, delays: tuple[float, float]) -> int:
-    """Start the command, kill -9 it after a random delay, ``kills`` times; then let it finish. Kills that hit."""
+def _newest(path: Path) -> float:
+    """The latest modification time of any file under ``path`` (0 if there is none yet)."""
+    times = [p.stat().st_mtime for p in path.rglob("*") if p.is_file()] if path.exists() else []
+    return max(times, default=0.0)
+
+
+def _storm(args: list, kills: int, rng: random.Random, watch: Path) -> int:
+    """Start the command, wait until it has written into ``watch`` (it is mid-step, whatever the machine's
+    speed), kill -9 it up to half a second later; ``kills`` times, then let it finish. Kills that hit."""
     hit = 0
     for _ in range(kills):
+        started = time.time()
         proc = subprocess.Popen([sys.executable, "-m", "xneuron_cli.cli", *map(str, args)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        time.sleep(rng.uniform(*delays))
+        deadline = time.monotonic() + 300
+        while proc.poll() is None and _newest(watch) < started and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 0.5))
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
             hit += 1
@@ -196,10 +207,10 @@ def test_a_kill_storm_ends_with_the_uninterrupted_arrays_and_tables(tmp_path):
     cli("rollout", *roll, "--store", calm, check=True)
     cli("intervene", "--store", calm, "--repeats", "2", "--workers", "1", check=True)
     cli("evaluate", suite, "--out-dir", tmp_path / "calm-eval", check=True)
-    hits = _storm(tmp_path, ["rollout", *roll, "--store", stormy], 5, rng, (2.5, 6.0))
-    hits += _storm(tmp_path, ["intervene", "--store", stormy, "--repeats", "2", "--workers", "1"], 5, rng, (2.5, 7.0))
-    hits += _storm(tmp_path, ["evaluate", suite, "--out-dir", tmp_path / "stormy-eval"], 4, rng, (3.0, 12.0))
-    assert hits >= 10, hits
+    hits = _storm(["rollout", *roll, "--store", stormy], 5, rng, stormy)
+    hits += _storm(["intervene", "--store", stormy, "--repeats", "2", "--workers", "1"], 5, rng, stormy)
+    hits += _storm(["evaluate", suite, "--out-dir", tmp_path / "stormy-eval"], 4, rng, tmp_path / "stormy-eval")
+    assert hits >= 10, hits  # most kills land mid-step (a kill after the command ended is no test)
     for step in ("rollout", "intervene"):
         a, b = arrays(calm), arrays(stormy)
         assert {k: v for k, v in b.items() if k.startswith(step)} == {k: v for k, v in a.items() if k.startswith(step)}

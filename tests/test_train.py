@@ -79,7 +79,7 @@ def test_cli_train_prints_evaluations_and_writes_a_loadable_ppo_policy(tmp_path)
     "args, message",
     [
         (["--env", "gym:NoSuchEnv-v0", "--algo", "sac", "--steps", "10"], "cannot make gymnasium env 'NoSuchEnv-v0'"),
-        (["--env", CHEETAH, "--algo", "dqn", "--steps", "10"], "unknown --algo 'dqn'"),
+        (["--env", CHEETAH, "--algo", "dqn", "--steps", "10"], "Invalid value for '--algo': 'dqn' is not one of 'ppo', 'sac'"),
         (["--env", CHEETAH, "--algo", "sac", "--steps", "0"], "--steps must be > 0"),
         (["--env", "gym:CartPole-v1", "--algo", "ppo", "--steps", "10"], "Discrete action space"),
         (["--env", "gym:Walker2d-v5", "--algo", "sac", "--steps", "10", "--env-kwargs", '{"nope": 1}'], "bad --env-kwargs"),
@@ -88,7 +88,8 @@ def test_cli_train_prints_evaluations_and_writes_a_loadable_ppo_policy(tmp_path)
 def test_bad_train_input_gets_one_line(tmp_path, args, message):
     proc = cli("train", *args, "--out", tmp_path / "p.zip")
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert proc.returncode == 1 and len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+    usage = "Invalid value" in message  # a bad choice is a usage error: exit 2, as click gives
+    assert proc.returncode == (2 if usage else 1) and len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
     assert message in lines[0] and "Traceback" not in proc.stderr
     assert not (tmp_path / "p.zip").exists()
 

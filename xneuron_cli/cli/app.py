@@ -194,6 +194,11 @@ def _damage_message() -> str:
     )
 
 
+# click's exception classes, which typer vendors under a private module: found through a public one's bases
+_CLICK = {c.__name__: c for c in typer.BadParameter.__mro__}
+_UsageError, _ClickException = _CLICK["UsageError"], _CLICK["ClickException"]
+
+
 def main() -> None:
     """Console entry point: one-line errors, no tracebacks, non-zero exit.
 
@@ -207,7 +212,21 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     warnings.showwarning = _show_warning
     try:
-        app()
+        code = app(standalone_mode=False)  # usage errors come back here, to be printed on one line
+        sys.exit(code if isinstance(code, int) else 0)
+    except _UsageError as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":  # a bare `xneuron`: the help, as click prints it
+            exc.show()
+            sys.exit(exc.exit_code)
+        hint = f" (see `{exc.ctx.command_path} -h`)" if exc.ctx is not None else ""
+        err.print(f"error: {exc.format_message().replace('Value error, ', '')}{hint}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(exc.exit_code)
+    except typer.Abort:
+        err.print("interrupted; what was written is kept, rerun the same command to resume", soft_wrap=True)
+        sys.exit(130)
+    except _ClickException as exc:
+        err.print(f"error: {exc.format_message()}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(exc.exit_code)
     except SystemExit as exc:
         if exc.code == 130:  # typer's exit on Ctrl-C, which it leaves silent
             err.print("interrupted; what was written is kept, rerun the same command to resume", soft_wrap=True)

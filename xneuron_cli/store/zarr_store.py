@@ -141,8 +141,8 @@ DIMENSIONS = {
     "edit/*/context_baseline": ("edit_episode", "context_step", "attribute"),
     "course/paths_*": ("course_episode", "course_step", "xy"),
 }
-#: Coordinate arrays written beside the data in every group that has the dimension.
-COORDINATES = ("neuron", "layer", "attribute", "unit")
+#: Coordinate arrays written beside the data in every group that has the dimension, each with its dimension.
+COORDINATES = {"neuron": "neuron", "layer": "neuron", "attribute": "attribute", "unit": "attribute"}
 
 
 def dimensions(path: str, ndim: int) -> tuple[str, ...]:
@@ -390,7 +390,7 @@ class Store:
         group = self.root[step]
         if status == "new":
             return group, status
-        damaged = self.damaged_chunks(group)
+        damaged = self._rewrite_coordinates(group, self.damaged_chunks(group))
         if not damaged:
             return group, status
         if units is None:
@@ -409,6 +409,18 @@ class Store:
         group.attrs["complete"] = False
         self.notes.append(f"recomputing {len(bad)} unit(s) of {step} whose chunks were damaged")
         return group, "resume"
+
+    def _rewrite_coordinates(self, group: zarr.Group, damaged: list[tuple[str, tuple[int, ...]]]) -> list[tuple[str, tuple[int, ...]]]:
+        """Rewrite the coordinate arrays among ``damaged`` (they hold no results, only the rollout's names; a
+        resumed step would never rewrite them) and return the rest."""
+        dims = {COORDINATES[name] for name, _ in damaged if name in COORDINATES}
+        for name, dim in COORDINATES.items():
+            if dim in dims and name in group:
+                del group[name]
+        if dims:
+            self._coordinates(group, tuple(sorted(dims)))
+            self.notes.append(f"rewrote the damaged coordinate arrays of {group.path}")
+        return [(name, index) for name, index in damaged if name not in COORDINATES]
 
     def damaged_chunks(self, group: zarr.Group) -> list[tuple[str, tuple[int, ...]]]:
         """Every chunk of ``group``'s arrays that fails to decode (checksum, truncation): ``(array, chunk index)``."""
