@@ -5,8 +5,11 @@
     python benchmarks/bench_intervene.py --env metadrive-like --json   # the bundled driving policy
 
 Figures:
+- branch_limit_steps_per_s (MuJoCo): the branches' own physics: `mujoco.rollout` from the state at every
+  intervene moment, N copies (one per neuron), with the recorded actions of steps t0..t0+w, on all cores;
+  ratio_to_branch_limit is intervene's rate against it (the figure to meet). Measured after each intervene.
 - limit_steps_per_s: for MuJoCo, physics only: `mujoco.rollout` of the same model from the recorded states
-  with zero controls, the env's frame skip per env step, one thread per core; measured just before and just
+  with zero controls for 20 steps (a collapsing Ant: another workload, kept as a second column), the env's frame skip per env step, one thread per core; measured just before and just
   after `intervene` and averaged (the machine's load drifts). For metadrive-like (pure Python, one core per
   process): one env's own step rate (`env.step` with recorded actions, no policy) times the worker processes.
 - xneuron_steps_per_s: branch env-steps (S R N (w+1)) per second of wall time in `intervene`.
@@ -68,6 +71,39 @@ def physics_limit(store: Store, steps_per_rollout: int = 20) -> float:
     start = time.perf_counter()
     mj_rollout.rollout(model, datas, initial, control)
     return len(initial) * steps_per_rollout / (time.perf_counter() - start)
+
+
+def branch_limit(store: Store) -> float:
+    """Env-steps per second of the branches' own physics on all cores: ``mujoco.rollout`` from the exact
+    state at every intervene moment t0, one copy per neuron (the N branches of a moment), with the recorded
+    actions of steps t0 .. t0 + w (what an unperturbed branch takes; a perturbed one differs only in its
+    first action), each held for the env's frame skip. intervene's limit on this machine: its own
+    workload with the policy, the observation and the attributes taken away."""
+    env, _ = open_from_store(store)
+    model, frame_skip = env.model, env.env.frame_skip
+    roll, inter = store.group("rollout"), store.group("intervene")
+    window, t0 = int(inter.attrs["config"]["window"]), inter["t0"][:]
+    actions, n = roll["actions"][:], roll["activations"].shape[2]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    states, controls = [], []
+    for s in range(t0.shape[0]):
+        env.reset(int(roll["episode_seeds"][s]))
+        t = 0
+        for moment in sorted(int(m) for m in t0[s] if m >= 0):
+            for k in range(t, moment):
+                env.step(actions[s, k])
+            t = moment
+            buf = np.empty(mujoco.mj_stateSize(model, spec))
+            mujoco.mj_getState(model, env.data, buf, spec)
+            states.append(buf)
+            controls.append(np.repeat(actions[s, moment : moment + window + 1], frame_skip, axis=0))
+    initial = np.repeat(np.stack(states), n, axis=0)
+    control = np.repeat(np.stack(controls), n, axis=0)
+    datas = [mujoco.MjData(model) for _ in range(os.cpu_count() or 1)]
+    mj_rollout.rollout(model, datas, initial[:64], control[:64])  # warm-up
+    start = time.perf_counter()
+    mj_rollout.rollout(model, datas, initial, control)
+    return len(initial) * (window + 1) / (time.perf_counter() - start)
 
 
 def single_env_rate(store: Store) -> float:
@@ -197,11 +233,15 @@ def bench(
             wall = time.perf_counter() - t
             after = limit(store, workers)
             interventions = int(store.group("intervene").attrs["episodes_used"]) * repeats * n
-            rate = (before + after) / 2
-            per_round.append({"intervene_s": wall, "limit_before_after": [before, after], "limit_steps_per_s": rate,
-                              "xneuron_steps_per_s": interventions * (window + 1) / wall,
-                              "ratio_to_limit": interventions * (window + 1) / wall / rate})  # fmt: skip
-        median = sorted(per_round, key=lambda r: r["ratio_to_limit"])[len(per_round) // 2]
+            rate, steps_per_s = (before + after) / 2, interventions * (window + 1) / wall
+            figures = {"intervene_s": wall, "limit_before_after": [before, after], "limit_steps_per_s": rate,
+                       "xneuron_steps_per_s": steps_per_s, "ratio_to_limit": steps_per_s / rate}  # fmt: skip
+            if env.startswith("gym:"):
+                own = branch_limit(store)
+                figures |= {"branch_limit_steps_per_s": own, "ratio_to_branch_limit": steps_per_s / own}
+            per_round.append(figures)
+        key = "ratio_to_branch_limit" if env.startswith("gym:") else "ratio_to_limit"
+        median = sorted(per_round, key=lambda r: r[key])[len(per_round) // 2]
         naive = naive_seconds(store, naive_neurons)
         per = median["intervene_s"] / interventions
         gap = profile_intervene(store, window, repeats, workers) if profile else None
@@ -210,6 +250,7 @@ def bench(
             "workers": workers, "rounds": rounds, "rollout_s": rollout_s, **median,
             "naive_s_per_intervention": naive, "xneuron_s_per_intervention": per, "speedup_vs_naive": naive / per,
             "ratio_to_limit_by_round": [r["ratio_to_limit"] for r in per_round],
+            "ratio_to_branch_limit_by_round": [r.get("ratio_to_branch_limit") for r in per_round],
             "intervene_s_by_round": [r["intervene_s"] for r in per_round],
             "peak_rss_mb": peak_rss_mb(), "load_start": load_start, "load_end": load(),
         } | ({"profile_s": gap} if gap else {})  # fmt: skip
