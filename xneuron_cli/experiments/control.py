@@ -36,14 +36,20 @@ def chosen(cell: dict) -> dict:
     return next((c for c in cell["candidates"] if c["evoked"]), cell["candidates"][0])
 
 
+def _evaluated(suite: Suite, method: Method, table: dict, names: dict[str, str]) -> list[tuple[str, str]]:
+    """The (command, behaviour) pairs of a control block, each behaviour one the suite evaluates for ``method``."""
+    for command, behaviour in names.items():
+        if behaviour not in table[method.name]:
+            raise XNeuronError(f"suite {suite.name}: command {command} names behaviour {behaviour!r}, which the suite does not evaluate")
+    return list(names.items())
+
+
 def method_commands(suite: Suite, method: Method, store: Store, table: dict, names: dict[str, str]) -> CommandsFile:
     """A commands file of ``method``'s edits: command name -> the behaviour whose chosen candidate it applies."""
     info = RolloutInfo.read(store)
     keys = assign_keys(list(names), {})
-    commands, reached = {}, {}
-    for command, behaviour in names.items():
-        if behaviour not in table[method.name]:
-            raise XNeuronError(f"suite {suite.name}: command {command} names behaviour {behaviour!r}, which the suite does not evaluate")
+    commands = {}
+    for command, behaviour in _evaluated(suite, method, table, names):
         c = chosen(table[method.name][behaviour])
         commands[command] = {
             "key": keys[command],
@@ -111,9 +117,7 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
     info = RolloutInfo.read(store)
     keys = assign_keys(list(names), {})
     commands, reached = {}, {}
-    for command, behaviour in names.items():
-        if behaviour not in table[method.name]:
-            raise XNeuronError(f"suite {suite.name}: command {command} names behaviour {behaviour!r}, which the suite does not evaluate")
+    for command, behaviour in _evaluated(suite, method, table, names):
         target = next(b for b in behaviours if b.name == behaviour)
         c = chosen(table[method.name][behaviour])
         if method.kind == "xneuron" and method.neurons == 1:
