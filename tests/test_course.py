@@ -109,6 +109,13 @@ def test_graded_commander_holds_a_turn_at_most_max_hold_steps_then_rests():
     runs = "".join("1" if x else "0" for x in on)
     assert runs.startswith("1" * 30 + "0" * 5 + "1")  # held 30, rested 5, turned again
     assert "1" * 31 not in runs
+    late = GradedCommander({"turn_left": "turn_left"}, start=12)
+    agent.cancel()
+    first = []
+    for _ in range(20):
+        late.step(agent, np.zeros(2), 0.0, (0.0, 100.0))
+        first.append(agent.active is not None)
+    assert first == [False] * 12 + [True] * 8  # nothing before the tuned window's start, then at once
 
 
 def test_heading_pid_follows_the_original_law_and_keeps_its_bound():

@@ -63,6 +63,7 @@ class LocateConfig(_Config):
 
 
 PositiveInt = Annotated[int, Field(gt=0)]
+NonNegativeInt = Annotated[int, Field(ge=0)]
 
 
 class EditConfig(_Config):
@@ -211,7 +212,8 @@ class CourseRun(_Config):
     """How ``experiments.course.course`` runs (Table I): checkpoints taken in order, each reached within ``radius``
     m; episodes (the same seeds for every method) of at most ``max_steps``; a pulsed turn's ``threshold`` (rad)
     and the ``rest`` steps after it; a sustained turn's longest hold ``max_hold`` (steps; None: unlimited, or in a
-    suite's course block with ``tune``, the tuned window)."""
+    suite's course block with ``tune``, the tuned window) and the step ``command_from`` before which no sustained
+    turn is given (None: 0, or with ``tune``, the tuned window's start)."""
 
     checkpoints: list[tuple[float, float]] = Field(default=list(DEFAULT_CHECKPOINTS))
     episodes: int = Field(default=10, gt=0)
@@ -221,6 +223,7 @@ class CourseRun(_Config):
     threshold: float = 0.3
     rest: int = Field(default=10, ge=0)
     max_hold: PositiveInt | None = None
+    command_from: NonNegativeInt | None = None
 
     @field_validator("checkpoints", mode="before")
     @classmethod

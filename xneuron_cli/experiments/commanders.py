@@ -291,7 +291,9 @@ class GradedCommander:
     turns that way round (the long way: 300 degrees left for 60 right). A command stays on at least
     ``min_steps`` before the commander may change it (no chattering on the threshold), and at most
     ``max_hold`` steps at a time (the window its edit was tuned for; then ``rest`` steps without an edit):
-    held far longer than it was tuned for, an edit drives the network outside anything it was judged on."""
+    held far longer than it was tuned for, an edit drives the network outside anything it was judged on.
+    No command is given before step ``start`` (where the window it was tuned on starts: a walker still
+    getting up to speed was never tuned on)."""
 
     names: dict[str, str]  # role (COURSE_ALIASES) -> the command's name in the method's file
     threshold: float = 0.15
@@ -299,8 +301,10 @@ class GradedCommander:
     min_steps: int = 10
     max_hold: int = 10**9
     rest: int = 10
+    start: int = 0
     since: int = 10**9
     resting: int = 0
+    t: int = 0
 
     def want(self, off: float) -> str | None:
         if abs(off) <= self.threshold:
@@ -313,6 +317,9 @@ class GradedCommander:
         return None
 
     def step(self, agent: CommandedAgent, xy: np.ndarray, yaw: float, target: Sequence[float]) -> None:
+        self.t += 1
+        if self.t <= self.start:
+            return
         self.since += 1
         if self.resting:
             self.resting -= 1

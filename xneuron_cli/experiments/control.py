@@ -205,9 +205,10 @@ def evaluate_control(
     if block is None:
         return None
     methods = _control_methods(suite, block, stores, table, behaviours or [], results, force)
-    if isinstance(block, Course) and block.tune and block.max_hold is None:  # a held turn stays on at most its tuned window
+    if isinstance(block, Course) and block.tune:  # a held turn is given only within the kind of window it was tuned on
         window = suite.rollout.steps - block.tune.start if block.tune.duration == "end" else block.tune.duration
-        block = block.model_copy(update={"max_hold": window})
+        unset = {"max_hold": window, "command_from": block.tune.start}
+        block = block.model_copy(update={k: v for k, v in unset.items() if getattr(block, k) is None})
     described = {k: v.model_dump() if hasattr(v, "model_dump") else (vars(v) if v is not None else None) for k, v in methods.items()}
     config = {"block": block.model_dump(exclude_unset=True), "commands": described, "policy": suite.policy}
     with results.writing(kind):

@@ -61,6 +61,7 @@ def course_episode(
     frames: list | None = None,
     every: int = 2,
     max_hold: int | None = None,
+    command_from: int = 0,
 ) -> dict:
     """One episode: until every checkpoint is passed, the body falls (the env ends it) or ``max_steps``.
 
@@ -74,7 +75,7 @@ def course_episode(
     if isinstance(agent, CommandedAgent):
         names = _course_names(agent, method)
         held = any(agent.commands.commands[n].sustained for n in names.values())
-        commander = GradedCommander(names, max_hold=max_hold or 10**9, rest=rest) if held else CourseCommander(names, threshold, rest)
+        commander = GradedCommander(names, max_hold=max_hold or 10**9, rest=rest, start=command_from) if held else CourseCommander(names, threshold, rest)
         agent.cancel()
     elif isinstance(agent, HeadingPID):
         agent.reset()
@@ -148,7 +149,7 @@ def course(policy: Policy | str, methods: Mapping[str, CommandsFile | HeadingPID
             agent = steered[method]
             runs = [
                 course_episode(sim, pol, agent, episode_seed(run.seed, e), checkpoints, radius, max_steps, threshold, method, rest,
-                               max_hold=run.max_hold)  # fmt: skip
+                               max_hold=run.max_hold, command_from=run.command_from or 0)  # fmt: skip
                 for e in range(run.episodes)
             ]
             rows.append({"method": method, **_course_means(runs, len(checkpoints)), "paths": [r["path"] for r in runs]})
@@ -156,12 +157,13 @@ def course(policy: Policy | str, methods: Mapping[str, CommandsFile | HeadingPID
         sim.close()
     if video is not None:
         _course_video(pol, steered[video[0]], env, env_kwargs or {}, episode_seed(run.seed, 0), checkpoints, radius, max_steps,
-                      threshold, video[0], rest, video[1], run.max_hold)  # fmt: skip
+                      threshold, video[0], rest, video[1], run.max_hold, run.command_from or 0)  # fmt: skip
     return rows
 
 
 def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, checkpoints, radius: float, max_steps: int,
-                  threshold: float, method: str, rest: int, path: str | Path, max_hold: int | None = None) -> Path:  # fmt: skip
+                  threshold: float, method: str, rest: int, path: str | Path, max_hold: int | None = None,
+                  command_from: int = 0) -> Path:  # fmt: skip
     """The episode rerun in an env that renders, every other step filmed, the method and checkpoints captioned."""
     from xneuron_cli.outputs.video import caption, fps, write_mp4
 
@@ -172,7 +174,7 @@ def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, 
     try:
         frames: list = []
         run = course_episode(sim, policy, agent, seed, checkpoints, radius, max_steps, threshold, method, rest, frames, every=2,
-                             max_hold=max_hold)  # fmt: skip
+                             max_hold=max_hold, command_from=command_from)  # fmt: skip
         rate = max(fps(sim) // 2, 5)
     finally:
         sim.close()
