@@ -49,28 +49,39 @@ ANT = ROOT.parent / "shared" / "external-policies" / "pd_sac_ant.npz"
 SETUPS = {"gym:Ant-v4": (str(ANT), {"use_contact_forces": True}), "metadrive-like": ("metadrive-like", {})}
 
 
+def _full_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """The ``mjSTATE_FULLPHYSICS`` vector ``mujoco.rollout`` starts a rollout from."""
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    buf = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, buf, spec)
+    return buf
+
+
+def _rollout_rate(model: mujoco.MjModel, initial: np.ndarray, control: np.ndarray, env_steps: int, warm: int) -> float:
+    """Env-steps per second of ``mujoco.rollout`` from each initial state (``env_steps`` env steps each), one
+    thread per core, after a warm-up on the first ``warm`` rollouts."""
+    datas = [mujoco.MjData(model) for _ in range(os.cpu_count() or 1)]
+    mj_rollout.rollout(model, datas, initial[:warm], control[:warm])
+    start = time.perf_counter()
+    mj_rollout.rollout(model, datas, initial, control)
+    return len(initial) * env_steps / (time.perf_counter() - start)
+
+
 def physics_limit(store: Store, steps_per_rollout: int = 20) -> float:
     """Env-steps per second of bare physics on all cores, from the states the branches start from."""
     env, _ = open_from_store(store)
     model, frame_skip = env.model, env.env.frame_skip
     roll = store.group("rollout")
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     states = []
     for s in range(roll["length"].shape[0]):
         env.reset(int(roll["episode_seeds"][s]))
         for t in range(0, int(roll["length"][s]), 10):
-            buf = np.empty(mujoco.mj_stateSize(model, spec))
-            mujoco.mj_getState(model, env.data, buf, spec)
-            states.append(buf)
+            states.append(_full_state(model, env.data))
             for k in range(min(10, int(roll["length"][s]) - t)):
                 env.step(roll["actions"][s, t + k])
     initial = np.stack(states)
     control = np.zeros((len(initial), steps_per_rollout * frame_skip, model.nu))
-    datas = [mujoco.MjData(model) for _ in range(os.cpu_count() or 1)]
-    mj_rollout.rollout(model, datas, initial, control)  # warm-up
-    start = time.perf_counter()
-    mj_rollout.rollout(model, datas, initial, control)
-    return len(initial) * steps_per_rollout / (time.perf_counter() - start)
+    return _rollout_rate(model, initial, control, steps_per_rollout, warm=len(initial))
 
 
 def branch_limit(store: Store) -> float:
@@ -84,7 +95,6 @@ def branch_limit(store: Store) -> float:
     roll, inter = store.group("rollout"), store.group("intervene")
     window, t0 = int(inter.attrs["config"]["window"]), inter["t0"][:]
     actions, n = roll["actions"][:], roll["activations"].shape[2]
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     states, controls = [], []
     for s in range(t0.shape[0]):
         env.reset(int(roll["episode_seeds"][s]))
@@ -93,17 +103,11 @@ def branch_limit(store: Store) -> float:
             for k in range(t, moment):
                 env.step(actions[s, k])
             t = moment
-            buf = np.empty(mujoco.mj_stateSize(model, spec))
-            mujoco.mj_getState(model, env.data, buf, spec)
-            states.append(buf)
+            states.append(_full_state(model, env.data))
             controls.append(np.repeat(actions[s, moment : moment + window + 1], frame_skip, axis=0))
     initial = np.repeat(np.stack(states), n, axis=0)
     control = np.repeat(np.stack(controls), n, axis=0)
-    datas = [mujoco.MjData(model) for _ in range(os.cpu_count() or 1)]
-    mj_rollout.rollout(model, datas, initial[:64], control[:64])  # warm-up
-    start = time.perf_counter()
-    mj_rollout.rollout(model, datas, initial, control)
-    return len(initial) * (window + 1) / (time.perf_counter() - start)
+    return _rollout_rate(model, initial, control, window + 1, warm=64)
 
 
 def single_env_rate(store: Store) -> float:
