@@ -258,7 +258,7 @@ def test_course_counts_checkpoints_when_reached(ant):
     env, policy = ant
     checkpoints = [(0.6, 0.0), (1.4, 0.0), (2.2, 1.5)]
     for agent in (None, CommandedAgent(policy, XN_ANT)):
-        ep = course_episode(env, policy, agent, episode_seed(0, 2), checkpoints, 0.5, 150)
+        ep = course_episode(env, policy, agent, episode_seed(0, 2), CourseRun(checkpoints=checkpoints, radius=0.5, max_steps=150))
         assert ep["reached_at"] == first_reached(ep["path"], checkpoints, 0.5)
         assert ep["checkpoints"] == len(ep["reached_at"]) >= 1 and ep["steps"] == len(ep["path"]) - 1
         assert ep["distance"] == pytest.approx(np.linalg.norm(np.diff(ep["path"], axis=0), axis=1).sum())

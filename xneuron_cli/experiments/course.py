@@ -52,20 +52,15 @@ def course_episode(
     policy: Policy,
     agent: CommandedAgent | HeadingPID | None,
     seed: int,
-    checkpoints: Sequence[Sequence[float]],
-    radius: float,
-    max_steps: int,
-    threshold: float = 0.3,
+    run: CourseRun,
     method: str = "",
-    rest: int = 10,
     frames: list | None = None,
     every: int = 2,
-    max_hold: int | None = None,
-    command_from: int = 0,
 ) -> dict:
     """One episode: until every checkpoint is passed, the body falls (the env ends it) or ``max_steps``.
 
-    ``agent``: a method's commands (a sustained one is steered by :class:`GradedCommander`, pulses by
+    ``run`` gives the checkpoints, their radius, ``max_steps`` and the commanders' settings. ``agent``: a
+    method's commands (a sustained one is steered by :class:`GradedCommander`, pulses by
     :class:`CourseCommander`), Policy Dissection's :class:`HeadingPID`, or None (the original policy).
     ``path`` (steps+1, 2) is the torso's xy after reset and after each step; ``reached_at`` the step
     (index into ``path``) at which each checkpoint passed was reached. ``frames``, if given, collects a
@@ -75,13 +70,17 @@ def course_episode(
     if isinstance(agent, CommandedAgent):
         names = _course_names(agent, method)
         held = any(agent.commands.commands[n].sustained for n in names.values())
-        commander = GradedCommander(names, max_hold=max_hold or 10**9, rest=rest, start=command_from) if held else CourseCommander(names, threshold, rest)
+        commander = (
+            GradedCommander(names, max_hold=run.max_hold or 10**9, rest=run.rest, start=run.command_from or 0) if held
+            else CourseCommander(names, run.threshold, run.rest)
+        )  # fmt: skip
         agent.cancel()
     elif isinstance(agent, HeadingPID):
         agent.reset()
+    checkpoints = run.checkpoints
     obs, count, reward, done = env.reset(seed), CommandCount(), 0.0, False
     path, reached = [position(env)], []
-    while len(path) <= max_steps and len(reached) < len(checkpoints):
+    while len(path) <= run.max_steps and len(reached) < len(checkpoints):
         target = checkpoints[len(reached)]
         if commander is not None:
             commander.step(agent, path[-1], travel_heading(path, env), target)
@@ -101,7 +100,7 @@ def course_episode(
             if viewer is not None:  # follow the walker
                 viewer.cam.lookat[:] = env.env.data.qpos[:3]
             frames.append(env.frame())
-        reached += _reached(path[-1], len(path) - 1, checkpoints[len(reached)], radius)
+        reached += _reached(path[-1], len(path) - 1, checkpoints[len(reached)], run.radius)
         if done:
             break
     xy = np.array(path)
@@ -135,7 +134,6 @@ def course(policy: Policy | str, methods: Mapping[str, CommandsFile | HeadingPID
     films that method's first episode (a second, rendering run of it) into an mp4.
     """
     run = run or CourseRun()
-    checkpoints, radius, max_steps, threshold, rest = run.checkpoints, run.radius, run.max_steps, run.threshold, run.rest
     sim = make_env(env, env_kwargs or {})
     try:
         model = getattr(sim.env, "model", None)
@@ -147,23 +145,17 @@ def course(policy: Policy | str, methods: Mapping[str, CommandsFile | HeadingPID
         rows = []
         for method in methods:
             agent = steered[method]
-            runs = [
-                course_episode(sim, pol, agent, episode_seed(run.seed, e), checkpoints, radius, max_steps, threshold, method, rest,
-                               max_hold=run.max_hold, command_from=run.command_from or 0)  # fmt: skip
-                for e in range(run.episodes)
-            ]
-            rows.append({"method": method, **_course_means(runs, len(checkpoints)), "paths": [r["path"] for r in runs]})
+            runs = [course_episode(sim, pol, agent, episode_seed(run.seed, e), run, method) for e in range(run.episodes)]
+            rows.append({"method": method, **_course_means(runs, len(run.checkpoints)), "paths": [r["path"] for r in runs]})
     finally:
         sim.close()
     if video is not None:
-        _course_video(pol, steered[video[0]], env, env_kwargs or {}, episode_seed(run.seed, 0), checkpoints, radius, max_steps,
-                      threshold, video[0], rest, video[1], run.max_hold, run.command_from or 0)  # fmt: skip
+        _course_video(pol, steered[video[0]], env, env_kwargs or {}, episode_seed(run.seed, 0), run, video[0], video[1])
     return rows
 
 
-def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, checkpoints, radius: float, max_steps: int,
-                  threshold: float, method: str, rest: int, path: str | Path, max_hold: int | None = None,
-                  command_from: int = 0) -> Path:  # fmt: skip
+def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, run: CourseRun, method: str,
+                  path: str | Path) -> Path:  # fmt: skip
     """The episode rerun in an env that renders, every other step filmed, the method and checkpoints captioned."""
     from xneuron_cli.outputs.video import caption, fps, write_mp4
 
@@ -173,12 +165,11 @@ def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, 
     sim = make_env(env, {**env_kwargs, "render_mode": "rgb_array", "default_camera_config": camera})
     try:
         frames: list = []
-        run = course_episode(sim, policy, agent, seed, checkpoints, radius, max_steps, threshold, method, rest, frames, every=2,
-                             max_hold=max_hold, command_from=command_from)  # fmt: skip
+        episode = course_episode(sim, policy, agent, seed, run, method, frames, every=2)
         rate = max(fps(sim) // 2, 5)
     finally:
         sim.close()
-    label = f"{method}: {run['checkpoints']}/{len(checkpoints)} checkpoints" + (", fell" if run["fell"] else "")
+    label = f"{method}: {episode['checkpoints']}/{len(run.checkpoints)} checkpoints" + (", fell" if episode["fell"] else "")
     return write_mp4([caption(f, [label], (30, 30, 30)) for f in frames], path, rate)
 
 
