@@ -2,6 +2,7 @@
 (``DurableStore``), against zarr's own local store (a rename, no fsync), on the same run.
 
     python benchmarks/bench_store.py --json    # gym:Ant-v4, pd_sac_ant.npz, S=4 T=200 R=4 w=1, 3 rounds each
+    python benchmarks/bench_store.py --unit-writes --json   # only intervene's own writes, timed alone
 
 Each round records the run into a fresh temporary store with each store class in turn (alternating, so a
 drifting machine load hits both alike) and times ``rollout`` and ``intervene``; the median round is reported.
@@ -16,6 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from zarr.storage import LocalStore
 
 import xneuron_cli.store.zarr_store as store_module
@@ -43,6 +45,23 @@ def one(durable: bool, tmp: Path) -> dict:
     return {"rollout_s": round(middle - start, 2), "intervene_s": round(end - middle, 2), "files": files}
 
 
+def unit_writes(tmp: Path, units: tuple[int, int] = (4, 4), neurons: int = 512, attributes: int = 12) -> float:
+    """Seconds for intervene's writes of S x R units alone (each unit's delta, t0 and done mark, as intervene
+    writes them into a durable store), without any branching: what overlapping them could save at most."""
+    store = Store(tmp / "writes")
+    s_count, repeats = units
+    with store.writing("intervene"):
+        group, _ = store.begin("intervene", {"benchmark": "unit writes"})
+        delta = store.array(group, "delta", (s_count, repeats, neurons, attributes), (1, 1, neurons, attributes), "float64", float("nan"))
+        t0 = store.array(group, "t0", (s_count, repeats), (1, 1), "int64", -1)
+        done = store.array(group, "done", (s_count, repeats), (1, 1), "bool", False)
+        values = np.random.default_rng(0).normal(size=(neurons, attributes))
+        start = time.perf_counter()
+        for unit in np.ndindex(s_count, repeats):
+            delta[unit], t0[unit], done[unit] = values, 5, True
+        return time.perf_counter() - start
+
+
 class _Plain(LocalStore):
     """zarr's own local store: a temporary file renamed into place, never fsynced."""
 
@@ -51,8 +70,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--unit-writes", action="store_true", help="only time intervene's writes of 16 units, 3 rounds")
     args = parser.parse_args()
     load = os.getloadavg()[0]
+    if args.unit_writes:
+        with tempfile.TemporaryDirectory() as tmp:
+            seconds = [round(unit_writes(Path(tmp) / str(k)), 3) for k in range(args.rounds)]
+        report = {"unit_writes_s": seconds, "units": 16, "load_start": round(load, 2), "load_end": round(os.getloadavg()[0], 2)}
+        print(json.dumps(report, indent=2) if args.json else report)
+        return
     rounds = []
     for _ in range(args.rounds):
         with tempfile.TemporaryDirectory() as tmp:
