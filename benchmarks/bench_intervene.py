@@ -2,7 +2,8 @@
 
     python benchmarks/bench_intervene.py --json            # gym:Ant-v4, pd_sac_ant.npz, S=4 T=200 R=4 w=1
     python benchmarks/bench_intervene.py --memory --json   # also S=20, T=1000: peak RSS of rollout + intervene
-    python benchmarks/bench_intervene.py --env metadrive-like --json   # the bundled driving policy
+    python benchmarks/bench_intervene.py --env metadrive-like --json   # the bundled driving policy, empty road
+    python benchmarks/bench_intervene.py --env metadrive-like --density 2 --json   # ... in traffic
 
 Figures:
 - branch_limit_steps_per_s (MuJoCo): the branches' own physics: `mujoco.rollout` from the state at every
@@ -214,7 +215,7 @@ def profile_intervene(store: Store, window: int, repeats: int, workers: int) -> 
 
 def bench(
     env: str, episodes: int, steps: int, repeats: int, window: int, workers: int, naive_neurons: int,
-    profile: bool = False, rounds: int = 3,
+    profile: bool = False, rounds: int = 3, density: int = 0,
 ) -> dict:  # fmt: skip
     """Rollout once, then ``rounds`` rounds of (limit, intervene, limit); the figures are the median round's.
 
@@ -222,6 +223,8 @@ def bench(
     shared VM by +-20% within a minute); each round's ratio uses its own limit.
     """
     policy, kwargs = SETUPS[env]
+    if density:
+        kwargs = {**kwargs, "density": density}
     load_start = load()
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(Path(tmp) / "bench")
@@ -250,7 +253,7 @@ def bench(
         per = median["intervene_s"] / interventions
         gap = profile_intervene(store, window, repeats, workers) if profile else None
         return {
-            "env": env, "policy": Path(policy).name, "neurons": n, "S": episodes, "T": steps, "R": repeats, "w": window,
+            "env": env, "env_kwargs": kwargs, "policy": Path(policy).name, "neurons": n, "S": episodes, "T": steps, "R": repeats, "w": window,
             "workers": workers, "rounds": rounds, "rollout_s": rollout_s, **median,
             "naive_s_per_intervention": naive, "xneuron_s_per_intervention": per, "speedup_vs_naive": naive / per,
             "ratio_to_limit_by_round": [r["ratio_to_limit"] for r in per_round],
@@ -289,12 +292,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1, help="intervene's own lockstep threads use all cores already")
     parser.add_argument("--naive-neurons", type=int, default=4)
     parser.add_argument("--profile", action="store_true", help="also say where intervene's time goes (workers=1)")
+    parser.add_argument("--density", type=int, default=0, help="metadrive-like's traffic density (0: the empty road)")
     parser.add_argument("--rounds", type=int, default=3, help="rounds of (limit, intervene, limit); the median round is reported")
     args = parser.parse_args()
     if args.memory_only:
         result = {"memory": memory(args.workers)}
     else:
-        result = bench(args.env, args.episodes, args.steps, args.repeats, args.window, args.workers, args.naive_neurons, args.profile, args.rounds)
+        result = bench(args.env, args.episodes, args.steps, args.repeats, args.window, args.workers, args.naive_neurons, args.profile, args.rounds, args.density)
         if args.memory:
             result["memory"] = memory(args.workers)
     print(json.dumps(result, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))

@@ -179,3 +179,53 @@ def test_waiting_behind_an_obstacle_earns_no_speed_reward():
     rewards = [env.step(np.array([0.0, 0.0], dtype=np.float32))[1] for _ in range(5)]
     assert env.attributes()[0] < 0.5  # still standing behind it
     assert max(rewards) < 0.05  # speed score ~0: standing still is no longer rewarded as safe following
+
+
+@pytest.mark.parametrize(
+    "kwargs, met",
+    [
+        ({}, "off_road"),  # the locating suites' road
+        ({"ego_speed": (39.0, 39.9), "length": 40.0}, "success"),  # the destination; the ego's speed cap
+        ({"max_steps": 9}, "truncated"),
+    ],
+)
+def test_empty_road_branches_step_as_arrays_bit_for_bit(kwargs, met):
+    """On the empty road ``step_many`` steps the branches as arrays; each row is the one env's step, to the bit,
+    through leaving the road, reaching the destination, the time limit and the ego's speed cap."""
+    from xneuron_cli.envs import make_env as make_xneuron_env
+
+    env = make_xneuron_env("metadrive-like", kwargs)
+    rng = np.random.default_rng(3)
+    states = []
+    for seed in range(4):
+        env.reset(seed)
+        for _ in range(3):
+            env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        states.append(env.snapshot())
+    rows = np.repeat(np.arange(4), 8)  # 8 branches from each state
+    env.restore_many([states[s] for s in rows])
+    actions = rng.uniform(-1.5, 1.5, (25, len(rows), 2)).astype(np.float32)  # beyond [-1, 1]: clipped
+    actions[:, ::8, 1] = 1.0  # one branch per state steers hard left off the road
+    batched, live = [], np.arange(len(rows))
+    for k in range(25):
+        obs, done, attributes, failed = env.step_many(live, actions[k, live])
+        batched.append({int(b): (obs[i].tobytes(), done[i], attributes[i].tobytes(), failed[i]) for i, b in enumerate(live)})
+        live = live[~done]
+        if not live.size:
+            break
+    seen = dict.fromkeys(["off_road", "success", "truncated", "speed_cap"], 0)
+    for b, state in enumerate(rows):
+        env.restore(states[state])
+        for k, step in enumerate(batched):
+            if b not in step:
+                break
+            obs, _, done, info = env.step(actions[k, b])
+            assert step[b] == (obs.tobytes(), done, env.attributes().tobytes(), env.failed(info)), (b, k)
+            seen["off_road"] += info["off_road"]
+            seen["success"] += info["success"]
+            seen["truncated"] += done and not (info["off_road"] or info["success"])
+            seen["speed_cap"] += info["speed"] == env.env.vehicle.MAX_SPEED
+    assert seen[met] > 0 and (met != "success" or seen["speed_cap"] > 0), seen  # the edge case was met
+    with pytest.raises(ValueError, match="finite"):
+        env.restore_many(states)
+        env.step_many(np.arange(4), np.full((4, 2), np.nan, np.float32))

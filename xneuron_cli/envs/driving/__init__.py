@@ -1,7 +1,7 @@
 """The ``metadrive-like`` driving environment: a straight multi-lane road on highway-env.
 
 ``env.MetaDriveLikeEnv`` is the env; ``traffic`` its vehicles and road; ``adapter.DrivingEnv`` the xneuron
-:class:`~xneuron_cli.envs.base.Env` that branches it.
+:class:`~xneuron_cli.envs.base.Env` that branches it; ``empty_road`` its branches on the empty road, as arrays.
 
 The ego drives a kinematic bicycle (highway-env ``Vehicle``) with a continuous ``[acceleration, steering]``
 action in [-1, 1]^2, mapped linearly (as highway-env's ``ContinuousAction``) to ``acceleration_range`` m/s^2
@@ -49,6 +49,7 @@ y axis points to the right of the driving direction, hence the sign flips.
 
 Branching: ``get_state()`` deep-copies everything that evolves (road, vehicles, obstacles, RNG, counters);
 ``set_state()`` deep-copies it back, so one snapshot can be restored any number of times, bit-exactly.
+Lockstep branches on the empty road are arrays over branches (``empty_road``), elsewhere env copies (``adapter``).
 
 Speed
     measured figures and the command that measured them (``benchmarks/bench_driving.py``): ``docs/driving-env.md``.

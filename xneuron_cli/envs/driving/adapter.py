@@ -1,6 +1,7 @@
 """The ``metadrive-like`` env (:mod:`xneuron_cli.envs.driving`) as an xneuron :class:`Env`.
 
-Lockstep branches are deep copies of the env, made once per process and reused, each restored from the
+Lockstep branches on the empty road (every restored state has the ego alone on it, as in the locating suites)
+are stepped as arrays over branches (:mod:`~xneuron_cli.envs.driving.empty_road`). Elsewhere they are deep copies of the env, made once per process and reused, each restored from the
 snapshot (one unpickled copy of it each) and stepped in turn in this process: the simulator is pure Python, so
 threads would not run it in parallel, and ``intervene --workers`` already spreads moments over processes.
 What lockstep saves here is the policy: one batched forward per step instead of one per branch.
@@ -27,6 +28,7 @@ class DrivingEnv(Env):
         self.attribute_names = [n for n, _ in ATTRIBUTES]
         self.attribute_units = [u for _, u in ATTRIBUTES]
         self._copies: list[Any] = []
+        self._empty_road: Any = None  # EmptyRoadBranches while the restored branches are on the empty road
 
     def attributes(self) -> np.ndarray:
         return np.asarray(self.env.attributes(), np.float64)
@@ -42,6 +44,12 @@ class DrivingEnv(Env):
         self.env.set_state(state)
 
     def restore_many(self, states: list[Any]) -> None:
+        from xneuron_cli.envs.driving.empty_road import EmptyRoadBranches, ego_only
+
+        self._empty_road = None
+        if all(ego_only(state) for state in states):
+            self._empty_road = EmptyRoadBranches(self.env.config, states)
+            return
         while len(self._copies) < len(states):
             self._copies.append(copy.deepcopy(self.env))
         frozen: dict[int, bytes] = {}  # each distinct state pickled once; unpickling is a faster deep copy than deepcopy
@@ -51,6 +59,8 @@ class DrivingEnv(Env):
             env.set_state(pickle.loads(frozen[id(state)]), owned=True)
 
     def step_many(self, rows: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        if self._empty_road is not None:
+            return self._empty_road.step(np.asarray(rows), actions)
         obs = np.empty((len(rows), self.observation_size), np.float32)
         done, failed = np.zeros(len(rows), bool), np.zeros(len(rows), bool)
         attributes = np.empty((len(rows), len(self.attribute_names)))
