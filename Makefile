@@ -38,10 +38,11 @@ demo: $(STAMP)
 	$(BIN)/xneuron play --policy metadrive-like --commands $(DEMO).commands.yaml --script examples/scripts/left-50-60.yaml --steps 100 --record $(DEMO).plays/left-50-60.json
 
 # The paper's comparisons (docs/evaluate.md) regenerated into docs/results.md, with plots in docs/img/results.
-# pd-sac-ant.yaml needs ../shared (the Policy Dissection policies). A rerun is a cache hit.
+# pd-sac-ant.yaml needs ../shared (the Policy Dissection policies). A rerun is a cache hit; --update recomputes
+# just the results whose settings changed.
 SUITES := examples/evaluate/metadrive-like.yaml examples/evaluate/ant-forward.yaml examples/evaluate/ant-bodyframe.yaml examples/evaluate/pd-sac-ant.yaml
 reproduce: $(STAMP)
-	$(BIN)/xneuron evaluate $(SUITES) --out-dir runs/reproduce --markdown docs/results.md --preamble docs/results-notes.md
+	$(BIN)/xneuron evaluate $(SUITES) --out-dir runs/reproduce --update --markdown docs/results.md --preamble docs/results-notes.md
 
 # The same suites at reduced sizes, as a batch: fails unless every table of every suite fills.
 reproduce-smoke: $(STAMP)

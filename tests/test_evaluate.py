@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -217,6 +218,31 @@ def test_rerun_is_a_cache_hit_and_same_seed_gives_same_results(small, tmp_path):
     assert tree_digest(out / "results") == before
     again = evaluate(suite_file(tmp_path), tmp_path / "out")
     assert json.dumps(again["locating"], sort_keys=True) == json.dumps(result["locating"], sort_keys=True)
+
+
+def test_a_changed_setting_is_refused_and_update_recomputes_just_its_results(small, tmp_path):
+    out, result = small
+    copy = tmp_path / "small"  # where `evaluate --out-dir tmp_path` puts the suite named small
+    shutil.copytree(out, copy)
+    suite = yaml.safe_load(suite_file(tmp_path).read_text())
+    changed = suite_file(tmp_path, methods=[m | {"draws": 1} if m.get("kind") == "random" else m for m in suite["methods"]])
+
+    def finished() -> dict[str, str]:
+        groups = {p.parent.relative_to(copy / "results").as_posix(): json.loads(p.read_text())["attributes"] for p in (copy / "results").rglob("zarr.json")}
+        return {name: attrs["finished"] for name, attrs in groups.items() if "finished" in attrs}
+
+    before = finished()
+    proc = cli("evaluate", changed, "--out-dir", tmp_path)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert "locating/random/" in proc.stderr and "--update" in proc.stderr
+    assert finished() == before  # refused: nothing stored was touched
+    again = evaluate(changed, copy, update=True)
+    after = finished()
+    redone = sorted(name for name in before if after[name] != before[name])
+    assert redone == sorted(again["replaced"]) and len(redone) == 4  # 2 behaviours x 2 seeds of the random row
+    assert all(name.startswith("locating/random/") for name in redone)
+    assert all(len(cell["candidates"]) == 3 for cell in again["locating"]["random"].values())  # one draw of top 3
+    assert {m: r for m, r in again["locating"].items() if m != "random"} == {m: r for m, r in result["locating"].items() if m != "random"}
 
 
 def test_suite_errors_are_one_line(tmp_path):

@@ -26,7 +26,10 @@ def evaluate(
     preamble: Annotated[Optional[Path], typer.Option(help="Text put at the top of --markdown's file.")] = None,
     smoke: Annotated[bool, typer.Option("--smoke", help="Reduced sizes, to check quickly that every table fills.")] = False,
     check: Annotated[bool, typer.Option("--check", help="Exit non-zero unless every table cell of every suite is filled.")] = False,
-    force: ForceOpt = False,
+    force: Annotated[bool, typer.Option("--force", help="Recompute every result (the suite's stores stay).")] = False,
+    update: Annotated[
+        bool, typer.Option("--update", help="Recompute only the results whose settings changed; the rest stay cached.")
+    ] = False,
     as_json: JsonOpt = False,
     trust_policy_code: TrustOpt = False,
 ) -> None:
@@ -42,7 +45,7 @@ def evaluate(
     summaries = []
     with bar("evaluate", unit="steps") as progress:
         for suite, name in zip(suites, names):
-            summaries.append(run(suite, out_dir / (name + ("-smoke" if smoke else "")), force, progress, smoke))
+            summaries.append(run(suite, out_dir / (name + ("-smoke" if smoke else "")), force, progress, smoke, update))
     if check:
         for summary in summaries:
             check_filled(summary)
@@ -53,6 +56,8 @@ def evaluate(
         return
     for result in summaries:
         out.print(tables.locating_table(result))
+        if result["replaced"]:
+            out.print(f"{result['suite']}: recomputed {len(result['replaced'])} result(s) whose settings changed")
         out.print(f"results: {Path(result['out']) / 'results.md'} (tables and plots), store {Path(result['out']) / 'results'}")
     if markdown:
         out.print(f"markdown: {markdown}")

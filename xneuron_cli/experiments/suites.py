@@ -19,7 +19,7 @@ from pathlib import Path
 
 from xneuron_cli.baselines.dissect import dissect
 from xneuron_cli.config import DissectConfig, InterveneConfig, RolloutConfig, Suite, Target, load_target, read_model
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import StaleStepError, XNeuronError
 from xneuron_cli.experiments.control import KINDS, course_paths, evaluate_control
 from xneuron_cli.experiments.locating import contrasts, evaluate_locating, method_seeds, variant
 from xneuron_cli.experiments.tables import control_markdown, markdown, plot_results
@@ -74,19 +74,32 @@ def prepare(suite: Suite, out: Path, progress: Progress | None = None) -> dict[t
 
 
 def evaluate(
-    suite_path: str | Path, out: str | Path, force: bool = False, progress: Progress | None = None, smoke: bool = False
+    suite_path: str | Path, out: str | Path, force: bool = False, progress: Progress | None = None, smoke: bool = False,
+    update: bool = False,
 ) -> dict:
     """Run a suite into ``out`` (variant stores, the results store, ``results.md`` and PNG plots).
 
     ``smoke`` runs the same suite at the sizes of :func:`reduced`, to check quickly that every table fills.
+    A result cached with other settings is refused, unless ``update`` (recompute just those) or ``force`` (recompute
+    every result).
     """
+    try:
+        return _evaluate(suite_path, Path(out), force, progress, smoke, update)
+    except StaleStepError as exc:
+        if Path(exc.path) == Path(out) / "results":
+            raise XNeuronError(f"result {exc.step} of {exc.path} was computed with other settings ({exc.diff}); pass --update "
+                               "to recompute the results whose settings changed, or --force to recompute them all") from None  # fmt: skip
+        raise XNeuronError(f"{exc.path} was made with other settings ({exc.diff}); delete it (or use another --out-dir) "
+                           "to make it again with the suite's") from None  # fmt: skip
+
+
+def _evaluate(suite_path: str | Path, out: Path, force: bool, progress: Progress | None, smoke: bool, update: bool) -> dict:
     suite, behaviours = load_suite(suite_path)
     if smoke:
         suite = reduced(suite)
-    out = Path(out)
     started = time.perf_counter()
     stores = prepare(suite, out, progress)
-    results = Store(out / "results")
+    results = Store(out / "results", replace_stale=update)
     table = evaluate_locating(suite, behaviours, stores, results, force, progress)
     first = {variant: store for (seed, variant), store in stores.items() if seed == suite.rollout.all_seeds[0]}
     video = out / "img" / f"{suite.name}-course.mp4"
@@ -102,7 +115,8 @@ def evaluate(
         text += f"A course episode of {suite.course.video}, filmed: [{v.name}]({v.relative_to(out).as_posix()}).\n"
     (out / "results.md").write_text(text)
     summary = {"suite": suite.name, "neurons": neurons, "locating": table, "contrasts": diffs, "images": [str(p) for p in images],
-               "videos": [str(v) for v in videos], "out": str(out), "seconds": round(seconds, 1)}  # fmt: skip
+               "videos": [str(v) for v in videos], "out": str(out), "seconds": round(seconds, 1),
+               "replaced": [n.split(":")[0].removeprefix("replaced ") for n in results.notes if n.startswith("replaced ")]}  # fmt: skip
     return to_jsonable(summary | {k: v for k, v in control.items() if v is not None})
 
 

@@ -31,7 +31,7 @@ import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import StaleStepError, XNeuronError
 from xneuron_cli.store.records import DISSECT, EDIT, LOCATE, PIPELINE, ROLLOUT, RolloutInfo
 from xneuron_cli.version import __version__
 
@@ -177,8 +177,11 @@ def _leftovers_only(path: Path) -> bool:
 class Store:
     """A run store on disk. ``Store(path)`` opens or creates it; a foreign or newer store is refused."""
 
-    def __init__(self, path: str | Path, create: bool = True) -> None:
+    def __init__(self, path: str | Path, create: bool = True, replace_stale: bool = False) -> None:
+        """``replace_stale``: a step stored with another config is replaced rather than refused (``evaluate
+        --update``: its results are derived, so a changed setting recomputes just the results it changes)."""
         self.path = Path(path)
+        self.replace_stale = replace_stale
         if self.path.exists() and not self.path.is_dir():
             raise XNeuronError(f"store {self.path} is a file, not a directory; pass a new or existing store directory")
         fresh = not (self.path / "zarr.json").exists()
@@ -459,11 +462,10 @@ class Store:
             stored = group.attrs.get("config")
             if stored == config and not force:
                 return "cached" if group.attrs.get("complete") else "resume"
+            if not force and not self.replace_stale:
+                raise StaleStepError(step, self.path, _diff(stored or {}, config))
             if not force:
-                raise XNeuronError(
-                    f"{step} in {self.path} was made with another config ({_diff(stored or {}, config)}); "
-                    "pass --force to replace it and the steps after it, or use another --store"
-                )
+                self.notes.append(f"replaced {step}: it was made with another config ({_diff(stored or {}, config)})")
         self.remove(step)
         group = self.root.create_group(step)
         group.attrs.update({"config": config, "complete": False, "started": _now()})
