@@ -12,7 +12,7 @@ import typer
 from rich.markup import escape
 
 from xneuron_cli.cli import tables
-from xneuron_cli.cli.app import DEFAULT_STORE, Algo, ForceOpt, JsonOpt, StoreOpt, TrustOpt, app, bar, open_store, out, print_json, trust
+from xneuron_cli.cli.app import DEFAULT_STORE, Algo, JsonOpt, StoreOpt, TrustOpt, app, bar, open_store, out, print_json, trust
 from xneuron_cli.errors import XNeuronError
 
 

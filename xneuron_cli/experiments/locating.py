@@ -8,6 +8,7 @@ its own variant store (:func:`variant`) of every rollout seed it uses.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +23,7 @@ from xneuron_cli.method.interpret import attribute_scale
 from xneuron_cli.method.intervene import default_magnitude
 from xneuron_cli.method.locate import DEFAULT_ALPHA_SHARE, locate, target_vector
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
-from xneuron_cli.method.search import Evaluation, SearchResult, best_of, bound_of, drive_many, fine_tune, searcher, share
+from xneuron_cli.method.search import SearchResult, best_of, bound_of, drive_many, searcher, secant_searcher, share
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.units import Progress
 from xneuron_cli.store import Store, to_jsonable
@@ -141,25 +142,24 @@ def _searches(store: Store, method: Method, behaviour: Target, cands: list[Candi
 
 
 def _tune(runner: EditRunner, cands: list[Candidate], searches: list[tuple], vector: np.ndarray, suite: Suite) -> list[SearchResult]:
-    """Every candidate's search on the tuning episodes: the bounded ones in lockstep (one batch per round for all
-    candidates), the secant variant one evaluation at a time, as it always ran."""
+    """Every candidate's search on the tuning episodes, in lockstep: one batch per round for all the bounded searches,
+    then one per round for all the secant variant's (each of its rounds is one value per candidate, as it always was)."""
     directions = np.stack([c.direction for c in cands])
-    bounded = [k for k, (_, _, steps) in enumerate(searches) if steps is not None]
     results: list[SearchResult | None] = [None] * len(cands)
 
-    def rows(batch: list[tuple[int, float]]) -> list[Evaluation]:
-        values = [v for _, v in batch]
-        return runner.evaluate(values, directions[[bounded[k] for k, _ in batch]])
+    def rows(ks: list[int]):
+        return lambda batch: runner.evaluate([v for _, v in batch], directions[[ks[k] for k, _ in batch]])
 
-    for k, result in zip(bounded, drive_many([searches[k][2] for k in bounded], rows)):
+    bounded = [k for k, (_, _, steps) in enumerate(searches) if steps is not None]
+    for k, result in zip(bounded, drive_many([searches[k][2] for k in bounded], rows(bounded))):
         results[k] = result
-    for k, (_, start, steps) in enumerate(searches):
-        if steps is None:
-            runner.direction = cands[k].direction
-            history = fine_tune(runner, vector, start, suite.edit.max_iterations, suite.edit.tolerance)
-            best = best_of(history, vector)
-            status = "reached" if abs(share(best.change, vector) - 1.0) <= suite.edit.tolerance else "not_reached"
-            results[k] = SearchResult(status, best, history, len(history), None, {"share": share(best.change, vector)})
+    secant = [k for k, (_, _, steps) in enumerate(searches) if steps is None]
+    e = suite.edit
+    histories = drive_many([secant_searcher(vector, searches[k][1], e.max_iterations, e.tolerance) for k in secant], rows(secant))
+    for k, history in zip(secant, histories):
+        best = best_of(history, vector)
+        status = "reached" if abs(share(best.change, vector) - 1.0) <= e.tolerance else "not_reached"
+        results[k] = SearchResult(status, best, history, len(history), None, {"share": share(best.change, vector)})
     return results
 
 
@@ -171,6 +171,31 @@ def _judge(runner: EditRunner, cands: list[Candidate], values: list[float], beha
     base = runner.baselines[:, :steps]
     return [[passes(traces[k, e], base[e], failed[k, e], behaviour.success, names) for e in range(len(runner.snapshots))]
             for k in range(len(cands))]  # fmt: skip
+
+
+# The tuning and held-out episodes of the last few (rollout, edit window) pairs. Every variant store of a rollout seed
+# holds the same rollout, so its (method, behaviour) cells tune and judge on the same episodes: replaying and rerunning
+# them once per seed instead of once per cell gives the same snapshots (the env is deterministic) in less time.
+_EPISODES: dict[tuple, tuple] = {}
+
+
+def _runners(env, policy, roll, info: RolloutInfo, usable: list[int], suite: Suite, judged: int, seed: int,
+             base: np.ndarray | None) -> tuple[EditRunner, EditRunner, list[int]]:  # fmt: skip
+    """The tuning runner on the recorded episodes ``usable`` and the held-out runner on fresh ones, with ``base``."""
+    e, zeros = suite.edit, np.zeros(policy.n_neurons)
+    key = (json.dumps(to_jsonable(info.config), sort_keys=True), tuple(usable), e.start, e.duration, e.heldout, judged, seed)
+    if key not in _EPISODES:
+        tuning = EditRunner.from_rollout(env, policy, roll, usable, e.start, e.duration, zeros, horizon=judged)
+        exclude = [int(x) for x in roll["episode_seeds"][:]]
+        held, used = EditRunner.fresh(env, policy, heldout_seeds(seed, 4 * e.heldout, exclude), e.start, e.duration, zeros,
+                                      e.heldout, horizon=judged)  # fmt: skip
+        while len(_EPISODES) >= 8:
+            _EPISODES.pop(next(iter(_EPISODES)))
+        _EPISODES[key] = (tuning.snapshots, tuning.baselines, held.snapshots, held.baselines, used)
+    snapshots, baselines, held_snapshots, held_baselines, used = _EPISODES[key]
+    tuning = EditRunner(env, policy, snapshots, baselines, e.start, e.duration, zeros, base=base)
+    tuning.episodes, tuning.rollout = list(usable), roll
+    return tuning, EditRunner(env, policy, held_snapshots, held_baselines, e.start, e.duration, zeros, base=base), used
 
 
 def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suite, seed: int) -> dict:
@@ -189,12 +214,8 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
     vector = target_vector(behaviour, names, info.env)
     env, policy = open_from_store(store)
     try:
-        zeros = np.zeros(policy.n_neurons)
         base = np.nanmean(roll["activations"][:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64) if method.kind == "dissect" else None
-        tuning = EditRunner.from_rollout(env, policy, roll, usable, e.start, e.duration, zeros, horizon=judged, base=base)
-        exclude = [int(x) for x in roll["episode_seeds"][:]]
-        held, held_seeds = EditRunner.fresh(env, policy, heldout_seeds(seed, 4 * e.heldout, exclude), e.start, e.duration, zeros,
-                                            e.heldout, horizon=judged, base=base)  # fmt: skip
+        tuning, held, held_seeds = _runners(env, policy, roll, info, usable, suite, judged, seed, base)
         cands = candidates(store, method, behaviour, suite.top, seed)
         searches = _searches(store, method, behaviour, cands, suite)
         outcomes = _tune(tuning, cands, searches, vector, suite)

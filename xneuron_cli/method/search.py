@@ -250,10 +250,17 @@ def fine_tune(
     grows e at most fourfold; a value that achieves nothing is doubled. Stops when |share - 1| <= tolerance
     or the budget is spent.
     """
+    return drive(secant_searcher(target, start_value, max_iterations, tolerance), lambda values: [evaluate(v) for v in values])
+
+
+def secant_searcher(target: np.ndarray, start_value: float, max_iterations: int,
+                    tolerance: float) -> Generator[list[float], list[Evaluation], list[Evaluation]]:  # fmt: skip
+    """:func:`fine_tune` as a generator, one value per round, so that several run in lockstep (:func:`drive_many`)."""
     history: list[Evaluation] = []
     value = start_value
     for _ in range(max_iterations):
-        history.append(evaluate(value))
+        (evaluation,) = yield [value]
+        history.append(evaluation)
         if abs(share(history[-1].change, target) - 1.0) <= tolerance:
             break
         value = _next_value(history, target)
