@@ -8,7 +8,6 @@ its own variant store (:func:`variant`) of every rollout seed it uses.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -173,31 +172,6 @@ def _judge(runner: EditRunner, cands: list[Candidate], values: list[float], beha
             for k in range(len(cands))]  # fmt: skip
 
 
-# The tuning and held-out episodes of the last few (rollout, edit window) pairs. Every variant store of a rollout seed
-# holds the same rollout, so its (method, behaviour) cells tune and judge on the same episodes: replaying and rerunning
-# them once per seed instead of once per cell gives the same snapshots (the env is deterministic) in less time.
-_EPISODES: dict[tuple, tuple] = {}
-
-
-def _runners(env, policy, roll, info: RolloutInfo, usable: list[int], suite: Suite, judged: int, seed: int,
-             base: np.ndarray | None) -> tuple[EditRunner, EditRunner, list[int]]:  # fmt: skip
-    """The tuning runner on the recorded episodes ``usable`` and the held-out runner on fresh ones, with ``base``."""
-    e, zeros = suite.edit, np.zeros(policy.n_neurons)
-    key = (json.dumps(to_jsonable(info.config), sort_keys=True), tuple(usable), e.start, e.duration, e.heldout, judged, seed)
-    if key not in _EPISODES:
-        tuning = EditRunner.from_rollout(env, policy, roll, usable, e.start, e.duration, zeros, horizon=judged)
-        exclude = [int(x) for x in roll["episode_seeds"][:]]
-        held, used = EditRunner.fresh(env, policy, heldout_seeds(seed, 4 * e.heldout, exclude), e.start, e.duration, zeros,
-                                      e.heldout, horizon=judged)  # fmt: skip
-        while len(_EPISODES) >= 8:
-            _EPISODES.pop(next(iter(_EPISODES)))
-        _EPISODES[key] = (tuning.snapshots, tuning.baselines, held.snapshots, held.baselines, used)
-    snapshots, baselines, held_snapshots, held_baselines, used = _EPISODES[key]
-    tuning = EditRunner(env, policy, snapshots, baselines, e.start, e.duration, zeros, base=base)
-    tuning.episodes, tuning.rollout = list(usable), roll
-    return tuning, EditRunner(env, policy, held_snapshots, held_baselines, e.start, e.duration, zeros, base=base), used
-
-
 def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suite, seed: int) -> dict:
     """One (method, behaviour, rollout seed) cell: every candidate searched on the tuning episodes and judged on
     held-out episodes (fresh, never used to tune; the same for every method of this seed)."""
@@ -214,8 +188,12 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
     vector = target_vector(behaviour, names, info.env)
     env, policy = open_from_store(store)
     try:
+        zeros = np.zeros(policy.n_neurons)
         base = np.nanmean(roll["activations"][:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64) if method.kind == "dissect" else None
-        tuning, held, held_seeds = _runners(env, policy, roll, info, usable, suite, judged, seed, base)
+        tuning = EditRunner.from_rollout(env, policy, roll, usable, e.start, e.duration, zeros, horizon=judged, base=base)
+        exclude = [int(x) for x in roll["episode_seeds"][:]]
+        held, held_seeds = EditRunner.fresh(env, policy, heldout_seeds(seed, 4 * e.heldout, exclude), e.start, e.duration, zeros,
+                                            e.heldout, horizon=judged, base=base)  # fmt: skip
         cands = candidates(store, method, behaviour, suite.top, seed)
         searches = _searches(store, method, behaviour, cands, suite)
         outcomes = _tune(tuning, cands, searches, vector, suite)
