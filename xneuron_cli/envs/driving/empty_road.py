@@ -5,7 +5,7 @@ The locating suites (``intervene``, the edit search and its held-out judging) dr
 frames, its lane frame and its observation, and :class:`EmptyRoadBranches` does exactly these float operations,
 in the order :meth:`MetaDriveLikeEnv.step <xneuron_cli.envs.driving.env.MetaDriveLikeEnv.step>` and highway-env's
 ``Vehicle.step`` do them, for every branch at once in numpy. Each row is bit for bit what that step gives for
-the branch alone (``tests/test_driving_env.py``); numpy's ``tan``/``arctan``/``cos``/``sin`` give a scalar the
+the branch alone (``tests/test_driving_env.py``); highway-env's own ``lmap`` and ``wrap_to_pi`` take the arrays, and numpy's ``tan``/``arctan``/``cos``/``sin`` give a scalar the
 same bits as an array element. A road with traffic or obstacles keeps the per-branch copies of the adapter.
 """
 
@@ -14,8 +14,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from highway_env.utils import lmap, wrap_to_pi
 
-from xneuron_cli.envs.driving.env import SPEED_SCALE
+from xneuron_cli.envs.driving.env import OBS_SIZE, SPEED_SCALE
 
 
 def ego_only(state: dict[str, Any]) -> bool:
@@ -53,7 +54,7 @@ class EmptyRoadBranches:
         if not np.all(np.isfinite(action)):
             raise ValueError(f"Invalid action {action!r}: continuous actions must only contain finite values (got NaN or infinity).")
         action = np.clip(action, -1, 1)
-        acc, steering = _lmap(action[:, 0], cfg["acceleration_range"]), -_lmap(action[:, 1], cfg["steering_range"])
+        acc, steering = lmap(action[:, 0], [-1, 1], cfg["acceleration_range"]), -lmap(action[:, 1], [-1, 1], cfg["steering_range"])
         x, y, heading, speed = self.x[rows], self.y[rows], self.heading[rows], self.speed[rows]
         speed0, heading0 = speed, heading
         dt = 1.0 / cfg["simulation_frequency"]
@@ -73,8 +74,8 @@ class EmptyRoadBranches:
         lane = np.clip(np.rint(y / width), 0, lanes - 1).astype(int)
 
         policy_dt = 1.0 / cfg["policy_frequency"]
-        offset, lane_heading = -(y - lane * width), -_wrap_to_pi(heading - 0.0)
-        yaw_rate = -_wrap_to_pi(heading - heading0) / policy_dt
+        offset, lane_heading = -(y - lane * width), -wrap_to_pi(heading - 0.0)  # the lane's heading is 0
+        yaw_rate = -wrap_to_pi(heading - heading0) / policy_dt
         attributes = np.stack([speed, (speed - speed0) / policy_dt, -steering, lane_heading, yaw_rate, offset], axis=1)
 
         off_road = (y < -width / 2) | (y > (lanes - 0.5) * width) | (x < 0.0)
@@ -89,7 +90,7 @@ class EmptyRoadBranches:
         cfg = self.cfg
         width, lanes = float(cfg["lane_width"]), int(cfg["lanes"])
         road_width = lanes * width
-        obs = np.zeros((len(y), 24))
+        obs = np.zeros((len(y), OBS_SIZE))
         obs[:, 0] = speed / SPEED_SCALE
         obs[:, 1] = lane_heading / (np.pi / 4)
         obs[:, 2] = offset / (width / 2)
@@ -105,13 +106,3 @@ class EmptyRoadBranches:
         obs[:, 22] = 1.0  # path sensor
         return np.clip(obs.astype(np.float32), -5.0, 5.0)
 
-
-def _lmap(v: np.ndarray, interval: tuple[float, float]) -> np.ndarray:
-    """highway-env's ``utils.lmap`` from [-1, 1], the same operations in the same order."""
-    lo, hi = interval
-    return lo + (v - -1) * (hi - lo) / (1 - -1)
-
-
-def _wrap_to_pi(angle: np.ndarray) -> np.ndarray:
-    """highway-env's ``utils.wrap_to_pi``."""
-    return ((angle + np.pi) % (2 * np.pi)) - np.pi
