@@ -116,7 +116,7 @@ def _evaluate(suite_path: str | Path, out: Path, force: bool, progress: Progress
     (out / "results.md").write_text(text)
     summary = {"suite": suite.name, "neurons": neurons, "locating": table, "contrasts": diffs, "images": [str(p) for p in images],
                "videos": [str(v) for v in videos], "out": str(out), "seconds": round(seconds, 1),
-               "replaced": [n.split(":")[0].removeprefix("replaced ") for n in results.notes if n.startswith("replaced ")]}  # fmt: skip
+               "replaced": results.replaced}  # fmt: skip
     return to_jsonable(summary | {k: v for k, v in control.items() if v is not None})
 
 

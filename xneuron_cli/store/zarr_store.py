@@ -182,6 +182,7 @@ class Store:
         --update``: its results are derived, so a changed setting recomputes just the results it changes)."""
         self.path = Path(path)
         self.replace_stale = replace_stale
+        self.replaced: list[str] = []  # the steps replaced because they were made with another config
         if self.path.exists() and not self.path.is_dir():
             raise XNeuronError(f"store {self.path} is a file, not a directory; pass a new or existing store directory")
         fresh = not (self.path / "zarr.json").exists()
@@ -465,7 +466,7 @@ class Store:
             if not force and not self.replace_stale:
                 raise StaleStepError(step, self.path, _diff(stored or {}, config))
             if not force:
-                self.notes.append(f"replaced {step}: it was made with another config ({_diff(stored or {}, config)})")
+                self.replaced.append(step)
         self.remove(step)
         group = self.root.create_group(step)
         group.attrs.update({"config": config, "complete": False, "started": _now()})
