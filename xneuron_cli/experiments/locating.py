@@ -22,7 +22,7 @@ from xneuron_cli.method.interpret import attribute_scale
 from xneuron_cli.method.intervene import default_magnitude
 from xneuron_cli.method.locate import DEFAULT_ALPHA_SHARE, locate, target_vector
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
-from xneuron_cli.method.search import SearchResult, best_of, bound_of, drive_many, searcher, secant_searcher, share
+from xneuron_cli.method.search import SearchResult, bound_of, drive_many, searcher, secant_search, share
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.units import Progress
 from xneuron_cli.store import Store, to_jsonable
@@ -117,7 +117,8 @@ def _one_hot(n: int, j: int) -> np.ndarray:
 
 
 def _searches(store: Store, method: Method, behaviour: Target, cands: list[Candidate], suite: Suite) -> list[tuple]:
-    """Each candidate's bound, start value and search (a :func:`searcher` generator; None for the secant variant)."""
+    """Each candidate's bound, start value and search (a :func:`searcher` generator, or :func:`secant_search` for the
+    secant variant)."""
     roll = store.group(ROLLOUT)
     info = RolloutInfo.of(roll)
     vector = target_vector(behaviour, info.attribute_names, info.env)
@@ -135,31 +136,20 @@ def _searches(store: Store, method: Method, behaviour: Target, cands: list[Candi
         else:
             located = neuron_candidate(store, cand.neurons[0], vector, cand.sign, bound=e.bound)
             bound, start = located.bound, located.estimate
-        steps = None if method.search == "secant" else searcher(vector, (cand.sign,), bound, e.tolerance, e.max_iterations, [start], failure_ok)
+        if method.search == "secant":
+            steps = secant_search(vector, start, e.max_iterations, e.tolerance)
+        else:
+            steps = searcher(vector, (cand.sign,), bound, e.tolerance, e.max_iterations, [start], failure_ok)
         out.append((bound, start, steps))
     return out
 
 
-def _tune(runner: EditRunner, cands: list[Candidate], searches: list[tuple], vector: np.ndarray, suite: Suite) -> list[SearchResult]:
-    """Every candidate's search on the tuning episodes, in lockstep: one batch per round for all the bounded searches,
-    then one per round for all the secant variant's (each of its rounds is one value per candidate, as it always was)."""
+def _tune(runner: EditRunner, cands: list[Candidate], searches: list[tuple]) -> list[SearchResult]:
+    """Every candidate's search on the tuning episodes, in lockstep: each round, every unfinished search's values
+    (the bounded search's grid or bracket, the secant variant's one value) in one batch."""
     directions = np.stack([c.direction for c in cands])
-    results: list[SearchResult | None] = [None] * len(cands)
-
-    def rows(ks: list[int]):
-        return lambda batch: runner.evaluate([v for _, v in batch], directions[[ks[k] for k, _ in batch]])
-
-    bounded = [k for k, (_, _, steps) in enumerate(searches) if steps is not None]
-    for k, result in zip(bounded, drive_many([searches[k][2] for k in bounded], rows(bounded))):
-        results[k] = result
-    secant = [k for k, (_, _, steps) in enumerate(searches) if steps is None]
-    e = suite.edit
-    histories = drive_many([secant_searcher(vector, searches[k][1], e.max_iterations, e.tolerance) for k in secant], rows(secant))
-    for k, history in zip(secant, histories):
-        best = best_of(history, vector)
-        status = "reached" if abs(share(best.change, vector) - 1.0) <= e.tolerance else "not_reached"
-        results[k] = SearchResult(status, best, history, len(history), None, {"share": share(best.change, vector)})
-    return results
+    rows = lambda batch: runner.evaluate([v for _, v in batch], directions[[k for k, _ in batch]])  # noqa: E731
+    return drive_many([steps for _, _, steps in searches], rows)
 
 
 def _judge(runner: EditRunner, cands: list[Candidate], values: list[float], behaviour: Target, steps: int, names: list[str]) -> list[list[bool]]:
@@ -196,7 +186,7 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
                                             e.heldout, horizon=judged, base=base)  # fmt: skip
         cands = candidates(store, method, behaviour, suite.top, seed)
         searches = _searches(store, method, behaviour, cands, suite)
-        outcomes = _tune(tuning, cands, searches, vector, suite)
+        outcomes = _tune(tuning, cands, searches)
         values = [o.best.value for o in outcomes]
         in_sample = _judge(tuning, cands, values, behaviour, judged, names)
         held_out = _judge(held, cands, values, behaviour, judged, names)

@@ -253,6 +253,16 @@ def fine_tune(
     return drive(secant_searcher(target, start_value, max_iterations, tolerance), lambda values: [evaluate(v) for v in values])
 
 
+def secant_search(target: np.ndarray, start_value: float, max_iterations: int,
+                  tolerance: float) -> Generator[list[float], list[Evaluation], SearchResult]:  # fmt: skip
+    """:func:`secant_searcher` ending in a :class:`SearchResult` (reached: the best value's share is within
+    ``tolerance`` of 1), so that it runs in :func:`drive_many` as :func:`searcher` does."""
+    history = yield from secant_searcher(target, start_value, max_iterations, tolerance)
+    best = best_of(history, target)
+    status = "reached" if abs(share(best.change, target) - 1.0) <= tolerance else "not_reached"
+    return _result(status, best, history, len(history), None, target)
+
+
 def secant_searcher(target: np.ndarray, start_value: float, max_iterations: int,
                     tolerance: float) -> Generator[list[float], list[Evaluation], list[Evaluation]]:  # fmt: skip
     """:func:`fine_tune` as a generator, one value per round, so that several run in lockstep (:func:`drive_many`)."""
