@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import random
 import shutil
 import signal
@@ -95,6 +97,21 @@ def test_a_torn_root_metadata_file_is_rewritten_and_every_step_kept(finished, tm
     store = Store(path)
     assert any("repaired" in n for n in store.notes) and store.has("edit/turn_left")
     assert {k: v for k, v in tree_digest(path).items() if k != "zarr.json"} == before
+    pipeline(path)  # every step a cache hit
+    assert arrays(path) == arrays(finished)
+
+
+def test_a_step_killed_after_completing_but_before_consolidating_is_consolidated_by_its_cache_hit(finished, tmp_path):
+    """A kill between marking a step complete and rewriting the root's consolidated metadata leaves a reader that
+    uses it (zarr's default, xarray) blind to the step; the next run finds the step cached and consolidates."""
+    path = shutil.copytree(finished, tmp_path / "run")
+    root = json.loads((path / "zarr.json").read_text())
+    members = root["consolidated_metadata"]["metadata"]
+    root["consolidated_metadata"]["metadata"] = {k: v for k, v in members.items() if k.split("/")[0] != "interpret"}
+    (path / "zarr.json").write_text(json.dumps(root))  # the root as consolidated before interpret completed
+    later = (path / "zarr.json").stat().st_mtime + 1
+    os.utime(path / "interpret" / "zarr.json", (later, later))  # interpret marked complete after it
+    assert not any(k.startswith("interpret") for k in arrays(path))  # what the kill leaves a reader
     pipeline(path)  # every step a cache hit
     assert arrays(path) == arrays(finished)
 

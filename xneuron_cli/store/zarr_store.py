@@ -391,6 +391,8 @@ class Store:
         resumes; otherwise a damaged step is recomputed (the steps after it stay: the same config gives the
         same arrays)."""
         status = self._begin(step, config, force)
+        if status == "cached" and self._unconsolidated(step):
+            self.consolidate()  # a run killed between marking the step complete and consolidating
         group = self.root[step]
         if status == "new":
             return group, status
@@ -477,6 +479,14 @@ class Store:
         (every member's metadata in one document, which xarray reads in one go)."""
         self.root[step].attrs.update({**attrs, "complete": True, "finished": _now()})
         self.consolidate()
+
+    def _unconsolidated(self, step: str) -> bool:
+        """Whether ``step``'s metadata changed after the root's consolidated metadata was last written (the two
+        files' times: :meth:`complete` writes the step's, then the root's)."""
+        try:
+            return (self.path / step / "zarr.json").stat().st_mtime_ns > (self.path / "zarr.json").stat().st_mtime_ns
+        except OSError:
+            return False
 
     def consolidate(self) -> None:
         import warnings
