@@ -11,9 +11,10 @@ import pytest
 import yaml
 
 from helpers import cli, tree_digest
-from xneuron_cli.config import SharedControl, Success, load_target
+from xneuron_cli.config import RolloutConfig, SharedControl, Success, load_target
 from xneuron_cli.baselines.dissect import spectra
 from xneuron_cli.errors import XNeuronError
+from xneuron_cli.method.rollout import rollout
 from xneuron_cli.method.runner import EditRunner
 from xneuron_cli.experiments.judging import passes
 from xneuron_cli.experiments.locating import eq5_pool, random_draws
@@ -165,6 +166,26 @@ def test_heldout_episodes_never_overlap_the_tuning_episodes(small):
         tuning = set(int(s) for s in store.group("rollout")["episode_seeds"][:])
         cell = results.group(f"locating/X-neuron w=1/turn_left/s{seed}").attrs["result"]
         assert len(cell["heldout_seeds"]) == 2 and not tuning & set(cell["heldout_seeds"])
+
+
+def test_a_seeds_variant_stores_share_one_rollout_equal_to_recording_it_anew(small, tmp_path):
+    """Only the first variant store of a seed records the rollout; the others hold a copy of it, which is what
+    recording it again with the same config gives, bit for bit."""
+    out, _ = small
+    suite, _ = load_suite(suite_file(out.parent))
+    for seed in (0, 1):
+        folders = sorted(p for p in (out / "stores" / f"s{seed}").iterdir() if p.is_dir() and not p.name.startswith("."))
+        assert len(folders) >= 2
+        digests = [tree_digest(f / "rollout") for f in folders]
+        assert all(d == digests[0] for d in digests)  # a copy: the same files, down to the recorded times
+    anew = Store(tmp_path / "anew")
+    r = suite.rollout
+    rollout(anew, RolloutConfig(env=suite.env, env_kwargs=suite.env_kwargs, episodes=r.episodes, steps=r.steps, seed=1), suite.policy)
+    copied = Store(out / "stores" / "s1" / "w1", create=False)
+    for name in ("activations", "attributes", "actions", "observations", "episode_seeds"):
+        assert np.array_equal(anew.group("rollout")[name][...], copied.group("rollout")[name][...], equal_nan=True), name
+    with pytest.raises(XNeuronError, match="already holds rollout"):
+        copied.copy_step(anew, "rollout")
 
 
 def test_candidates_are_each_methods_own_ranking(small):

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 import zarr
@@ -114,6 +115,43 @@ def test_a_step_killed_after_completing_but_before_consolidating_is_consolidated
     assert not any(k.startswith("interpret") for k in arrays(path))  # what the kill leaves a reader
     pipeline(path)  # every step a cache hit
     assert arrays(path) == arrays(finished)
+
+
+def _write(store: Store, step: str, values: list[float], force: bool = False) -> None:
+    group, _ = store.begin(step, {"values": values}, force)
+    store.array(group, "v", (len(values),), (len(values),), "float64", float("nan"))[...] = values
+    store.complete(step)
+
+
+def test_a_deferring_store_consolidates_on_its_last_call_and_forgets_what_it_read_on_a_rewrite(tmp_path):
+    """evaluate's results store refreshes the consolidated metadata every few seconds, not after every one of its
+    hundreds of steps: a step completed in between is seen by consolidated readers once the writer's last call
+    (or, after a kill, the step's next cache hit) refreshes it. ``Store.read`` keeps small arrays of complete
+    steps in memory, and a rewrite through the same Store is read anew."""
+    path = tmp_path / "results"
+    store = Store(path, consolidate_every=3600)
+    _write(store, "locating/a", [1.0, 2.0, 3.0])  # the first refresh is not deferred
+    _write(store, "locating/b", [4.0])
+    assert set(arrays(path)) == {"locating/a/v"}  # b is on disk, not yet in the consolidated metadata
+    assert zarr.open_group(str(path), mode="r", use_consolidated=False)["locating/b/v"][0] == 4.0
+    store.consolidate_pending()
+    assert set(arrays(path)) == {"locating/a/v", "locating/b/v"}
+
+    first = store.read("locating/a", "v")
+    assert first.tolist() == [1.0, 2.0, 3.0] and store.read("locating/a", "v") is first
+    with pytest.raises(ValueError):
+        first[0] = 9.0  # read-only: every reader shares it
+    _write(store, "locating/a", [7.0, 8.0], force=True)  # a replaced step is refreshed at once: its shape changed
+    assert arrays(path)["locating/a/v"] == np.array([7.0, 8.0]).tobytes()
+    assert store.read("locating/a", "v").tolist() == [7.0, 8.0]
+    assert Store(path).read("locating/a", "v").tolist() == [7.0, 8.0]
+
+    _write(store, "locating/c", [5.0])  # deferred, then the writer is killed before its last call
+    later = (path / "zarr.json").stat().st_mtime + 1
+    os.utime(path / "locating" / "c" / "zarr.json", (later, later))
+    assert "locating/c/v" not in arrays(path)
+    assert Store(path).begin("locating/c", {"values": [5.0]})[1] == "cached"
+    assert "locating/c/v" in arrays(path)
 
 
 def _files(path: Path) -> tuple[list[Path], list[Path]]:

@@ -127,7 +127,7 @@ def _searches(store: Store, method: Method, behaviour: Target, cands: list[Candi
     for cand in cands:
         if method.kind == "dissect":
             magnitude = default_magnitude(info)
-            bound = e.bound or bound_of(magnitude, roll["activations"][:, :, cand.neurons[0]])
+            bound = e.bound or bound_of(magnitude, store.read(ROLLOUT, "activations")[:, :, cand.neurons[0]])
             start = cand.sign * magnitude
         elif method.neurons > 1:
             members = LocatedSet([j for j, _ in cand.coefficients], [c for _, c in cand.coefficients], 0.0)
@@ -162,12 +162,31 @@ def _judge(runner: EditRunner, cands: list[Candidate], values: list[float], beha
             for k in range(len(cands))]  # fmt: skip
 
 
-def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suite, seed: int) -> dict:
+def _heldout(store: Store, env, policy, seed: int, suite: Suite, judged: int, base: np.ndarray | None,
+             cache: dict) -> tuple[EditRunner, list[int]]:  # fmt: skip
+    """The held-out runner of a cell and its episode seeds. Its episodes (run unedited to the edit's start, kept if
+    they last ``judged`` steps) depend on the rollout and the edit's timing only, so ``cache`` keeps them for every
+    method and behaviour of the rollout seed: each cell's runner is made from them with its own edit mode."""
+    e, made = suite.edit, RolloutInfo.read(store)
+    zeros = np.zeros(len(made.neuron_names))
+    key = (repr(to_jsonable(made.config)), seed, e.start, e.duration, e.heldout, judged)
+    if key not in cache:
+        exclude = [int(x) for x in store.read(ROLLOUT, "episode_seeds")]
+        held, used = EditRunner.fresh(env, policy, heldout_seeds(seed, 4 * e.heldout, exclude), e.start, e.duration, zeros,
+                                      e.heldout, horizon=judged)  # fmt: skip
+        cache[key] = (held.snapshots, held.baselines, used)
+    snapshots, baselines, used = cache[key]
+    return EditRunner(env, policy, list(snapshots), baselines, e.start, e.duration, zeros, base=base), list(used)
+
+
+def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suite, seed: int, heldout: dict | None = None) -> dict:
     """One (method, behaviour, rollout seed) cell: every candidate searched on the tuning episodes and judged on
-    held-out episodes (fresh, never used to tune; the same for every method of this seed)."""
+    held-out episodes (fresh, never used to tune; the same for every method of this seed; ``heldout``: a cache of
+    them for the cells of one run, :func:`_heldout`)."""
+    heldout = {} if heldout is None else heldout
     roll = store.group(ROLLOUT)
     info = RolloutInfo.of(roll)
-    names, steps, lengths = info.attribute_names, info.steps, roll["length"][:]
+    names, steps, lengths = info.attribute_names, info.steps, store.read(ROLLOUT, "length")
     e = suite.edit
     judged = max(e.duration, behaviour.success.steps or e.duration)
     if e.start + judged > steps:
@@ -179,11 +198,9 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
     env, policy = open_from_store(store)
     try:
         zeros = np.zeros(policy.n_neurons)
-        base = np.nanmean(roll["activations"][:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64) if method.kind == "dissect" else None
+        base = np.nanmean(store.read(ROLLOUT, "activations")[:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64) if method.kind == "dissect" else None
         tuning = EditRunner.from_rollout(env, policy, roll, usable, e.start, e.duration, zeros, horizon=judged, base=base)
-        exclude = [int(x) for x in roll["episode_seeds"][:]]
-        held, held_seeds = EditRunner.fresh(env, policy, heldout_seeds(seed, 4 * e.heldout, exclude), e.start, e.duration, zeros,
-                                            e.heldout, horizon=judged, base=base)  # fmt: skip
+        held, held_seeds = _heldout(store, env, policy, seed, suite, judged, base, heldout)
         cands = candidates(store, method, behaviour, suite.top, seed)
         searches = _searches(store, method, behaviour, cands, suite)
         outcomes = _tune(tuning, cands, searches)
@@ -191,7 +208,7 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
         in_sample = _judge(tuning, cands, values, behaviour, judged, names)
         held_out = _judge(held, cands, values, behaviour, judged, names)
         held_changes = held.evaluate(values, np.stack([c.direction for c in cands])) if held.snapshots else [None] * len(cands)
-        std = attribute_scale(roll["attributes"][:], "std")  # once: every candidate's side effect is in these units
+        std = attribute_scale(store.read(ROLLOUT, "attributes")[:], "std")  # once: every candidate's side effect is in these units
     finally:
         env.close()
     unnamed = [m for m, a in enumerate(names) if a not in behaviour.delta]
@@ -240,6 +257,7 @@ def evaluate_locating(
     """``{method: {behaviour: cell}}``; each (method, behaviour, seed) is one cached group of ``results``, and a
     cell pools its seeds (:func:`pool_cell`)."""
     table: dict[str, dict[str, dict]] = {}
+    heldout: dict = {}  # every cell's held-out episodes, run once per rollout seed (:func:`_heldout`)
     for method in suite.methods:
         for behaviour in behaviours:
             per_seed = []
@@ -256,7 +274,7 @@ def evaluate_locating(
                 with results.writing(step):
                     _, status = results.begin(step, to_jsonable(config), force)
                     if status != "cached":
-                        results.complete(step, result=to_jsonable(_locate_and_try(store, method, behaviour, suite, seed)))
+                        results.complete(step, result=to_jsonable(_locate_and_try(store, method, behaviour, suite, seed, heldout)))
                 per_seed.append(results.group(step).attrs["result"])
                 if progress:
                     progress(1)

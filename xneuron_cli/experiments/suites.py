@@ -28,7 +28,12 @@ from xneuron_cli.method.intervene import intervene
 from xneuron_cli.method.rollout import rollout
 from xneuron_cli.sim.units import Progress
 from xneuron_cli.store import Store, to_jsonable
-from xneuron_cli.store.records import RolloutInfo
+from xneuron_cli.store.records import ROLLOUT, RolloutInfo
+
+
+#: Seconds between refreshes of the results store's consolidated metadata: it holds one small step per
+#: (method, behaviour, seed), hundreds in a suite, and a refresh reads them all.
+RESULTS_CONSOLIDATE_EVERY = 20.0
 
 
 def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
@@ -47,14 +52,21 @@ def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
 
 
 def prepare(suite: Suite, out: Path, progress: Progress | None = None) -> dict[tuple[int, str], Store]:
-    """Every (rollout seed, variant) store the methods need, made (or found cached) by the ordinary pipeline steps."""
+    """Every (rollout seed, variant) store the methods need, made (or found cached) by the ordinary pipeline steps.
+
+    A seed's variant stores share one rollout: the first store records it, and each other store gets a copy of
+    its rollout step (the same config gives the same arrays bit for bit), which ``rollout`` then finds cached."""
     stores: dict[tuple[int, str], Store] = {}
+    recorded: dict[int, Store] = {}  # each seed's first store
     for method in suite.methods:
         for seed in method_seeds(suite, method):
             key = (seed, variant(method))
             if key in stores:
                 continue
             store = Store(out / "stores" / f"s{seed}" / key[1])
+            if seed in recorded and not (store.path / ROLLOUT).exists():
+                store.copy_step(recorded[seed], ROLLOUT)
+            recorded.setdefault(seed, store)
             r = suite.rollout
             rollout(store, RolloutConfig(env=suite.env, env_kwargs=suite.env_kwargs, episodes=r.episodes, steps=r.steps, seed=seed),
                     suite.policy)  # fmt: skip
@@ -99,11 +111,14 @@ def _evaluate(suite_path: str | Path, out: Path, force: bool, progress: Progress
         suite = reduced(suite)
     started = time.perf_counter()
     stores = prepare(suite, out, progress)
-    results = Store(out / "results", replace_stale=update)
-    table = evaluate_locating(suite, behaviours, stores, results, force, progress)
-    first = {variant: store for (seed, variant), store in stores.items() if seed == suite.rollout.all_seeds[0]}
-    video = out / "img" / f"{suite.name}-course.mp4"
-    control = {kind: evaluate_control(suite, kind, first, table, results, force, video, behaviours) for kind in KINDS}
+    results = Store(out / "results", replace_stale=update, consolidate_every=RESULTS_CONSOLIDATE_EVERY)
+    try:
+        table = evaluate_locating(suite, behaviours, stores, results, force, progress)
+        first = {variant: store for (seed, variant), store in stores.items() if seed == suite.rollout.all_seeds[0]}
+        video = out / "img" / f"{suite.name}-course.mp4"
+        control = {kind: evaluate_control(suite, kind, first, table, results, force, video, behaviours) for kind in KINDS}
+    finally:
+        results.consolidate_pending()
     neurons = len(RolloutInfo.read(next(iter(stores.values()))).neuron_names)
     diffs = contrasts(suite, table, [b.name for b in behaviours])
     paths = course_paths(results, control["course"]) if control["course"] else None

@@ -73,17 +73,17 @@ def neuron_candidate(store: Store, index: int, vector: np.ndarray, sign: int | N
     direction[index] = 1.0
     if INTERVENE not in store.root or INTERPRET not in store.root:  # a given edit on a store with no effects yet
         return Candidate(names[index], index, direction, 1, float(bound or np.inf), {}, rank, estimator)
-    interp, magnitude = store.group(INTERPRET), InterveneInfo.read(store).magnitude
+    magnitude = InterveneInfo.read(store).magnitude
     estimates, projected = {}, 1.0
     if vector is not None:
         scaled = vector / scale_of(store)
-        projected = projected_estimate(magnitude, scaled, interp["effect"][index])
-        estimates = {"paper": estimate(magnitude, scaled, float(interp["impact"][index])), "projected": projected}
+        projected = projected_estimate(magnitude, scaled, store.read(INTERPRET, "effect")[index])
+        estimates = {"paper": estimate(magnitude, scaled, float(store.read(INTERPRET, "impact")[index])), "projected": projected}
     if sign is None:
         sign = -1 if projected < 0 else 1
     if "paper" in estimates:
         estimates["paper"] *= sign
-    activations = rollout["activations"][:, :, index]
+    activations = store.read(ROLLOUT, "activations")[:, :, index]
     limit = float(bound) if bound else bound_of(magnitude, activations)
     return Candidate(names[index], index, direction, int(sign), limit, estimates, rank, estimator)
 
@@ -98,7 +98,7 @@ def set_candidate(store: Store, located: LocatedSet, bound: float | None = None)
     limits = []
     for j, coefficient in zip(located.index, located.coefficient):
         direction[j] = magnitude * coefficient  # ê_n = i c_n: the set's linear estimate
-        own = float(bound) if bound else bound_of(magnitude, rollout["activations"][:, :, j])
+        own = float(bound) if bound else bound_of(magnitude, store.read(ROLLOUT, "activations")[:, :, j])
         limits.append(own / abs(direction[j]) if direction[j] else np.inf)
     name = ",".join(names[j] for j in located.index)
     return Candidate(name, located.index[0], direction, 1, float(min(limits)), {"paper": 1.0, "projected": 1.0})

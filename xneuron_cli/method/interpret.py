@@ -57,7 +57,7 @@ def attribute_scale(attributes: np.ndarray, how: str) -> np.ndarray:
 def scale_of(store: Store) -> np.ndarray:
     """The attribute units interpret used (stores made before ``--normalize`` existed are raw: ones)."""
     group = store.group(INTERPRET)
-    return group["scale"][:] if "scale" in group else np.ones(len(RolloutInfo.read(store).attribute_names))
+    return store.read(INTERPRET, "scale") if "scale" in group else np.ones(len(RolloutInfo.read(store).attribute_names))
 
 
 def interpret(store: Store, runtime: Runtime | None = None) -> str:

@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import socket
+import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -156,6 +157,9 @@ def dimensions(path: str, ndim: int) -> tuple[str, ...]:
     return tuple(f"{parts[-1]}_{k}" for k in range(ndim))
 
 
+#: Arrays up to this size are kept in memory by :meth:`Store.read` once read.
+READ_CACHE_BYTES = 64 * 2**20
+
 #: New arrays: zarr's default compression, then a crc32c of every chunk (a damaged chunk fails to decode).
 CODECS = (ZstdCodec(level=0, checksum=False), Crc32cCodec())
 
@@ -177,11 +181,22 @@ def _leftovers_only(path: Path) -> bool:
 class Store:
     """A run store on disk. ``Store(path)`` opens or creates it; a foreign or newer store is refused."""
 
-    def __init__(self, path: str | Path, create: bool = True, replace_stale: bool = False) -> None:
+    def __init__(self, path: str | Path, create: bool = True, replace_stale: bool = False, consolidate_every: float = 0.0) -> None:
         """``replace_stale``: a step stored with another config is replaced rather than refused (``evaluate
-        --update``: its results are derived, so a changed setting recomputes just the results it changes)."""
+        --update``: its results are derived, so a changed setting recomputes just the results it changes).
+        ``consolidate_every``: seconds between refreshes of the root's consolidated metadata (0: after every
+        step). A store that completes hundreds of small steps (evaluate's results) refreshes it every few
+        seconds and once more when its writer calls :meth:`consolidate` at the end; each refresh reads every
+        member's metadata, so refreshing after each step grows quadratically."""
         self.path = Path(path)
         self.replace_stale = replace_stale
+        self.consolidate_every = consolidate_every
+        self._consolidated_at = -np.inf  # time.monotonic() of this Store's last refresh
+        self._pending = False  # a step completed since then
+        # complete steps' groups and small arrays, as read by this Store: they change only through its own
+        # writes, each of which forgets them (a step's group is checked once, not on every read)
+        self._groups: dict[str, zarr.Group] = {}
+        self._arrays: dict[tuple[str, str], np.ndarray] = {}
         self.replaced: list[str] = []  # the steps replaced because they were made with another config
         if self.path.exists() and not self.path.is_dir():
             raise XNeuronError(f"store {self.path} is a file, not a directory; pass a new or existing store directory")
@@ -244,12 +259,21 @@ class Store:
                 json.loads(meta.read_bytes())
             except (ValueError, UnicodeDecodeError):
                 durable_write(meta, json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {}}).encode())
-                self._root = None
+                self._forget()
                 self.notes.append(f"repaired the unreadable metadata of {'/'.join(parts[:k])} in {self.path}")
 
     @property
     def root(self) -> zarr.Group:
         return self._open()
+
+    def _forget(self, *steps: str, reopen: bool = True) -> None:
+        """Drop what this Store has read of ``steps`` and the steps below them (none given: of every step), after a
+        write to them; ``reopen``: reopen the root too (zarr caches what it has seen)."""
+        if reopen:
+            self._root = None
+        hit = lambda step: not steps or any(step == s or step.startswith(s + "/") for s in steps)  # noqa: E731
+        self._groups = {k: g for k, g in self._groups.items() if not hit(k)}
+        self._arrays = {k: a for k, a in self._arrays.items() if not hit(k[0])}
 
     def _step_group(self, step: str) -> zarr.Group | None:
         """``step``'s group (None if there is none), or a one-line error when its metadata is damaged."""
@@ -375,12 +399,29 @@ class Store:
 
     def group(self, step: str) -> zarr.Group:
         """A complete step's group, or a one-line error saying which command makes, resumes or repairs it."""
+        if step in self._groups:
+            return self._groups[step]
         group = self._step_group(step)
         if group is None:
             raise XNeuronError(f"{self.path} has no {step} yet; run `{self.command(step)} ...` first")
         if not group.attrs.get("complete"):
             raise XNeuronError(f"{step} in {self.path} is incomplete; rerun the same `{self.command(step)} ...` to resume it")
+        self._groups[step] = group
         return group
+
+    def read(self, step: str, name: str) -> np.ndarray | zarr.Array:
+        """Array ``name`` of complete ``step``, read into memory once per Store (read-only) when it is at most
+        :data:`READ_CACHE_BYTES`; a larger one is returned as the zarr array (slice it to read a part)."""
+        key = (step, name)
+        if key in self._arrays:
+            return self._arrays[key]
+        array = self.group(step)[name]
+        if array.nbytes > READ_CACHE_BYTES:
+            return array
+        values = array[...]
+        values.flags.writeable = False
+        self._arrays[key] = values
+        return values
 
     def begin(self, step: str, config: dict[str, Any], force: bool = False, units: tuple[str, int] | None = None) -> tuple[zarr.Group, str]:
         """Open ``step`` for writing. Returns the group and ``"cached"``, ``"resume"`` or ``"new"``.
@@ -390,6 +431,7 @@ class Store:
         the step resumes by units), the units whose chunks are damaged are marked undone and the step
         resumes; otherwise a damaged step is recomputed (the steps after it stay: the same config gives the
         same arrays)."""
+        self._forget(step, reopen=False)
         status = self._begin(step, config, force)
         if status == "cached" and self._unconsolidated(step):
             self.consolidate()  # a run killed between marking the step complete and consolidating
@@ -401,10 +443,9 @@ class Store:
             return group, status
         if units is None:
             shutil.rmtree(self.path / step)
-            self._root = None
+            self._forget(step)
             self.notes.append(f"recomputing {step}: {len(damaged)} of its chunks were damaged")
-            group = self.root.create_group(step)
-            group.attrs.update({"config": config, "complete": False, "started": _now()})
+            group = self.root.create_group(step, attributes={"config": config, "complete": False, "started": _now()})
             return group, "new"
         done_name, axes = units
         bad = {index[:axes] for _, index in damaged}
@@ -470,15 +511,18 @@ class Store:
             if not force:
                 self.replaced.append(step)
         self.remove(step)
-        group = self.root.create_group(step)
-        group.attrs.update({"config": config, "complete": False, "started": _now()})
+        group = self.root.create_group(step, attributes={"config": config, "complete": False, "started": _now()})  # one write
         return "new"
 
     def complete(self, step: str, **attrs: Any) -> None:
         """Mark ``step`` complete, after its last chunk is on disk; then refresh the root's consolidated metadata
-        (every member's metadata in one document, which xarray reads in one go)."""
+        (every member's metadata in one document, which xarray reads in one go), or leave that to a later
+        refresh within ``consolidate_every`` seconds."""
         self.root[step].attrs.update({**attrs, "complete": True, "finished": _now()})
-        self.consolidate()
+        self._forget(step, reopen=False)
+        self._pending = True
+        if time.monotonic() - self._consolidated_at >= self.consolidate_every:
+            self.consolidate()
 
     def _unconsolidated(self, step: str) -> bool:
         """Whether ``step``'s metadata changed after the root's consolidated metadata was last written (the two
@@ -489,15 +533,43 @@ class Store:
             return False
 
     def consolidate(self) -> None:
+        """Refresh the root's consolidated metadata from every member's own."""
         import warnings
 
+        self._consolidated_at, self._pending = time.monotonic(), False
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", zarr.errors.ZarrUserWarning)  # "not part of the v3 specification": xarray reads it
                 zarr.consolidate_metadata(DurableStore(self.path), zarr_format=3)
         except (OSError, ValueError):  # a half-written member elsewhere: the next complete consolidates again
             pass
-        self._root = None
+        self._root = None  # the steps' own groups are unchanged
+
+    def consolidate_pending(self) -> None:
+        """Refresh the consolidated metadata if a step completed since its last refresh (a deferring writer's last
+        call; a run killed before it is refreshed by its next cache hit, :meth:`begin`)."""
+        if self._pending:
+            self.consolidate()
+
+    def copy_step(self, source: Store, step: str) -> None:
+        """Copy complete ``step`` of ``source`` into this store, which has none (not even a partial one): what
+        rerunning it with its config would write (the same config gives the same arrays bit for bit), without the
+        work. The files are copied beside the store and renamed into it, so a kill leaves no half step."""
+        if (self.path / step).exists():
+            raise XNeuronError(f"{self.path} already holds {step}; copy a step only into a store without it")
+        source.group(step)  # complete, or a one-line error
+        with self.writing(step):
+            self._open()
+            staging = self._lock_path(step).parent / f"copy-{step.replace('/', '__')}-{uuid.uuid4().hex[:12]}"
+            shutil.copytree(source.path / step, staging)
+            for path in sorted(staging.rglob("*"), reverse=True):  # every file and folder, then the copy's root
+                fsync_path(path)
+            fsync_path(staging)
+            (self.path / step).parent.mkdir(parents=True, exist_ok=True)
+            os.rename(staging, self.path / step)
+            fsync_path((self.path / step).parent)
+        self._forget(step)
+        self.consolidate()
 
     def remove(self, step: str) -> None:
         """Delete ``step`` and everything made from it."""
@@ -509,7 +581,10 @@ class Store:
             if folder.is_dir():  # by the file system: a step with damaged metadata cannot be deleted through zarr
                 shutil.rmtree(folder)
                 fsync_path(folder.parent)
-        self._root = None  # reopen: zarr caches what it has seen
+                # the consolidated metadata now describes arrays that are gone: the next complete refreshes it
+                # even when deferring (a replaced step's arrays may have other shapes)
+                self._consolidated_at = -np.inf
+        self._forget(*names)  # and reopen: zarr caches what it has seen
 
     def array(self, group: zarr.Group, name: str, shape: tuple[int, ...], chunks: tuple[int, ...], dtype: str, fill: Any) -> zarr.Array:
         """Create an array in a fresh step group (with its dimension names, and the coordinates of the
