@@ -32,18 +32,32 @@ def walker(tmp_path_factory, walker_npz):
 
 
 def _batched_equals_one_at_a_time(store: Store, neuron: int, values: list[float], start: int, duration: int) -> None:
+    """Lockstep rows equal one branch at a time; so do rows remembered by a memo two runners (two env instances)
+    share, for a value repeated within a batch and across runners."""
     env, policy = open_from_store(store)
+    other_env, other_policy = open_from_store(store)
+    memo: dict = {}
     try:
         direction = np.eye(policy.n_neurons)[neuron]
         runs = [EditRunner.from_rollout(env, policy, store.group("rollout"), [0, 1], start, duration, direction, batched=b)
                 for b in (True, False)]  # fmt: skip
         batched, single = (r.evaluate(values) for r in runs)
+        first = EditRunner.from_rollout(env, policy, store.group("rollout"), [0, 1], start, duration, direction, memo=memo)
+        remembered = first.evaluate([*values, values[0]])
+        assert len(memo) == 2 * len(values)  # one entry per (episode, distinct value)
+        second = EditRunner.from_rollout(other_env, other_policy, store.group("rollout"), [1, 0], start, duration, direction, memo=memo)
+        again = second.evaluate(values[::-1])
+        assert len(memo) == 2 * len(values)  # every row found: nothing ran again
     finally:
         env.close()
-    for a, b in zip(batched, single):
-        np.testing.assert_array_equal(a.traces, b.traces)
-        np.testing.assert_array_equal(a.change, b.change)
-        assert (a.ended, a.failed) == (b.ended, b.failed)
+        other_env.close()
+    for a, b, c, d in zip(batched, single, remembered, again[::-1]):
+        for got in (a, c):
+            np.testing.assert_array_equal(got.traces, b.traces)
+            np.testing.assert_array_equal(got.change, b.change)
+            assert (got.ended, got.failed) == (b.ended, b.failed)
+        np.testing.assert_array_equal(d.traces, b.traces[::-1])  # the second runner's episodes in the other order
+    np.testing.assert_array_equal(remembered[-1].traces, single[0].traces)
 
 
 def test_batched_grid_equals_one_at_a_time_on_ant(tmp_path, ant_npz):

@@ -163,7 +163,7 @@ def _judge(runner: EditRunner, cands: list[Candidate], values: list[float], beha
 
 
 def _heldout(store: Store, env, policy, seed: int, suite: Suite, judged: int, base: np.ndarray | None,
-             cache: dict) -> tuple[EditRunner, list[int]]:  # fmt: skip
+             cache: dict, memo: dict | None = None) -> tuple[EditRunner, list[int]]:  # fmt: skip
     """The held-out runner of a cell and its episode seeds. Its episodes (run unedited to the edit's start, kept if
     they last ``judged`` steps) depend on the rollout and the edit's timing only, so ``cache`` keeps them for every
     method and behaviour of the rollout seed: each cell's runner is made from them with its own edit mode."""
@@ -176,13 +176,15 @@ def _heldout(store: Store, env, policy, seed: int, suite: Suite, judged: int, ba
                                       e.heldout, horizon=judged)  # fmt: skip
         cache[key] = (held.snapshots, held.baselines, used)
     snapshots, baselines, used = cache[key]
-    return EditRunner(env, policy, list(snapshots), baselines, e.start, e.duration, zeros, base=base), list(used)
+    return EditRunner(env, policy, list(snapshots), baselines, e.start, e.duration, zeros, base=base, memo=memo), list(used)
 
 
-def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suite, seed: int, heldout: dict | None = None) -> dict:
+def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suite, seed: int, heldout: dict | None = None,
+                    memo: dict | None = None) -> dict:  # fmt: skip
     """One (method, behaviour, rollout seed) cell: every candidate searched on the tuning episodes and judged on
     held-out episodes (fresh, never used to tune; the same for every method of this seed; ``heldout``: a cache of
-    them for the cells of one run, :func:`_heldout`)."""
+    them for the cells of one run, :func:`_heldout`). ``memo``: the branches already run for this behaviour and
+    seed (another method's candidate is often the same neuron, searched to the same values)."""
     heldout = {} if heldout is None else heldout
     roll = store.group(ROLLOUT)
     info = RolloutInfo.of(roll)
@@ -199,8 +201,8 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
     try:
         zeros = np.zeros(policy.n_neurons)
         base = np.nanmean(store.read(ROLLOUT, "activations")[:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64) if method.kind == "dissect" else None
-        tuning = EditRunner.from_rollout(env, policy, roll, usable, e.start, e.duration, zeros, horizon=judged, base=base)
-        held, held_seeds = _heldout(store, env, policy, seed, suite, judged, base, heldout)
+        tuning = EditRunner.from_rollout(env, policy, roll, usable, e.start, e.duration, zeros, horizon=judged, base=base, memo=memo)
+        held, held_seeds = _heldout(store, env, policy, seed, suite, judged, base, heldout, memo)
         cands = candidates(store, method, behaviour, suite.top, seed)
         searches = _searches(store, method, behaviour, cands, suite)
         outcomes = _tune(tuning, cands, searches)
@@ -255,13 +257,14 @@ def evaluate_locating(
     progress: Progress | None = None,
 ) -> dict[str, dict[str, dict]]:  # fmt: skip
     """``{method: {behaviour: cell}}``; each (method, behaviour, seed) is one cached group of ``results``, and a
-    cell pools its seeds (:func:`pool_cell`)."""
-    table: dict[str, dict[str, dict]] = {}
+    cell pools its seeds (:func:`pool_cell`). Run behaviour by behaviour and seed by seed, so that the methods
+    of one share the branches they have in common (``memo``) and the memo is dropped after them."""
+    cells: dict[tuple[str, str, int], dict] = {}
     heldout: dict = {}  # every cell's held-out episodes, run once per rollout seed (:func:`_heldout`)
-    for method in suite.methods:
-        for behaviour in behaviours:
-            per_seed = []
-            for seed in method_seeds(suite, method):
+    for behaviour in behaviours:
+        for seed in suite.rollout.all_seeds:
+            memo: dict = {}  # the branches of this behaviour and seed, for all its methods (:class:`EditRunner`)
+            for method in [m for m in suite.methods if seed in method_seeds(suite, m)]:
                 store = stores[(seed, variant(method))]
                 made = RolloutInfo.read(store)
                 upstream = store.group(DISSECT if method.kind == "dissect" else INTERPRET).attrs["config"]
@@ -274,12 +277,13 @@ def evaluate_locating(
                 with results.writing(step):
                     _, status = results.begin(step, to_jsonable(config), force)
                     if status != "cached":
-                        results.complete(step, result=to_jsonable(_locate_and_try(store, method, behaviour, suite, seed, heldout)))
-                per_seed.append(results.group(step).attrs["result"])
+                        cell = _locate_and_try(store, method, behaviour, suite, seed, heldout, memo)
+                        results.complete(step, result=to_jsonable(cell))
+                cells[(method.name, behaviour.name, seed)] = results.group(step).attrs["result"]
                 if progress:
                     progress(1)
-            table.setdefault(method.name, {})[behaviour.name] = pool_cell(per_seed)
-    return table
+    return {m.name: {b.name: pool_cell([cells[(m.name, b.name, s)] for s in method_seeds(suite, m)]) for b in behaviours}
+            for m in suite.methods}  # fmt: skip
 
 
 def pool_cell(per_seed: list[dict]) -> dict:

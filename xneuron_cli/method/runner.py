@@ -3,6 +3,7 @@ attributes are the unedited twins) or on fresh held-out ones, every value of a s
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 
 import numpy as np
@@ -12,7 +13,7 @@ from xneuron_cli.envs.base import attribute_change
 from xneuron_cli.method.search import Evaluation
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.branching import Branches, Edit, Lanes, branch, branches
-from xneuron_cli.sim.snapshots import moment_snapshot, run_to
+from xneuron_cli.sim.snapshots import moment_snapshot, run_to, snapshot_digest
 
 #: Steps of context kept before and after the edit window for plots: 2 x duration, at least 10, at most 30.
 CONTEXT_MIN, CONTEXT_MAX = 10, 30
@@ -31,9 +32,14 @@ class EditRunner:
     """
 
     def __init__(self, env: Env, policy: Policy, snapshots: list[tuple], baselines: np.ndarray, start: int, duration: int,
-                 direction: np.ndarray, base: np.ndarray | None = None, batched: bool = True) -> None:  # fmt: skip
+                 direction: np.ndarray, base: np.ndarray | None = None, batched: bool = True,
+                 memo: dict | None = None) -> None:  # fmt: skip
         self.env, self.policy, self.snapshots, self.baselines = env, policy, snapshots, baselines
         self.start, self.duration, self.base, self.batched = start, duration, base, batched
+        # memo: rows already branched, by (snapshot, edit row, steps), shared by runners of one env and policy (a
+        # branch is a pure function of them: a lockstep row is what it gives alone, bit for bit)
+        self.memo = memo
+        self._digests: list[bytes] = []
         self.direction = np.asarray(direction, np.float64)
         self.episodes: list[int] = []  # the rollout episodes, for runners made from a rollout
         self.rollout = None
@@ -87,6 +93,30 @@ class EditRunner:
         one lockstep batch where the env has lockstep branches (and ``batched``), else one branch at a time.
         Returns the attributes ``(K, steps, M)``, failures ``(K, steps)`` and whether the env ended each ``(K,)``."""
         offsets, overwrite = self._rows(np.asarray(values, np.float64), directions, unedited)
+        if self.memo is not None:
+            return self._remembered(offsets, overwrite, episodes, steps)
+        return self._run(offsets, overwrite, episodes, steps)
+
+    def _remembered(self, offsets: np.ndarray | None, overwrite: np.ndarray | None, episodes: Sequence[int], steps: int) -> Branches:
+        """:meth:`_run` for the rows ``memo`` does not hold yet (each distinct row once), the rest from it."""
+        self._digests += [snapshot_digest(s) for s in self.snapshots[len(self._digests) :]]
+        keys = []
+        for k, e in enumerate(episodes):
+            h = hashlib.sha1(self._digests[e] + np.int64([steps, min(self.duration, steps)]).tobytes())
+            for rows in (offsets, overwrite):
+                h.update(b"-" if rows is None else rows[k].tobytes())
+            keys.append(h.digest())
+        first = {key: k for k, key in reversed(list(enumerate(keys))) if key not in self.memo}
+        todo = sorted(first.values())
+        if todo:
+            pick = lambda rows: None if rows is None else rows[todo]  # noqa: E731
+            ran = self._run(pick(offsets), pick(overwrite), [episodes[k] for k in todo], steps)
+            for i, k in enumerate(todo):
+                self.memo[keys[k]] = (ran.attributes[i], ran.failed[i], bool(ran.ended[i]))
+        got = [self.memo[key] for key in keys]
+        return Branches(np.stack([g[0] for g in got]), np.stack([g[1] for g in got]), np.array([g[2] for g in got]))
+
+    def _run(self, offsets: np.ndarray | None, overwrite: np.ndarray | None, episodes: Sequence[int], steps: int) -> Branches:
         snaps = [self.snapshots[e] for e in episodes]
         on = min(self.duration, steps)
         if self.batched and self.env.lockstep:

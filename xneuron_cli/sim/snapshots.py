@@ -4,6 +4,8 @@ recording: that is what makes a branch from it a faithful counterfactual of the 
 
 from __future__ import annotations
 
+import hashlib
+import pickle
 from collections.abc import Callable, Collection
 
 import numpy as np
@@ -14,6 +16,12 @@ from xneuron_cli.policies import Policy
 
 #: A snapshot: the env's exact state and the observation the policy sees in it.
 Snapshot = tuple
+
+
+def snapshot_digest(snapshot: Snapshot) -> bytes:
+    """A digest of a snapshot's content (equal snapshots of two env instances digest alike; a state that pickles
+    in another order only digests apart)."""
+    return hashlib.sha1(pickle.dumps(snapshot, protocol=5)).digest()
 
 
 def recorded_snapshot(rollout, s: int, t: int) -> Snapshot | None:
