@@ -188,6 +188,23 @@ def test_a_seeds_variant_stores_share_one_rollout_equal_to_recording_it_anew(sma
         copied.copy_step(anew, "rollout")
 
 
+def test_every_store_of_a_suite_is_consolidated_when_it_ends(small):
+    """The suite's stores defer refreshing their consolidated metadata while it runs; when it ends, a reader of
+    the consolidated metadata (zarr's default, xarray) sees every group the members hold."""
+    import zarr
+
+    out, _ = small
+
+    def groups(path: Path, consolidated: bool) -> set[str]:
+        root = zarr.open_group(str(path), mode="r", use_consolidated=consolidated)
+        return {name for name, _ in root.members(max_depth=None)}
+
+    paths = [out / "results", *(p for p in (out / "stores").glob("s*/*") if not p.name.startswith("."))]
+    assert len(paths) >= 5
+    for path in paths:
+        assert groups(path, True) == groups(path, False), path
+
+
 def test_candidates_are_each_methods_own_ranking(small):
     out, result = small
     w1 = Store(out / "stores" / "s0" / "w1", create=False)

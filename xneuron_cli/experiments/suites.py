@@ -31,9 +31,10 @@ from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import ROLLOUT, RolloutInfo
 
 
-#: Seconds between refreshes of the results store's consolidated metadata: it holds one small step per
-#: (method, behaviour, seed), hundreds in a suite, and a refresh reads them all.
-RESULTS_CONSOLIDATE_EVERY = 20.0
+#: Seconds between refreshes of the consolidated metadata of a suite's stores: the results store holds one small
+#: step per (method, behaviour, seed), hundreds in a suite, a variant store one locate step per behaviour, and a
+#: refresh reads them all. Each store is refreshed once more when the suite ends (or fails).
+CONSOLIDATE_EVERY = 20.0
 
 
 def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
@@ -51,19 +52,19 @@ def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
     return suite, behaviours
 
 
-def prepare(suite: Suite, out: Path, progress: Progress | None = None) -> dict[tuple[int, str], Store]:
+def prepare(suite: Suite, out: Path, progress: Progress | None = None, stores: dict | None = None) -> dict[tuple[int, str], Store]:
     """Every (rollout seed, variant) store the methods need, made (or found cached) by the ordinary pipeline steps.
 
     A seed's variant stores share one rollout: the first store records it, and each other store gets a copy of
     its rollout step (the same config gives the same arrays bit for bit), which ``rollout`` then finds cached."""
-    stores: dict[tuple[int, str], Store] = {}
+    stores = {} if stores is None else stores  # (rollout seed, variant) -> store, filled as they are made
     recorded: dict[int, Store] = {}  # each seed's first store
     for method in suite.methods:
         for seed in method_seeds(suite, method):
             key = (seed, variant(method))
             if key in stores:
                 continue
-            store = Store(out / "stores" / f"s{seed}" / key[1])
+            store = stores[key] = Store(out / "stores" / f"s{seed}" / key[1], consolidate_every=CONSOLIDATE_EVERY)
             if seed in recorded and not (store.path / ROLLOUT).exists():
                 store.copy_step(recorded[seed], ROLLOUT)
             recorded.setdefault(seed, store)
@@ -76,7 +77,6 @@ def prepare(suite: Suite, out: Path, progress: Progress | None = None) -> dict[t
                 window = 1 if method.kind == "random" else method.window
                 intervene(store, InterveneConfig(window=window, repeats=suite.repeats, seed=seed, normalize=method.normalize))
                 interpret(store)
-            stores[key] = store
             if progress:
                 progress(1)
     return stores
@@ -110,15 +110,17 @@ def _evaluate(suite_path: str | Path, out: Path, force: bool, progress: Progress
     if smoke:
         suite = reduced(suite)
     started = time.perf_counter()
-    stores = prepare(suite, out, progress)
-    results = Store(out / "results", replace_stale=update, consolidate_every=RESULTS_CONSOLIDATE_EVERY)
+    stores: dict[tuple[int, str], Store] = {}
+    results = Store(out / "results", replace_stale=update, consolidate_every=CONSOLIDATE_EVERY)
     try:
+        prepare(suite, out, progress, stores)
         table = evaluate_locating(suite, behaviours, stores, results, force, progress)
         first = {variant: store for (seed, variant), store in stores.items() if seed == suite.rollout.all_seeds[0]}
         video = out / "img" / f"{suite.name}-course.mp4"
         control = {kind: evaluate_control(suite, kind, first, table, results, force, video, behaviours) for kind in KINDS}
     finally:
-        results.consolidate_pending()
+        for store in [*stores.values(), results]:
+            store.consolidate_pending()
     neurons = len(RolloutInfo.read(next(iter(stores.values()))).neuron_names)
     diffs = contrasts(suite, table, [b.name for b in behaviours])
     paths = course_paths(results, control["course"]) if control["course"] else None
