@@ -186,6 +186,8 @@ def test_drive_rows_are_filled_and_repeat(road):
         assert all(e["steps"] == 120 for e in r["per_episode"])
     assert all(r["commands"] == r["command_steps"] == 0 for r in rows if r["method"] == "original")
     assert drive(policy, methods, DriveRun(densities=[0, 6], obstacles=2, episodes=2, seed=0, max_steps=120)) == rows
+    # two processes, one density each (the denser submitted first), give the same rows in the same order
+    assert drive("metadrive-like", methods, DriveRun(densities=[0, 6], obstacles=2, episodes=2, seed=0, max_steps=120), workers=2) == rows
 
 
 def test_each_method_drives_with_its_own_edits(road):

@@ -24,6 +24,7 @@ from xneuron_cli.method.runner import EditRunner
 from xneuron_cli.method.search import drive_many, searcher
 from xneuron_cli.neurons import flat_index
 from xneuron_cli.sim.pair import open_from_store
+from xneuron_cli.sim.units import default_workers
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import DISSECT, ROLLOUT, InterveneInfo, LocateInfo, RolloutInfo
 
@@ -215,7 +216,7 @@ def evaluate_control(
         group, status = results.begin(kind, to_jsonable(config), force)
         if status != "cached":
             if kind == "shared_control":
-                rows = shared_control.drive(suite.policy, methods, block)
+                rows = shared_control.drive(suite.policy, methods, block, workers=default_workers(shared_control.DRIVE_ENV))
             else:
                 filmed = (block.video, video) if block.video and video is not None else None
                 rows = course.course(suite.policy, methods, block, env=suite.env, env_kwargs=suite.env_kwargs, video=filmed)

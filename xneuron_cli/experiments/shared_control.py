@@ -25,6 +25,7 @@ from xneuron_cli.experiments.commanders import CommandCount, DriveRules, Driving
 from xneuron_cli.method.rollout import episode_seed
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.pair import fit_policy
+from xneuron_cli.sim.units import run_units
 
 DRIVE_ENV = "metadrive-like"
 
@@ -60,29 +61,47 @@ def drive_episode(env: Env, policy: Policy, agent: CommandedAgent | None, seed: 
 
 
 def drive(policy: Policy | str, methods: Mapping[str, CommandsFile | None], run: DriveRun | None = None,
-          rules: DriveRules | None = None) -> list[dict]:  # fmt: skip
+          rules: DriveRules | None = None, workers: int = 1) -> list[dict]:  # fmt: skip
     """Fig. 3: one row per (density, method), every method on the same episode seeds (``episode_seed``).
 
     Row: ``success_rate``, mean ``total_cost`` (collisions + off road), ``time_s`` the mean time to the
     destination over the successful episodes only (None if none succeeded), mean ``reward``, mean
     ``commands`` issued (onsets) and ``command_steps``, and each episode's figures in ``per_episode``.
+    ``workers`` > 1 (with ``policy`` a file or bundled name) drives the densities in that many processes:
+    each density is its own env and episodes, so the rows are the same, in the same order.
     """
     from xneuron_cli.envs.driving import DENSITY_HEADWAY  # highway-env: only when driving
 
     run = run or DriveRun()
     if any(d not in range(len(DENSITY_HEADWAY)) for d in run.densities):
         raise XNeuronError(f"densities must be traffic levels 0..{len(DENSITY_HEADWAY) - 1}, got {run.densities}")
-    rows = []
-    for density in run.densities:
-        env = make_env(DRIVE_ENV, {"density": int(density), "obstacles": int(run.obstacles), "max_steps": int(run.max_steps)})
-        try:
-            pol = fit_policy(env, policy)
-            for method, agent in agents(pol, methods, DRIVE_ENV).items():
-                runs = [drive_episode(env, pol, agent, episode_seed(run.seed, e), rules) for e in range(run.episodes)]
-                rows.append({"density": int(density), "method": method, **_drive_means(runs)})
-        finally:
-            env.close()
-    return rows
+    if workers > 1 and isinstance(policy, str) and len(run.densities) > 1:
+        # the densest first: they take longest, so the processes finish together
+        units = sorted(((k, int(d), dict(methods), run, rules) for k, d in enumerate(run.densities)), key=lambda u: -u[1])
+        done = dict(run_units(_drive_unit, policy, units, workers))
+        return [row for k in range(len(run.densities)) for row in done[k]]
+    return [row for d in run.densities for row in _drive_density(policy, methods, run, rules, int(d))]
+
+
+def _drive_density(policy: Policy | str, methods: Mapping[str, CommandsFile | None], run: DriveRun, rules: DriveRules | None,
+                   density: int) -> list[dict]:  # fmt: skip
+    """The rows of one density: each method's episodes on its own env."""
+    env = make_env(DRIVE_ENV, {"density": density, "obstacles": int(run.obstacles), "max_steps": int(run.max_steps)})
+    try:
+        pol = fit_policy(env, policy)
+        rows = []
+        for method, agent in agents(pol, methods, DRIVE_ENV).items():
+            runs = [drive_episode(env, pol, agent, episode_seed(run.seed, e), rules) for e in range(run.episodes)]
+            rows.append({"density": density, "method": method, **_drive_means(runs)})
+        return rows
+    finally:
+        env.close()
+
+
+def _drive_unit(policy: str, unit: tuple) -> tuple[int, list[dict]]:
+    """:func:`_drive_density` as a work unit (any process): ``(index, density, methods, run, rules)``."""
+    k, density, methods, run, rules = unit
+    return k, _drive_density(policy, methods, run, rules, density)
 
 
 def _drive_means(runs: list[dict]) -> dict:
