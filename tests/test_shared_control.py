@@ -268,9 +268,10 @@ def test_course_counts_checkpoints_when_reached(ant):
         assert ep["command_steps"] <= 10 * ep["commands"]  # one command is one hold
 
 
-def test_course_rows(ant):
+def test_course_rows(ant, tmp_path):
     _, policy = ant
-    rows = course(policy, {"original": None, "X-neuron": XN_ANT}, CourseRun(checkpoints=[(1.0, 0.0), (1.5, 1.0)], episodes=2, max_steps=120))
+    run = CourseRun(checkpoints=[(1.0, 0.0), (1.5, 1.0)], episodes=2, max_steps=120)
+    rows = course(policy, {"original": None, "X-neuron": XN_ANT}, run)
     assert [r["method"] for r in rows] == ["original", "X-neuron"]
     for r in rows:
         assert r["episodes"] == len(r["per_episode"]) == 2 and r["checkpoints_total"] == 2
@@ -278,6 +279,13 @@ def test_course_rows(ant):
         assert r["success_rate"] == np.mean([e["checkpoints"] == 2 for e in r["per_episode"]])
         assert r["falls"] == sum(e["fell"] for e in r["per_episode"]) and r["distance"] > 0
     assert rows[0]["commands"] == 0
+    # two processes, the video first, give the same rows in the same order, and the film
+    video = tmp_path / "course.mp4"
+    again = course("ant-forward", {"original": None, "X-neuron": XN_ANT}, run, video=("X-neuron", video), workers=2)
+    assert [{k: v for k, v in r.items() if k != "paths"} for r in again] == [{k: v for k, v in r.items() if k != "paths"} for r in rows]
+    for r, a in zip(rows, again):
+        assert all(np.array_equal(p, q) for p, q in zip(r["paths"], a["paths"], strict=True))
+    assert video.stat().st_size > 10_000
 
 
 def test_default_course_is_not_passed_by_the_walker_alone(ant):

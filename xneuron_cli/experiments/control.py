@@ -4,6 +4,7 @@ and cached in the suite's results store; and Policy Dissection's commands straig
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -219,7 +220,8 @@ def evaluate_control(
                 rows = shared_control.drive(suite.policy, methods, block, workers=default_workers(shared_control.DRIVE_ENV))
             else:
                 filmed = (block.video, video) if block.video and video is not None else None
-                rows = course.course(suite.policy, methods, block, env=suite.env, env_kwargs=suite.env_kwargs, video=filmed)
+                rows = course.course(suite.policy, methods, block, env=suite.env, env_kwargs=suite.env_kwargs, video=filmed,
+                                     workers=os.cpu_count() or 1)  # fmt: skip
             for k, row in enumerate(rows):
                 paths = row.pop("paths", None)
                 if paths:

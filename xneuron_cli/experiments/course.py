@@ -19,6 +19,7 @@ from xneuron_cli.experiments.commanders import (
 from xneuron_cli.method.rollout import episode_seed
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.pair import fit_policy
+from xneuron_cli.sim.units import run_units
 
 COURSE_ENV = "gym:Ant-v5"
 
@@ -112,7 +113,8 @@ def course_episode(
 
 
 def course(policy: Policy | str, methods: Mapping[str, CommandsFile | HeadingPID | None], run: CourseRun | None = None,
-           env: str = COURSE_ENV, env_kwargs: dict | None = None, video: tuple[str, str | Path] | None = None) -> list[dict]:  # fmt: skip
+           env: str = COURSE_ENV, env_kwargs: dict | None = None, video: tuple[str, str | Path] | None = None,
+           workers: int = 1) -> list[dict]:  # fmt: skip
     """Table I: one row per method over the same episode seeds.
 
     The default course (``config.DEFAULT_CHECKPOINTS``, radius 1.5 m): 8 m straight ahead, then 10 m at 53 deg
@@ -132,9 +134,25 @@ def course(policy: Policy | str, methods: Mapping[str, CommandsFile | HeadingPID
     (episodes the env ended: the body fell), mean ``commands`` issued, each episode in ``per_episode``
     (without its path), and ``paths``: each episode's torso xy, for plots. ``video`` ``(method, file)``
     films that method's first episode (a second, rendering run of it) into an mp4.
+
+    ``workers`` > 1 (with ``policy`` a file or bundled name) runs the rows and the video in that many processes,
+    the video first (rendering is the longest part): every episode starts from its seed on its own env, so
+    the rows are the same, in the same order.
     """
-    run = run or CourseRun()
-    sim = make_env(env, env_kwargs or {})
+    run, env_kwargs = run or CourseRun(), env_kwargs or {}
+    parts = ([("video", *video)] if video is not None else []) + [("row", method) for method in methods]
+    _parts(policy, methods, run, env, env_kwargs, [])  # the env and methods checked here, in one line each
+    if workers > 1 and isinstance(policy, str) and len(parts) > 1:
+        units = [(k, methods, run, env, env_kwargs, part) for k, part in enumerate(parts)]
+        done = dict(run_units(_course_unit, policy, units, workers))
+    else:
+        done = dict(enumerate(_parts(policy, methods, run, env, env_kwargs, parts)))
+    return [done[k] for k, part in enumerate(parts) if part[0] == "row"]
+
+
+def _parts(policy: Policy | str, methods: Mapping, run: CourseRun, env: str, env_kwargs: dict, parts: list[tuple]) -> list:
+    """Each part on one env: ``("row", method)`` its row of the table, ``("video", method, file)`` the film."""
+    sim = make_env(env, env_kwargs)
     try:
         model = getattr(sim.env, "model", None)
         if model is None or not model.njnt or int(model.jnt_type[0]) != 0:  # 0: mjJNT_FREE
@@ -142,16 +160,22 @@ def course(policy: Policy | str, methods: Mapping[str, CommandsFile | HeadingPID
         pol = fit_policy(sim, policy)
         pids = {name: m for name, m in methods.items() if isinstance(m, HeadingPID)}
         steered = {**agents(pol, {k: v for k, v in methods.items() if k not in pids}, env), **pids}
-        rows = []
-        for method in methods:
-            agent = steered[method]
-            runs = [course_episode(sim, pol, agent, episode_seed(run.seed, e), run, method) for e in range(run.episodes)]
-            rows.append({"method": method, **_course_means(runs, len(run.checkpoints)), "paths": [r["path"] for r in runs]})
+        out = []
+        for kind, method, *path in parts:
+            if kind == "video":
+                out.append(_course_video(pol, steered[method], env, env_kwargs, episode_seed(run.seed, 0), run, method, path[0]))
+                continue
+            runs = [course_episode(sim, pol, steered[method], episode_seed(run.seed, e), run, method) for e in range(run.episodes)]
+            out.append({"method": method, **_course_means(runs, len(run.checkpoints)), "paths": [r["path"] for r in runs]})
+        return out
     finally:
         sim.close()
-    if video is not None:
-        _course_video(pol, steered[video[0]], env, env_kwargs or {}, episode_seed(run.seed, 0), run, video[0], video[1])
-    return rows
+
+
+def _course_unit(policy: str, unit: tuple) -> tuple[int, dict | Path]:
+    """One part of :func:`course` as a work unit (any process): ``(index, methods, run, env, env_kwargs, part)``."""
+    k, methods, run, env, env_kwargs, part = unit
+    return k, _parts(policy, methods, run, env, env_kwargs, [part])[0]
 
 
 def _course_video(policy: Policy, agent, env: str, env_kwargs: dict, seed: int, run: CourseRun, method: str,
