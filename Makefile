@@ -41,8 +41,10 @@ demo: $(STAMP)
 # pd-sac-ant.yaml needs ../shared (the Policy Dissection policies). A rerun is a cache hit; --update recomputes
 # just the results whose settings changed.
 SUITES := examples/evaluate/metadrive-like.yaml examples/evaluate/ant-forward.yaml examples/evaluate/ant-bodyframe.yaml examples/evaluate/pd-sac-ant.yaml
+# JOBS suites run at once, each in its own process (the tables are the same; docs/performance.md has the times).
+JOBS ?= 2
 reproduce: $(STAMP)
-	$(BIN)/xneuron evaluate $(SUITES) --out-dir runs/reproduce --update --markdown docs/results.md --preamble docs/results-notes.md
+	$(BIN)/xneuron evaluate $(SUITES) --out-dir runs/reproduce --update --jobs $(JOBS) --markdown docs/results.md --preamble docs/results-notes.md
 
 # The same suites at reduced sizes, as a batch: fails unless every table of every suite fills.
 reproduce-smoke: $(STAMP)

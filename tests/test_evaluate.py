@@ -352,3 +352,22 @@ def test_shared_control_drives_with_each_methods_chosen_edits(small, tmp_path):
     bad = suite.model_copy(update={"shared_control": SharedControl(**(block | {"methods": ["PCA"]}))})
     with pytest.raises(XNeuronError, match="names method 'PCA'"):
         evaluate_control(bad, "shared_control", stores, table, Store(tmp_path / "results2"))
+
+
+def test_suites_run_at_once_give_what_each_gives_alone(small, tmp_path):
+    """``evaluate --jobs 2``: two suites, each in its own process, give the results each gives alone."""
+    from xneuron_cli.experiments.suites import evaluate_suites
+
+    _, alone = small
+    for d in "abc":
+        (tmp_path / d).mkdir()
+    paths = [suite_file(tmp_path / "a", name="small"), suite_file(tmp_path / "b", name="small-b")]
+    summaries = evaluate_suites(paths, tmp_path / "out", jobs=2)
+    assert [s["suite"] for s in summaries] == ["small", "small-b"]
+    for s in summaries:
+        assert json.dumps(s["locating"], sort_keys=True) == json.dumps(alone["locating"], sort_keys=True)
+        assert (Path(s["out"]) / "results.md").exists()
+    bad = suite_file(tmp_path / "c", name="small-c", behaviours=[str(tmp_path / "missing.yaml")])
+    with pytest.raises(XNeuronError, match="missing.yaml"):
+        evaluate_suites([suite_file(tmp_path / "a", name="small-new"), bad], tmp_path / "out", jobs=2)
+    assert not (tmp_path / "out" / "small-new").exists()  # a bad suite is refused before any runs

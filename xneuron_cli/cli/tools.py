@@ -30,22 +30,21 @@ def evaluate(
     update: Annotated[
         bool, typer.Option("--update", help="Recompute only the results whose settings changed; the rest stay cached.")
     ] = False,
+    jobs: Annotated[
+        int, typer.Option("--jobs", min=1, help="Suites run at once, each in its own process (2 on 2 cores: less wall time, the same tables).")
+    ] = 1,
     as_json: JsonOpt = False,
     trust_policy_code: TrustOpt = False,
 ) -> None:
     """The paper's comparisons: locating success and fine-tuning cost of Policy Dissection and X-neuron."""
     trust(trust_policy_code)
-    from xneuron_cli.experiments.suites import evaluate as run
-    from xneuron_cli.experiments.suites import load_suite
+    from xneuron_cli.experiments.suites import evaluate_suites
     from xneuron_cli.experiments.tables import check_filled, write_markdown
 
     if preamble is not None and not preamble.is_file():
         raise XNeuronError(f"--preamble {preamble} does not exist; pass a Markdown file or leave it out")
-    names = [load_suite(s)[0].name for s in suites]  # every suite is checked before any runs
-    summaries = []
-    with bar("evaluate", unit="steps") as progress:
-        for suite, name in zip(suites, names):
-            summaries.append(run(suite, out_dir / (name + ("-smoke" if smoke else "")), force, progress, smoke, update))
+    with bar("evaluate", unit="suites" if jobs > 1 and len(suites) > 1 else "steps") as progress:
+        summaries = evaluate_suites(suites, out_dir, force, progress, smoke, update, jobs)
     if check:
         for summary in summaries:
             check_filled(summary)

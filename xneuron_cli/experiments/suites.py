@@ -26,7 +26,7 @@ from xneuron_cli.experiments.tables import control_markdown, markdown, plot_resu
 from xneuron_cli.method.interpret import interpret
 from xneuron_cli.method.intervene import intervene
 from xneuron_cli.method.rollout import rollout
-from xneuron_cli.sim.units import Progress
+from xneuron_cli.sim.units import Progress, run_units
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import ROLLOUT, RolloutInfo
 
@@ -135,6 +135,31 @@ def _evaluate(suite_path: str | Path, out: Path, force: bool, progress: Progress
                "videos": [str(v) for v in videos], "out": str(out), "seconds": round(seconds, 1),
                "replaced": results.replaced}  # fmt: skip
     return to_jsonable(summary | {k: v for k, v in control.items() if v is not None})
+
+
+def evaluate_suites(suite_paths: list[Path], out: Path, force: bool = False, progress: Progress | None = None, smoke: bool = False,
+                    update: bool = False, jobs: int = 1) -> list[dict]:  # fmt: skip
+    """:func:`evaluate` of every suite into ``out/<name>`` (``-smoke`` with ``smoke``), their summaries in order.
+
+    ``jobs`` > 1 runs that many suites at once, each in its own process (``progress`` then counts whole
+    suites): much of a suite runs on one core (store writes, small branch batches, judging), so two suites
+    on two cores overlap. Each suite's results are the same as when it runs alone."""
+    names = [load_suite(p)[0].name + ("-smoke" if smoke else "") for p in suite_paths]  # every suite checked first
+    units = [(k, str(p), n, force, smoke, update) for k, (p, n) in enumerate(zip(suite_paths, names))]
+    if jobs <= 1 or len(units) == 1:
+        return [evaluate(p, out / n, force, progress, smoke, update) for _, p, n, *_ in units]
+    done = {}
+    for k, summary in run_units(_suite_unit, str(out), units, jobs):
+        done[k] = summary
+        if progress:
+            progress(1)
+    return [done[k] for k in range(len(units))]
+
+
+def _suite_unit(out: str, unit: tuple) -> tuple[int, dict]:
+    """One suite of :func:`evaluate_suites` as a work unit (any process)."""
+    k, path, name, force, smoke, update = unit
+    return k, evaluate(path, Path(out) / name, force, None, smoke, update)
 
 
 def reduced(suite: Suite) -> Suite:
