@@ -220,6 +220,8 @@ def evaluate_control(
                 rows = shared_control.drive(suite.policy, methods, block, workers=default_workers(shared_control.DRIVE_ENV))
             else:
                 filmed = (block.video, video) if block.video and video is not None else None
+                # one process per core: a course episode is one env stepped alone (default_workers' 1 for MuJoCo
+                # is for lockstep branches, which use every core in threads)
                 rows = course.course(suite.policy, methods, block, env=suite.env, env_kwargs=suite.env_kwargs, video=filmed,
                                      workers=os.cpu_count() or 1)  # fmt: skip
             for k, row in enumerate(rows):

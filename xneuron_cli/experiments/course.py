@@ -141,8 +141,8 @@ def course(policy: Policy | str, methods: Mapping[str, CommandsFile | HeadingPID
     """
     run, env_kwargs = run or CourseRun(), env_kwargs or {}
     parts = ([("video", *video)] if video is not None else []) + [("row", method) for method in methods]
-    _parts(policy, methods, run, env, env_kwargs, [])  # the env and methods checked here, in one line each
     if workers > 1 and isinstance(policy, str) and len(parts) > 1:
+        _parts(policy, methods, run, env, env_kwargs, [])  # the env and methods checked here, before any worker starts
         units = [(k, methods, run, env, env_kwargs, part) for k, part in enumerate(parts)]
         done = dict(run_units(_course_unit, policy, units, workers))
     else:

@@ -186,8 +186,8 @@ class Store:
         --update``: its results are derived, so a changed setting recomputes just the results it changes).
         ``consolidate_every``: seconds between refreshes of the root's consolidated metadata (0: after every
         step). A store that completes hundreds of small steps (evaluate's results) refreshes it every few
-        seconds and once more when its writer calls :meth:`consolidate` at the end; each refresh reads every
-        member's metadata, so refreshing after each step grows quadratically."""
+        seconds and once more when its writer calls :meth:`consolidate_pending` at the end; each refresh reads
+        every member's metadata, so refreshing after each step grows quadratically."""
         self.path = Path(path)
         self.replace_stale = replace_stale
         self.consolidate_every = consolidate_every
