@@ -9,7 +9,7 @@ DEMO   := runs/demo
 TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: install test demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe clean
+.PHONY: install test demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe train-ant-mirror clean
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
@@ -82,6 +82,12 @@ train-ant-bodyframe: $(STAMP)
 	$(TRAIN_AB) --env-kwargs '{"heading_reward": "current", "straight_weight": 0.5}' --steps 95139 --resume $(AB)-1-model --out runs/ant-bodyframe-2.zip --checkpoints $(AB)-2
 	mkdir -p $(AB)-2-model && cp $(AB)-2/last.zip $(AB)-2-model/
 	$(TRAIN_AB) --steps 241931 --resume $(AB)-2-model --out xneuron_cli/policies/data/ant-bodyframe.zip --checkpoints $(AB)
+
+# The mirror-equivariant body-frame Ant (xneuron_cli/training/mirror.py): every neuron has a twin with the mirrored
+# effect, so it can be steered both ways (docs/policies.md). One phase, the env's default reward; Ctrl-C or SIGTERM
+# stops it cleanly and `--resume runs/checkpoints/ant-mirror` continues it.
+train-ant-mirror: $(STAMP)
+	$(TRAIN_AB) --mirror --steps 1000000 --checkpoint-every 20000 --out xneuron_cli/policies/data/ant-mirror.zip --checkpoints runs/checkpoints/ant-mirror
 
 clean:
 	rm -rf $(DEMO) $(DEMO).commands.yaml $(DEMO).plays runs/reproduce .pytest_cache

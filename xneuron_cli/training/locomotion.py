@@ -63,21 +63,46 @@ def check_inputs(env: str, algo: str, steps: int, env_kwargs: dict[str, Any]) ->
         raise XNeuronError(f"{env_id(env)} has a {type(space).__name__} action space; xneuron train needs a continuous Box")
 
 
-def build_model(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int) -> Any:
-    """SB3 model with 2x256 tanh hidden layers (the actor xneuron hooks); standard MuJoCo hyperparameters."""
+def env_mirror(env: str, env_kwargs: dict[str, Any]) -> tuple[Any, Any]:
+    """The env's (observation mirror, action mirror), refused in one line where it declares none."""
+    from xneuron_cli.envs import make_gym
+
+    probe = make_gym(env_id(env), env_kwargs)
+    mirrors = getattr(probe.unwrapped, "observation_mirror", None), getattr(probe.unwrapped, "action_mirror", None)
+    probe.close()
+    if None in mirrors:
+        raise XNeuronError(f"{env_id(env)} declares no mirror symmetry (observation_mirror, action_mirror); drop --mirror")
+    return mirrors
+
+
+def build_model(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int, mirror: bool = False) -> Any:
+    """SB3 model with 2x256 tanh hidden layers (the actor xneuron hooks); standard MuJoCo hyperparameters.
+
+    ``mirror`` (SAC only): a mirror-equivariant actor and a replay buffer of each transition and its mirror
+    (``xneuron_cli.training.mirror``), for an env that declares its mirror symmetry."""
     import gymnasium as gym
     import torch
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    if mirror and algo != "sac":
+        raise XNeuronError("--mirror needs --algo sac")
     torch.set_num_threads(1)
     venv = DummyVecEnv([lambda: Monitor(gym.make(env_id(env), **env_kwargs))])
     if algo == "sac":
-        kwargs = {"net_arch": [256, 256], "activation_fn": torch.nn.Tanh}
-        # the buffer is sized to the run: a saved checkpoint of a short run stays small
-        return SAC("MlpPolicy", venv, buffer_size=min(1_000_000, steps), learning_starts=min(10_000, max(100, steps // 10)), policy_kwargs=kwargs,
-                   seed=seed, device="cpu", verbose=0)  # fmt: skip
+        kwargs: dict[str, Any] = {"net_arch": [256, 256], "activation_fn": torch.nn.Tanh}
+        policy, extra, buffer = "MlpPolicy", {}, min(1_000_000, steps)  # sized to the run: a short run's checkpoint stays small
+        if mirror:
+            from xneuron_cli.training.mirror import MirrorReplayBuffer, MirrorSACPolicy
+
+            observation_mirror, action_mirror = env_mirror(env, env_kwargs)
+            policy, buffer = MirrorSACPolicy, min(2_000_000, 2 * steps)  # two transitions a step
+            kwargs.update(observation_mirror=observation_mirror, action_mirror=action_mirror)
+            extra = {"replay_buffer_class": MirrorReplayBuffer,
+                     "replay_buffer_kwargs": {"observation_mirror": observation_mirror, "action_mirror": action_mirror}}  # fmt: skip
+        return SAC(policy, venv, buffer_size=buffer, learning_starts=min(10_000, max(100, steps // 10)), policy_kwargs=kwargs,
+                   seed=seed, device="cpu", verbose=0, **extra)  # fmt: skip
     kwargs = {"net_arch": {"pi": [256, 256], "vf": [256, 256]}, "activation_fn": torch.nn.Tanh, "log_std_init": -1.0}
     return PPO("MlpPolicy", venv, n_steps=min(2048, max(64, steps)), batch_size=64, n_epochs=10, learning_rate=3e-4,
                gae_lambda=0.95, gamma=0.99, policy_kwargs=kwargs, seed=seed, device="cpu", verbose=0)  # fmt: skip
@@ -92,8 +117,19 @@ def save_actor(model: Any, path: Path) -> None:
     import torch
     from stable_baselines3.common.save_util import data_to_json
 
+    from xneuron_cli.training.mirror import MirrorSACPolicy, plain_actor_state
+
     data = {k: getattr(model, k) for k in ("policy_class", "policy_kwargs", "observation_space", "action_space")}
-    state = {k: v for k, v in model.policy.state_dict().items() if not k.startswith(CRITIC_PREFIXES)}
+    state, note = model.policy.state_dict(), {"actor_only": True}
+    if isinstance(model.policy, MirrorSACPolicy):  # saved as the plain MLP its constrained weights compute
+        from stable_baselines3.sac.policies import SACPolicy
+
+        data["policy_class"] = SACPolicy
+        data["policy_kwargs"] = {k: v for k, v in model.policy_kwargs.items() if k not in ("observation_mirror", "action_mirror")}
+        state = plain_actor_state(model.policy)
+        note["mirror"] = {"observation": model.policy.observation_mirror, "action": model.policy.action_mirror,
+                          "hidden": "units i and i + width/2 of each layer are mirror twins"}  # fmt: skip
+    state = {k: v for k, v in state.items() if not k.startswith(CRITIC_PREFIXES)}
     buffer = io.BytesIO()
     torch.save(state, buffer)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -101,7 +137,7 @@ def save_actor(model: Any, path: Path) -> None:
     with zipfile.ZipFile(partial, "w", compression=zipfile.ZIP_DEFLATED) as archive:
         archive.writestr("data", data_to_json(data))
         archive.writestr("policy.pth", buffer.getvalue())
-        archive.writestr("_xneuron", json.dumps({"actor_only": True}))
+        archive.writestr("_xneuron", json.dumps(note))
     os.replace(partial, path)
 
 
@@ -202,6 +238,7 @@ def train(
     command: str = "",
     final_episodes: int = 10,
     checkpoint_every: int = 50_000,
+    mirror: bool = False,
 ) -> dict:
     """Train, evaluate every ``eval_every`` steps (and at the end), keep the best actor in ``out``; return the report.
 
@@ -209,6 +246,7 @@ def train(
     (default ``<out>.checkpoints/``) the full last model and replay buffer for ``resume``, written every
     ``checkpoint_every`` steps and at the end. The report's
     ``evaluation`` measures the saved best actor, loaded as the pipeline loads it, over ``final_episodes`` seeds.
+    ``mirror``: a mirror-equivariant actor trained on mirrored transitions too (:func:`build_model`).
     """
     env_kwargs = dict(env_kwargs or {})
     check_inputs(env, algo, steps, env_kwargs)
@@ -216,7 +254,7 @@ def train(
         raise XNeuronError("--eval-every and --eval-episodes must be > 0")
     out = Path(out).with_suffix(".zip")
     checkpoints = Path(checkpoints) if checkpoints else out.with_suffix(".checkpoints")
-    model = _load_or_build(algo, env, env_kwargs, seed, steps, resume)
+    model = _load_or_build(algo, env, env_kwargs, seed, steps, resume, mirror)
     from xneuron_cli.envs import make_env
 
     xenv = make_env("gym:" + env_id(env), env_kwargs)
@@ -236,7 +274,7 @@ def train(
         "algo": algo,
         "steps": int(model.num_timesteps),
         "seed": seed,
-        "hidden": "2x256 tanh",
+        "hidden": "2x256 tanh" + (", mirror-equivariant (units i and i+128 of a layer are twins)" if mirror else ""),
         "train_wall_seconds": round(seconds, 1),
         "interrupted": interrupted,
         "steps_per_second": round((model.num_timesteps - first_step) / seconds, 1),
@@ -274,17 +312,18 @@ def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
-def _load_or_build(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int, resume: Path | None) -> Any:
+def _load_or_build(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int, resume: Path | None,
+                   mirror: bool = False) -> Any:  # fmt: skip
     """A fresh model, or the full checkpoint (and replay buffer) a previous run left in ``resume``, its random
     generators and env reseeded with ``seed`` where that is not the checkpoint's own."""
     if resume is None:
-        return build_model(algo, env, env_kwargs, seed, steps)
+        return build_model(algo, env, env_kwargs, seed, steps, mirror)
     from stable_baselines3 import PPO, SAC
 
     model_file = Path(resume) / "last.zip"
     if not model_file.exists():
         raise XNeuronError(f"--resume {resume}: no last.zip there; pass the checkpoints dir a previous train wrote")
-    fresh = build_model(algo, env, env_kwargs, seed, steps)
+    fresh = build_model(algo, env, env_kwargs, seed, steps, mirror)
     model = (SAC if algo == "sac" else PPO).load(str(model_file), env=fresh.get_env(), device="cpu")
     if seed != model.seed:  # loading reseeds with the checkpoint's seed: another seed makes a second, diverging continuation
         model.seed = seed

@@ -21,6 +21,12 @@ default) or a yaw-rate cost (``yaw_rate_cost_weight``, off) kept as options. Cos
 reward negative taught falling instead (a cost of 10 x the averaged yaw rate squared: 5 falls in 5 at 40k
 steps). ``heading_reward="current"`` restores the current-heading reward. There is no turning reward.
 Termination is Ant-v5's (torso height outside [0.2, 1.0]).
+
+Mirror symmetry: the body is symmetric under the reflection y -> -y of its own frame (its sagittal plane), which
+swaps legs 1 and 4 (front) and 2 and 3 (back), flips the hips' angles and keeps the ankles'. ``MIRROR_OBSERVATION``
+and ``MIRROR_ACTION`` write that reflection on the observation and the action (a test checks it against the
+simulator: the reflected state stepped with the reflected action gives the reflected observation), which is what
+a mirror-equivariant actor (``xneuron_cli.training.mirror``) is built on.
 """
 
 from __future__ import annotations
@@ -32,6 +38,23 @@ from gymnasium.envs.mujoco.ant_v5 import AntEnv
 from gymnasium.spaces import Box
 
 OBSERVATION_SIZE = 26
+
+
+def _signed(*pairs: tuple[int, int]) -> tuple[tuple[int, ...], tuple[float, ...]]:
+    """(source index, sign) pairs -> (indices, signs): entry i of the mirrored vector is sign_i * x[index_i]."""
+    return tuple(abs(i) for i, _ in pairs), tuple(float(s) for _, s in pairs)
+
+
+# joints in qpos order: hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3, hip_4, ankle_4 (legs 1<->4, 2<->3; hips flip)
+_JOINTS = ((6, -1), (7, 1), (4, -1), (5, 1), (2, -1), (3, 1), (0, -1), (1, 1))
+#: The reflection y -> -y on the 26 observation floats: gravity and linear velocity are vectors (y flips), the
+#: angular velocity an axial vector (x and z flip), joint positions and velocities swap legs as above.
+MIRROR_OBSERVATION = _signed(
+    (0, 1), (1, -1), (2, 1), (3, 1), (4, 1), (5, -1), (6, 1), (7, -1), (8, 1), (9, -1),
+    *((10 + j, s) for j, s in _JOINTS), *((18 + j, s) for j, s in _JOINTS),
+)  # fmt: skip
+#: The same reflection on the 8 motors, in actuator order hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3.
+MIRROR_ACTION = _signed((2, -1), (3, 1), (0, -1), (1, 1), (6, -1), (7, 1), (4, -1), (5, 1))
 
 
 def rotation(quat: np.ndarray) -> np.ndarray:
@@ -52,6 +75,8 @@ def heading(quat: np.ndarray) -> np.ndarray:
 
 class AntBodyFrameEnv(AntEnv):
     """Ant-v5 with a body-frame observation and a walk-along-your-heading reward (module docstring)."""
+
+    observation_mirror, action_mirror = MIRROR_OBSERVATION, MIRROR_ACTION  # what ``xneuron train --mirror`` reads
 
     def __init__(self, heading_reward: str = "initial", straight_weight: float = 0.0, straight_scale: float = 0.1,
                  drift_seconds: float = 1.0, yaw_rate_cost_weight: float = 0.0, **kwargs: Any) -> None:  # fmt: skip
