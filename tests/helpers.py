@@ -15,6 +15,20 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "external-policies"
 TARGETS = ROOT / "examples" / "targets"
 ANT_KWARGS = {"use_contact_forces": True}
+#: The walker that falls (``tests/data/walker2d-70k-falls.zip``) falls within this many steps of an episode.
+FALL_WITHIN = 1000
+
+
+def falling_episode(env, policy) -> dict:
+    """Episode ``episode_seed(0, 1)`` of the falling walker, recorded to its fall; asserts that it fell.
+
+    Which step it falls at depends on the CPU's rounding (205 on one machine, 210 on another), so tests that need a
+    fall find it here instead of writing the step down."""
+    from xneuron_cli.method.rollout import episode_seed, run_episode
+
+    rec = run_episode(env, policy, episode_seed(0, 1), FALL_WITHIN)
+    assert rec["length"] < FALL_WITHIN, "the falling walker did not fall in this episode"
+    return rec
 
 
 def external_policy(name: str) -> Path:

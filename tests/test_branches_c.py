@@ -11,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import ANT_KWARGS, cli
+from helpers import ANT_KWARGS, cli, falling_episode
 
 from xneuron_cli.config import InterveneConfig, RolloutConfig
 from xneuron_cli.envs.mujoco import batch as mujoco_batch
 from xneuron_cli.method.intervene import intervene, intervene_moment
 from xneuron_cli.sim.branching import Edit, branch, branches
-from xneuron_cli.method.rollout import episode_seed, rollout, run_episode
+from xneuron_cli.method.rollout import rollout, run_episode
 from xneuron_cli.sim.pair import open_pair
 from xneuron_cli.sim.snapshots import moment_snapshot, recorded_snapshot, replay
 from xneuron_cli.store import Store
@@ -41,11 +41,13 @@ def thread_path(monkeypatch) -> None:
 
 
 def falling_walker_moment():
-    """Branches from step 201 of an episode in which this walker falls at step 205 (some branches end)."""
+    """Branches from 4 steps before this walker falls, so that some branches end inside the window.
+
+    The fall's step is found here, not written down: on one CPU it was step 205, on another 210 (rounding)."""
     env, pol = open_pair(WALKER, {}, FALLING_WALKER)
-    rec = run_episode(env, pol, episode_seed(0, 1), 210)
-    assert rec["length"] == 206
-    snap = (rec["states"][201], rec["observations"][201])
+    rec = falling_episode(env, pol)
+    start = int(rec["length"]) - 5
+    snap = (rec["states"][start], rec["observations"][start])
     offsets = np.zeros((40, pol.n_neurons), np.float32)
     offsets[np.arange(1, 40), np.arange(1, 40) * 13] = np.linspace(-25, 25, 39)
     return env, pol, snap, offsets

@@ -11,7 +11,7 @@ import pytest
 import xneuron_cli.envs  # noqa: F401  (registers xneuron/AntBodyFrame-v0)
 from xneuron_cli.config import InterveneConfig, RolloutConfig
 from xneuron_cli.envs.mujoco.ant_bodyframe import rotation
-from xneuron_cli.experiments.commanders import GradedCommander, HeadingPID, bearing_error, travel_heading
+from xneuron_cli.experiments.commanders import GradedCommander, HeadingPID, bearing_error
 from xneuron_cli.experiments.course import passed_checkpoints
 
 
@@ -129,46 +129,53 @@ def test_heading_pid_follows_the_original_law_and_keeps_its_bound():
     assert (pid.total, pid.last) == (0.0, 0.0)
 
 
-def test_heading_pid_shrinks_a_constant_heading_error_on_a_real_run(tmp_path):
-    """ant-forward with a neuron whose held overwrite turns it (found by trying the strongest yaw neurons of the
-    store's own effects), driven by the PID toward a bearing 0.6 rad to the left: the heading error shrinks."""
-    from xneuron_cli.method.runner import EditRunner
+def test_heading_pid_closes_the_loop_on_a_real_run(tmp_path):
+    """The PID, overwriting a turning neuron of the driving policy every step, brings its heading to a bearing 0.05 rad
+    to the left and holds it there, where the policy alone keeps its lane's heading.
+
+    Run on metadrive-like, whose trajectories are the same on every CPU (docs/results.md): on the walkers, which
+    neuron turns them, and whether an overwrite held for 100 steps keeps them up, is a fresh draw on each CPU
+    (Table I measures the PID there, over episodes). The neuron is found here from the store's own effects."""
     from xneuron_cli.method.interpret import interpret
     from xneuron_cli.method.intervene import intervene
     from xneuron_cli.method.rollout import rollout
     from xneuron_cli.sim.pair import open_from_store
     from xneuron_cli.store import Store
 
-    store = Store(tmp_path / "ant")
-    rollout(store, RolloutConfig(env="gym:Ant-v5", episodes=1, steps=80, seed=0), "ant-forward")
-    intervene(store, InterveneConfig(window=4, repeats=4))
+    store = Store(tmp_path / "drive")
+    rollout(store, RolloutConfig(env="metadrive-like", episodes=1, steps=60, seed=0), "metadrive-like")
+    intervene(store, InterveneConfig(window=1, repeats=4))
     interpret(store)
     roll = store.group("rollout")
-    m = roll.attrs["attribute_names"].index("yaw_rate")
-    strongest = np.argsort(-np.abs(store.group("interpret")["effect"][:, m]))[:8]
+    names = roll.attrs["attribute_names"]
+    yaw, head = names.index("yaw_rate"), names.index("heading")
+    effect = store.group("interpret")["effect"][:, yaw]
     base = np.nanmean(roll["activations"][0], axis=0).astype(np.float64)
     env, policy = open_from_store(store)
-    try:
-        runner = EditRunner.from_rollout(env, policy, roll, [0], 20, 40, np.zeros(policy.n_neurons), base=base)
-        turns = runner.run_many([2.0] * len(strongest), np.eye(policy.n_neurons)[strongest], 40)[0][:, 0, :, m].mean(axis=1)
-        k = int(np.argmax(np.abs(turns)))
-        n, sign = int(strongest[k]), int(np.sign(turns[k]))  # overwriting base + 2 sign turns it left
-        pid = HeadingPID(f"n{n}", n, float(base[n]), sign, bound=2.0, kp=4.0, ki=0.0)
-        obs = env.reset(7)
-        path = [env.env.data.qpos[:2].copy()]
-        for _ in range(30):  # walk straight first, to have a direction of travel
+
+    def drive(control) -> list[float]:
+        """30 steps from the same start with ``control(heading) -> overwrite value or None``; the headings."""
+        obs, headings = env.reset(3), []
+        for _ in range(10):
             obs, _, _, _ = env.step(policy.act(obs)[0])
-            path.append(env.env.data.qpos[:2].copy())
-        goal_heading = travel_heading(path, env) + 0.6
-        errors = []
-        for _ in range(120):
-            error = (travel_heading(path, env) - goal_heading + math.pi) % (2 * math.pi) - math.pi
-            errors.append(error)
-            pid.update(error)
-            obs, _, done, _ = env.step(pid.act(policy, obs))
-            path.append(env.env.data.qpos[:2].copy())
+        for _ in range(30):
+            value = control(float(env.attributes()[head]))
+            overwrite = np.full(policy.n_neurons, np.nan, np.float32)
+            if value is not None:
+                overwrite[n] = value
+            obs, _, done, _ = env.step(policy.act(obs, None, overwrite)[0])
             assert not done
+            headings.append(float(env.attributes()[head]))
+        return headings
+
+    try:
+        n = int(np.argmax(np.abs(effect)))  # the neuron that turns it most; sign: its overwrite above the mean turns left
+        sign = 1 if effect[n] > 0 else -1
+        alone = drive(lambda h: None)
+        goal = alone[0] + 0.05
+        pid = HeadingPID(f"n{n}", n, float(base[n]), sign, bound=10.0, kp=50.0, ki=5.0)  # the overwrite the policy's pull back needs
+        steered = drive(lambda h: pid.update(h - goal))
     finally:
         env.close()
-    assert abs(turns[k]) > 0.2  # the neuron does turn the walker
-    assert abs(errors[0]) > 0.5 and abs(np.mean(errors[-20:])) < 0.5 * abs(errors[0])
+    late = lambda hs: abs(np.mean(hs[-10:]) - goal)  # noqa: E731
+    assert late(alone) > 0.04 and late(steered) < 0.5 * late(alone), (late(steered), late(alone))

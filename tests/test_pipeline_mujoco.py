@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 import shutil
 import signal
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 import zarr
 
-from helpers import ANT_KWARGS, cli, wait_until_done
+from helpers import ANT_KWARGS, FALL_WITHIN, cli, wait_until_done
 from xneuron_cli.method.edit import edit
 from xneuron_cli.envs import make_gym
 from xneuron_cli.envs.mujoco.env import termination_rule
@@ -137,14 +138,14 @@ def test_interrupted_intervene_resumes_to_identical_arrays(tmp_path, walker_npz)
     cli("intervene", "--store", full, "--window", "2", "--repeats", "2", "--workers", "1", check=True)
     proc = subprocess.Popen(
         [sys.executable, "-m", "xneuron_cli.cli", "intervene", "--store", str(killed), "--window", "2", "--repeats", "2"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "XNEURON_TEST_GATE": str(tmp_path / "never")},
+    )  # fmt: skip  (the gate holds the last unit back: the kill lands mid-run)
     done_path = killed / "intervene" / "done"
     wait_until_done(done_path, 1, proc, timeout=120)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     finished = zarr.open_array(str(done_path), mode="r")[:]
-    assert 1 <= finished.sum() < 8, "the kill should land mid-run"
+    assert 1 <= finished.sum() < 8
     with pytest.raises(XNeuronError, match="incomplete; rerun"):
         Store(killed).group("intervene")
     again = cli("intervene", "--store", killed, "--window", "2", "--repeats", "2", check=True)
@@ -273,11 +274,12 @@ def test_lockstep_equals_one_branch_at_a_time_on_ant_with_contact_forces(ant_npz
 
 
 def test_lockstep_branches_that_end_hold_and_do_not_depend_on_threads(monkeypatch):
-    """This walker (the first bundled walker2d-forward, kept as a test file) falls at step 205 of this episode:
-    branches from 201 end inside the window."""
-    env, pol, roll, rec = recorded(WALKER, {}, FALLING_WALKER, episode_seed(0, 1), 210)
-    assert rec["length"] == 206
-    snap = replay(env, roll["episode_seeds"][0], rec["actions"], rec["observations"], 201, {201})[201]
+    """This walker (the first bundled walker2d-forward, kept as a test file) falls in this episode (the step is found
+    here: it differs between CPUs): branches from 4 steps before the fall end inside the window."""
+    env, pol, roll, rec = recorded(WALKER, {}, FALLING_WALKER, episode_seed(0, 1), FALL_WITHIN)
+    assert rec["length"] < FALL_WITHIN, "this walker was expected to fall in this episode"
+    start = int(rec["length"]) - 5
+    snap = replay(env, roll["episode_seeds"][0], rec["actions"], rec["observations"], start, {start})[start]
     offsets = np.zeros((24, pol.n_neurons), np.float32)
     offsets[np.arange(1, 24), np.arange(1, 24) * 21] = np.linspace(-20, 20, 23)
     got = branches(env, pol, snap, Edit(offsets), 8).attributes
@@ -286,7 +288,7 @@ def test_lockstep_branches_that_end_hold_and_do_not_depend_on_threads(monkeypatc
         want, _, was_ended = branch(env, pol, snap, Edit(offset), 8)
         np.testing.assert_array_equal(got[row], want)
         ended += was_ended
-    assert ended >= 1 and np.array_equal(got[0, 4:], np.repeat(got[0, 4:5], 4, axis=0))  # row 0 is the recording
+    assert ended >= 1 and np.array_equal(got[0, 4:], np.repeat(got[0, 4:5], 4, axis=0))  # row 0 is the recording: it ends at its step 4
     for threads in ("1", "3"):
         monkeypatch.setenv("XNEURON_THREADS", threads)
         other, pol_other = open_pair(WALKER, {}, FALLING_WALKER)
@@ -309,3 +311,18 @@ def test_lockstep_termination_rule_is_what_gymnasium_step_returns(env_id, kwargs
         assert rule(gym_env) == terminated
         seen.append(terminated)
     assert any(seen) == (env_id != "HalfCheetah-v5")
+
+
+def test_the_test_nudge_moves_every_initial_position_by_the_amount_asked(monkeypatch):
+    """``XNEURON_NUDGE`` (for the second, another-CPU pass of CI) shifts the reset's qpos and nothing else: the
+    observation is the nudged state's, and the same nudge gives the same state again."""
+    env, _ = open_pair(WALKER, {}, FALLING_WALKER)
+    plain = env.reset(3)
+    qpos, qvel = env.data.qpos.copy(), env.data.qvel.copy()
+    monkeypatch.setenv("XNEURON_NUDGE", "1e-9")
+    nudged = env.reset(3)
+    np.testing.assert_allclose(env.data.qpos - qpos, 1e-9, rtol=1e-3)
+    np.testing.assert_array_equal(env.data.qvel, qvel)
+    np.testing.assert_array_equal(nudged, np.asarray(env.env.unwrapped._get_obs(), np.float32))
+    assert not np.array_equal(nudged, plain)
+    np.testing.assert_array_equal(env.reset(3), nudged)

@@ -193,6 +193,17 @@ class MujocoEnv(Env):
         out[:, world:] = k.qpos
         return out
 
+    def reset(self, seed: int) -> np.ndarray:
+        """The env's own reset; ``XNEURON_NUDGE=x`` (tests only) then adds x to every qpos entry, a fresh draw of the
+        same chaos as another CPU's rounding gives (docs/results-notes.md), on any machine."""
+        obs = super().reset(seed)
+        nudge = float(os.environ.get("XNEURON_NUDGE") or 0.0)
+        if nudge:
+            raw = self.env.unwrapped
+            raw.set_state(self.data.qpos + nudge, self.data.qvel)
+            obs = np.asarray(raw._get_obs(), np.float32).ravel()
+        return obs
+
     def snapshot(self) -> np.ndarray:
         mujoco.mj_getState(self.model, self.data, self._state, STATE)
         return self._state.copy()
