@@ -5,10 +5,15 @@ Every path must give the same arrays, bit for bit, as a one-process run.
 
 from __future__ import annotations
 
+import os
+import random
+import re
 import signal
 import socket
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -89,15 +94,17 @@ def test_dask_scheduler_gives_identical_arrays_and_survives_a_killed_worker(tmp_
     address, workers = dask_cluster
     store = Store(tmp_path / "dask")
     rollout(store, RolloutConfig(env=WALKER, episodes=3, steps=30, seed=4), str(walker_npz), Runtime(scheduler=address))
+    gate = tmp_path / "gate"  # the last unit waits for it: the kill lands mid-run
     run = subprocess.Popen(
         [sys.executable, "-m", "xneuron_cli.cli", "intervene", "--store", str(store.path), "--window", "1", "--repeats", "2",
          "--scheduler", address],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "XNEURON_TEST_GATE": str(gate)},
     )  # fmt: skip
     done_path = store.path / "intervene" / "done"
     wait_until_done(done_path, 1, run, timeout=180)
-    assert zarr.open_array(str(done_path), mode="r")[:].sum() < 6, "the kill should land mid-run"
+    assert zarr.open_array(str(done_path), mode="r")[:].sum() < 6
     workers[0].send_signal(signal.SIGKILL)  # one worker dies mid-run; its units go to the other
+    gate.touch()
     out, err = run.communicate(timeout=300)
     assert run.returncode == 0, err
     assert zarr.open_array(str(done_path), mode="r")[:].sum() == 6
@@ -140,19 +147,72 @@ def test_second_writer_is_refused_and_a_dead_writers_lock_is_taken_over(tmp_path
     assert Store(store).has("intervene")
 
 
-def test_ctrl_c_stops_the_workers_and_says_how_to_resume(tmp_path, walker_npz):
+def interrupt_as_a_terminal(args: list, gate: Path, delay: float, signum: int = signal.SIGINT, done: Path | None = None) -> tuple[int, float, str]:
+    """Run the command in a process group of its own, as a shell runs a foreground job, and ``delay`` s after its first
+    progress line (and after the ``done`` array, if given, marks a unit) send ``signum`` to the whole group, as a
+    terminal's Ctrl-C does (workers get it too).
+
+    ``XNEURON_TEST_GATE`` holds its last unit back, so the run certainly has work left when the signal comes. Returns
+    the exit code, the seconds from the signal to the exit, and stderr."""
+    env = {**os.environ, "XNEURON_TEST_GATE": str(gate)}
+    proc = subprocess.Popen([sys.executable, "-m", "xneuron_cli.cli", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)  # fmt: skip
+    first = proc.stderr.readline()
+    assert first, f"the command ended before its first progress line: {proc.communicate()}"
+    if done is not None:
+        wait_until_done(done, 1, proc)
+    time.sleep(delay)
+    sent = time.monotonic()
+    os.killpg(proc.pid, signum)
+    try:
+        _, err = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise AssertionError(f"{' '.join(map(str, args))} did not exit within 30 s of the signal") from None
+    return proc.returncode, time.monotonic() - sent, first + err
+
+
+INTERRUPTED = re.compile(r"^interrupted: intervene has (\d+) of (\d+) episode-moments done, kept; rerun the same command to resume$")
+
+
+def test_ctrl_c_stops_the_workers_and_says_how_to_resume(tmp_path, walker_npz, reference):
     store = tmp_path / "int"
-    cli("rollout", "--env", WALKER, "--policy", walker_npz, "--episodes", "6", "--steps", "30", "--store", store, "--workers", "1", check=True)
-    run = subprocess.Popen(
-        [sys.executable, "-m", "xneuron_cli.cli", "intervene", "--store", str(store), "--repeats", "4", "--workers", "2"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    done_path = store / "intervene" / "done"
-    wait_until_done(done_path, 1, run, timeout=180)
-    run.send_signal(signal.SIGINT)
-    _, err = run.communicate(timeout=180)
-    assert run.returncode == 130
-    assert err.strip() == "interrupted; what was written is kept, rerun the same command to resume"  # no worker tracebacks
-    assert zarr.open_array(str(done_path), mode="r")[:].sum() < 24
-    again = cli("intervene", "--store", store, "--repeats", "4", "--workers", "2", check=True)
-    assert "resuming: " in again.stdout and Store(store).has("intervene")
+    rollout(Store(store), RolloutConfig(env=WALKER, episodes=3, steps=30, seed=4), str(walker_npz), Runtime(workers=1))
+    args = ["intervene", "--store", store, "--window", "1", "--repeats", "2", "--workers", "2"]
+    code, seconds, err = interrupt_as_a_terminal(args, tmp_path / "never", 0.0, done=store / "intervene" / "done")
+    assert code == 130 and seconds < 10, (code, seconds, err)
+    last = err.strip().splitlines()[-1]
+    assert INTERRUPTED.match(last) and "Traceback" not in err, err  # no worker tracebacks
+    done = int(INTERRUPTED.match(last).group(1))
+    assert 1 <= done == zarr.open_array(str(store / "intervene" / "done"), mode="r")[:].sum() < 6
+    again = cli(*args, check=True)
+    assert f"resuming: {done} of 6 episode-moments already done" in again.stdout
+    for name, values in _arrays(Store(store)).items():
+        np.testing.assert_array_equal(values, reference[name], err_msg=name)
+
+
+def test_sigterm_ends_the_workers_too(tmp_path, walker_npz):
+    store = tmp_path / "term"
+    rollout(Store(store), RolloutConfig(env=WALKER, episodes=3, steps=30, seed=4), str(walker_npz), Runtime(workers=1))
+    args = ["intervene", "--store", store, "--window", "1", "--repeats", "2", "--workers", "2"]
+    code, seconds, err = interrupt_as_a_terminal(args, tmp_path / "never", 1.0, signal.SIGTERM)
+    assert code == 143 and seconds < 10 and INTERRUPTED.match(err.strip().splitlines()[-1]), (code, seconds, err)
+
+
+@pytest.mark.slow
+def test_twenty_interrupts_at_random_moments_each_end_within_ten_seconds_and_the_run_resumes_bit_for_bit(tmp_path, walker_npz):
+    rng = random.Random(3)
+    roll = RolloutConfig(env=WALKER, episodes=6, steps=30, seed=5)
+    calm, stormy = Store(tmp_path / "calm"), Store(tmp_path / "stormy")
+    for store in (calm, stormy):
+        rollout(store, roll, str(walker_npz), Runtime(workers=1))
+    intervene(calm, InterveneConfig(window=2, repeats=4), Runtime(workers=1))
+    args = ["intervene", "--store", stormy.path, "--window", "2", "--repeats", "4", "--workers", "2"]
+    for k in range(20):
+        code, seconds, err = interrupt_as_a_terminal(args, tmp_path / "never", rng.uniform(0.0, 3.0))
+        assert code == 130 and seconds < 10, (k, code, seconds, err)
+        assert INTERRUPTED.match(err.strip().splitlines()[-1]) and "Traceback" not in err, (k, err)
+    cli(*args, check=True)
+    for name, values in _arrays(Store(stormy.path)).items():
+        np.testing.assert_array_equal(values, _arrays(calm)[name], err_msg=name)

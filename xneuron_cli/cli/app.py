@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
+import time
 import warnings
 from contextlib import contextmanager
 from enum import Enum
@@ -103,27 +105,47 @@ PolicyOverride = Annotated[
 
 
 class Bar:
-    """A rich progress bar whose total may be set once the work is known."""
+    """Progress of a command's work units on stderr: a rich bar on a terminal; plain lines when piped or redirected
+    (``rollout: 3 of 8 episodes, 12 s``), at most one a second and always the last, so a log shows it advance."""
 
-    def __init__(self, progress: Progress, description: str, total: int | None, unit: str) -> None:
-        self.progress, self.unit = progress, unit
-        self.task = progress.add_task(description, total=total)
+    def __init__(self, progress: Progress | None, description: str, total: int | None, unit: str) -> None:
+        self.progress, self.unit, self.name = progress, unit, description.split(" (")[0]
+        self.total, self.completed, self.started, self.printed = total, 0, time.monotonic(), -1.0
+        self.task = progress.add_task(description, total=total) if progress is not None else None
 
     def start(self, total: int, already: int = 0) -> None:
-        self.progress.update(self.task, total=total, completed=already)
+        self.total, self.completed = total, already
+        if self.progress is not None:
+            self.progress.update(self.task, total=total, completed=already)
         if already:
             out.print(f"resuming: {already} of {total} {self.unit} already done")
+        self._line(force=True)
 
     def __call__(self, n: int = 1) -> None:
-        self.progress.advance(self.task, n)
+        self.completed += n
+        if self.progress is not None:
+            self.progress.advance(self.task, n)
+        else:
+            self._line(force=self.total is not None and self.completed >= self.total)
+
+    def _line(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if self.progress is not None or (not force and now - self.printed < 1.0):
+            return
+        self.printed = now
+        of = f" of {self.total}" if self.total is not None else ""
+        err.print(f"{self.name}: {self.completed}{of} {self.unit}, {now - self.started:.0f} s", markup=False, highlight=False, soft_wrap=True)
 
 
 @contextmanager
 def bar(description: str, total: int | None = None, unit: str = "units"):
+    if not err.is_terminal:
+        yield Bar(None, description, total, unit)
+        return
     columns = (
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
     )  # fmt: skip
-    with Progress(*columns, console=err, transient=False, disable=not err.is_terminal) as p:
+    with Progress(*columns, console=err, transient=False) as p:
         yield Bar(p, description, total, unit)
 
 
@@ -199,6 +221,28 @@ _CLICK = {c.__name__: c for c in typer.BadParameter.__mro__}
 _UsageError, _ClickException = _CLICK["UsageError"], _CLICK["ClickException"]
 
 
+#: Set by SIGTERM, which the command takes as it takes Ctrl-C (the exit code tells them apart: 143, not 130).
+_TERMINATED: list[bool] = []
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    _TERMINATED.append(True)
+    raise KeyboardInterrupt
+
+
+def _interrupted(cause: BaseException | None) -> None:
+    """One line on what an interrupted command kept and how to resume; exit 130 (Ctrl-C) or 143 (SIGTERM)."""
+    from xneuron_cli.errors import Interrupted
+
+    cause = cause if isinstance(cause, Interrupted) else Interrupted.latest  # typer keeps only the exit code
+    if cause is not None:
+        what = f"{cause.step} has {cause.done} of {cause.total} {cause.units} done"
+        err.print(f"interrupted: {what}, kept; rerun the same command to resume", markup=False, highlight=False, soft_wrap=True)
+    else:
+        err.print("interrupted; what was written is kept, rerun the same command to resume", soft_wrap=True)
+    sys.exit(143 if _TERMINATED else 130)
+
+
 def main() -> None:
     """Console entry point: one-line errors, no tracebacks, non-zero exit.
 
@@ -211,8 +255,11 @@ def main() -> None:
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     warnings.showwarning = _show_warning
+    signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         code = app(standalone_mode=False)  # usage errors come back here, to be printed on one line
+        if code == 130:  # typer's answer to a KeyboardInterrupt (Ctrl-C, or SIGTERM here), which it leaves silent
+            _interrupted(None)
         sys.exit(code if isinstance(code, int) else 0)
     except _UsageError as exc:
         if type(exc).__name__ == "NoArgsIsHelpError":  # a bare `xneuron`: the help, as click prints it
@@ -221,15 +268,16 @@ def main() -> None:
         hint = f" (see `{exc.ctx.command_path} -h`)" if exc.ctx is not None else ""
         err.print(f"error: {exc.format_message().replace('Value error, ', '')}{hint}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(exc.exit_code)
-    except typer.Abort:
-        err.print("interrupted; what was written is kept, rerun the same command to resume", soft_wrap=True)
-        sys.exit(130)
+    except typer.Abort as exc:  # click turns a KeyboardInterrupt (Ctrl-C, or SIGTERM here) into Abort
+        _interrupted(exc.__cause__)
     except _ClickException as exc:
         err.print(f"error: {exc.format_message()}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(exc.exit_code)
+    except KeyboardInterrupt as exc:
+        _interrupted(exc)
     except SystemExit as exc:
         if exc.code == 130:  # typer's exit on Ctrl-C, which it leaves silent
-            err.print("interrupted; what was written is kept, rerun the same command to resume", soft_wrap=True)
+            _interrupted(None)
         raise
     except XNeuronError as exc:
         err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)

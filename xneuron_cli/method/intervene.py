@@ -22,7 +22,7 @@ import numpy as np
 from xneuron_cli.config import InterveneConfig
 from xneuron_cli.envs import Env
 from xneuron_cli.envs.base import attribute_change
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import Interrupted, XNeuronError
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.branching import Edit, Lanes, branch, branches
 from xneuron_cli.sim.pair import open_from_store
@@ -161,10 +161,15 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
         todo = [u for u in units if not finished[u]]
         if rt.on_start:
             rt.on_start(total=len(units), already=len(units) - len(todo))
-        for s, r in run_units(intervene_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls):
-            done[s, r] = True
-            Store.sync(done, (s, r))
-            if rt.progress:
-                rt.progress(1)
+        count = len(units) - len(todo)
+        try:
+            for s, r in run_units(intervene_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls):
+                done[s, r] = True
+                Store.sync(done, (s, r))
+                count += 1
+                if rt.progress:
+                    rt.progress(1)
+        except KeyboardInterrupt as exc:
+            raise Interrupted(INTERVENE, count, len(units), "episode-moments") from exc
         store.complete(INTERVENE, magnitude=float(resolved), episodes_used=int(usable.sum()))
     return "resumed" if status == "resume" else "new"

@@ -12,7 +12,7 @@ import numpy as np
 
 from xneuron_cli.config import RolloutConfig
 from xneuron_cli.envs import Env
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import Interrupted, XNeuronError
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.pair import open_pair
 from xneuron_cli.sim.units import Runtime, check_scheduler, keep_opened, open_cached, run_units
@@ -86,11 +86,16 @@ def rollout(store: Store, config: RolloutConfig, policy: str | Policy, runtime: 
         if rt.on_start:
             rt.on_start(total=config.episodes, already=int(finished.sum()))
         todo = [s for s in range(config.episodes) if not finished[s]]
-        for s in run_units(rollout_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls):
-            done[s] = True
-            Store.sync(done, (s,))
-            if rt.progress:
-                rt.progress(1)
+        count = config.episodes - len(todo)
+        try:
+            for s in run_units(rollout_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls):
+                done[s] = True
+                Store.sync(done, (s,))
+                count += 1
+                if rt.progress:
+                    rt.progress(1)
+        except KeyboardInterrupt as exc:
+            raise Interrupted(ROLLOUT, count, config.episodes, "episodes") from exc
         store.complete(ROLLOUT, mean_abs_activation=_mean_abs(group["activations"]))
     return "resumed" if status == "resume" else "new"
 

@@ -15,7 +15,6 @@ import multiprocessing
 import os
 import signal
 from collections.abc import Callable, Hashable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any
 
@@ -111,9 +110,12 @@ def run_units(
     fn: Callable[[str, Any], Any], store_path: str, units: Iterable[Unit], workers: int = 1, scheduler: str | None = None,
     tls: dict[str, str] | None = None,
 ) -> Iterator[Any]:
-    """Run ``fn(store_path, unit)`` for every unit; yield each unit as it finishes (in completion order).
+    """Run ``fn(store_path, unit)`` for every unit; yield each unit's result as it finishes (in completion order).
 
-    ``tls`` (``ca_file``, ``cert``, ``key``: file paths) secures a ``tls://`` scheduler connection.
+    ``tls`` (``ca_file``, ``cert``, ``key``: file paths) secures a ``tls://`` scheduler connection. Closing the
+    generator (an error, Ctrl-C) ends the local worker processes within a few seconds: the units they were running
+    are lost, and rerun when the step resumes. ``XNEURON_TEST_GATE=FILE`` (tests only) holds the last unit back until
+    FILE exists, so that a test can interrupt a run that certainly has work left.
     """
     units = list(units)
     if not units:
@@ -121,22 +123,16 @@ def run_units(
     from xneuron_cli.policies import trusted
 
     fn = functools.partial(_trusting, fn, trusted())  # the command's trust in policy code goes with each unit
+    calls = [fn] * len(units)
+    if os.environ.get("XNEURON_TEST_GATE"):
+        calls[-1] = functools.partial(_gated, os.environ["XNEURON_TEST_GATE"], fn)
     if scheduler:
-        yield from _on_dask(fn, store_path, units, scheduler, tls)
+        yield from _on_dask(calls, store_path, units, scheduler, tls)
     elif workers > 1 and len(units) > 1:
-        context = multiprocessing.get_context("spawn")  # no fork: torch and MuJoCo state must not be inherited
-        count = min(workers, len(units))
-        threads = max(1, default_workers() // count)
-        pool = ProcessPoolExecutor(count, mp_context=context, initializer=_init_worker, initargs=(threads,))
-        try:
-            futures = [pool.submit(fn, store_path, unit) for unit in units]
-            for future in as_completed(futures):
-                yield future.result()
-        finally:  # on an error or Ctrl-C: drop the queued units, let the running ones finish their chunk
-            pool.shutdown(wait=True, cancel_futures=True)
+        yield from _in_processes(calls, store_path, units, min(workers, len(units)))
     else:
-        for unit in units:
-            yield fn(store_path, unit)
+        for call, unit in zip(calls, units):
+            yield call(store_path, unit)
 
 
 def _trusting(fn: Callable[[str, Any], Any], trust: bool, store_path: str, unit: Any) -> Any:
@@ -147,14 +143,99 @@ def _trusting(fn: Callable[[str, Any], Any], trust: bool, store_path: str, unit:
         return fn(store_path, unit)
 
 
-def _init_worker(threads: int) -> None:
-    """Workers leave Ctrl-C to the command, which stops them and says how to resume (no worker tracebacks).
+def _gated(gate: str, fn: Callable[[str, Any], Any], store_path: str, unit: Any) -> Any:
+    """``fn(store_path, unit)`` once the file ``gate`` exists (``XNEURON_TEST_GATE``)."""
+    import time
 
-    Each worker gets its share of the cores for lockstep branch threads (``XNEURON_THREADS``, unless set):
-    K processes with all cores each would oversubscribe them.
+    while not os.path.exists(gate):
+        time.sleep(0.05)
+    return fn(store_path, unit)
+
+
+def _in_processes(calls: list[Callable], store_path: str, units: list, count: int) -> Iterator[Any]:
+    """The units in ``count`` local worker processes, fed from one queue; yields results as they come back.
+
+    Not a ``ProcessPoolExecutor``: a Ctrl-C that lands inside its bookkeeping could leave the command waiting
+    forever on idle workers at exit (seen 2 runs in 8). Here the workers are plain processes that are terminated
+    when the generator closes, for whatever reason, and joined with a timeout.
     """
+    import queue
+
+    context = multiprocessing.get_context("spawn")  # no fork: torch and MuJoCo state must not be inherited
+    threads = max(1, default_workers() // count)
+    tasks, results = context.Queue(), context.Queue()
+    for index, (call, unit) in enumerate(zip(calls, units)):
+        tasks.put((index, call, unit))
+    for _ in range(count):
+        tasks.put(None)
+    procs = [context.Process(target=_worker, args=(tasks, results, store_path, threads), daemon=True) for _ in range(count)]
+    with _signals_held():  # workers are born ignoring Ctrl-C: a terminal sends it to them too, and the command stops them
+        for proc in procs:
+            proc.start()
+    try:
+        for _ in units:
+            while True:
+                try:
+                    ok, value = results.get(timeout=0.2)
+                    break
+                except queue.Empty:
+                    dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+                    if dead:
+                        raise XNeuronError(f"a worker process died (exit code {dead[0]}); rerun the same command to resume "
+                                           "(what was written is kept)") from None  # fmt: skip
+            if not ok:
+                raise value
+            yield value
+    finally:
+        _stop(procs)
+        for q in (tasks, results):
+            q.cancel_join_thread()  # an unread queue must not hold the exit up
+            q.close()
+
+
+def _worker(tasks: Any, results: Any, store_path: str, threads: int) -> None:
+    """A worker process: runs units from ``tasks`` until a ``None``; puts ``(ok, result or exception)``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     os.environ.setdefault("XNEURON_THREADS", str(threads))
+    while (task := tasks.get()) is not None:
+        _, call, unit = task
+        try:
+            results.put((True, call(store_path, unit)))
+        except Exception as exc:  # noqa: BLE001  (the command re-raises it)
+            try:
+                import pickle
+
+                pickle.dumps(exc)
+            except Exception:  # noqa: BLE001
+                exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+            results.put((False, exc))
+
+
+class _signals_held:
+    """Block SIGINT while worker processes start, so that they inherit it blocked (their first act ignores it),
+    then deliver to this process any that arrived meanwhile."""
+
+    def __enter__(self) -> None:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+
+    def __exit__(self, *exc: object) -> None:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def _stop(procs: list[Any], grace: float = 3.0) -> None:
+    """Terminate the worker processes that still run (idle ones wait on the queue), join them, kill stragglers."""
+    import time
+
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
+    deadline = time.monotonic() + grace
+    for proc in procs:
+        proc.join(timeout=max(0.0, deadline - time.monotonic()))
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=1.0)
 
 
 def security(scheduler: str, tls: dict[str, str] | None, warn: bool = True) -> Any:
@@ -201,7 +282,7 @@ def check_scheduler(scheduler: str | None, tls: dict[str, str] | None) -> None:
         raise XNeuronError("--tls-* files need --scheduler tls://HOST:PORT")
 
 
-def _on_dask(fn: Callable, store_path: str, units: list, scheduler: str, tls: dict[str, str] | None = None) -> Iterator[Any]:
+def _on_dask(calls: list[Callable], store_path: str, units: list, scheduler: str, tls: dict[str, str] | None = None) -> Iterator[Any]:
     try:
         from distributed import Client
         from distributed import as_completed as dask_completed
@@ -214,6 +295,9 @@ def _on_dask(fn: Callable, store_path: str, units: list, scheduler: str, tls: di
         raise XNeuronError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); start it with `dask scheduler` or drop --scheduler") from None
     with client:
         # retries: a unit whose worker died is run again elsewhere; it rewrites the same chunks, bit for bit
-        futures = [client.submit(fn, store_path, unit, pure=False, retries=3) for unit in units]
-        for future in dask_completed(futures):
-            yield future.result()
+        futures = [client.submit(call, store_path, unit, pure=False, retries=3) for call, unit in zip(calls, units)]
+        try:
+            for future in dask_completed(futures):
+                yield future.result()
+        finally:  # an error or Ctrl-C: the units not yet run are not run
+            client.cancel(futures)
