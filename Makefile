@@ -9,7 +9,7 @@ DEMO   := runs/demo
 TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: install test demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe train-ant-mirror clean
+.PHONY: install test test-slow test-all test-other-cpu demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe train-ant-mirror clean
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
@@ -23,8 +23,20 @@ $(STAMP): pyproject.toml requirements.lock
 
 install: $(STAMP)
 
+# make test: what a contributor runs on every change (about 4 min on 2 cores). make test-all: that, then the slow
+# end-to-end runs (kill storms, interrupts, videos, training smoke, Dask over TLS). make test-other-cpu: make test
+# again under another CPU's floating-point draw (MKL's conditional-numerical-reproducibility mode, which rounds
+# torch's matmuls otherwise, and a 1e-12 nudge of every MuJoCo start): no test may pin a trajectory's outcome.
 test: $(STAMP)
-	$(BIN)/pytest -q -ra
+	$(BIN)/pytest -q -ra -m "not slow"
+
+test-slow: $(STAMP)
+	$(BIN)/pytest -q -ra -m slow
+
+test-all: test test-slow
+
+test-other-cpu: $(STAMP)
+	MKL_CBWR=COMPATIBLE XNEURON_NUDGE=1e-12 $(BIN)/pytest -q -ra -m "not slow"
 
 # All five steps on metadrive-like with the bundled policy, small sizes. Rerunning is a cache hit.
 demo: $(STAMP)

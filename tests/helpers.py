@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -50,6 +51,15 @@ def cli(*args: str, check: bool = False, timeout: float = 600) -> subprocess.Com
     if check and proc.returncode != 0:
         raise AssertionError(f"xneuron {' '.join(map(str, args))} failed:\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+#: A progress line on stderr when it is not a terminal (``rollout: 3 of 8 episodes, 12 s``).
+PROGRESS = re.compile(r"^.+: \d+( of \d+)? \S+, \d+ s$")
+
+
+def messages(stderr: str) -> list[str]:
+    """stderr's lines without the blank ones and the progress lines: what a command says, errors included."""
+    return [line for line in stderr.splitlines() if line.strip() and not PROGRESS.match(line)]
 
 
 def tree_digest(path: Path) -> dict[str, str]:

@@ -65,6 +65,7 @@ def test_the_example_runs():
     assert "step  55  command turn_left" in proc.stdout and "step  60  command -" in proc.stdout
 
 
+@pytest.mark.slow
 def test_scripted_play_video_changes_nothing_it_records(tmp_path):
     import imageio.v2 as imageio
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from helpers import cli, tree_digest
+from helpers import cli, messages, tree_digest
 
 WALKER = "gym:Walker2d-v5"
 
@@ -12,9 +12,16 @@ WALKER = "gym:Walker2d-v5"
 @pytest.fixture(scope="module")
 def store(tmp_path_factory, walker_npz):
     path = tmp_path_factory.mktemp("bad") / "run"
-    cli("rollout", "--env", WALKER, "--policy", walker_npz, "--episodes", "1", "--steps", "20", "--store", path, "--workers", "1", check=True)
-    cli("intervene", "--store", path, "--window", "1", "--repeats", "1", "--workers", "1", check=True)
-    cli("interpret", "--store", path, check=True)
+    from xneuron_cli.config import InterveneConfig, RolloutConfig
+    from xneuron_cli.method.interpret import interpret
+    from xneuron_cli.method.intervene import intervene
+    from xneuron_cli.method.rollout import rollout
+    from xneuron_cli.store import Store
+
+    run = Store(path)  # made through the library: what is tested is the CLI's answer to bad input on it
+    rollout(run, RolloutConfig(env=WALKER, episodes=1, steps=20), str(walker_npz))
+    intervene(run, InterveneConfig(window=1, repeats=1))
+    interpret(run)
     return path
 
 
@@ -66,13 +73,14 @@ def cases(store, walker_npz, tmp):
     ]
 
 
+@pytest.mark.slow
 def test_each_bad_input_gets_one_line_and_changes_nothing(store, walker_npz, tmp_path):
     for args, message in cases(store, walker_npz, tmp_path):
         before = tree_digest(store)
         proc = cli(*args)
         where = f"xneuron {' '.join(map(str, args))}"
         assert proc.returncode == 1, f"{where}: exit {proc.returncode}\n{proc.stderr}"
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
+        lines = messages(proc.stderr)
         assert len(lines) == 1 and lines[0].startswith("error: "), f"{where}: {proc.stderr!r}"
         assert message in lines[0], f"{where}: {lines[0]!r} lacks {message!r}"
         assert "Traceback" not in proc.stderr + proc.stdout
@@ -100,12 +108,13 @@ def test_read_only_store(store, tmp_path):
     try:
         before = tree_digest(store)
         proc = cli("intervene", "--store", ro, "--window", "2", "--repeats", "1", "--force")
-        assert proc.returncode == 1 and proc.stderr.strip() == f"error: store {ro} is read-only; pass a writable --store (or copy it elsewhere)"
+        assert proc.returncode == 1 and messages(proc.stderr) == [f"error: store {ro} is read-only; pass a writable --store (or copy it elsewhere)"]
         assert tree_digest(store) == before
     finally:
         _umount(ro)
 
 
+@pytest.mark.slow
 def test_full_disk_is_one_line_and_keeps_what_was_stored(walker_npz, tmp_path):
     disk = tmp_path / "disk"
     disk.mkdir()
@@ -121,8 +130,8 @@ def test_full_disk_is_one_line_and_keeps_what_was_stored(walker_npz, tmp_path):
         (disk / "ballast").write_bytes(b"\0" * max(0, free - 16 * 1024))  # leave 16 KiB: less than one delta chunk
         proc = cli("intervene", "--store", run, "--window", "1", "--repeats", "2", "--workers", "1")
         assert proc.returncode == 1, proc.stderr
-        assert proc.stderr.strip().startswith("error: no space left on the device holding the store")
-        assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+        assert messages(proc.stderr)[0].startswith("error: no space left on the device holding the store")
+        assert len(messages(proc.stderr)) == 1 and "Traceback" not in proc.stderr
         assert tree_digest(run / "rollout") == rollout_before
         (disk / "ballast").unlink()
         again = cli("intervene", "--store", run, "--window", "1", "--repeats", "2", "--workers", "1", check=True)

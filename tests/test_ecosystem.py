@@ -36,6 +36,7 @@ def card(tmp_path_factory) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_the_design_cards_commands_need_no_other_flags(card):
     assert (card / "xneuron.zarr" / "edit" / "turn_left").is_dir()
     result = json.loads(run("edit", "--target", "turn_left", "--heldout", "1", "--max-iterations", "3", "--json", cwd=card).stdout)
@@ -46,7 +47,26 @@ def test_the_design_cards_commands_need_no_other_flags(card):
     assert missing.returncode == 1 and "name a bundled target" in missing.stderr and "turn_left" in missing.stderr
 
 
-def test_xarray_opens_every_group_with_labelled_coordinates_and_no_warning(card):
+@pytest.fixture(scope="module")
+def library_store(tmp_path_factory) -> Path:
+    """Every step of the pipeline in one store, through the library (what the CLI writes, without its start-up)."""
+    from xneuron_cli import (DissectConfig, EditConfig, InterveneConfig, LocateConfig, RolloutConfig, Store, dissect, edit,
+                             interpret, intervene, load_target, locate, rollout)  # fmt: skip
+
+    folder = tmp_path_factory.mktemp("lib")
+    store = Store(folder / "xneuron.zarr")
+    rollout(store, RolloutConfig(env="metadrive-like", episodes=2, steps=40), "metadrive-like")
+    intervene(store, InterveneConfig(repeats=1))
+    interpret(store)
+    target = load_target("turn_left")
+    locate(store, target, LocateConfig())
+    edit(store, target, EditConfig(heldout=1, max_iterations=3))
+    dissect(store, DissectConfig())
+    return folder
+
+
+def test_xarray_opens_every_group_with_labelled_coordinates_and_no_warning(library_store):
+    card = library_store
     xr = pytest.importorskip("xarray")
     with warnings.catch_warnings():
         warnings.simplefilter("error")

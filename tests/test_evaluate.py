@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from helpers import cli, tree_digest
+from helpers import cli, messages, tree_digest
 from xneuron_cli.config import RolloutConfig, SharedControl, Success, load_target
 from xneuron_cli.baselines.dissect import spectra
 from xneuron_cli.errors import XNeuronError
@@ -271,7 +271,7 @@ def test_a_changed_setting_is_refused_and_update_recomputes_just_its_results(sma
 
     before = finished()
     proc = cli("evaluate", changed, "--out-dir", tmp_path)
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr and len(messages(proc.stderr)) == 1
     assert "locating/random/" in proc.stderr and "--update" in proc.stderr
     assert finished() == before  # refused: nothing stored was touched
     again = evaluate(changed, copy, update=True)
@@ -354,6 +354,7 @@ def test_shared_control_drives_with_each_methods_chosen_edits(small, tmp_path):
         evaluate_control(bad, "shared_control", stores, table, Store(tmp_path / "results2"))
 
 
+@pytest.mark.slow
 def test_suites_run_at_once_give_what_each_gives_alone(small, tmp_path):
     """``evaluate --jobs 2``: two suites, each in its own process, give the results each gives alone."""
     from xneuron_cli.experiments.suites import evaluate_suites

@@ -17,7 +17,7 @@ import pytest
 import yaml
 import zarr
 
-from helpers import cli, tree_digest
+from helpers import cli, messages, tree_digest
 from xneuron_cli.config import DissectConfig, EditConfig, InterveneConfig, LocateConfig, RolloutConfig, load_target
 from xneuron_cli.baselines.dissect import dissect
 from xneuron_cli.method.edit import edit
@@ -160,6 +160,7 @@ def _files(path: Path) -> tuple[list[Path], list[Path]]:
     return metadata, chunks
 
 
+@pytest.mark.slow
 def test_every_torn_metadata_file_and_a_sample_of_torn_chunks_is_a_one_line_error_or_a_repair(finished, tmp_path):
     """Each file cut at a random byte, one at a time: the pipeline rerun either repairs it transparently or
     stops with a one-line error naming the damaged step, which --force on that step then recomputes. Either
@@ -211,7 +212,7 @@ def test_a_flipped_byte_in_a_chunk_is_never_read_as_data(finished, tmp_path):
     chunk.write_bytes(bytes(data))
     proc = cli("interpret", "--store", path, "--force")
     assert proc.returncode == 1 and "damaged" in proc.stderr and "xneuron intervene" in proc.stderr and "Traceback" not in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
+    assert len(messages(proc.stderr)) == 1
     again = cli("intervene", "--store", path, "--window", "1", "--repeats", "2", check=True)
     assert "recomputing 1 unit(s) of intervene" in again.stdout + again.stderr
     cli("interpret", "--store", path, check=True)

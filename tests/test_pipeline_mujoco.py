@@ -130,6 +130,7 @@ def test_edit_of_one_step_equals_the_window_zero_intervention(tmp_path, walker_n
     np.testing.assert_array_equal(got, g["delta"][0, 0, 256 + 10])
 
 
+@pytest.mark.slow
 def test_interrupted_intervene_resumes_to_identical_arrays(tmp_path, walker_npz):
     args = ["--env", WALKER, "--policy", walker_npz, "--episodes", "4", "--steps", "40", "--seed", "0"]
     full, killed = tmp_path / "full", tmp_path / "killed"
@@ -154,6 +155,7 @@ def test_interrupted_intervene_resumes_to_identical_arrays(tmp_path, walker_npz)
         np.testing.assert_array_equal(Store(killed).group("intervene")[name][:], Store(full).group("intervene")[name][:])
 
 
+@pytest.mark.slow
 def test_cli_end_to_end_on_ant(tmp_path, ant_npz):
     store = tmp_path / "ant"
     cli("rollout", "--env", "gym:Ant-v4", "--env-kwargs", json.dumps(ANT_KWARGS), "--policy", ant_npz,

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import zarr
 
-from helpers import cli, wait_until_done
+from helpers import cli, messages, wait_until_done
 from xneuron_cli.config import InterveneConfig, RolloutConfig
 from xneuron_cli.method.intervene import intervene
 from xneuron_cli.method.rollout import rollout
@@ -90,6 +90,7 @@ def dask_cluster():
             proc.wait()
 
 
+@pytest.mark.slow
 def test_dask_scheduler_gives_identical_arrays_and_survives_a_killed_worker(tmp_path, walker_npz, reference, dask_cluster):
     address, workers = dask_cluster
     store = Store(tmp_path / "dask")
@@ -112,12 +113,13 @@ def test_dask_scheduler_gives_identical_arrays_and_survives_a_killed_worker(tmp_
         np.testing.assert_array_equal(values, reference[name], err_msg=name)
 
 
+@pytest.mark.slow
 def test_unreachable_scheduler_is_one_line(tmp_path, walker_npz):
     store = tmp_path / "s"
     cli("rollout", "--env", WALKER, "--policy", walker_npz, "--episodes", "1", "--steps", "10", "--store", store, check=True)
     proc = cli("intervene", "--store", store, "--repeats", "1", "--scheduler", f"tcp://127.0.0.1:{_free_port()}")
     assert proc.returncode == 1 and proc.stderr.startswith("error: cannot reach the Dask scheduler")
-    assert len(proc.stderr.strip().splitlines()) == 1
+    assert len(messages(proc.stderr)) == 1
 
 
 HOLD = """
@@ -130,6 +132,7 @@ with store.writing("intervene"):
 """
 
 
+@pytest.mark.slow
 def test_second_writer_is_refused_and_a_dead_writers_lock_is_taken_over(tmp_path, walker_npz):
     store = tmp_path / "race"
     cli("rollout", "--env", WALKER, "--policy", walker_npz, "--episodes", "1", "--steps", "10", "--store", store, check=True)
@@ -176,6 +179,7 @@ def interrupt_as_a_terminal(args: list, gate: Path, delay: float, signum: int = 
 INTERRUPTED = re.compile(r"^interrupted: intervene has (\d+) of (\d+) episode-moments done, kept; rerun the same command to resume$")
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_workers_and_says_how_to_resume(tmp_path, walker_npz, reference):
     store = tmp_path / "int"
     rollout(Store(store), RolloutConfig(env=WALKER, episodes=3, steps=30, seed=4), str(walker_npz), Runtime(workers=1))

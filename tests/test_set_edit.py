@@ -12,6 +12,10 @@ import pytest
 from helpers import cli
 
 from xneuron_cli.commands.files import load_commands
+from xneuron_cli.config import InterveneConfig, RolloutConfig
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.rollout import rollout
 from xneuron_cli.outputs.video import edit_frames
 from xneuron_cli.sim.branching import Edit, branch
 from xneuron_cli.sim.pair import open_from_store
@@ -26,9 +30,10 @@ def pair(tmp_path_factory):
     """turn_left located as a set of two neurons (``locate --neurons 2``) and edited by the CLI, filmed."""
     tmp = tmp_path_factory.mktemp("set-edit")
     store = tmp / "run"
-    cli("rollout", "--env", "metadrive-like", "--episodes", "2", "--steps", "60", "--store", store, check=True)
-    cli("intervene", "--store", store, "--window", "1", "--repeats", "2", check=True)
-    cli("interpret", "--store", store, check=True)
+    run = Store(store)  # the steps before locate through the library: the CLI is tested on locate and edit
+    rollout(run, RolloutConfig(env="metadrive-like", episodes=2, steps=60), "metadrive-like")
+    intervene(run, InterveneConfig(window=1, repeats=2))
+    interpret(run)
     located = json.loads(cli("locate", "--store", store, "--target", "turn_left", "--neurons", "2", "--json", check=True).stdout)
     video = tmp / "edit.mp4"
     proc = cli("edit", "--store", store, "--target", "turn_left", "--start", START, "--duration", DURATION, "--heldout", "1",

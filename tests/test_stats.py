@@ -36,3 +36,41 @@ def test_paired_difference_covers_a_known_difference():
     assert 0.90 <= covered / trials <= 1.0  # the two-level bootstrap is a little conservative (docstring)
     with pytest.raises(ValueError, match="same seeds"):
         bootstrap_difference([[1]], [[1], [0]])
+
+
+def _seed_with_episodes(rng, candidates=10, episodes=4, share=0.75):
+    """One seed: its own held-out episodes (each with a difficulty every candidate faces) and candidates of varied
+    skill; returns the candidates' verdicts and their per-episode passes."""
+    difficulty = rng.normal(0.0, 1.0, episodes)
+    skill = rng.normal(0.8, 0.8, candidates)
+    passes = rng.random((candidates, episodes)) < 1 / (1 + np.exp(-2 * (skill[:, None] - difficulty[None, :])))
+    return (passes.mean(axis=1) >= share).astype(float), passes.astype(float)
+
+
+def test_resampling_held_out_episodes_covers_the_true_rate_and_is_wider():
+    """Candidates of a seed share its few held-out episodes: the three-level interval (seeds, candidates, episodes)
+    covers the population's rate at about 95% or more, and is wider than the two-level one, which treats the
+    episodes as fixed."""
+    truth_rng = np.random.default_rng(99)
+    truth = np.mean([_seed_with_episodes(truth_rng, 50)[0].mean() for _ in range(4000)])
+    rng = np.random.default_rng(5)
+    covered, wider, trials = 0, 0, 150
+    for t in range(trials):
+        seeds = [_seed_with_episodes(rng) for _ in range(6)]
+        groups, passes = [s[0] for s in seeds], [s[1] for s in seeds]
+        three = bootstrap_mean(groups, replicates=400, seed=t, episodes=(passes, 0.75))
+        two = bootstrap_mean(groups, replicates=400, seed=t)
+        covered += three["low"] <= truth <= three["high"]
+        wider += (three["high"] - three["low"]) >= (two["high"] - two["low"])
+    assert covered / trials >= 0.93 and wider / trials >= 0.8, (covered, wider)
+
+
+def test_episode_level_keeps_the_mean_and_the_pairing():
+    groups = [[1.0, 0.0], [1.0, 1.0]]
+    passes = [np.array([[1, 1, 0, 1], [0, 0, 1, 0]]), np.array([[1, 1, 1, 1], [1, 0, 1, 1]])]
+    three = bootstrap_mean(groups, episodes=(passes, 0.75))
+    assert three["mean"] == 0.75 and three["low"] <= 0.75 <= three["high"]
+    # a candidate that passes every episode is always evoked, whatever episodes are drawn
+    assert bootstrap_mean([[1.0], [1.0]], episodes=([np.ones((1, 4))] * 2, 0.75)) == {"mean": 1.0, "low": 1.0, "high": 1.0}
+    with pytest.raises(ValueError, match="same held-out episodes"):
+        bootstrap_difference(groups, groups, episodes_a=(passes, 0.75), episodes_b=([p[:, :3] for p in passes], 0.75))

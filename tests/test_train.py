@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import TARGETS, cli
+from helpers import TARGETS, cli, messages
 
 from xneuron_cli.config import EditConfig, InterveneConfig, LocateConfig, RolloutConfig, load_target
 from xneuron_cli.method.edit import edit
@@ -35,6 +35,7 @@ def runs(tmp_path_factory):
     }
 
 
+@pytest.mark.slow
 def test_same_seed_same_weights_other_seed_other_weights(runs):
     a, b, c = (weights(runs[k][0]) for k in "abc")
     assert a.keys() == b.keys() and not any(k.startswith("critic") for k in a)  # actor only
@@ -44,6 +45,7 @@ def test_same_seed_same_weights_other_seed_other_weights(runs):
     assert returns["a"] == returns["b"]
 
 
+@pytest.mark.slow
 def test_report_and_the_file_are_what_was_evaluated(runs):
     path, report = runs["a"]
     assert report["steps"] == 300 and [e["steps"] for e in report["evaluations"]] == [150, 300]
@@ -66,6 +68,7 @@ def test_trained_policy_runs_through_the_pipeline(runs, tmp_path):
     assert result["tried"][0]["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 2
 
 
+@pytest.mark.slow
 def test_cli_train_prints_evaluations_and_writes_a_loadable_ppo_policy(tmp_path):
     out = tmp_path / "ppo.zip"
     proc = cli("train", "--env", CHEETAH, "--algo", "ppo", "--steps", "128", "--eval-every", "64", "--eval-episodes", "1",
@@ -87,7 +90,7 @@ def test_cli_train_prints_evaluations_and_writes_a_loadable_ppo_policy(tmp_path)
 )
 def test_bad_train_input_gets_one_line(tmp_path, args, message):
     proc = cli("train", *args, "--out", tmp_path / "p.zip")
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    lines = messages(proc.stderr)
     usage = "Invalid value" in message  # a bad choice is a usage error: exit 2, as click gives
     assert proc.returncode == (2 if usage else 1) and len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
     assert message in lines[0] and "Traceback" not in proc.stderr
@@ -107,6 +110,7 @@ def test_resume_continues_from_the_checkpoint(runs, tmp_path):
     assert report["best"] == best and report["evaluation"]["returns"][0] == best["returns"][0]
 
 
+@pytest.mark.slow
 def test_resume_with_another_seed_diverges_and_with_the_same_seed_repeats(runs, tmp_path):
     """Two continuations of one checkpoint: the same seed gives the same weights, another seed others."""
     import shutil

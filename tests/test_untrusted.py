@@ -20,7 +20,7 @@ import pytest
 import torch
 import yaml
 
-from helpers import cli
+from helpers import cli, messages
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.policies import BUNDLED, load_policy, resolve
 from xneuron_cli.policies.loaders import load_sb3, load_sb3_safe
@@ -53,6 +53,7 @@ def trapped_zip(tmp: Path, field: str, marker: Path) -> Path:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("field", ["policy_class", "policy_kwargs"])
 def test_a_booby_trapped_zip_is_refused_everywhere_without_the_trap_firing(tmp_path, field):
     marker = tmp_path / "fired"
@@ -77,7 +78,7 @@ def test_a_booby_trapped_zip_is_refused_everywhere_without_the_trap_firing(tmp_p
         proc = cli(*args)
         assert proc.returncode != 0, name
         assert "--trust-policy-code" in proc.stderr and "Traceback" not in proc.stderr, (name, proc.stderr)
-        assert len(proc.stderr.strip().splitlines()) == 1, (name, proc.stderr)
+        assert len(messages(proc.stderr)) == 1, (name, proc.stderr)
         assert not marker.exists(), f"{name} ran the file's code"
     # trusting it is explicit, and then SB3's own loader does run the trap
     cli("policies", evil, "--env", "metadrive-like", "--trust-policy-code")
@@ -125,6 +126,7 @@ def test_torchscript_needs_trust(tmp_path):
     assert load_policy(str(path), low, high, trust=True).n_neurons == 8
 
 
+@pytest.mark.slow
 def test_a_store_holds_no_code(tmp_path):
     """Every array of a full pipeline's store has a plain numeric or boolean dtype: nothing there unpickles."""
     import zarr
@@ -166,6 +168,7 @@ def _certificates(tmp: Path) -> dict[str, Path]:
     return {"ca": tmp / "ca.pem", "cert": tmp / "node.pem", "key": tmp / "node.key"}
 
 
+@pytest.mark.slow
 def test_dask_over_tls_gives_the_same_arrays(tmp_path):
     certs = _certificates(tmp_path)
     port = _free_port()

@@ -125,6 +125,7 @@ def test_edit_video_replays_the_stored_edit_exactly(drive, tmp_path):
     assert not (off[204:230, :60] == [200, 30, 30]).all(axis=-1).any()
 
 
+@pytest.mark.slow
 def test_edit_cli_video_and_plot_leave_the_edit_bit_identical_and_json_unchanged(drive, tmp_path):
     plain = Store(shutil.copytree(drive.path, tmp_path / "plain"))
     filmed = Store(shutil.copytree(drive.path, tmp_path / "filmed"))

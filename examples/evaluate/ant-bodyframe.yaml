@@ -5,7 +5,7 @@
 name: ant-bodyframe
 env: gym:xneuron/AntBodyFrame-v0
 policy: ant-bodyframe
-rollout: {episodes: 6, steps: 200, seeds: [0, 1, 2]}
+rollout: {episodes: 6, steps: 200, seeds: [0, 1, 2, 3]}
 repeats: 4
 behaviours:
   - ../targets/turn_left_gentle.yaml
@@ -20,7 +20,7 @@ methods:
   - {name: random, kind: random, draws: 3}
   - {name: X-neuron w=1 secant, window: 1, search: secant}
 top: 10
-edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 4}
+edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 8}
 # Table I: 3 checkpoints (8 m ahead, then 10 m at 53 deg to the right, then 8 m straight on), 10 episodes.
 # Each method's five commands (gentle and sharp turns each way, stop) are re-tuned as sustained edits from
 # step 50 to the rollout's end; the commander holds a turn while the bearing error asks for it. PD also runs

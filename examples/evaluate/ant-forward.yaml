@@ -3,7 +3,7 @@
 name: ant-forward
 env: gym:Ant-v5
 policy: ant-forward
-rollout: {episodes: 6, steps: 200, seeds: [0, 1, 2]}
+rollout: {episodes: 6, steps: 200, seeds: [0, 1, 2, 3]}
 repeats: 4
 behaviours:
   - ../targets/turn_left_gentle.yaml
@@ -30,8 +30,8 @@ methods:
   - {name: X-neuron signed, window: 1, signed: true, seeds: first}
   - {name: X-neuron std, window: 1, normalize: std, seeds: first}
 top: 10
-# tuned on 4 recorded episodes by the bounded search (at most 8 rounds), judged on 4 held-out ones
-edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 4}
+# tuned on 4 recorded episodes by the bounded search (at most 8 rounds), judged on 8 held-out ones (a walking gait judged on few episodes is a noisy verdict: docs/results-notes.md)
+edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 8}
 # Table I, as on ant-bodyframe (examples/evaluate/ant-bodyframe.yaml), for comparison: this walker sees its
 # absolute orientation and was rewarded for +x speed.
 course:

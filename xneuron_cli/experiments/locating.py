@@ -233,6 +233,7 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
             "flipped": bool(np.sign(best.value) not in (0, cand.sign)),
             "side_effect": float(np.mean(np.abs(best.change[unnamed]) / std[unnamed])) if unnamed else 0.0,
             "episodes_passed": int(sum(held_out[k])),
+            "heldout_passes": [int(v) for v in held_out[k]],  # per held-out episode, for the intervals' third level
             "evoked": bool(held_out[k]) and bool(np.mean(held_out[k]) >= share_of),
             "evoked_tuning": bool(np.mean(in_sample[k]) >= share_of),
         })  # fmt: skip
@@ -282,22 +283,34 @@ def evaluate_locating(
                 cells[(method.name, behaviour.name, seed)] = results.group(step).attrs["result"]
                 if progress:
                     progress(1)
-    return {m.name: {b.name: pool_cell([cells[(m.name, b.name, s)] for s in method_seeds(suite, m)]) for b in behaviours}
-            for m in suite.methods}  # fmt: skip
+    return {m.name: {b.name: pool_cell([cells[(m.name, b.name, s)] for s in method_seeds(suite, m)], b.success.episodes_share)
+                     for b in behaviours} for m in suite.methods}  # fmt: skip
 
 
-def pool_cell(per_seed: list[dict]) -> dict:
-    """A table cell from its seeds: the mean success rate over seeds and candidates with its bootstrap interval,
-    the seeds' own rates, and the first seed's candidates (the ones commands are made from)."""
+def episode_passes(per_seed: list[dict], share: float) -> tuple[list[list[list[int]]], float] | None:
+    """Per seed, every candidate's verdict on each held-out episode, and the share it must pass (the intervals' third
+    level, stats.py); None for results recorded before the verdicts were kept."""
+    if not all("heldout_passes" in c for r in per_seed for c in r["candidates"]):
+        return None
+    return [[c["heldout_passes"] for c in r["candidates"]] for r in per_seed], share
+
+
+def pool_cell(per_seed: list[dict], share: float | None = None) -> dict:
+    """A table cell from its seeds: the mean success rate over seeds and candidates with its bootstrap interval
+    (seeds, candidates and, with the behaviour's ``share``, held-out episodes resampled), the seeds' own rates, and
+    the first seed's candidates (the ones commands are made from)."""
     groups = [[float(c["evoked"]) for c in r["candidates"]] for r in per_seed]
     successes = [c for r in per_seed for c in r["candidates"] if c["evoked"]]
+    passes = episode_passes(per_seed, share) if share is not None else None
+    interval = bootstrap_mean(groups, episodes=passes)
     return {
-        "success_rate": bootstrap_mean(groups)["mean"],
-        "interval": bootstrap_mean(groups),
+        "success_rate": interval["mean"],
+        "interval": interval,
         "success_rate_tuning": float(np.mean([r["success_rate_tuning"] for r in per_seed])),
         "seed_rates": [r["success_rate"] for r in per_seed],
         "seeds": [r["seed"] for r in per_seed],
         "groups": groups,
+        "episode_passes": passes,
         "mean_iterations": float(np.mean([c["iterations"] for r in per_seed for c in r["candidates"]])),
         "top1_evoked": float(np.mean([r["top1_evoked"] for r in per_seed])),
         "flipped_share": float(np.mean([c["flipped"] for c in successes])) if successes else 0.0,
@@ -323,8 +336,18 @@ def contrasts(suite: Suite, table: dict, behaviours: list[str]) -> list[dict]:
             common = [s for s in a_cell["seeds"] if s in b_cell["seeds"]]
             ga = [a_cell["groups"][a_cell["seeds"].index(s)] for s in common]
             gb = [b_cell["groups"][b_cell["seeds"].index(s)] for s in common]
-            rows.append({"minuend": x.name, "subtrahend": other.name, "behaviour": b, "seeds": len(common)} | bootstrap_difference(ga, gb))
+            ea, eb = (_passes_of(cell, common) for cell in (a_cell, b_cell))
+            rows.append({"minuend": x.name, "subtrahend": other.name, "behaviour": b, "seeds": len(common)}
+                        | bootstrap_difference(ga, gb, episodes_a=ea, episodes_b=eb))  # fmt: skip
     return rows
+
+
+def _passes_of(cell: dict, seeds: list[int]) -> tuple[list, float] | None:
+    """A cell's per-episode verdicts on the given seeds (``episode_passes``), or None where it has none."""
+    if not cell.get("episode_passes"):
+        return None
+    matrices, share = cell["episode_passes"]
+    return [matrices[cell["seeds"].index(s)] for s in seeds], share
 
 
 def edit_text(candidate: dict) -> str:

@@ -82,7 +82,8 @@ def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, 
         f"{e.tolerance}) on {e.episodes} recorded episodes, edited from step {e.start} for {e.duration} steps, then judged "
         f"by the behaviour's success criteria on {e.heldout} **held-out** episodes that did not tune them (fresh seeds, the "
         "same for every method of a rollout seed). Success rate: the share of candidates that evoke the behaviour, the "
-        "mean over seeds and candidates, with a 95% two-level bootstrap interval (seeds, then candidates within a seed). "
+        "mean over seeds and candidates, with a 95% bootstrap interval that resamples seeds, candidates within a seed and "
+        "the seed's held-out episodes (each candidate judged again on the drawn episodes). "
         "A K-neuron row has one candidate per seed (the set locate fits); the random row draws its candidates uniformly "
         "from the Eq. 5 pool, with random signs, several draws per seed; the secant row is the unbounded, sign-flipping "
         "search of earlier versions. † : on the first rollout seed only."
@@ -99,7 +100,8 @@ def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, 
     if diffs:
         lines += [
             "",
-            "Differences of success rate, the first X-neuron row minus each control (paired by rollout seed; mean and 95% "
+            "Differences of success rate, the first X-neuron row minus each control (paired by rollout seed and held-out "
+            "episode draw; mean and 95% "
             "bootstrap interval; an interval above 0 means the X-neuron row is better):",
             "",
             "| difference | " + " | ".join(names) + " |",
