@@ -84,3 +84,15 @@ def wait_until_done(done_path: Path, at_least: int, proc: subprocess.Popen, time
                 break
         time.sleep(0.05)
     return count
+
+
+def square_unit(store_path: str, unit: int) -> int:
+    """A work unit for run_units tests (importable by spawned workers)."""
+    return unit * unit
+
+
+def nested_unit(store_path: str, unit: int) -> int:
+    """A work unit that runs units of its own in worker processes (as an evaluate suite's course does)."""
+    from xneuron_cli.sim.units import run_units
+
+    return unit + sum(run_units(square_unit, store_path, [1, 2, 3], workers=2))

@@ -220,3 +220,13 @@ def test_twenty_interrupts_at_random_moments_each_end_within_ten_seconds_and_the
     cli(*args, check=True)
     for name, values in _arrays(Store(stormy.path)).items():
         np.testing.assert_array_equal(values, _arrays(calm)[name], err_msg=name)
+
+
+def test_a_unit_may_run_worker_processes_of_its_own(tmp_path):
+    """evaluate --jobs 2 runs each suite in a worker, and a suite's course runs its parts in workers of its own."""
+    from helpers import nested_unit
+
+    from xneuron_cli.sim.units import _LIVE, run_units
+
+    assert sorted(run_units(nested_unit, str(tmp_path), [10, 20], workers=2)) == [24, 34]
+    assert not _LIVE  # every worker was stopped and forgotten

@@ -9,6 +9,7 @@ arrays.
 
 from __future__ import annotations
 
+import atexit
 import functools
 import json
 import multiprocessing
@@ -71,12 +72,13 @@ def _pair_key(env: str, env_kwargs: dict, policy: str, fingerprint: str) -> tupl
     return (env, json.dumps(env_kwargs, sort_keys=True), policy, fingerprint)
 
 
-def open_cached(env: str, env_kwargs: dict, policy: str, fingerprint: str, activation: str | None = None) -> tuple[Any, Any]:
+def open_cached(env: str, env_kwargs: dict, policy: str, fingerprint: str, activation: str | None = None,
+                normalizer: str | None = None) -> tuple[Any, Any]:  # fmt: skip
     """The (env, policy) pair for these settings, opened once per process."""
     from xneuron_cli.sim.pair import open_pair
 
     key = (*_pair_key(env, env_kwargs, policy, fingerprint), activation)
-    return cached(key, lambda: open_pair(env, env_kwargs, policy, activation))
+    return cached(key, lambda: open_pair(env, env_kwargs, policy, activation, normalizer))
 
 
 def keep_opened(env: str, env_kwargs: dict, policy: Any, pair: tuple[Any, Any]) -> None:
@@ -168,10 +170,14 @@ def _in_processes(calls: list[Callable], store_path: str, units: list, count: in
         tasks.put((index, call, unit))
     for _ in range(count):
         tasks.put(None)
-    procs = [context.Process(target=_worker, args=(tasks, results, store_path, threads), daemon=True) for _ in range(count)]
+    for q in (tasks, results):
+        q.cancel_join_thread()  # an unread queue must not hold the exit up
+    # not daemons: a unit may start processes of its own (an evaluate suite's course); _LIVE ends them at exit
+    procs = [context.Process(target=_worker, args=(tasks, results, store_path, threads, os.getpid())) for _ in range(count)]
     with _signals_held():  # workers are born ignoring Ctrl-C: a terminal sends it to them too, and the command stops them
         for proc in procs:
             proc.start()
+    _LIVE.update(procs)
     try:
         for _ in units:
             while True:
@@ -188,17 +194,38 @@ def _in_processes(calls: list[Callable], store_path: str, units: list, count: in
             yield value
     finally:
         _stop(procs)
+        _LIVE.difference_update(procs)
         for q in (tasks, results):
-            q.cancel_join_thread()  # an unread queue must not hold the exit up
             q.close()
 
 
-def _worker(tasks: Any, results: Any, store_path: str, threads: int) -> None:
-    """A worker process: runs units from ``tasks`` until a ``None``; puts ``(ok, result or exception)``."""
+#: Worker processes of runs still open in this process: stopped at exit, should a run's generator outlive the command.
+_LIVE: set[Any] = set()
+
+
+@atexit.register
+def _stop_live() -> None:
+    _stop(list(_LIVE))
+
+
+def _worker(tasks: Any, results: Any, store_path: str, threads: int, parent: int) -> None:
+    """A worker process: runs units from ``tasks`` until a ``None`` (or until its parent is gone: a ``kill -9`` of the
+    command leaves no orphans behind); puts ``(ok, result or exception)``. Each gets its share of the cores for
+    lockstep branch threads (``XNEURON_THREADS``, unless set): K processes with all cores each would oversubscribe them."""
+    import queue
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     os.environ.setdefault("XNEURON_THREADS", str(threads))
-    while (task := tasks.get()) is not None:
+    while True:
+        try:
+            task = tasks.get(timeout=1.0)
+        except queue.Empty:
+            if os.getppid() != parent:
+                return
+            continue
+        if task is None:
+            return
         _, call, unit = task
         try:
             results.put((True, call(store_path, unit)))
