@@ -52,6 +52,8 @@ def _main(
 
 out = Console()
 err = Console(stderr=True)
+for _console in (out, err):  # piped or redirected: one line per message, never wrapped at 80 columns (grep-able logs)
+    _console.soft_wrap = not _console.is_terminal
 
 
 def default(model: type[BaseModel], field: str) -> Any:

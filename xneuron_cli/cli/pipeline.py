@@ -24,7 +24,11 @@ def rollout(
     env: Annotated[str, typer.Option(help="metadrive-like or gym:<ID>, e.g. gym:Walker2d-v5.")],
     store: StoreOpt = DEFAULT_STORE,
     policy: Annotated[
-        Optional[str], typer.Option(help="Bundled name, SB3 .zip, TorchScript .pt or RLlib actor .npz (default: the env's bundled policy).")
+        Optional[str], typer.Option(help="Bundled name, SB3 .zip (a vecnormalize.pkl beside it is applied), an rl-zoo3 model folder, "
+                                         "TorchScript .pt or RLlib actor .npz (default: the env's bundled policy).")
+    ] = None,
+    vecnormalize: Annotated[
+        Optional[Path], typer.Option(help="VecNormalize statistics (vecnormalize.pkl) saved with the model, where not beside it.")
     ] = None,
     episodes: Annotated[int, typer.Option(help="S: episodes to record.")] = default(RolloutConfig, "episodes"),
     steps: Annotated[int, typer.Option(help="T: steps per episode.")] = default(RolloutConfig, "steps"),
@@ -55,7 +59,7 @@ def rollout(
     with bar("rollout (episodes)", episodes, unit="episodes") as progress:
         runtime = Runtime(force=force, progress=progress, on_start=progress.start, workers=workers or default_workers(env),
                           scheduler=scheduler, tls=tls(tls_ca_file, tls_cert, tls_key))  # fmt: skip
-        done = run(st, config, policy, runtime, activation)
+        done = run(st, config, policy, runtime, activation, str(vecnormalize) if vecnormalize else None)
     info = RolloutInfo.read(st)
     lengths = st.group(ROLLOUT)["length"][:]
     wrote = None
@@ -74,6 +78,8 @@ def rollout(
         f"{env}: {len(lengths)} episodes, {int(lengths.min())}-{int(lengths.max())} steps, "
         f"{len(info.neuron_names)} neurons, {len(info.attribute_names)} attributes"
     )
+    if info.policy_info.get("normalizer"):
+        out.print(f"observations normalised as in training, by {info.policy_info['normalizer']['file']}", highlight=False, soft_wrap=True)
     if wrote:
         out.print(f"wrote {wrote} (episode 0)", highlight=False)
 

@@ -109,17 +109,23 @@ def policies(
                 e.close()
     else:
         spec = env or (BUNDLED[path][1] if path in BUNDLED else None)
-        if spec is None:
-            raise XNeuronError("pass --env with the env this policy drives, e.g. --env gym:Walker2d-v5")
-        e, p = open_pair(spec, parse_env_kwargs(env_kwargs), path, activation)
-        rows = [{"name": path, "env": spec, **p.describe(), "neurons": p.n_neurons}]
-        e.close()
+        if spec is not None:
+            e, p = open_pair(spec, parse_env_kwargs(env_kwargs), path, activation)
+            rows = [{"name": path, "env": spec, **p.describe(), "neurons": p.n_neurons}]
+            e.close()
+        else:  # an SB3 zip (or rl-zoo3 folder) read from its own spaces
+            rows = [_describe_file(path, activation)]
     if as_json:
         print_json(rows)
         return
     for r in rows:
         layers = " + ".join(map(str, r.get("layer_sizes", []))) or "?"
-        out.print(f"[bold]{r['name']}[/bold] (env {r['env']}): {r.get('neurons', '?')} neurons ({layers})")
+        out.print(f"[bold]{escape(r['name'])}[/bold] (env {escape(r['env'])}): {r.get('neurons', '?')} neurons ({layers})")
+        if r.get("algorithm"):
+            out.print(f"  {r['algorithm']} ({r['policy_class']}), net_arch {r['net_arch']}, activation {r['activation']}; "
+                      f"{r['observation_size']} observations, {r['action_size']} actions", highlight=False, soft_wrap=True)  # fmt: skip
+        if r.get("normalizer"):
+            out.print(f"  observations normalised by {r['normalizer']['file']}", highlight=False, soft_wrap=True)
         if r.get("description"):
             out.print(f"  {r['description']}")
         e = r.get("evaluation") or {}
@@ -171,6 +177,21 @@ def train(
         f"train: done, best policy (return {best['mean_return']:.1f} at {best['steps']} steps) written to "
         f"{out_file.with_suffix('.zip')}; {report['steps_per_second']:.0f} steps/s; full checkpoint in {report['checkpoints']}"
     )
+
+
+def _describe_file(path: str, activation: str | None) -> dict:
+    """``xneuron policies FILE`` without ``--env``: an SB3 zip described from its own plain text, loaded with its own
+    action bounds (so its layers and neurons are listed too)."""
+    from xneuron_cli.policies import is_sb3_zip, load_policy, resolve
+    from xneuron_cli.policies.loaders import sb3_summary
+
+    file = resolve(path)
+    if not (file.suffix == ".zip" and is_sb3_zip(file)):
+        raise XNeuronError(f"{path}: only a stable-baselines3 .zip says which env it drives; pass --env, e.g. --env gym:Walker2d-v5")
+    summary = sb3_summary(file)
+    policy = load_policy(path, summary["action_low"], summary["action_high"], activation=activation)
+    summary = {k: v for k, v in summary.items() if k not in ("action_low", "action_high")}
+    return {"name": path, "env": "its own spaces", **summary, **policy.describe(), "neurons": policy.n_neurons}
 
 
 def _split(values: list[str] | None) -> list[str]:

@@ -77,7 +77,8 @@ def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
     run = InterveneRun.current(store_path)
     made, info = run.rollout_info, run.info
     t0 = int(draw_moments(info.seed, s, int(run.lengths[s]), info.window, info.repeats)[r])
-    env, pol = open_cached(made.env, made.env_kwargs, info.policy_path, made.policy_fingerprint, made.policy_activation)
+    env, pol = open_cached(made.env, made.env_kwargs, info.policy_path, made.policy_fingerprint, made.policy_activation,
+                           made.policy_normalizer)  # fmt: skip
     episode = run.episode(s)  # episode s as the only episode (index 0)
     snapshot = run.snapshots.at(env, episode, 0, t0, (*run.key, s))
     run.delta[s, r] = intervene_moment(env, pol, episode, 0, t0, info.magnitude, info.window, info.lockstep, snapshot, run.lanes)

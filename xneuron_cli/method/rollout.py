@@ -54,17 +54,18 @@ def run_episode(env: Env, policy: Policy, seed: int, steps: int) -> dict[str, np
 
 
 def rollout(store: Store, config: RolloutConfig, policy: str | Policy, runtime: Runtime | None = None,
-            activation: str | None = None) -> str:  # fmt: skip
+            activation: str | None = None, normalizer: str | None = None) -> str:  # fmt: skip
     """Record ``config.episodes`` episodes of ``policy`` into ``store/rollout``. Returns ``"cached"``, ``"resumed"`` or
     ``"new"``.
 
     Episodes are the work units: ``runtime.workers`` local processes or a Dask ``runtime.scheduler`` run them, each
     writing its own chunks; the arrays are the same bit for bit wherever they ran. ``activation`` names the hidden
-    activation of an SB3 zip that does not say it in plain text.
+    activation of an SB3 zip that does not say it in plain text; ``normalizer`` a ``vecnormalize.pkl`` that is not
+    beside the model (one beside it is used without being named).
     """
     rt = runtime or Runtime()
     check_scheduler(rt.scheduler, rt.tls)
-    sim, pol = open_pair(config.env, config.env_kwargs, policy, activation)
+    sim, pol = open_pair(config.env, config.env_kwargs, policy, activation, normalizer)
     if isinstance(policy, Policy):  # an in-memory policy: its units run here, on a pair this process keeps
         if rt.workers > 1 or rt.scheduler:
             sim.close()
@@ -105,7 +106,8 @@ def rollout_unit(store_path: str, s: int) -> int:
     store = Store(store_path, create=False)
     group = store.root[ROLLOUT]
     info = RolloutInfo.of(group)
-    sim, pol = open_cached(info.env, info.env_kwargs, info.policy, info.policy_fingerprint, info.policy_activation)
+    sim, pol = open_cached(info.env, info.env_kwargs, info.policy, info.policy_fingerprint, info.policy_activation,
+                           info.policy_normalizer)  # fmt: skip
     record = run_episode(sim, pol, episode_seed(info.seed, s), info.steps)
     record["episode_seeds"] = np.int64(episode_seed(info.seed, s))
     for name, value in record.items():

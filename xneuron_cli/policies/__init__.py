@@ -10,6 +10,7 @@ import numpy as np
 
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.policies.base import Policy
+from xneuron_cli.policies.normalize import beside, model_in_folder, read_vecnormalize, statistics_in_folder
 from xneuron_cli.policies.loaders import load_rllib_npz, load_sb3, load_sb3_safe, load_torchscript, trusted, trusting, untrusted  # noqa: F401
 
 DATA = Path(__file__).parent / "data"
@@ -62,23 +63,40 @@ def resolve(spec: str) -> Path:
         names = ", ".join(BUNDLED)
         raise XNeuronError(f"policy {spec!r} is neither a bundled policy ({names}) nor an existing file")
     if path.is_dir():
-        raise XNeuronError(f"policy {spec!r} is a directory; pass a .zip, .pt or .npz file")
+        return model_in_folder(path)  # an rl-zoo3 model folder
     return path
 
 
+def statistics_for(spec: str, normalizer: str | Path | None = None) -> Path | None:
+    """The ``vecnormalize.pkl`` that goes with a policy: ``normalizer`` if given, else the one saved beside the model
+    (or in its rl-zoo3 folder); None for a bundled policy or a model saved without one."""
+    if normalizer is not None:
+        return Path(normalizer)
+    if spec in BUNDLED:
+        return None
+    path = Path(spec)
+    if path.is_dir():
+        return statistics_in_folder(path, model_in_folder(path))
+    return beside(path) if path.suffix == ".zip" else None
+
+
 def load_policy(spec: str, action_low: np.ndarray, action_high: np.ndarray, trust: bool | None = None,
-                activation: str | None = None) -> Policy:  # fmt: skip
-    """Load ``spec`` (bundled name, SB3 ``.zip``, TorchScript ``.pt``/``.pth``/``.ts``, or RLlib ``.npz``).
+                activation: str | None = None, normalizer: str | Path | None = None) -> Policy:  # fmt: skip
+    """Load ``spec`` (bundled name, SB3 ``.zip``, an rl-zoo3 model folder, TorchScript ``.pt``/``.pth``/``.ts``, or RLlib
+    ``.npz``).
 
     The env's action bounds are needed because npz and TorchScript files do not carry them. Nothing in the
     file runs unless ``trust`` (None: ``XNEURON_TRUST_POLICY_CODE=1``): SB3 zips are read by the safe loader,
-    and a file that needs code to open is refused in one line naming ``--trust-policy-code``.
+    and a file that needs code to open is refused in one line naming ``--trust-policy-code``. Observations are
+    normalised by the ``VecNormalize`` statistics saved with the model (``normalizer``, or a ``vecnormalize.pkl``
+    beside the zip or in its rl-zoo3 folder), as SB3 does in evaluation; the policy's fingerprint includes them.
     """
+    stats = statistics_for(spec, normalizer)
     path = resolve(spec)
     allowed = trusted(trust)
     if path.suffix == ".npz":
         policy = load_rllib_npz(path, action_low, action_high)
-    elif zipfile.is_zipfile(path) and _is_sb3_zip(path):
+    elif zipfile.is_zipfile(path) and is_sb3_zip(path):
         policy = load_sb3(path, action_low, action_high) if allowed else load_sb3_safe(path, action_low, action_high, activation)
     elif path.suffix in (".pt", ".pth", ".ts", ".jit") or zipfile.is_zipfile(path):
         if not allowed:
@@ -86,12 +104,14 @@ def load_policy(spec: str, action_low: np.ndarray, action_high: np.ndarray, trus
         policy = load_torchscript(path, action_low, action_high)
     else:
         raise XNeuronError(f"{path}: unknown policy format; use an SB3 .zip, a TorchScript .pt, or an RLlib actor .npz")
+    if stats is not None:
+        policy.normalized(read_vecnormalize(stats, allowed))
     # a bundled name stays a name; a file is recorded by absolute path so workers elsewhere find it
     policy.source = spec if spec in BUNDLED else str(path.resolve())
     return policy
 
 
-def _is_sb3_zip(path: Path) -> bool:
+def is_sb3_zip(path: Path) -> bool:
     with zipfile.ZipFile(path) as archive:
         return "data" in archive.namelist() and "policy.pth" in archive.namelist()
 

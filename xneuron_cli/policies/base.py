@@ -50,9 +50,25 @@ def sb3_actor_modules(sb3: nn.Module, path: Path) -> list[nn.Module]:
 
 
 def file_fingerprint(path: Path) -> str:
-    """sha256 of a file: of a policy file, the store records it so a step run with other weights is refused (a play
-    records its commands and script files' too)."""
+    """sha256 of a file (a play records its commands and script files'; stores made before policies were
+    fingerprinted by their weights recorded their policy file's)."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def weights_fingerprint(linears: list[nn.Module], activations: list[nn.Module], normalizer=None) -> str:
+    """sha256 of what the actor computes with: its Linear layers' weights and biases in order, its hidden
+    activations' kinds and its observation statistics. The same for a file and for the same model in memory, so a
+    store made from one is continued with the other; a store records it and refuses other weights."""
+    digest = hashlib.sha256(b"xneuron-weights-v1")
+    for linear in linears:
+        for tensor in (linear.weight, linear.bias):
+            if tensor is not None:
+                digest.update(str(tuple(tensor.shape)).encode())
+                digest.update(tensor.detach().to(torch.float32).cpu().contiguous().numpy().tobytes())
+    digest.update(",".join(type(m).__name__ for m in activations).encode())
+    if normalizer is not None:
+        digest.update(normalizer.fingerprint_bytes())
+    return digest.hexdigest()
 
 
 class Policy:
@@ -71,8 +87,10 @@ class Policy:
         act_size: int,
         kind: str,
         source: str,
-        fingerprint: str,
+        fingerprint: str | None = None,
         linears: tuple[nn.Module, ...] | list[nn.Module] = (),
+        normalizer=None,
+        file_sha256: str | None = None,
     ) -> None:
         # xneuron's forwards are small MLP calls: intra-op threads cost far more than they give (measured
         # 4.1 ms vs 0.12 ms per call on 2 busy cores), so each forward runs on XNEURON_TORCH_THREADS (1)
@@ -81,7 +99,12 @@ class Policy:
         self._forward = forward
         self._postprocess = postprocess
         self.obs_size, self.act_size = obs_size, act_size
-        self.kind, self.source, self.fingerprint = kind, source, fingerprint
+        self.kind, self.source = kind, source
+        self._activation_modules, self._linears = list(activations), list(linears)
+        #: VecNormalize's observation statistics (``policies/normalize.py``), applied before the network; None: raw.
+        self.normalizer = normalizer
+        self.fingerprint = fingerprint or weights_fingerprint(self._linears, self._activation_modules, normalizer)
+        self.file_sha256 = file_sha256  # what stores made before weight fingerprints recorded for a file
         self._offset: torch.Tensor | None = None
         self._overwrite: torch.Tensor | None = None
         self._captured: list[torch.Tensor | None] = [None] * len(activations)
@@ -167,6 +190,8 @@ class Policy:
         threads (intervene's lanes): the calls take turns.
         """
         single = np.ndim(obs) == 1
+        if self.normalizer is not None:
+            obs = self.normalizer(obs)
         x = torch.as_tensor(np.atleast_2d(obs), dtype=torch.float32)
         as_rows = lambda v: None if v is None else torch.as_tensor(np.atleast_2d(v), dtype=torch.float32)  # noqa: E731
         with self._lock:
@@ -187,7 +212,8 @@ class Policy:
         """Wrap an in-memory torch MLP (Linear and activation layers, e.g. an ``nn.Sequential``) with the same named
         hooks: ``module(obs)`` is the raw action, clipped to the bounds (``squashed``: a tanh output, mapped onto them).
 
-        Its weights' sha256 is the fingerprint, so stores made with it refuse other weights, as for files.
+        Its weights are its fingerprint (:func:`weights_fingerprint`), so stores made with it refuse other weights, as
+        for files, and take a file with the same weights.
         """
         layers = [m for m in module.modules() if isinstance(m, (nn.Linear, *ACTIVATION_TYPES))]
         linears = [m for m in layers if isinstance(m, nn.Linear)]
@@ -195,24 +221,41 @@ class Policy:
             raise XNeuronError(f"{type(module).__name__} has no Linear layer; xneuron hooks MLP actors")
         low, high = np.asarray(action_low, np.float32), np.asarray(action_high, np.float32)
         post = squash_to_bounds(low, high) if squashed else clip_to_bounds(low, high)
-        digest = hashlib.sha256(b"".join(t.detach().cpu().numpy().tobytes() for t in module.state_dict().values())).hexdigest()
         module.eval()
         return cls(hidden_activations(layers), module, post, obs_size or linears[0].in_features, linears[-1].out_features,
-                   f"module:{type(module).__name__}", f"<in-memory {type(module).__name__}>", digest, linears)  # fmt: skip
+                   f"module:{type(module).__name__}", f"<in-memory {type(module).__name__}>", None, linears)  # fmt: skip
 
     @classmethod
     def from_sb3(cls, model) -> Policy:
-        """Wrap an in-memory stable-baselines3 model (PPO, A2C, SAC, TD3 with an MLP actor), deterministic action,
-        as ``load_policy`` wraps a saved one."""
+        """Wrap an in-memory stable-baselines3 model (PPO, A2C, SAC, TD3, sb3-contrib's TQC with an MLP actor),
+        deterministic action, as ``load_policy`` wraps a saved one; observations are normalised as its env's
+        ``VecNormalize`` (if it has one) normalises them in evaluation. Its fingerprint is that of the saved model
+        (and ``vecnormalize.pkl``), so a store made with one is continued with the other."""
+        from xneuron_cli.policies.normalize import ObservationNormalizer
+
         sb3 = model.policy
         sb3.set_training_mode(False)
         modules = sb3_actor_modules(sb3, Path(f"<in-memory {type(model).__name__}>"))
         space = model.action_space
         post = squash_to_bounds(space.low, space.high) if sb3.squash_output else clip_to_bounds(space.low, space.high)
-        digest = hashlib.sha256(b"".join(t.detach().cpu().numpy().tobytes() for t in sb3.state_dict().values())).hexdigest()
+        vec = model.get_vec_normalize_env() if hasattr(model, "get_vec_normalize_env") else None
+        normalizer = None
+        if vec is not None and vec.norm_obs:
+            rms = vec.obs_rms
+            normalizer = ObservationNormalizer(np.array(rms.mean, np.float64), np.array(rms.var, np.float64), float(vec.epsilon),
+                                               float(vec.clip_obs), "<in-memory VecNormalize>")  # fmt: skip
         return cls(hidden_activations(modules), lambda x: sb3._predict(x, deterministic=True), post,
                    int(np.prod(model.observation_space.shape)), int(space.shape[0]), f"sb3:{type(sb3).__name__}",
-                   f"<in-memory {type(model).__name__}>", digest, linears_of(modules))  # fmt: skip
+                   f"<in-memory {type(model).__name__}>", None, linears_of(modules), normalizer)  # fmt: skip
+
+    def normalized(self, normalizer) -> Policy:
+        """This policy with observation statistics (``None``: raw observations); its fingerprint follows."""
+        if normalizer is not None and normalizer.size != self.obs_size:
+            raise XNeuronError(f"{normalizer.source} normalises {normalizer.size} observations but the policy takes {self.obs_size}; "
+                               "pass the vecnormalize.pkl saved with this model")  # fmt: skip
+        self.normalizer = normalizer
+        self.fingerprint = weights_fingerprint(self._linears, self._activation_modules, normalizer)
+        return self
 
     def describe(self) -> dict:
         """What the store records about the policy."""
@@ -220,6 +263,7 @@ class Policy:
             "source": self.source,
             "kind": self.kind,
             "fingerprint": self.fingerprint,
+            **({"normalizer": self.normalizer.describe()} if self.normalizer is not None else {}),
             "obs_size": self.obs_size,
             "act_size": self.act_size,
             "layer_sizes": self.layer_sizes,

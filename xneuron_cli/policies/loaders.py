@@ -71,7 +71,8 @@ def untrusted(path: Path, why: str) -> XNeuronError:
 
 
 #: SB3 policy classes whose MLP actor :func:`load_sb3_safe` rebuilds, with their actor's default activation.
-SAFE_SB3 = {"ActorCriticPolicy": ("ppo", nn.Tanh), "SACPolicy": ("sac", nn.ReLU), "TD3Policy": ("td3", nn.ReLU)}
+SAFE_SB3 = {"ActorCriticPolicy": ("ppo", nn.Tanh), "SACPolicy": ("sac", nn.ReLU), "TD3Policy": ("td3", nn.ReLU),
+            "TQCPolicy": ("sac", nn.ReLU)}  # sb3-contrib's TQC: SAC's actor, quantile critics (not needed to act)
 _ACTIVATIONS = {cls.__name__: cls for cls in ACTIVATION_TYPES}
 
 
@@ -106,7 +107,8 @@ def load_sb3_safe(path: Path, low: np.ndarray, high: np.ndarray, activation: str
     family, default = SAFE_SB3[name.group(1)]
     kwargs = {k: v for k, v in dict(data.get("policy_kwargs") or {}).items() if not k.startswith(":")}
     unknown = set(kwargs) - {"net_arch", "activation_fn", "log_std_init", "ortho_init", "optimizer_class", "optimizer_kwargs",
-                             "use_sde", "squash_output", "share_features_extractor", "n_critics", "normalize_images"}  # fmt: skip
+                             "use_sde", "squash_output", "share_features_extractor", "n_critics", "normalize_images",
+                             "n_quantiles"}  # fmt: skip
     if unknown or kwargs.get("use_sde") or kwargs.get("squash_output") and family == "ppo":
         raise untrusted(path, f"its policy_kwargs ({', '.join(sorted(unknown)) or 'use_sde / squash_output'}) change the network")
     act_cls = _activation_class(path, activation or _class_text(kwargs.get("activation_fn")) or default.__name__)
@@ -132,12 +134,38 @@ def load_sb3_safe(path: Path, low: np.ndarray, high: np.ndarray, activation: str
     post = squash_to_bounds(a_low, a_high) if squash else clip_to_bounds(a_low, a_high)
     return Policy(
         hidden_activations(layers), forward=forward, postprocess=post, obs_size=obs_size, act_size=act_size,
-        kind=f"sb3:{name.group(1)}", source=str(path), fingerprint=file_fingerprint(path), linears=linears_of(layers),
+        kind=f"sb3:{name.group(1)}", source=str(path), file_sha256=file_fingerprint(path), linears=linears_of(layers),
     )  # fmt: skip
 
 
+def sb3_summary(path: Path) -> dict:
+    """What an SB3 zip says of itself in plain text (nothing unpickled): the algorithm (from its policy class's module),
+    the policy class, ``net_arch``, the activation, and its spaces' sizes and action bounds."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise XNeuronError(f"{path} is not a readable stable-baselines3 .zip ({exc}); save it with model.save()") from None
+    text = str((data.get("policy_class") or {}).get("__init__", ""))
+    module = re.search(r"<function (\w+)\.__init__", text)
+    markers = (("top_quantiles_to_drop_per_net", "TQC"), ("policy_delay", "TD3"), ("target_entropy", "SAC"), ("clip_range", "PPO"),
+               ("n_steps", "A2C"))  # fields only that algorithm saves, first match wins  # fmt: skip
+    by_class = {"SACPolicy": "SAC", "TD3Policy": "TD3", "TQCPolicy": "TQC", "ActorCriticPolicy": "PPO or A2C"}
+    algorithm = next((name for key, name in markers if key in data), by_class.get(module.group(1) if module else "", "?"))
+    kwargs = {k: v for k, v in dict(data.get("policy_kwargs") or {}).items() if not k.startswith(":")}
+    family = SAFE_SB3.get(module.group(1), (None, None))[1] if module else None
+    obs_size, _ = _space(path, data, "observation_space")
+    act_size, (low, high) = _space(path, data, "action_space")
+    return {
+        "algorithm": algorithm, "policy_class": module.group(1) if module else "?",
+        "net_arch": kwargs.get("net_arch") or "the class's default", "activation": _class_text(kwargs.get("activation_fn")) or (family.__name__ if family else "?"),
+        "observation_size": obs_size, "action_size": act_size, "action_low": low, "action_high": high,
+    }  # fmt: skip
+
+
 #: What the pickles of an SB3 zip's fields may name (read, never run, by :func:`foreign_globals`).
-_SAFE_MODULES = ("stable_baselines3", "gymnasium", "numpy", "torch", "collections", "builtins", "copyreg", "_codecs", "cloudpickle", "abc")
+_SAFE_MODULES = ("stable_baselines3", "sb3_contrib", "gymnasium", "numpy", "torch", "collections", "builtins", "copyreg", "_codecs",
+                 "cloudpickle", "abc")  # fmt: skip
 _UNSAFE_NAMES = {"os", "sys", "subprocess", "system", "popen", "eval", "exec", "compile", "open", "__import__", "getattr",
                  "setattr", "delattr", "globals", "locals", "vars", "breakpoint", "input", "exit", "quit", "load", "loads"}  # fmt: skip
 
@@ -280,7 +308,7 @@ def load_sb3(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         act_size=int(space.shape[0]),
         kind=f"sb3:{policy_cls.__name__}",
         source=str(path),
-        fingerprint=file_fingerprint(path),
+        file_sha256=file_fingerprint(path),
         linears=linears_of(modules),
     )
 
@@ -327,7 +355,7 @@ def load_rllib_npz(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         act_size=act_size,
         kind="rllib-npz",
         source=str(path),
-        fingerprint=file_fingerprint(path),
+        file_sha256=file_fingerprint(path),
         linears=linears_of(list(net)),
     )
 
@@ -373,6 +401,6 @@ def load_torchscript(path: Path, low: np.ndarray, high: np.ndarray) -> Policy:
         act_size=act_size,
         kind="torchscript",
         source=str(path),
-        fingerprint=file_fingerprint(path),
+        file_sha256=file_fingerprint(path),
         linears=linears_of(layers),
     )

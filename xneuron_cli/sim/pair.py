@@ -11,13 +11,15 @@ from xneuron_cli.store import Store
 from xneuron_cli.store.records import RolloutInfo
 
 
-def fit_policy(env: Env, policy: str | Policy, activation: str | None = None) -> Policy:
+def fit_policy(env: Env, policy: str | Policy, activation: str | None = None, normalizer: str | None = None) -> Policy:
     """``policy`` for ``env``: a spec loaded with the env's action bounds, or the in-memory :class:`Policy`; refused
     in one line when its input size is not the env's observation size.
 
-    ``activation`` names the hidden activation of an SB3 zip that does not say it in plain text.
+    ``activation`` names the hidden activation of an SB3 zip that does not say it in plain text; ``normalizer`` a
+    ``vecnormalize.pkl`` not saved beside the model.
     """
-    loaded = policy if isinstance(policy, Policy) else load_policy(policy, env.action_low, env.action_high, activation=activation)
+    loaded = policy if isinstance(policy, Policy) else load_policy(policy, env.action_low, env.action_high, activation=activation,
+                                                                    normalizer=normalizer)  # fmt: skip
     if loaded.obs_size != env.observation_size:
         raise XNeuronError(
             f"policy {policy if isinstance(policy, str) else loaded.source} expects {loaded.obs_size} observations but "
@@ -26,11 +28,12 @@ def fit_policy(env: Env, policy: str | Policy, activation: str | None = None) ->
     return loaded
 
 
-def open_pair(env_spec: str, env_kwargs: dict, policy_spec: str | Policy, activation: str | None = None) -> tuple[Env, Policy]:
+def open_pair(env_spec: str, env_kwargs: dict, policy_spec: str | Policy, activation: str | None = None,
+              normalizer: str | None = None) -> tuple[Env, Policy]:  # fmt: skip
     """Make the env and load the policy (or take an in-memory :class:`Policy`) that fits it (:func:`fit_policy`)."""
     env = make_env(env_spec, env_kwargs)
     try:
-        return env, fit_policy(env, policy_spec, activation)
+        return env, fit_policy(env, policy_spec, activation, normalizer)
     except BaseException:
         env.close()
         raise
@@ -42,15 +45,17 @@ def open_from_store(store: Store, policy_spec: str | Policy | None = None, rende
     info = RolloutInfo.read(store)
     recorded = info.policy
     if policy_spec is None and recorded.startswith("<in-memory"):
-        raise XNeuronError(f"{store.path} was made with an in-memory policy; pass it again (policy=...)")
+        raise XNeuronError(f"{store.path} was made with an in-memory policy; pass it again: the Policy (runtime policy=) "
+                           "or a file with its weights (--policy FILE on the command line)")  # fmt: skip
     if policy_spec is None and recorded not in BUNDLED and not Path(recorded).exists():
         raise XNeuronError(f"the policy {store.path} was made with, {recorded}, is gone; pass --policy with that file (same weights)")
     kwargs = {**info.env_kwargs, "render_mode": "rgb_array"} if render else info.env_kwargs
-    env, policy = open_pair(info.env, kwargs, policy_spec or recorded, info.policy_activation)
-    if policy.fingerprint != info.policy_fingerprint:
+    env, policy = open_pair(info.env, kwargs, policy_spec or recorded, info.policy_activation, info.policy_normalizer)
+    if info.policy_fingerprint not in (policy.fingerprint, policy.file_sha256):
         env.close()
+        stats = " or observation statistics (vecnormalize.pkl)" if policy.normalizer is not None or info.policy_info.get("normalizer") else ""
         raise XNeuronError(
-            f"policy {policy.source} has other weights than the one {store.path} was made with; "
+            f"policy {policy.source} has other weights{stats} than the one {store.path} was made with; "
             "pass --policy with the original file or rerun rollout with --force"
         )
     if info.attribute_names != list(env.attribute_names):

@@ -114,6 +114,15 @@ class RolloutInfo(Record):
         return self.config["policy_fingerprint"]
 
     @property
+    def policy_normalizer(self) -> str | None:
+        """The observation statistics file the rollout's policy used, where it still exists (else the policy's own
+        ``vecnormalize.pkl`` is looked for again beside it; the fingerprint says whether it is the same)."""
+        from pathlib import Path
+
+        file = (self.policy_info.get("normalizer") or {}).get("file")
+        return file if file and Path(file).is_file() else None
+
+    @property
     def episodes(self) -> int:
         return int(self.config["episodes"])
 
