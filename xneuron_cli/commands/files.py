@@ -197,7 +197,7 @@ def check_fits(commands: CommandsFile, source: str, env_spec: str, policy: Polic
     """Refuse commands made for another env or other weights, and neurons the policy does not have."""
     if commands.env is not None and commands.env != env_spec:
         raise XNeuronError(f"{source} was made for env {commands.env}, not {env_spec}; pass --env {commands.env}")
-    if commands.policy_fingerprint is not None and commands.policy_fingerprint != policy.fingerprint:
+    if commands.policy_fingerprint is not None and commands.policy_fingerprint not in (policy.fingerprint, policy.file_sha256):
         raise XNeuronError(
             f"{source} was made for other policy weights than {policy.source}; pass the policy its store was made with"
         )
