@@ -283,7 +283,7 @@ def _attrs(path: Path) -> dict:
         for name, g in group.groups():
             attrs = dict(g.attrs)
             if "result" in attrs or "rows" in attrs:
-                out[prefix + name] = {k: v for k, v in attrs.items() if k not in ("started", "finished")}
+                out[prefix + name] = {k: v for k, v in attrs.items() if k not in ("started", "finished", "command")}
             walk(g, f"{prefix}{name}/")
 
     walk(root)

@@ -94,3 +94,25 @@ def test_small_nnls_and_greedy_set_by_hand():
     assert select_set(rows[:1], np.array([0]), np.array([-1.0, 0.0, 0.0]), k=1, signed=False)[0] == []
     chosen, coef, _ = select_set(rows[:1], np.array([0]), np.array([-1.0, 0.0, 0.0]), k=1, signed=True)
     assert chosen == [0] and coef[0] == pytest.approx(-1.0)
+
+
+def test_a_target_that_asks_for_what_never_moves_is_warned_of(tmp_path):
+    """Walker2d is planar: no neuron changes its yaw rate, so a target asking for a turn gets a warning."""
+    from xneuron_cli.config import InterveneConfig, LocateConfig, RolloutConfig, Target
+    from xneuron_cli.method.interpret import interpret
+    from xneuron_cli.method.intervene import intervene
+    from xneuron_cli.method.locate import locate
+    from xneuron_cli.method.rollout import rollout
+    from xneuron_cli.store import Store
+
+    store = Store(tmp_path / "walker")
+    rollout(store, RolloutConfig(env="gym:Walker2d-v5", episodes=1, steps=20), "walker2d-forward")
+    intervene(store, InterveneConfig(window=1, repeats=1))
+    interpret(store)
+    with pytest.warns(RuntimeWarning, match="asks to change yaw_rate, which no neuron changed"):
+        locate(store, Target(name="turn", delta={"yaw_rate": 0.5, "vel_x": 0.1}), LocateConfig())
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        locate(store, Target(name="faster", delta={"vel_x": 0.5}), LocateConfig())

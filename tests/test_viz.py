@@ -226,3 +226,44 @@ def test_report_cli_writes_the_file_and_refuses_a_missing_store(drive, tmp_path)
     assert "wrote" in proc.stdout
     proc = cli("report", "--store", tmp_path / "nothing", "--out", tmp_path / "x.html")
     assert proc.returncode == 1 and proc.stderr.startswith("error: no store at") and "Traceback" not in proc.stderr
+
+
+@pytest.fixture(scope="module")
+def two_edits(drive, tmp_path_factory) -> Path:
+    """The drive store with a second edit that cannot be reached (a yaw rate no neuron gives within its bound) and
+    Policy Dissection run on it: the report must tell the two edits apart."""
+    import shutil
+
+    from xneuron_cli.baselines.dissect import dissect
+    from xneuron_cli.config import Target
+
+    store = Store(shutil.copytree(drive.path, tmp_path_factory.mktemp("two") / "run"))
+    impossible = Target(name="spin_left", delta={"yaw_rate": 5.0})
+    locate(store, impossible)
+    result, _ = edit(store, impossible, EditConfig(start=12, duration=6, max_iterations=2, candidates=1))
+    assert result.status == "not_reached"
+    dissect(store)
+    return write_report(store, store.path.parent / "report.html", top=1)
+
+
+def test_the_report_says_which_edit_worked_and_what_else_moved(two_edits, tmp_path):
+    """Read as a person reads it, in Chromium: each edit's status, its share and held-out share, and every attribute's
+    change, the unasked ones and the steps after the edit included; Policy Dissection's ranking and how each step
+    was made."""
+    with Browser(chromium(), tmp_path / "profile") as page:
+        page.open(two_edits.as_uri())
+        statuses = page.js("Array.from(document.querySelectorAll('h3.edit')).map(h => [h.dataset.status, h.textContent])")
+        assert sorted(s for s, _ in statuses) == ["not_reached", "reached"], statuses
+        assert {t for _, t in statuses} == {"turn_left: reached", "spin_left: not reached"}
+        facts = page.js("Array.from(document.querySelectorAll('h3.edit + p + dl')).map(d => d.innerText)")
+        assert all("share (held-out episodes)" in f and "ended during the edit" in f and "|e| <=" in f for f in facts), facts
+        tables = page.js("Array.from(document.querySelectorAll('table.changes')).map(t => t.innerText)")
+        assert len(tables) == 2 and all("0 (unasked)" in t and "after the edit" in t and "lateral_offset" in t for t in tables)
+        assert "projected on the asked one" in page.js("document.body.innerText")
+        assert page.js("document.querySelectorAll('#dissect tbody tr').length") == 6  # one matched neuron per attribute
+        steps = page.js("Array.from(document.querySelectorAll('#provenance tbody tr td:first-child')).map(c => c.textContent)")
+        assert {"rollout", "edit/turn_left", "edit/spin_left", "dissect"} <= set(steps)
+        page.js("document.querySelector('h3.edit').scrollIntoView()")
+        shot = page.screenshot(Path(os.environ.get("XNEURON_SHOT_DIR", tmp_path)) / "report-edits.png")
+        assert not page.problems, page.problems
+    assert_picture(shot, (1280, 1000))

@@ -52,8 +52,9 @@ def _main(
 
 out = Console()
 err = Console(stderr=True)
-for _console in (out, err):  # piped or redirected: one line per message, never wrapped at 80 columns (grep-able logs)
-    _console.soft_wrap = not _console.is_terminal
+for _console in (out, err):  # piped or redirected: one line per message, never wrapped at 80 columns (grep-able logs),
+    if not _console.is_terminal:  # and tables as wide as they need
+        _console.soft_wrap, _console.width = True, 200
 
 
 def default(model: type[BaseModel], field: str) -> Any:
@@ -258,6 +259,11 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     warnings.showwarning = _show_warning
     signal.signal(signal.SIGTERM, _on_sigterm)
+    import shlex
+
+    from xneuron_cli.store.zarr_store import INVOKED_AS
+
+    os.environ[INVOKED_AS] = shlex.join(["xneuron", *sys.argv[1:]])  # every step it writes records it (the report shows it)
     try:
         code = app(standalone_mode=False)  # usage errors come back here, to be printed on one line
         if code == 130:  # typer's answer to a KeyboardInterrupt (Ctrl-C, or SIGTERM here), which it leaves silent

@@ -246,11 +246,14 @@ def edit(
     if as_json:
         keys = ("target", "status", "neuron", "index", "rank", "sign", "bound", "estimate", "estimates", "value", "iterations",
                 "evaluations", "share", "target_change", "achieved_change", "steady_change", "heldout_share", "heldout_change",
-                "heldout_steady_change", "heldout_ended", "heldout_episodes", "edits", "tried", "start", "duration")  # fmt: skip
+                "heldout_steady_change", "heldout_ended", "heldout_episodes", "edits", "tried", "start", "duration", "ended_during_edit",
+                "after_change", "after_peak", "context")  # fmt: skip
         print_json({k: result.to_json()[k] for k in keys})
         return
     status(f"edit {result.target or result.neuron}", done, store)
     out.print(tables.edit_sentence(result), highlight=False, soft_wrap=True)
+    if result.share is not None:
+        out.print(result.SHARE_MEANING, highlight=False, soft_wrap=True)
     out.print(tables.edit_table(result))
 
 
@@ -271,11 +274,17 @@ def report(
     store: StoreOpt = DEFAULT_STORE,
     out_file: Annotated[Path, typer.Option("--out", help="The HTML file to write.")] = Path("report.html"),
     top: Annotated[int, typer.Option(help="Radar charts of this many neurons by Impact Factor.")] = 8,
+    as_json: JsonOpt = False,
 ) -> None:
-    """Write one self-contained HTML report: summary, sortable neuron table, radar charts, locate and edit results."""
-    from xneuron_cli.outputs.report import write_report
+    """Write one self-contained HTML report: summary, sortable neuron table, radar charts, locate and edit results (each
+    edit's status and every attribute's change), Policy Dissection's matches and how each step was made."""
+    from xneuron_cli.outputs.report import report_data, write_report
 
-    path = write_report(open_store(store), out_file, top)
+    st = open_store(store)
+    path = write_report(st, out_file, top)
+    if as_json:
+        print_json({"out": str(path), "bytes": path.stat().st_size, **report_data(st)})
+        return
     out.print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB); open it in a browser, it needs no network", highlight=False)
 
 

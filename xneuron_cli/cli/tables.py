@@ -34,37 +34,21 @@ def set_sentence(located: dict) -> str:
 
 
 def edit_sentence(result: EditResult) -> str:
-    """What the edit found, in plain words: reached or not, with which neuron, value and share, and held out."""
-    window = f"steps {result['start']}-{result['start'] + result['duration'] - 1}"
-    edit_text = f"neuron {result['neuron']} += {result['value']:.4g}" + (f" (|e| <= {result['bound']:.3g})" if result.get("bound") else "")
-    if result["status"] == "applied":
-        text = f"applied {edit_text} on {window} of {result['episodes']} episodes"
-    else:
-        shown = f"{result['share']:.0%}" if result.get("share") is not None else "-"
-        if result["status"] == "reached":
-            text = f"reached the target with {edit_text}: {shown} of the asked change on {window} of {result['episodes']} tuning episodes"
-        else:
-            text = f"could not reach the target: the best edit, {edit_text}, gives {shown} of the asked change on {window}"
-        if result.get("iterations"):
-            text += f", after {result['iterations']} search rounds ({result['evaluations']} values)"
-        if result.get("rank", 1) > 1 or len(result.get("tried", [])) > 1:
-            text += f"; candidate {result['rank']} of {len(result['tried'])} tried"
-    if result.get("heldout_share") is not None:
-        text += f". On {result['heldout_episodes']} held-out episodes: {result['heldout_share']:.0%}, {result['heldout_ended']} ended"
-    return text + "."
+    """What the edit found, in plain words (:meth:`EditResult.sentence`)."""
+    return result.sentence()
 
 
 def edit_table(result: EditResult) -> Table:
-    """The mean change of each attribute while the edit is on: asked, on the tuning episodes and held out."""
-    t = Table(title="mean change of attributes while the edit is on (edited - unedited)")
-    t.add_column("attribute")
-    t.add_column("target", justify="right")
-    t.add_column("tuning", justify="right")
-    t.add_column("held-out", justify="right")
-    for name, achieved in result.achieved_change.items():
-        wanted = result.target_change[name] if result.target_change else None
-        held_out = (result.heldout_change or {}).get(name)
-        t.add_row(name, "" if wanted is None else f"{wanted:+.4g}", f"{achieved:+.4g}", "" if held_out is None else f"{held_out:+.4g}")
+    """Every attribute's change, the unasked ones included: asked, on the tuning episodes, held out, and in the steps
+    after the edit (mean, and the largest: a rebound)."""
+    after = result.context.get("after", 0)
+    t = Table(title="change of each attribute, edited - unedited: mean while the edit is on, and after it")
+    for col in ("attribute", "asked", "tuning", "held-out", f"after ({after} steps): mean", "largest"):
+        t.add_column(col, justify="left" if col == "attribute" else "right")
+    fmt = lambda v: "" if v is None else f"{v:+.4g}"  # noqa: E731
+    for r in result.change_rows():
+        asked = "" if r["asked"] is None else (fmt(r["asked"]) if r["named"] else "0 (unasked)")
+        t.add_row(r["attribute"], asked, fmt(r["tuning"]), fmt(r["heldout"]), fmt(r["after"]), fmt(r["after_peak"]))
     return t
 
 

@@ -153,7 +153,7 @@ def edit(store: Store, target: Target | None, config: EditConfig | None = None, 
             edited, baseline, before, after = runner.context(chosen.value)
         finally:
             env.close()
-        result = result.with_context(before, after)
+        result = result.with_context(before, after, *after_window(edited, baseline, before + config.duration, info.attribute_names))
         store.array(group, "trace_edited", chosen.traces.shape, chosen.traces.shape, "float64", np.nan)[...] = chosen.traces
         trace_baseline = runner.baselines[:, : config.duration]
         store.array(group, "trace_baseline", trace_baseline.shape, trace_baseline.shape, "float64", np.nan)[...] = trace_baseline
@@ -162,6 +162,18 @@ def edit(store: Store, target: Target | None, config: EditConfig | None = None, 
         result = EditResult.from_json(result.to_json())  # the stored (JSON) values, as a cache hit returns them
         store.complete(step, result=result.to_json())
     return result, "new"
+
+
+def after_window(edited: np.ndarray, baseline: np.ndarray, off: int, names: list[str]) -> tuple[dict | None, dict | None]:
+    """Each attribute's change (edited - unedited) over the steps from ``off``, when the edit is off again: its mean,
+    and the largest (signed) of its per-step means over episodes; None where no step follows the edit."""
+    change = edited[:, off:] - baseline[:, off:]
+    if change.shape[1] == 0:
+        return None, None
+    per_step = np.nanmean(change, axis=0)  # (steps, M)
+    peak = per_step[np.nanargmax(np.abs(np.nan_to_num(per_step)), axis=0), np.arange(per_step.shape[1])]
+    mean = np.nanmean(change, axis=(0, 1))
+    return dict(zip(names, map(float, mean))), dict(zip(names, map(float, peak)))
 
 
 def candidates(store: Store, target: Target | None, vector, config: EditConfig) -> list[Candidate]:

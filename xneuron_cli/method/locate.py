@@ -113,12 +113,24 @@ def locate(store: Store, target: Target, config: LocateConfig | None = None, run
     config = config or LocateConfig()
     interp, info = store.group(INTERPRET), RolloutInfo.read(store)
     vector = target_vector(target, info.attribute_names, info.env)
+    _warn_unmoved(target, info.attribute_names, interp["effect"][:])
     step = locate_step(target.name)
     with store.writing(step):
         group, status = store.begin(step, {**config.stored(target), "interpret": interp.attrs["config"]}, (runtime or Runtime()).force)
         if status != "cached":
             _rank_into(store, step, group, target, vector / scale_of(store), config)
     return ranking(store, target.name, config.top), status
+
+
+def _warn_unmoved(target: Target, names: list[str], effect: np.ndarray) -> None:
+    """Warn (one line) of an attribute the target asks to change that no neuron moved at all in this store (yaw on a
+    planar walker, say): the ranking then ignores it, and no edit can give it."""
+    import warnings
+
+    still = [a for a, v in target.delta.items() if v != 0 and a in names and not np.any(effect[:, names.index(a)])]
+    if still:
+        warnings.warn(f"{target.name} asks to change {', '.join(still)}, which no neuron changed at all in this store; "
+                      "the ranking can only match the other attributes", RuntimeWarning, stacklevel=3)  # fmt: skip
 
 
 def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarray, config: LocateConfig) -> None:

@@ -21,7 +21,7 @@ from xneuron_cli.method.locate import ranking
 from xneuron_cli.outputs.plots import DPI, edit_figure, edit_traces, heatmap, plt, radar, radar_title
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import (
-    EDIT, INTERPRET, INTERVENE, LOCATE, ROLLOUT, InterveneInfo, LocateInfo, RolloutInfo, edit_step, locate_step,
+    DISSECT, EDIT, INTERPRET, INTERVENE, LOCATE, ROLLOUT, EditResult, InterveneInfo, LocateInfo, RolloutInfo, edit_step, locate_step,
 )  # fmt: skip
 
 CSS = """
@@ -38,6 +38,7 @@ td.name, th.name { text-align: left; } .muted { color: #777; }
 .grid { display: flex; flex-wrap: wrap; gap: .6em; } .grid img { width: 400px; background: #fff; border: 1px solid #ddd; }
 img.wide { max-width: 100%; background: #fff; border: 1px solid #ddd; }
 .pos { color: #1f5fa8; } .neg { color: #b22222; }
+h3.reached { color: #1b7a34; } h3.not_reached { color: #b22222; }
 dl.summary { display: grid; grid-template-columns: max-content auto; gap: .2em 1.2em; }
 dl.summary dt { font-weight: 600; } dl.summary dd { margin: 0; }
 """
@@ -191,35 +192,133 @@ def locate_section(store: Store) -> str:
     return "".join(parts)
 
 
+def _signed(value) -> str:
+    return "" if value is None else f"{value:+.4g}"
+
+
+def change_table(result: EditResult) -> str:
+    """Every attribute's change, the unasked ones included, while the edit is on and after it (the rebound)."""
+    after = result.context.get("after", 0)
+    rows = "".join(
+        f"<tr><td class=\"name\">{_e(r['attribute'])}</td>"
+        f"<td>{'' if r['asked'] is None else (_signed(r['asked']) if r['named'] else '0 (unasked)')}</td>"
+        f"<td>{_signed(r['tuning'])}</td><td>{_signed(r['heldout'])}</td><td>{_signed(r['after'])}</td><td>{_signed(r['after_peak'])}</td></tr>"
+        for r in result.change_rows()
+    )
+    head = ("<th class=\"name\">attribute</th><th>asked</th><th>tuning episodes</th><th>held-out episodes</th>"
+            f"<th>after the edit ({after} steps): mean</th><th>largest</th>")  # fmt: skip
+    return f'<table class="changes"><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>'
+
+
 def edit_section(store: Store) -> str:
+    """Each edit: whether it reached its target (status, share, held out, bound, ended episodes), every attribute's
+    change, the unasked ones and the steps after the edit included, and its traces."""
     names = [n for n in store.targets(EDIT) if store.has(edit_step(n))]
     if not names:
         return "<h2>Edit</h2><p class=\"muted\">no edit yet (xneuron edit --target FILE).</p>"
     info = RolloutInfo.read(store)
     attrs, units = info.attribute_names, info.attribute_units
-    parts = ["<h2>Edit results</h2>"]
+    parts = [f"<h2>Edit results</h2><p class=\"muted\">{_e(EditResult.SHARE_MEANING)}.</p>"]
     for name in names:
         traces = edit_traces(store, edit_step(name))
-        r = traces["result"]
-        est = "given" if r["estimate"] is None else f"{r['estimate']:.4g}"
-        rows = "".join(
-            f"<tr><td class=\"name\">{_e(a)}</td><td>{'' if not r['target_change'] else format(r['target_change'][a], '+.4g')}</td>"
-            f"<td>{r['achieved_change'][a]:+.4g}</td></tr>"
-            for a in attrs
-        )
+        r = EditResult.from_json(traces["result"])
+        est = "given" if r.estimate is None else f"{r.estimate:.4g}"
+        status = {"reached": "reached", "not_reached": "not reached", "applied": "applied"}.get(r.status, r.status)
+        facts = {
+            "status": status, "share (tuning episodes)": "-" if r.share is None else f"{r.share:.0%}",
+            "share (held-out episodes)": "-" if r.heldout_share is None else f"{r.heldout_share:.0%} of {r.heldout_episodes}",
+            "ended during the edit": f"{r.ended_during_edit} of {r.episodes} tuning"
+            + ("" if r.heldout_ended is None else f", {r.heldout_ended} of {r.heldout_episodes} held out"),
+            "edit": ", ".join(f"{k} += {v:.4g}" for k, v in r.edits.items()) + (f" (|e| <= {r.bound:.4g})" if r.bound else ""),
+            "found": f"estimate ê = {est}, {r.iterations} search rounds, candidate {r.rank} of {len(r.tried)}",
+            "window": f"steps {r.start}-{r.start + r.duration - 1}",
+        }  # fmt: skip
+        rows = "".join(f"<dt>{_e(k)}</dt><dd>{_e(v)}</dd>" for k, v in facts.items())
         parts.append(
-            f"<h3>{_e(name)}</h3><p>neuron {_e(r['neuron'])}: estimate ê = {est}, edit value e* = {r['value']:.4g} after "
-            f"{r['iterations']} iterations; on steps {r['start']}-{r['start'] + r['duration'] - 1} of {r['episodes']} episodes "
-            f"({r['ended_during_edit']} ended during the edit).</p>"
-            "<table><thead><tr><th class=\"name\">attribute</th><th>target</th><th>achieved (edited - unedited)</th></tr></thead>"
-            f"<tbody>{rows}</tbody></table>{_img(png_uri(edit_figure(traces, attrs, units)), f'edit {name}', 'wide')}"
+            f'<h3 class="edit {_e(r.status)}" data-status="{_e(r.status)}">{_e(name)}: {_e(status)}</h3>'
+            f'<p>{_e(r.sentence())}</p><dl class="summary">{rows}</dl>{change_table(r)}'
+            f"{_img(png_uri(edit_figure(traces, attrs, units)), f'edit {name}', 'wide')}"
         )
     return "".join(parts)
 
 
+def dissect_section(store: Store) -> str:
+    """Policy Dissection's ranking, where ``xneuron dissect`` ran on the store."""
+    if not store.has(DISSECT):
+        return ""
+    from xneuron_cli.baselines.dissect import matches
+
+    result = matches(store)
+    rows = "".join(
+        f"<tr><td class=\"name\">{_e(m['attribute'])}</td><td class=\"name\">{_e(m['trace'])}</td><td class=\"name\">{_e(m['neuron'])}</td>"
+        f"<td>{m['distance']:.4f}</td><td>{m['sign']:+d}</td></tr>"
+        for m in result["matches"]
+    )
+    kind = "as the original project computes it, " if result["faithful"] else ""
+    return (
+        f"<h2>Policy Dissection (the baseline)</h2><p>The neuron whose activation spectrum is nearest each attribute's "
+        f"({kind}STFT window {result['window']}).</p><table id=\"dissect\"><thead><tr><th class=\"name\">attribute</th>"
+        f"<th class=\"name\">trace</th><th class=\"name\">neuron</th><th>distance</th><th>sign</th></tr></thead><tbody>{rows}</tbody></table>"
+    )
+
+
+def provenance(store: Store) -> list[dict]:
+    """For each step of the store: its name, the xneuron version that made it, when it finished, and the command."""
+    steps = [s for s in (ROLLOUT, INTERVENE, INTERPRET, DISSECT) if s in store.root]
+    steps += [f"{kind}/{name}" for kind in (LOCATE, EDIT) for name in store.targets(kind)]
+    rows = []
+    for step in steps:
+        attrs = store.root[step].attrs
+        if "version" not in attrs:
+            command = "not recorded (made by a version that did not record it)"
+        else:
+            command = attrs.get("command") or "from Python (no command line)"
+        rows.append({"step": step, "version": attrs.get("version", "?"), "finished": attrs.get("finished") or attrs.get("started", "?"),
+                     "command": command})  # fmt: skip
+    return rows
+
+
+def provenance_section(store: Store) -> str:
+    """How the store was made: for each step, xneuron's version, when it ran and the command that ran it."""
+    from xneuron_cli.version import __version__
+
+    rows = "".join(f"<tr><td class=\"name\">{_e(r['step'])}</td><td class=\"name\">{_e(r['version'])}</td>"
+                   f"<td class=\"name\">{_e(r['finished'])}</td><td class=\"name\"><code>{_e(r['command'])}</code></td></tr>"
+                   for r in provenance(store))  # fmt: skip
+    return (
+        f"<h2>Provenance</h2><p>Report written by xneuron {_e(__version__)} on {_e(_today())}.</p><table id=\"provenance\"><thead><tr>"
+        "<th class=\"name\">step</th><th class=\"name\">xneuron</th><th class=\"name\">finished</th><th class=\"name\">command</th>"
+        f"</tr></thead><tbody>{rows}</tbody></table>"
+    )
+
+
+def report_data(store: Store) -> dict:
+    """What the report says, for scripts (``report --json``): each edit's verdict and changes, Policy Dissection's
+    matches, and each step's provenance."""
+    edits = {}
+    for name in [n for n in store.targets(EDIT) if store.has(edit_step(n))]:
+        r = EditResult.from_json(store.group(edit_step(name)).attrs["result"])
+        edits[name] = {"status": r.status, "share": r.share, "heldout_share": r.heldout_share, "heldout_episodes": r.heldout_episodes,
+                       "ended_during_edit": r.ended_during_edit, "heldout_ended": r.heldout_ended, "edits": r.edits, "bound": r.bound,
+                       "sentence": r.sentence(), "changes": r.change_rows()}  # fmt: skip
+    dissected = None
+    if store.has(DISSECT):
+        from xneuron_cli.baselines.dissect import matches
+
+        dissected = matches(store)
+    return {"store": str(store.path.resolve()), "edits": edits, "dissect": dissected, "steps": provenance(store)}
+
+
+def _today() -> str:
+    import datetime as dt
+
+    return dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+
+
 def render(store: Store, top: int = 8) -> str:
     """The whole report as one HTML string."""
-    body = summary_section(store) + interpret_section(store, top) + locate_section(store) + edit_section(store)
+    body = (summary_section(store) + interpret_section(store, top) + locate_section(store) + edit_section(store)
+            + dissect_section(store) + provenance_section(store))  # fmt: skip
     title = f"xneuron report: {store.path.name}"
     return (
         f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title>'

@@ -9,7 +9,7 @@ before a field existed (the field then has its old meaning's value).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
@@ -292,6 +292,49 @@ class EditResult(Record):
     history: list[dict[str, Any]]
     edits: dict[str, float]
     context: dict[str, int] = field(default_factory=lambda: {"before": 0, "after": 0})
+    #: Over the ``context["after"]`` steps after the edit is off (the policy alone again): each attribute's mean change,
+    #: and its largest one (signed) of the episodes' mean: the rebound a turn leaves, say.
+    after_change: dict[str, float] | None = None
+    after_peak: dict[str, float] | None = None
+
+    #: What ``share`` means, in one line (the CLI and the report print it beside it).
+    SHARE_MEANING: ClassVar[str] = ("share: the achieved change projected on the asked one, as a fraction of it (100% = the asked "
+                                    "change along its direction); what moved across it, the unasked attributes included, is in the table")  # fmt: skip
+
+    def sentence(self) -> str:
+        """What the edit found, in plain words: reached or not, with which neuron, value and share, and held out."""
+        window = f"steps {self.start}-{self.start + self.duration - 1}"
+        edit_text = f"neuron {self.neuron} += {self.value:.4g}" + (f" (|e| <= {self.bound:.3g})" if self.bound else "")
+        if self.status == "applied":
+            text = f"applied {edit_text} on {window} of {self.episodes} episodes"
+        else:
+            shown = f"{self.share:.0%}" if self.share is not None else "-"
+            if self.status == "reached":
+                text = f"reached the target with {edit_text}: {shown} of the asked change on {window} of {self.episodes} tuning episodes"
+            else:
+                text = f"could not reach the target: the best edit, {edit_text}, gives {shown} of the asked change on {window}"
+            if self.iterations:
+                text += f", after {self.iterations} search rounds ({self.evaluations} values)"
+            if self.rank > 1 or len(self.tried) > 1:
+                text += f"; candidate {self.rank} of {len(self.tried)} tried"
+        if self.ended_during_edit:
+            text += f"; {self.ended_during_edit} of the {self.episodes} episodes ended during the edit"
+        if self.heldout_share is not None:
+            text += f". On {self.heldout_episodes} held-out episodes: {self.heldout_share:.0%}, {self.heldout_ended} ended"
+        return text + "."
+
+    def change_rows(self) -> list[dict[str, Any]]:
+        """Every attribute's change, edited minus unedited: asked (0 for one the target does not name: it is asked to
+        stay), on the tuning episodes, held out, and after the edit (mean and largest)."""
+        rows = []
+        for name, achieved in self.achieved_change.items():
+            asked = None if self.target_change is None else self.target_change.get(name, 0.0)
+            rows.append({
+                "attribute": name, "asked": asked, "named": bool(self.target_change) and name in (self.target_change or {})
+                and self.target_change[name] != 0.0, "tuning": achieved, "heldout": (self.heldout_change or {}).get(name),
+                "after": (self.after_change or {}).get(name), "after_peak": (self.after_peak or {}).get(name),
+            })  # fmt: skip
+        return rows
 
     @property
     def name(self) -> str:
@@ -308,8 +351,9 @@ class EditResult(Record):
             return f"neuron {self.neuron} + {self.value:.3g}"
         return "neurons " + ", ".join(f"{n} + {v:.3g}" for n, v in self.edits.items())
 
-    def with_context(self, before: int, after: int) -> EditResult:
-        return replace(self, context={"before": int(before), "after": int(after)})
+    def with_context(self, before: int, after: int, after_change: dict[str, float] | None = None,
+                     after_peak: dict[str, float] | None = None) -> EditResult:  # fmt: skip
+        return replace(self, context={"before": int(before), "after": int(after)}, after_change=after_change, after_peak=after_peak)
 
     @classmethod
     def from_json(cls, value: dict[str, Any]) -> EditResult:

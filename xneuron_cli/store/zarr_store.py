@@ -445,7 +445,7 @@ class Store:
             shutil.rmtree(self.path / step)
             self._forget(step)
             self.notes.append(f"recomputing {step}: {len(damaged)} of its chunks were damaged")
-            group = self.root.create_group(step, attributes={"config": config, "complete": False, "started": _now()})
+            group = self.root.create_group(step, attributes={"config": config, "complete": False, "started": _now(), **provenance()})
             return group, "new"
         done_name, axes = units
         bad = {index[:axes] for _, index in damaged}
@@ -511,7 +511,7 @@ class Store:
             if not force:
                 self.replaced.append(step)
         self.remove(step)
-        group = self.root.create_group(step, attributes={"config": config, "complete": False, "started": _now()})  # one write
+        group = self.root.create_group(step, attributes={"config": config, "complete": False, "started": _now(), **provenance()})  # one write
         return "new"
 
     def complete(self, step: str, **attrs: Any) -> None:
@@ -638,6 +638,18 @@ def disk_full(exc: BaseException) -> bool:
             return True
         exc = exc.__cause__ or exc.__context__
     return False
+
+
+#: The environment variable holding the command line that is running: the ``xneuron`` command sets it for itself and
+#: the worker processes it starts; from Python it is unset and a step records no command.
+INVOKED_AS = "XNEURON_INVOKED_AS"
+
+
+def provenance() -> dict[str, str | None]:
+    """What a step records of how it was made: xneuron's version and the command (``None``: from Python)."""
+    from xneuron_cli.version import __version__
+
+    return {"version": __version__, "command": os.environ.get(INVOKED_AS)}
 
 
 def _now() -> str:
