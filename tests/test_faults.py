@@ -288,3 +288,19 @@ def _attrs(path: Path) -> dict:
 
     walk(root)
     return out
+
+
+def test_a_kill_between_two_coordinate_arrays_is_mended_by_the_resumed_step(finished, tmp_path):
+    """The kill storm once landed after rollout wrote its ``attribute`` coordinates and before ``unit``: the resumed
+    rollout must write the missing one (and rewrite one left empty), not skip both."""
+    path = shutil.copytree(finished, tmp_path / "run")
+    root = zarr.open_group(str(path), mode="r+", use_consolidated=False)
+    units = root["rollout/unit"][...]
+    del root["rollout/unit"]
+    root["rollout"].attrs["complete"] = False
+    root["rollout/done"][0] = False
+    root["rollout/layer"][...] = 0  # and one written empty: as a kill between creating it and filling it leaves it
+    store = Store(path)
+    rollout(store, RolloutConfig(env="metadrive-like", episodes=2, steps=30, seed=0), "metadrive-like")
+    group = Store(path).group("rollout")
+    assert np.array_equal(group["unit"][...], units) and group["layer"][...].max() == 1

@@ -589,12 +589,13 @@ class Store:
     def array(self, group: zarr.Group, name: str, shape: tuple[int, ...], chunks: tuple[int, ...], dtype: str, fill: Any) -> zarr.Array:
         """Create an array in a fresh step group (with its dimension names, and the coordinates of the
         neuron and attribute dimensions it uses), or reopen it when resuming."""
-        if name in group:
-            return group[name]
         dims = dimensions(f"{group.path}/{name}", len(shape))
-        array = group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill, compressors=CODECS,
-                                   dimension_names=dims)  # fmt: skip
-        self._coordinates(group, dims)
+        if name in group:
+            array = group[name]
+        else:
+            array = group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill, compressors=CODECS,
+                                       dimension_names=dims)  # fmt: skip
+        self._coordinates(group, dims)  # also when resuming: a kill may have come before they were all written
         return array
 
     def _coordinates(self, group: zarr.Group, dims: tuple[str, ...]) -> None:
@@ -604,15 +605,19 @@ class Store:
             return
         info = RolloutInfo.of(self.root[ROLLOUT])
         values = {}
-        if "neuron" in dims and "neuron" not in group:
+        if "neuron" in dims:
             names = info.neuron_names
             values["neuron"] = (np.array(names, dtype=np.dtypes.StringDType()), ("neuron",))
             values["layer"] = (np.array([int(n.split(":")[0]) for n in names], np.int64), ("neuron",))
-        if "attribute" in dims and "attribute" not in group:
+        if "attribute" in dims:
             names, units = info.attribute_names, info.attribute_units
             values["attribute"] = (np.array(names, dtype=np.dtypes.StringDType()), ("attribute",))
             values["unit"] = (np.array(units, dtype=np.dtypes.StringDType()), ("attribute",))
         for name, (data, dim) in values.items():
+            if name in group:  # each one on its own: a kill between two of them (or mid-write) leaves it to write
+                if np.array_equal(group[name][...], data):
+                    continue
+                del group[name]
             text = data.dtype.kind == "T"  # zarr's variable-length UTF-8 "string" (numpy's StringDType, not objects)
             coord = group.create_array(name, shape=data.shape, chunks=data.shape, dtype=str if text else data.dtype, compressors=CODECS,
                                        dimension_names=dim, fill_value="" if text else 0)  # fmt: skip
