@@ -118,7 +118,7 @@ def test_unreachable_scheduler_is_one_line(tmp_path, walker_npz):
     store = tmp_path / "s"
     cli("rollout", "--env", WALKER, "--policy", walker_npz, "--episodes", "1", "--steps", "10", "--store", store, check=True)
     proc = cli("intervene", "--store", store, "--repeats", "1", "--scheduler", f"tcp://127.0.0.1:{_free_port()}")
-    assert proc.returncode == 1 and proc.stderr.startswith("error: cannot reach the Dask scheduler")
+    assert proc.returncode == 1 and messages(proc.stderr)[0].startswith("error: cannot reach the Dask scheduler")
     assert len(messages(proc.stderr)) == 1
 
 

@@ -135,7 +135,8 @@ def test_edit_cli_video_and_plot_leave_the_edit_bit_identical_and_json_unchanged
                "--json", "--plot", png, "--video", video, check=True)  # fmt: skip
     keys = ["target", "status", "neuron", "index", "rank", "sign", "bound", "estimate", "estimates", "value", "iterations",
             "evaluations", "share", "target_change", "achieved_change", "steady_change", "heldout_share", "heldout_change",
-            "heldout_steady_change", "heldout_ended", "heldout_episodes", "edits", "tried", "start", "duration"]  # fmt: skip
+            "heldout_steady_change", "heldout_ended", "heldout_episodes", "edits", "tried", "start", "duration", "ended_during_edit",
+            "after_change", "after_peak", "context"]  # fmt: skip
     printed = json.loads(proc.stdout)
     assert list(printed) == keys and printed["status"] == "applied" and printed["edits"] == {"0:3": 2.0}
     a, b = plain.group("edit/manual-0-3"), filmed.group("edit/manual-0-3")
