@@ -161,7 +161,7 @@ def trust(flag: bool) -> None:
     """``--trust-policy-code`` for the rest of this command (one command per process; else the environment
     variable XNEURON_TRUST_POLICY_CODE decides)."""
     if flag:
-        from xneuron_cli.policies.loaders import _TRUST
+        from xneuron_cli.policies.trust import _TRUST
 
         _TRUST.set(True)
 

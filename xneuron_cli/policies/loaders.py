@@ -13,12 +13,8 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import re
 import zipfile
-from collections.abc import Iterator
-from contextlib import contextmanager
-from contextvars import ContextVar
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +22,7 @@ import torch
 from torch import nn
 
 from xneuron_cli.errors import XNeuronError
+from xneuron_cli.policies.trust import _TRUST, TRUST_ENV, TRUST_FLAG, trusted, trusting, untrusted  # noqa: F401
 from xneuron_cli.policies.base import (
     ACTIVATION_TYPES,
     Policy,
@@ -36,38 +33,6 @@ from xneuron_cli.policies.base import (
     sb3_actor_modules,
     squash_to_bounds,
 )
-
-
-TRUST_FLAG = "--trust-policy-code"
-TRUST_ENV = "XNEURON_TRUST_POLICY_CODE"
-
-
-_TRUST: ContextVar[bool | None] = ContextVar("xneuron_trust_policy_code", default=None)
-
-
-@contextmanager
-def trusting(trust: bool = True) -> Iterator[None]:
-    """Within the block, policy files may (or may not) run code: what ``--trust-policy-code`` sets for a command."""
-    token = _TRUST.set(trust)
-    try:
-        yield
-    finally:
-        _TRUST.reset(token)
-
-
-def trusted(trust: bool | None = None) -> bool:
-    """Whether policy code may run: ``trust`` if given, else the innermost :func:`trusting`, else
-    ``XNEURON_TRUST_POLICY_CODE=1``."""
-    if trust is not None:
-        return bool(trust)
-    scoped = _TRUST.get()
-    return scoped if scoped is not None else os.environ.get(TRUST_ENV) == "1"
-
-
-def untrusted(path: Path, why: str) -> XNeuronError:
-    return XNeuronError(
-        f"{path}: {why}; opening it would run code from the file: pass {TRUST_FLAG} (or set {TRUST_ENV}=1) if you trust its author"
-    )
 
 
 #: SB3 policy classes whose MLP actor :func:`load_sb3_safe` rebuilds, with their actor's default activation.

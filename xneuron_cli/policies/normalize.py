@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from xneuron_cli.errors import XNeuronError
+from xneuron_cli.policies.trust import untrusted
 
 #: What rl-zoo3 and SB3 name the statistics file.
 VECNORMALIZE = "vecnormalize.pkl"
@@ -99,8 +100,6 @@ def read_vecnormalize(path: str | Path, trust: bool = False) -> ObservationNorma
 
     Read by a restricted unpickler (module docstring); a file that names anything else is refused in one line naming
     ``--trust-policy-code``, which reads it with SB3's own ``VecNormalize.load``-style unpickling instead."""
-    from xneuron_cli.policies.loaders import untrusted
-
     path = Path(path)
     try:
         raw = path.read_bytes()
