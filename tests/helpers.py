@@ -96,3 +96,11 @@ def nested_unit(store_path: str, unit: int) -> int:
     from xneuron_cli.sim.units import run_units
 
     return unit + sum(run_units(square_unit, store_path, [1, 2, 3], workers=2))
+
+
+def sleepy_unit(store_path: str, unit: int) -> int:
+    """A work unit that takes a second (so that workers are busy when a test interrupts their run)."""
+    import time
+
+    time.sleep(1.0)
+    return unit

@@ -158,8 +158,10 @@ def interrupt_as_a_terminal(args: list, gate: Path, delay: float, signum: int = 
     ``XNEURON_TEST_GATE`` holds its last unit back, so the run certainly has work left when the signal comes. Returns
     the exit code, the seconds from the signal to the exit, and stderr."""
     env = {**os.environ, "XNEURON_TEST_GATE": str(gate)}
+    # a foreground job gets SIGINT's default disposition; a runner started in the background (CI) may have it ignored
+    foreground = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731
     proc = subprocess.Popen([sys.executable, "-m", "xneuron_cli.cli", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)  # fmt: skip
+                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=True, preexec_fn=foreground)  # fmt: skip
     first = proc.stderr.readline()
     assert first, f"the command ended before its first progress line: {proc.communicate()}"
     if done is not None:
@@ -230,3 +232,25 @@ def test_a_unit_may_run_worker_processes_of_its_own(tmp_path):
 
     assert sorted(run_units(nested_unit, str(tmp_path), [10, 20], workers=2)) == [24, 34]
     assert not _LIVE  # every worker was stopped and forgotten
+
+
+ABANDONED = """
+import sys
+sys.path.insert(0, sys.argv[1])
+from helpers import sleepy_unit
+from xneuron_cli.sim.units import run_units
+
+units = run_units(sleepy_unit, ".", list(range(40)), workers=2)
+next(units)
+raise KeyboardInterrupt  # with the run's generator still held, suspended, not closed
+"""
+
+
+def test_workers_of_a_run_left_open_are_stopped_at_exit(tmp_path):
+    """multiprocessing waits at exit for the children it started: workers of a run whose generator is still held at
+    exit must be stopped before that, or the process waits for them forever."""
+    start = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", ABANDONED, str(Path(__file__).parent)], capture_output=True, text=True, timeout=60,
+                          cwd=tmp_path)  # fmt: skip
+    assert proc.returncode != 0 and "KeyboardInterrupt" in proc.stderr
+    assert time.monotonic() - start < 15, "the 40 one-second units ran to the end: the workers were not stopped"

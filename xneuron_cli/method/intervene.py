@@ -14,6 +14,8 @@ On envs that support it (MuJoCo, metadrive-like) the N branches of a moment run 
 
 from __future__ import annotations
 
+from contextlib import closing
+
 import json
 from pathlib import Path
 
@@ -164,12 +166,13 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
             rt.on_start(total=len(units), already=len(units) - len(todo))
         count = len(units) - len(todo)
         try:
-            for s, r in run_units(intervene_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls):
-                done[s, r] = True
-                Store.sync(done, (s, r))
-                count += 1
-                if rt.progress:
-                    rt.progress(1)
+            with closing(run_units(intervene_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls)) as finished_units:
+                for s, r in finished_units:  # closing: a Ctrl-C in this loop still stops the workers at once
+                    done[s, r] = True
+                    Store.sync(done, (s, r))
+                    count += 1
+                    if rt.progress:
+                        rt.progress(1)
         except KeyboardInterrupt as exc:
             raise Interrupted(INTERVENE, count, len(units), "episode-moments") from exc
         store.complete(INTERVENE, magnitude=float(resolved), episodes_used=int(usable.sum()))

@@ -8,6 +8,8 @@ that later steps branch from any moment without replaying the episode up to it.
 
 from __future__ import annotations
 
+from contextlib import closing
+
 import numpy as np
 
 from xneuron_cli.config import RolloutConfig
@@ -89,12 +91,13 @@ def rollout(store: Store, config: RolloutConfig, policy: str | Policy, runtime: 
         todo = [s for s in range(config.episodes) if not finished[s]]
         count = config.episodes - len(todo)
         try:
-            for s in run_units(rollout_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls):
-                done[s] = True
-                Store.sync(done, (s,))
-                count += 1
-                if rt.progress:
-                    rt.progress(1)
+            with closing(run_units(rollout_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls)) as finished_units:
+                for s in finished_units:  # closing: a Ctrl-C in this loop still stops the workers at once
+                    done[s] = True
+                    Store.sync(done, (s,))
+                    count += 1
+                    if rt.progress:
+                        rt.progress(1)
         except KeyboardInterrupt as exc:
             raise Interrupted(ROLLOUT, count, config.episodes, "episodes") from exc
         store.complete(ROLLOUT, mean_abs_activation=_mean_abs(group["activations"]))

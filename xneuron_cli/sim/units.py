@@ -174,11 +174,11 @@ def _in_processes(calls: list[Callable], store_path: str, units: list, count: in
         q.cancel_join_thread()  # an unread queue must not hold the exit up
     # not daemons: a unit may start processes of its own (an evaluate suite's course); _LIVE ends them at exit
     procs = [context.Process(target=_worker, args=(tasks, results, store_path, threads, os.getpid())) for _ in range(count)]
-    with _signals_held():  # workers are born ignoring Ctrl-C: a terminal sends it to them too, and the command stops them
-        for proc in procs:
-            proc.start()
-    _LIVE.update(procs)
+    _watch(procs)
     try:
+        with _signals_held():  # workers are born ignoring Ctrl-C: a terminal sends it to them too, and the command stops them
+            for proc in procs:
+                proc.start()
         for _ in units:
             while True:
                 try:
@@ -199,13 +199,26 @@ def _in_processes(calls: list[Callable], store_path: str, units: list, count: in
             q.close()
 
 
-#: Worker processes of runs still open in this process: stopped at exit, should a run's generator outlive the command.
+#: Worker processes of runs still open in this process: stopped at exit, should a run's generator outlive the command
+#: (a Ctrl-C that lands in the caller's loop, not in the generator, leaves it suspended until the exit).
 _LIVE: set[Any] = set()
 
 
-@atexit.register
+def _watch(procs: list[Any]) -> None:
+    """Keep ``procs`` in ``_LIVE``. The exit hook is registered here, after multiprocessing's own: exit hooks run last
+    first, so the workers are stopped before multiprocessing waits for its children (which would wait forever)."""
+    if not _watch.registered:
+        atexit.register(_stop_live)
+        _watch.registered = True
+    _LIVE.update(procs)
+
+
+_watch.registered = False  # type: ignore[attr-defined]
+
+
 def _stop_live() -> None:
     _stop(list(_LIVE))
+    _LIVE.clear()
 
 
 def _worker(tasks: Any, results: Any, store_path: str, threads: int, parent: int) -> None:
@@ -254,11 +267,12 @@ def _stop(procs: list[Any], grace: float = 3.0) -> None:
     """Terminate the worker processes that still run (idle ones wait on the queue), join them, kill stragglers."""
     import time
 
-    for proc in procs:
+    started = [p for p in procs if p.pid is not None]  # a signal may have come before all were started
+    for proc in started:
         if proc.is_alive():
             proc.terminate()
     deadline = time.monotonic() + grace
-    for proc in procs:
+    for proc in started:
         proc.join(timeout=max(0.0, deadline - time.monotonic()))
         if proc.is_alive():
             proc.kill()
