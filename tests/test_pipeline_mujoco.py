@@ -318,6 +318,7 @@ def test_lockstep_termination_rule_is_what_gymnasium_step_returns(env_id, kwargs
 def test_the_test_nudge_moves_every_initial_position_by_the_amount_asked(monkeypatch):
     """``XNEURON_NUDGE`` (for the second, another-CPU pass of CI) shifts the reset's qpos and nothing else: the
     observation is the nudged state's, and the same nudge gives the same state again."""
+    monkeypatch.delenv("XNEURON_NUDGE", raising=False)  # the other-CPU pass sets its own nudge for every test
     env, _ = open_pair(WALKER, {}, FALLING_WALKER)
     plain = env.reset(3)
     qpos, qvel = env.data.qpos.copy(), env.data.qvel.copy()
