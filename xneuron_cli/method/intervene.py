@@ -164,16 +164,14 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
         todo = [u for u in units if not finished[u]]
         if rt.on_start:
             rt.on_start(total=len(units), already=len(units) - len(todo))
-        count = len(units) - len(todo)
         try:
             with closing(run_units(intervene_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls)) as finished_units:
                 for s, r in finished_units:  # closing: a Ctrl-C in this loop still stops the workers at once
                     done[s, r] = True
                     Store.sync(done, (s, r))
-                    count += 1
                     if rt.progress:
                         rt.progress(1)
-        except KeyboardInterrupt as exc:
-            raise Interrupted(INTERVENE, count, len(units), "episode-moments") from exc
+        except KeyboardInterrupt as exc:  # what is kept is what the store marks done (the signal may land between the two)
+            raise Interrupted(INTERVENE, int(np.count_nonzero(done[:])), len(units), "episode-moments") from exc
         store.complete(INTERVENE, magnitude=float(resolved), episodes_used=int(usable.sum()))
     return "resumed" if status == "resume" else "new"

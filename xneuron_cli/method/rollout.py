@@ -89,17 +89,15 @@ def rollout(store: Store, config: RolloutConfig, policy: str | Policy, runtime: 
         if rt.on_start:
             rt.on_start(total=config.episodes, already=int(finished.sum()))
         todo = [s for s in range(config.episodes) if not finished[s]]
-        count = config.episodes - len(todo)
         try:
             with closing(run_units(rollout_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls)) as finished_units:
                 for s in finished_units:  # closing: a Ctrl-C in this loop still stops the workers at once
                     done[s] = True
                     Store.sync(done, (s,))
-                    count += 1
                     if rt.progress:
                         rt.progress(1)
-        except KeyboardInterrupt as exc:
-            raise Interrupted(ROLLOUT, count, config.episodes, "episodes") from exc
+        except KeyboardInterrupt as exc:  # what is kept is what the store marks done (the signal may land between the two)
+            raise Interrupted(ROLLOUT, int(np.count_nonzero(done[:])), config.episodes, "episodes") from exc
         store.complete(ROLLOUT, mean_abs_activation=_mean_abs(group["activations"]))
     return "resumed" if status == "resume" else "new"
 
