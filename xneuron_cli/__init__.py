@@ -2,15 +2,19 @@
 
 The pipeline, one function per step (each reads and writes a :class:`Store`, and takes its config model)::
 
-    from xneuron_cli import EditConfig, LocateConfig, RolloutConfig, Store, edit, interpret, intervene, load_target, locate, rollout
+    from xneuron_cli import LocateConfig, RolloutConfig, Store, apply, edit, interpret, intervene, load_policy, locate, rollout
 
     store = Store("runs/drive")
     rollout(store, RolloutConfig(env="metadrive-like", episodes=4, steps=120), "metadrive-like")
     intervene(store)
     interpret(store)
-    target = load_target("turn_left")        # a file, or a bundled example target by name
-    locate(store, target, LocateConfig(top=5))
-    result, _ = edit(store, target)          # result.edits: neuron -> the value added to it
+    locate(store, "turn_left", LocateConfig(top=5))   # a Target, a file, or a bundled target by name
+    result, _ = edit(store, "turn_left")     # result.edits: neuron -> the value added to it (located first if need be)
+
+    policy = load_policy("metadrive-like", low, high)
+    with policy.edited(result):              # scoped: every forward inside is the edited agent's
+        action = policy(obs)
+    env = apply(result, gym.make("xneuron/MetaDriveLike-v0"), policy)   # or on at its steps, in one's own loop
 
 The package's folders, bottom up (each imports only from the ones before it; tests/test_layout.py checks it):
 ``errors``/``neurons``/``config``/``version`` (leaves), ``store`` (the run store and its typed records), ``envs``,
@@ -58,6 +62,8 @@ _API = {
     "make_env": "xneuron_cli.envs",
     "Env": "xneuron_cli.envs",
     "CommandedEnv": "xneuron_cli.commands.gym_env",
+    "EditedEnv": "xneuron_cli.commands.gym_env",
+    "apply": "xneuron_cli.commands.gym_env",
     "CommandsFile": "xneuron_cli.commands.files",
     "XNeuronError": "xneuron_cli.errors",
 }

@@ -346,6 +346,11 @@ def load_target(path: str | Path) -> Target:
     return read_model(path, Target, "target file", hint, "with name and delta; see examples/targets/")
 
 
+def as_target(target: Target | str | Path | None) -> Target | None:
+    """A :class:`Target` as given, or read from a file or a bundled target's name (``"turn_left"``)."""
+    return target if target is None or isinstance(target, Target) else load_target(target)
+
+
 def parse_env_kwargs(text: str | None) -> dict[str, Any]:
     """``--env-kwargs`` JSON as a dict."""
     if not text:

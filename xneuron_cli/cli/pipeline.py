@@ -224,10 +224,7 @@ def edit(
     trust(trust_policy_code)
     from xneuron_cli.config import load_target, validated
     from xneuron_cli.method.edit import edit as run
-    from xneuron_cli.method.edit import resolved
-    from xneuron_cli.method.locate import locate as run_locate
     from xneuron_cli.sim.units import Runtime
-    from xneuron_cli.store.records import ROLLOUT, RolloutInfo, locate_step
 
     goal = load_target(target) if target else None
     if duration not in (None, "end") and not duration.isdigit():
@@ -237,9 +234,6 @@ def edit(
                        tolerance=tolerance, bound=bound, allow_flip=allow_flip, candidates=candidates, heldout=heldout,
                        estimator=estimator.value)  # fmt: skip
     st = open_store(store)
-    if goal is not None and neuron is None and not st.has(locate_step(goal.name)):
-        resolved(config, RolloutInfo.read(st), st.group(ROLLOUT)["length"].shape[0])  # a bad edit window: before anything is written
-        run_locate(st, goal, LocateConfig(top=candidates))  # `xneuron edit --target X` right after interpret locates X first
     with bar("edit (search rounds)", max_iterations if value is None else 1) as progress:
         result, done = run(st, goal, config, Runtime(force=force, policy=policy, progress=progress))
     _edit_outputs(open_store(store), result, plot, video, policy)

@@ -13,10 +13,19 @@ higher-level learner can then steer the agent through its X-neurons without touc
 
 For per-step control without an env, :class:`xneuron_cli.commands.agent.CommandedAgent` is the policy with a
 switchable command on top.
+
+To run one edit that ``edit`` found in one's own gymnasium loop, :func:`apply` wraps the env: the edit is switched
+on in the policy at the steps it was found for, and the loop calls the policy as it always does::
+
+    env = apply(result, gym.make("xneuron/MetaDriveLike-v0"), policy)
+    obs, info = env.reset(seed=0)
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(policy(obs))  # info["xneuron_edit"]: on at this step
 """
 
 from __future__ import annotations
 
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +34,7 @@ import numpy as np
 
 from xneuron_cli.commands.agent import CommandedAgent
 from xneuron_cli.commands.files import CommandsFile, check_fits, load_commands
+from xneuron_cli.policies import Policy
 from xneuron_cli.sim.pair import open_pair
 
 
@@ -37,7 +47,7 @@ class CommandedEnv(gym.Env):
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(self, env: str, policy: str, commands: CommandsFile | str | Path, env_kwargs: dict | None = None) -> None:
+    def __init__(self, env: str, policy: str | Policy, commands: CommandsFile | str | Path, env_kwargs: dict | None = None) -> None:
         self.sim, self.policy = open_pair(env, env_kwargs or {}, policy)
         if not isinstance(commands, CommandsFile):
             source, commands = str(commands), load_commands(commands)
@@ -72,3 +82,54 @@ class CommandedEnv(gym.Env):
 
     def close(self) -> None:
         self.sim.close()
+
+
+class EditedEnv(gym.Wrapper):
+    """A user's gymnasium env that switches a found edit on in ``policy`` for the steps ``start`` to
+    ``start + duration - 1`` of each episode (counted from reset; by default the steps it was found for), so the
+    policy's actions inside the user's own loop are the edited agent's. ``info["xneuron_edit"]`` says whether the
+    action for the next step is edited; closing the wrapper (or the end of its ``with``) switches it off."""
+
+    def __init__(self, env: gym.Env, policy: Policy, edits, start: int | None = None, duration: int | None = None) -> None:
+        super().__init__(env)
+        self.policy, self.edits = policy, edits
+        self.start = int(getattr(edits, "start", 0) if start is None else start)
+        self.duration = int(getattr(edits, "duration", 1 << 62) if duration is None else duration)
+        policy.offset_of(edits)  # a one-line error now for a neuron the policy does not have
+        self._on: ExitStack | None = None  # the open policy.edited block while the edit is on
+        self._t = 0
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict]:
+        obs, info = self.env.reset(**kwargs)
+        self._t = 0
+        return obs, {**info, "xneuron_edit": self._switch()}
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._t += 1
+        return obs, reward, terminated, truncated, {**info, "xneuron_edit": self._switch()}
+
+    def _switch(self) -> bool:
+        """The edit on in the policy iff the next action is step ``start`` .. ``start + duration - 1``."""
+        wanted = self.start <= self._t < self.start + self.duration
+        if wanted and self._on is None:
+            self._on = ExitStack()
+            self._on.enter_context(self.policy.edited(self.edits))
+        elif not wanted:
+            self._off()
+        return wanted
+
+    def _off(self) -> None:
+        if self._on is not None:
+            self._on.close()
+            self._on = None
+
+    def close(self) -> None:
+        self._off()
+        super().close()
+
+
+def apply(result, env: gym.Env, policy: Policy, start: int | None = None, duration: int | None = None) -> EditedEnv:
+    """``env`` wrapped so that ``result`` (an :class:`~xneuron_cli.store.records.EditResult`, or ``{neuron: value}``) is
+    on in ``policy`` at the steps it was found for (or from ``start`` for ``duration`` steps) of each episode."""
+    return EditedEnv(env, policy, result, start, duration)

@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from xneuron_cli.config import EditConfig, Target, validated
+from xneuron_cli.config import EditConfig, LocateConfig, Target, as_target, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.method.interpret import scale_of
-from xneuron_cli.method.locate import ranking, target_vector
+from xneuron_cli.method.locate import locate, ranking, target_vector
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
 from xneuron_cli.method.search import Evaluation, SearchResult, bound_of, estimate, projected_estimate, search, share
 from xneuron_cli.neurons import flat_index
@@ -120,13 +120,15 @@ def resolved(config: EditConfig, info: RolloutInfo, episodes: int) -> EditConfig
     return validated(EditConfig, **{**config.model_dump(), "start": start, "duration": duration, "episodes": wanted})
 
 
-def edit(store: Store, target: Target | None, config: EditConfig | None = None, runtime: Runtime | None = None) -> tuple[EditResult, str]:
+def edit(store: Store, target: Target | str | None, config: EditConfig | None = None, runtime: Runtime | None = None) -> tuple[EditResult, str]:
     """Find (or apply) an edit into ``store/edit/<name>``. Returns the result and its status.
 
-    With ``config.neuron`` and ``config.value`` the given edit is applied (``target`` may be None); with a neuron alone
-    its value is searched for ``target``; otherwise the candidates are the ones ``locate`` found for ``target``.
+    ``target`` is a Target, a target file or a bundled target's name. With ``config.neuron`` and ``config.value`` the
+    given edit is applied (``target`` may be None); with a neuron alone its value is searched for ``target``; otherwise
+    the candidates are the ones ``locate`` found for ``target``, located first (locate's defaults, ``top`` =
+    ``config.candidates``) where it has not been.
     """
-    config, rt = config or EditConfig(), runtime or Runtime()
+    config, rt, target = config or EditConfig(), runtime or Runtime(), as_target(target)
     rollout = store.group(ROLLOUT)
     info = RolloutInfo.of(rollout)
     if target is None and (config.neuron is None or config.value is None):
@@ -139,6 +141,8 @@ def edit(store: Store, target: Target | None, config: EditConfig | None = None, 
     usable = [s for s in range(len(lengths)) if lengths[s] >= config.start + config.duration]
     if not usable:
         raise XNeuronError(f"no recorded episode lasts {config.start + config.duration} steps; use an earlier --start or shorter --duration")
+    if target is not None and config.neuron is None and not store.has(locate_step(target.name)):
+        locate(store, target, LocateConfig(top=config.candidates), rt)
     step = edit_step(target.name if target else manual_name(config.neuron))
     upstream = store.root[INTERVENE].attrs["config"] if INTERVENE in store.root else None
     tried_candidates = candidates(store, target, vector, config)

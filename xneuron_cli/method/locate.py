@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from xneuron_cli.config import LocateConfig, Target
+from xneuron_cli.config import LocateConfig, Target, as_target
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.method.interpret import scale_of
 from xneuron_cli.sim.units import Runtime
@@ -103,14 +103,15 @@ def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: f
     return candidates[np.argsort(dist[candidates], kind="stable")]
 
 
-def locate(store: Store, target: Target, config: LocateConfig | None = None, runtime: Runtime | None = None) -> tuple[dict, str]:
-    """Rank the X-neuron candidates for ``target`` into ``store/locate/<name>``; return the top ``config.top`` and status.
+def locate(store: Store, target: Target | str, config: LocateConfig | None = None, runtime: Runtime | None = None) -> tuple[dict, str]:
+    """Rank the X-neuron candidates for ``target`` (a Target, a target file or a bundled target's name) into
+    ``store/locate/<name>``; return the top ``config.top`` and status.
 
     The whole ranking is stored, so ``top`` only decides how much of it is returned. ``signed`` also matches each
     neuron's preference against the negated target (the neuron is then edited negatively). ``neurons`` > 1 also
     finds the set of up to that many neurons whose combined effect fits the target.
     """
-    config = config or LocateConfig()
+    config, target = config or LocateConfig(), as_target(target)
     interp, info = store.group(INTERPRET), RolloutInfo.read(store)
     vector = target_vector(target, info.attribute_names, info.env)
     _warn_unmoved(target, info.attribute_names, interp["effect"][:])

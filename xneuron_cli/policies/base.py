@@ -2,9 +2,19 @@
 
 Interventions and edits are forward hooks on the activation modules: they add an offset to the activation
 (or overwrite it) and record it, as in TransformerLens / nnsight; the weights are never changed. One thing
-is replaced on the loaded modules: each Linear layer's ``forward`` is wrapped (:meth:`Policy._row_by_row`)
+is replaced on the loaded modules: each Linear layer's ``forward`` is wrapped (:func:`_row_by_row`)
 so that a lockstep forward (``act(..., by_row=True)``) computes every row as a batch-1 call would; outside
 such a forward it is the layer's own ``forward``.
+
+The hooks and wrappers hold the Policy only weakly and are removed by :meth:`Policy.close` (or the end of a
+``with`` block, or the Policy being collected): a user's module wrapped by :meth:`Policy.from_module` is then as it
+was. Scoped use, as TransformerLens and nnsight users know it::
+
+    with policy.edited({"0:87": 6.8}):      # every forward inside adds 6.8 to neuron 0:87, the module's own calls too
+        action = policy(obs)
+    cache = policy.trace(obs)               # layer name -> activations, e.g. cache["0"][:, 87]
+    with policy.hooks({"1": lambda h: h.clamp(max=0.5)}):
+        action = policy(obs)
 """
 
 from __future__ import annotations
@@ -12,7 +22,8 @@ from __future__ import annotations
 import hashlib
 import os
 import threading
-from collections.abc import Callable
+import weakref
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -21,7 +32,7 @@ import torch
 from torch import nn
 
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.neurons import neuron_names
+from xneuron_cli.neurons import flat_index, neuron_names
 
 ACTIVATION_TYPES = (nn.Tanh, nn.ReLU, nn.ELU, nn.LeakyReLU, nn.GELU, nn.SiLU, nn.Sigmoid, nn.Softplus, nn.Mish)
 
@@ -107,20 +118,24 @@ class Policy:
         self.file_sha256 = file_sha256  # what stores made before weight fingerprints recorded for a file
         self._offset: torch.Tensor | None = None
         self._overwrite: torch.Tensor | None = None
+        self._standing: torch.Tensor | None = None  # (1, N): the offset of the `edited` blocks now open
+        self._user_hooks: dict[int, list[Callable]] = {}  # layer -> the `hooks` blocks' functions, in order
         self._captured: list[torch.Tensor | None] = [None] * len(activations)
-        self._lock = threading.Lock()  # a forward's offsets and captured activations live on self: one at a time
+        self._lock = threading.RLock()  # a forward's offsets and captured activations live on self: one at a time
         self._bounds: list[tuple[int, int]] = []
         self._by_row = False
-        for layer, module in enumerate(activations):
-            module.register_forward_hook(self._make_hook(layer))
-        for module in linears:
-            self._row_by_row(module)
+        me = weakref.ref(self)  # the modules hold the Policy weakly: dropping it (or close) leaves them as they were
+        handles = [module.register_forward_hook(_activation_hook(me, layer)) for layer, module in enumerate(activations)]
+        restores = [_row_by_row(me, linear) for linear in linears]
+        self._unhook = weakref.finalize(self, _unhook, handles, restores)
         with torch.inference_mode(), self._torch_threads():
             self._forward(torch.zeros(1, obs_size))
         sizes = [int(h.shape[-1]) for h in self._captured]  # type: ignore[union-attr]
         starts = np.cumsum([0, *sizes])
         self._bounds = [(int(starts[k]), int(starts[k + 1])) for k in range(len(sizes))]
         self.layer_sizes = sizes
+        #: Layer names, as in neuron names ``L:i``: ``trace`` and ``hooks`` key layers by them.
+        self.layer_names = [str(k) for k in range(len(sizes))]
         self.neuron_names = neuron_names(sizes)
         self.n_neurons = int(starts[-1])
 
@@ -136,47 +151,22 @@ class Policy:
             if previous != self._threads:
                 torch.set_num_threads(previous)
 
-    def _make_hook(self, layer: int) -> Callable:
-        def hook(module: nn.Module, inputs: tuple, output: torch.Tensor) -> torch.Tensor:
-            if self._bounds and (self._offset is not None or self._overwrite is not None):
-                lo, hi = self._bounds[layer]
-                if self._offset is not None:
-                    output = output + self._offset[:, lo:hi]
-                if self._overwrite is not None:
-                    written = self._overwrite[:, lo:hi]
-                    output = torch.where(torch.isnan(written), output, written)
-            self._captured[layer] = output
-            return output
-
-        return hook
-
-    def _row_by_row(self, linear: nn.Module) -> None:
-        """Let ``linear`` compute each row of a batch as a batch-1 call would while ``act(..., by_row=True)`` runs.
-
-        A batched matmul rounds differently from a batch-1 one in the last bits of float32 (another BLAS
-        kernel), and a branch's physics can amplify that. ``baddbmm`` over (1, K) rows is fast and usually
-        the batch-1 kernel; whether it is, is checked once per batch size against a loop of batch-1 calls,
-        and the loop is used where it is not.
-        """
-        plain, same = linear.forward, {}  # same: batch size -> whether baddbmm gives the batch-1 rows
-
-        def rows(x: torch.Tensor) -> torch.Tensor:
-            return torch.cat([plain(row) for row in x.split(1)])
-
-        def batched(x: torch.Tensor) -> torch.Tensor:
-            weight = linear.weight.t().expand(len(x), *linear.weight.t().shape)
-            if linear.bias is None:
-                return torch.bmm(x[:, None, :], weight)[:, 0]
-            return torch.baddbmm(linear.bias.expand(len(x), 1, -1), x[:, None, :], weight)[:, 0]
-
-        def forward(x: torch.Tensor) -> torch.Tensor:
-            if not self._by_row or x.dim() != 2 or len(x) == 1:
-                return plain(x)
-            if len(x) not in same:
-                same[len(x)] = torch.equal(batched(x), rows(x))
-            return batched(x) if same[len(x)] else rows(x)
-
-        linear.forward = forward
+    def _on_activation(self, layer: int, output: torch.Tensor) -> torch.Tensor:
+        """A hidden activation as the forward goes on: the edits and user hooks applied, then recorded."""
+        if self._bounds and (self._offset is not None or self._overwrite is not None or self._standing is not None):
+            lo, hi = self._bounds[layer]
+            if self._standing is not None:
+                output = output + self._standing[:, lo:hi]
+            if self._offset is not None:
+                output = output + self._offset[:, lo:hi]
+            if self._overwrite is not None:
+                written = self._overwrite[:, lo:hi]
+                output = torch.where(torch.isnan(written), output, written)
+        for function in self._user_hooks.get(layer, ()):
+            changed = function(output)
+            output = output if changed is None else changed
+        self._captured[layer] = output
+        return output
 
     def act(
         self, obs: np.ndarray, offset: np.ndarray | None = None, overwrite: np.ndarray | None = None, by_row: bool = False
@@ -189,6 +179,8 @@ class Policy:
         batch-1 call gives, bit for bit (the rest of the forward is elementwise). Safe to call from several
         threads (intervene's lanes): the calls take turns.
         """
+        if self.closed:
+            raise XNeuronError(f"{self.source}: this Policy is closed (its hooks are removed); load or wrap it again")
         single = np.ndim(obs) == 1
         if self.normalizer is not None:
             obs = self.normalizer(obs)
@@ -207,13 +199,99 @@ class Policy:
         actions = self._postprocess(raw.numpy().astype(np.float32))
         return (actions[0], acts[0]) if single else (actions, acts)
 
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """The env's action(s) for an observation (batch): what an agent loop needs."""
+        return self.act(obs)[0]
+
+    def trace(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """The hidden activations of one forward, by layer name (``"0"``, ``"1"``, ...): ``trace(obs)["0"][..., 87]`` is
+        neuron ``0:87``. Open ``edited`` and ``hooks`` blocks apply, as in the forward they trace."""
+        activations = self.act(obs)[1]
+        return {name: activations[..., lo:hi] for name, (lo, hi) in zip(self.layer_names, self._bounds)}
+
+    @contextmanager
+    def edited(self, edits) -> Iterator[Policy]:
+        """Inside the block, every forward adds ``edits`` to the activations: ``{"0:87": 6.8}`` (neuron -> value added),
+        an :class:`~xneuron_cli.store.records.EditResult` (its ``edits``) or a flat ``(N,)`` offset. The module's own calls
+        (``net(x)`` on a wrapped module) are edited too; blocks nest and add. Steps that record a store refuse a
+        policy with an edit on."""
+        offset = torch.as_tensor(self.offset_of(edits), dtype=torch.float32)[None]
+        with self._lock:
+            previous = self._standing
+            self._standing = offset if previous is None else previous + offset
+        try:
+            yield self
+        finally:
+            with self._lock:
+                self._standing = previous
+
+    @contextmanager
+    def hooks(self, functions: Mapping[str | int, Callable[[torch.Tensor], torch.Tensor | None]]) -> Iterator[Policy]:
+        """Inside the block, ``functions[layer](activations)`` runs on each forward's activations of that layer (after
+        the edits) and may return a replacement; all are removed on exit, whatever happens inside."""
+        added = []
+        for name, function in functions.items():
+            if str(name) not in self.layer_names:
+                raise XNeuronError(f"layer {name!r} does not exist; this policy's layers are {', '.join(self.layer_names)}")
+            added.append((int(name), function))
+        with self._lock:
+            for layer, function in added:
+                self._user_hooks.setdefault(layer, []).append(function)
+        try:
+            yield self
+        finally:
+            with self._lock:
+                for layer, function in added:
+                    self._user_hooks[layer].remove(function)
+                    if not self._user_hooks[layer]:
+                        del self._user_hooks[layer]
+
+    @property
+    def editing(self) -> bool:
+        """Whether an ``edited`` or ``hooks`` block is open (the policy then computes something else than its weights)."""
+        return self._standing is not None or bool(self._user_hooks)
+
+    def offset_of(self, edits) -> np.ndarray:
+        """The flat ``(N,)`` offset of ``edits`` (neuron name -> value, an EditResult, or already an offset)."""
+        edits = getattr(edits, "edits", edits)
+        if isinstance(edits, Mapping):
+            offset = np.zeros(self.n_neurons, np.float64)
+            for name, value in edits.items():
+                offset[flat_index(name, self.layer_sizes)] += float(value)
+            return offset
+        offset = np.asarray(edits, np.float64)
+        if offset.shape != (self.n_neurons,):
+            raise XNeuronError(f"an offset of shape {offset.shape} for a policy of {self.n_neurons} neurons; give ({self.n_neurons},)")
+        return offset
+
+    @property
+    def closed(self) -> bool:
+        return not self._unhook.alive
+
+    def close(self) -> None:
+        """Remove the hooks and Linear wrappers from the modules: a wrapped user module is as it was. Idempotent."""
+        self._unhook()
+
+    def __enter__(self) -> Policy:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        layers = "x".join(map(str, self.layer_sizes))
+        state = ", closed" if self.closed else (", edited" if self.editing else "")
+        return (f"Policy({self.source!r}, kind={self.kind!r}, obs={self.obs_size}, act={self.act_size}, hidden={layers}, "
+                f"fingerprint={self.fingerprint[:12]!r}{state})")  # fmt: skip
+
     @classmethod
     def from_module(cls, module: nn.Module, action_low, action_high, obs_size: int | None = None, squashed: bool = False) -> Policy:
         """Wrap an in-memory torch MLP (Linear and activation layers, e.g. an ``nn.Sequential``) with the same named
         hooks: ``module(obs)`` is the raw action, clipped to the bounds (``squashed``: a tanh output, mapped onto them).
 
         Its weights are its fingerprint (:func:`weights_fingerprint`), so stores made with it refuse other weights, as
-        for files, and take a file with the same weights.
+        for files, and take a file with the same weights. ``close()`` (or ``with Policy.from_module(net) as policy:``)
+        removes every hook and wrapper xneuron put on ``net``.
         """
         layers = [m for m in module.modules() if isinstance(m, (nn.Linear, *ACTIVATION_TYPES))]
         linears = [m for m in layers if isinstance(m, nn.Linear)]
@@ -280,3 +358,62 @@ def clip_to_bounds(low: np.ndarray, high: np.ndarray) -> Callable[[np.ndarray], 
     """Clip an unsquashed action to the env's bounds, as SB3's ``predict`` does for Gaussian policies."""
     low, high = np.asarray(low, np.float32), np.asarray(high, np.float32)
     return lambda a: np.clip(a, low, high).astype(np.float32)
+
+
+def _activation_hook(policy: weakref.ref, layer: int) -> Callable:
+    """The forward hook on hidden layer ``layer``'s activation module; it holds the Policy weakly."""
+
+    def hook(module: nn.Module, inputs: tuple, output: torch.Tensor) -> torch.Tensor | None:
+        owner = policy()
+        return None if owner is None else owner._on_activation(layer, output)
+
+    return hook
+
+
+def _row_by_row(policy: weakref.ref, linear: nn.Module) -> Callable[[], None]:
+    """Let ``linear`` compute each row of a batch as a batch-1 call would while ``act(..., by_row=True)`` runs; returns
+    the function that puts its own ``forward`` back.
+
+    A batched matmul rounds differently from a batch-1 one in the last bits of float32 (another BLAS
+    kernel), and a branch's physics can amplify that. ``baddbmm`` over (1, K) rows is fast and usually
+    the batch-1 kernel; whether it is, is checked once per batch size against a loop of batch-1 calls,
+    and the loop is used where it is not.
+    """
+    had_own = "forward" in vars(linear)
+    plain, same = linear.forward, {}  # same: batch size -> whether baddbmm gives the batch-1 rows
+
+    def rows(x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([plain(row) for row in x.split(1)])
+
+    def batched(x: torch.Tensor) -> torch.Tensor:
+        weight = linear.weight.t().expand(len(x), *linear.weight.t().shape)
+        if linear.bias is None:
+            return torch.bmm(x[:, None, :], weight)[:, 0]
+        return torch.baddbmm(linear.bias.expand(len(x), 1, -1), x[:, None, :], weight)[:, 0]
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        owner = policy()
+        if owner is None or not owner._by_row or x.dim() != 2 or len(x) == 1:
+            return plain(x)
+        if len(x) not in same:
+            same[len(x)] = torch.equal(batched(x), rows(x))
+        return batched(x) if same[len(x)] else rows(x)
+
+    linear.forward = forward
+
+    def restore() -> None:
+        if vars(linear).get("forward") is forward:
+            if had_own:
+                linear.forward = plain
+            else:
+                del linear.forward
+
+    return restore
+
+
+def _unhook(handles: list, restores: list[Callable[[], None]]) -> None:
+    """Remove a Policy's hooks and wrappers (runs once: on close or when the Policy is collected)."""
+    for handle in handles:
+        handle.remove()
+    for restore in reversed(restores):
+        restore()

@@ -18,6 +18,9 @@ def fit_policy(env: Env, policy: str | Policy, activation: str | None = None, no
     ``activation`` names the hidden activation of an SB3 zip that does not say it in plain text; ``normalizer`` a
     ``vecnormalize.pkl`` not saved beside the model.
     """
+    if isinstance(policy, Policy) and (policy.closed or policy.editing):
+        state = "closed" if policy.closed else "inside an edited() or hooks() block"
+        raise XNeuronError(f"policy {policy.source} is {state}; run xneuron's steps on the policy as its weights make it, outside such blocks")
     loaded = policy if isinstance(policy, Policy) else load_policy(policy, env.action_low, env.action_high, activation=activation,
                                                                     normalizer=normalizer)  # fmt: skip
     if loaded.obs_size != env.observation_size:

@@ -627,6 +627,17 @@ class Store:
         """Target names that have a ``locate`` or ``edit`` result."""
         return sorted(self.root[step].group_keys()) if step in self.root else []
 
+    def steps(self) -> list[str]:
+        """The complete steps, pipeline order: ``rollout``, ..., ``locate/<target>``, ``edit/<target>``, ``dissect``."""
+        if not (self.path / "zarr.json").exists():
+            return []
+        names = [f"{step}/{t}" if step in (LOCATE, EDIT) else step for step in (*PIPELINE, DISSECT)
+                 for t in (self.targets(step) if step in (LOCATE, EDIT) else [None])]  # fmt: skip
+        return [name for name in names if self.has(name)]
+
+    def __repr__(self) -> str:
+        return f"Store({str(self.path)!r}, steps=[{', '.join(self.steps())}])"
+
 
 def _holder(text: str) -> dict:
     try:
