@@ -164,3 +164,20 @@ def test_the_notebook_example_runs(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "reached the target with neuron" in done.stdout and (tmp_path / "runs/notebook.png").stat().st_size > 10_000
     assert "edit/turn_left]" in done.stdout.splitlines()[0]
+
+
+def test_commanded_env_takes_a_policy_object():
+    from xneuron_cli.commands.files import CommandsFile
+    from xneuron_cli.commands.gym_env import CommandedEnv
+
+    commands = CommandsFile(commands={"turn_left": {"key": "left", "edits": [{"neuron": "0:87", "value": 7.634}]}})
+    env = gym.make("xneuron/MetaDriveLike-v0")
+    policy = xn.load_policy("metadrive-like", env.action_space.low, env.action_space.high)
+    by_object, by_name = CommandedEnv("metadrive-like", policy, commands), CommandedEnv("metadrive-like", "metadrive-like", commands)
+    runs = []
+    for commanded in (by_object, by_name):
+        obs, _ = commanded.reset(seed=3)
+        runs.append([commanded.step(int(t >= 5))[0] for t in range(10)])
+        commanded.close()
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert by_object.policy is policy
