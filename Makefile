@@ -9,7 +9,7 @@ DEMO   := runs/demo
 TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: install test test-slow test-all test-other-cpu demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe train-ant-mirror clean
+.PHONY: install test test-slow test-all test-other-cpu demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe train-ant-mirror train-ant-mirror-buffer clean
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
@@ -100,6 +100,9 @@ train-ant-bodyframe: $(STAMP)
 # stops it cleanly and `--resume runs/checkpoints/ant-mirror` continues it.
 train-ant-mirror: $(STAMP)
 	$(TRAIN_AB) --mirror --steps 1000000 --checkpoint-every 20000 --out xneuron_cli/policies/data/ant-mirror.zip --checkpoints runs/checkpoints/ant-mirror
+
+train-ant-mirror-buffer: $(STAMP)
+	$(TRAIN_AB) --mirror-buffer --steps 1000000 --checkpoint-every 20000 --out xneuron_cli/policies/data/ant-mirror-buffer.zip --checkpoints runs/checkpoints/ant-mirror-buffer
 
 clean:
 	rm -rf $(DEMO) $(DEMO).commands.yaml $(DEMO).plays runs/reproduce .pytest_cache

@@ -107,6 +107,19 @@ def test_the_replay_buffer_holds_each_transition_and_its_mirror():
     assert buffer.rewards[1, 0] == buffer.rewards[0, 0] == 1.5
 
 
+def test_symmetry_by_training_is_a_plain_actor_on_the_mirrored_buffer():
+    """``mirror_buffer``: the replay buffer holds each transition and its mirror, the actor is SB3's own (untied)."""
+    from stable_baselines3.sac.policies import SACPolicy
+
+    from xneuron_cli.training.mirror import MirrorReplayBuffer
+
+    model = build_model("sac", ENV, {}, seed=0, steps=1000, mirror_buffer=True)
+    assert type(model.policy) is SACPolicy and isinstance(model.replay_buffer, MirrorReplayBuffer)
+    assert model.replay_buffer.buffer_size == 2000
+    with pytest.raises(XNeuronError, match="--mirror-buffer needs --algo sac"):
+        build_model("ppo", ENV, {}, seed=0, steps=1000, mirror_buffer=True)
+
+
 def test_mirror_needs_an_env_that_declares_one_and_sac():
     with pytest.raises(XNeuronError, match="declares no mirror symmetry"):
         build_model("sac", "gym:Walker2d-v5", {}, seed=0, steps=1000, mirror=True)

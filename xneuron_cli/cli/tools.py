@@ -149,6 +149,7 @@ def train(
     resume: Annotated[Optional[Path], typer.Option(help="Continue from the checkpoints dir of an earlier run.")] = None,
     checkpoint_every: Annotated[int, typer.Option(help="Save the full checkpoint every N steps (0: only at the end).")] = 50_000,
     mirror: Annotated[bool, typer.Option(help="SAC: a mirror-equivariant actor (twin neurons), trained on mirrored transitions too.")] = False,
+    mirror_buffer: Annotated[bool, typer.Option(help="SAC: a plain actor trained on each transition and its mirror (symmetry by training).")] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Train a locomotion policy (2x256 tanh MLP) with stable-baselines3; keep the best one by evaluation return."""
@@ -168,7 +169,7 @@ def train(
     with bar(f"train {algo.value} on {env} (steps)", steps) as progress:
         report = run(env, algo.value, steps, out_file, seed, parse_env_kwargs(env_kwargs), eval_every, eval_episodes,
                      checkpoints, resume, on_step=progress, on_eval=line, command=command,
-                     checkpoint_every=checkpoint_every, mirror=mirror)  # fmt: skip
+                     checkpoint_every=checkpoint_every, mirror=mirror, mirror_buffer=mirror_buffer)  # fmt: skip
     best = report["best"]
     if as_json:
         print_json(report)

@@ -75,30 +75,34 @@ def env_mirror(env: str, env_kwargs: dict[str, Any]) -> tuple[Any, Any]:
     return mirrors
 
 
-def build_model(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int, mirror: bool = False) -> Any:
+def build_model(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int, mirror: bool = False,
+                mirror_buffer: bool = False) -> Any:  # fmt: skip
     """SB3 model with 2x256 tanh hidden layers (the actor xneuron hooks); standard MuJoCo hyperparameters.
 
     ``mirror`` (SAC only): a mirror-equivariant actor and a replay buffer of each transition and its mirror
-    (``xneuron_cli.training.mirror``), for an env that declares its mirror symmetry."""
+    (``xneuron_cli.training.mirror``), for an env that declares its mirror symmetry. ``mirror_buffer``: a plain actor
+    trained on that buffer (symmetry by training, Yu, Turk and Liu 2018: nothing ties its neurons)."""
     import gymnasium as gym
     import torch
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    if mirror and algo != "sac":
-        raise XNeuronError("--mirror needs --algo sac")
+    if (mirror or mirror_buffer) and algo != "sac":
+        raise XNeuronError("--mirror needs --algo sac" if mirror else "--mirror-buffer needs --algo sac")
     torch.set_num_threads(1)
     venv = DummyVecEnv([lambda: Monitor(gym.make(env_id(env), **env_kwargs))])
     if algo == "sac":
         kwargs: dict[str, Any] = {"net_arch": [256, 256], "activation_fn": torch.nn.Tanh}
         policy, extra, buffer = "MlpPolicy", {}, min(1_000_000, steps)  # sized to the run: a short run's checkpoint stays small
-        if mirror:
+        if mirror or mirror_buffer:
             from xneuron_cli.training.mirror import MirrorReplayBuffer, MirrorSACPolicy
 
             observation_mirror, action_mirror = env_mirror(env, env_kwargs)
-            policy, buffer = MirrorSACPolicy, min(2_000_000, 2 * steps)  # two transitions a step
-            kwargs.update(observation_mirror=observation_mirror, action_mirror=action_mirror)
+            buffer = min(2_000_000, 2 * steps)  # two transitions a step
+            if mirror:
+                policy = MirrorSACPolicy
+                kwargs.update(observation_mirror=observation_mirror, action_mirror=action_mirror)
             extra = {"replay_buffer_class": MirrorReplayBuffer,
                      "replay_buffer_kwargs": {"observation_mirror": observation_mirror, "action_mirror": action_mirror}}  # fmt: skip
         return SAC(policy, venv, buffer_size=buffer, learning_starts=min(10_000, max(100, steps // 10)), policy_kwargs=kwargs,
@@ -239,6 +243,7 @@ def train(
     final_episodes: int = 10,
     checkpoint_every: int = 50_000,
     mirror: bool = False,
+    mirror_buffer: bool = False,
 ) -> dict:
     """Train, evaluate every ``eval_every`` steps (and at the end), keep the best actor in ``out``; return the report.
 
@@ -246,7 +251,8 @@ def train(
     (default ``<out>.checkpoints/``) the full last model and replay buffer for ``resume``, written every
     ``checkpoint_every`` steps and at the end. The report's
     ``evaluation`` measures the saved best actor, loaded as the pipeline loads it, over ``final_episodes`` seeds.
-    ``mirror``: a mirror-equivariant actor trained on mirrored transitions too (:func:`build_model`).
+    ``mirror``: a mirror-equivariant actor trained on mirrored transitions too; ``mirror_buffer``: a plain actor trained
+    on them (:func:`build_model`).
     """
     env_kwargs = dict(env_kwargs or {})
     check_inputs(env, algo, steps, env_kwargs)
@@ -254,7 +260,7 @@ def train(
         raise XNeuronError("--eval-every and --eval-episodes must be > 0")
     out = Path(out).with_suffix(".zip")
     checkpoints = Path(checkpoints) if checkpoints else out.with_suffix(".checkpoints")
-    model = _load_or_build(algo, env, env_kwargs, seed, steps, resume, mirror)
+    model = _load_or_build(algo, env, env_kwargs, seed, steps, resume, mirror, mirror_buffer)
     from xneuron_cli.envs import make_env
 
     xenv = make_env("gym:" + env_id(env), env_kwargs)
@@ -275,6 +281,7 @@ def train(
         "steps": int(model.num_timesteps),
         "seed": seed,
         "hidden": "2x256 tanh" + (", mirror-equivariant (units i and i+128 of a layer are twins)" if mirror else ""),
+        **({"trained_on": "each transition and its mirror (symmetry by training)"} if mirror_buffer else {}),
         "train_wall_seconds": round(seconds, 1),
         "interrupted": interrupted,
         "steps_per_second": round((model.num_timesteps - first_step) / seconds, 1),
@@ -313,17 +320,17 @@ def _interrupt(signum: int, frame: Any) -> None:
 
 
 def _load_or_build(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int, resume: Path | None,
-                   mirror: bool = False) -> Any:  # fmt: skip
+                   mirror: bool = False, mirror_buffer: bool = False) -> Any:  # fmt: skip
     """A fresh model, or the full checkpoint (and replay buffer) a previous run left in ``resume``, its random
     generators and env reseeded with ``seed`` where that is not the checkpoint's own."""
     if resume is None:
-        return build_model(algo, env, env_kwargs, seed, steps, mirror)
+        return build_model(algo, env, env_kwargs, seed, steps, mirror, mirror_buffer)
     from stable_baselines3 import PPO, SAC
 
     model_file = Path(resume) / "last.zip"
     if not model_file.exists():
         raise XNeuronError(f"--resume {resume}: no last.zip there; pass the checkpoints dir a previous train wrote")
-    fresh = build_model(algo, env, env_kwargs, seed, steps, mirror)
+    fresh = build_model(algo, env, env_kwargs, seed, steps, mirror, mirror_buffer)
     model = (SAC if algo == "sac" else PPO).load(str(model_file), env=fresh.get_env(), device="cpu")
     if seed != model.seed:  # loading reseeds with the checkpoint's seed: another seed makes a second, diverging continuation
         model.seed = seed
