@@ -143,3 +143,22 @@ def test_the_checker_reads_every_kind_of_import(tmp_path, source, expected):
     path = tmp_path / "m.py"
     path.write_text(source + "\n")
     assert imports("xneuron_cli.store.m", path, modules()) == expected
+
+
+def calls_of(path: Path, names: set[str]) -> list[int]:
+    """Lines of ``path`` that call a method named in ``names`` (``x.begin(...)``)."""
+    return [node.lineno for node in ast.walk(ast.parse(path.read_text(), str(path)))
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr in names]  # fmt: skip
+
+
+def test_only_the_step_runner_begins_and_completes_steps():
+    """Lock, cache check, resume and completion live in one place (``store/steps.py``): no step writes its own."""
+    callers = {module: calls_of(path, {"begin", "complete"}) for module, path in modules().items()}
+    assert {m: lines for m, lines in callers.items() if lines} == {"xneuron_cli.store.steps": callers["xneuron_cli.store.steps"]}
+    assert len(callers["xneuron_cli.store.steps"]) == 2
+
+
+def test_the_call_checker_sees_a_call(tmp_path):
+    path = tmp_path / "m.py"
+    path.write_text("def f(store):\n    store.begin('x', {})\n    begin = 1\n")
+    assert calls_of(path, {"begin", "complete"}) == [2]

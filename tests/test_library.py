@@ -114,13 +114,27 @@ def test_steps_refuse_a_policy_with_an_edit_on(tmp_path):
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
-    """The README's metadrive-like pipeline, through the library; ``edit`` takes the target by name and locates it."""
+    """The README's metadrive-like pipeline, through the library: ``edit`` right after ``rollout`` runs the steps
+    between with their defaults, and takes the target by name."""
     store = xn.Store(tmp_path_factory.mktemp("lib") / "drive")
     xn.rollout(store, xn.RolloutConfig(env="metadrive-like", episodes=4, steps=120, seed=0), "metadrive-like")
-    xn.intervene(store, xn.InterveneConfig(window=1, repeats=4))
-    xn.interpret(store)
     result, status = xn.edit(store, "turn_left")
     return store, result, status
+
+
+def test_edit_right_after_rollout_runs_the_steps_between_as_the_readme_does(drive, tmp_path):
+    store, result, _ = drive
+    assert store.notes == ["ran intervene first, with its defaults (the store had none)",
+                           "ran interpret first, with its defaults (the store had none)",
+                           "located turn_left first, with locate's defaults (top 3)"]  # fmt: skip
+    by_hand = xn.Store(tmp_path / "by-hand")  # the README's commands, one step at a time
+    xn.rollout(by_hand, xn.RolloutConfig(env="metadrive-like", episodes=4, steps=120, seed=0), "metadrive-like")
+    xn.intervene(by_hand, xn.InterveneConfig(window=1, repeats=4))
+    xn.interpret(by_hand)
+    xn.locate(by_hand, "turn_left", xn.LocateConfig(top=5))
+    again, _ = xn.edit(by_hand, "turn_left")
+    np.testing.assert_array_equal(by_hand.read("intervene", "delta"), store.read("intervene", "delta"))
+    assert again.to_json() == result.to_json()
 
 
 def test_edit_takes_a_target_by_name_and_locates_it_first(drive):

@@ -27,6 +27,7 @@ from xneuron_cli.errors import XNeuronError
 from xneuron_cli.sim.units import Runtime
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import DISSECT, ROLLOUT, DissectInfo, RolloutInfo
+from xneuron_cli.store.steps import Step, run_step
 
 #: The original's STFT: librosa.stft(n_fft=32) and librosa's default hop, n_fft // 4.
 FAITHFUL_FFT, FAITHFUL_HOP = 32, 8
@@ -154,23 +155,23 @@ def dissect(store: Store, config: DissectConfig | None = None, runtime: Runtime 
     info = RolloutInfo.of(rollout)
     stored = {"window": FAITHFUL_FFT if config.faithful else config.window, "rollout": info.config}
     stored |= {"faithful": True} if config.faithful else {}
-    with store.writing(DISSECT):
-        group, status = store.begin(DISSECT, stored, (runtime or Runtime()).force)
-        if status != "cached":
-            if config.faithful:
-                names = info.attribute_names
-                traces, along, used = original_traces(info.env, rollout["attributes"][:], rollout["observations"][:], names)
-                dist, sign = faithful_spectra(rollout["activations"][:], traces)
-                sign = (sign * along[None, :]).astype(np.int8)
-                arrays = (("distance", dist, "float64"), ("sign", sign, "int8"))
-                group.attrs["traces"] = used
-            else:
-                dist, sign, dominant = spectra(rollout["activations"][:], rollout["attributes"][:], config.window)
-                arrays = (("distance", dist, "float64"), ("sign", sign, "int8"), ("dominant_bin", dominant, "int64"))
-            for name, values, dtype in arrays:
-                store.array(group, name, values.shape, values.shape, dtype, 0)[...] = values
-            store.complete(DISSECT)
-    return matches(store), status
+
+    def compute(group, status: str) -> None:
+        if config.faithful:
+            names = info.attribute_names
+            traces, along, used = original_traces(info.env, rollout["attributes"][:], rollout["observations"][:], names)
+            dist, sign = faithful_spectra(rollout["activations"][:], traces)
+            sign = (sign * along[None, :]).astype(np.int8)
+            arrays = (("distance", dist, "float64"), ("sign", sign, "int8"))
+            group.attrs["traces"] = used
+        else:
+            dist, sign, dominant = spectra(rollout["activations"][:], rollout["attributes"][:], config.window)
+            arrays = (("distance", dist, "float64"), ("sign", sign, "int8"), ("dominant_bin", dominant, "int64"))
+        for name, values, dtype in arrays:
+            store.array(group, name, values.shape, values.shape, dtype, 0)[...] = values
+
+    ran = run_step(store, Step(DISSECT, stored, compute), (runtime or Runtime()).force)
+    return matches(store), "new" if ran.status == "resumed" else ran.status
 
 
 def matches(store: Store) -> dict:

@@ -142,6 +142,7 @@ def interpret(
 
     st = open_store(store)
     done = run(st, Runtime(force=force))
+    notes(st)
     rows = table(st)
     if plot is not None:
         from xneuron_cli.outputs.plots import interpret_plots
@@ -176,10 +177,12 @@ def locate(
 
     goal = load_target(target)
     config = validated(LocateConfig, alpha=alpha, beta=beta, top=top, signed=signed, neurons=neurons)
-    result, done = run(open_store(store), goal, config, Runtime(force=force))
+    st = open_store(store)
+    result, done = run(st, goal, config, Runtime(force=force))
     if as_json:
         print_json({k: result[k] for k in ("target", "candidates", "set") if k in result})
         return
+    notes(st)
     status(f"locate {goal.name}", done, store)
     out.print(tables.locate_table(goal.name, result))
     if "set" in result:
@@ -244,6 +247,7 @@ def edit(
                 "after_change", "after_peak", "context")  # fmt: skip
         print_json({k: result.to_json()[k] for k in keys})
         return
+    notes(st)
     status(f"edit {result.target or result.neuron}", done, store)
     out.print(tables.edit_sentence(result), highlight=False, soft_wrap=True)
     if result.share is not None:

@@ -28,6 +28,7 @@ from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.units import default_workers
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import DISSECT, ROLLOUT, InterveneInfo, LocateInfo, RolloutInfo
+from xneuron_cli.store.steps import Step, run_step
 
 #: The experiments a suite may hold, by the name of their block (and of their group in the results store).
 KINDS = ("shared_control", "course")
@@ -149,17 +150,16 @@ def _tuned_value(suite: Suite, method: Method, store: Store, target: Target, c: 
     duration = info.steps - start if tune.duration == "end" else int(tune.duration)
     step = course_tuning_step(method, target)
     config = {"candidate": c, "tune": {"start": start, "duration": duration}, "rollout": info.config}
-    if results is not None:
-        with results.writing(step):
-            _, status = results.begin(step, to_jsonable(config), force)
-            if status == "cached":
-                got = results.group(step).attrs["result"]
-                return got["value"], got["status"]
-    value, status = _search_one(suite, method, store, target, c, start, duration)
-    if results is not None:
-        with results.writing(step):
-            results.complete(step, result={"value": value, "status": status})
-    return value, status
+    if results is None:
+        return _search_one(suite, method, store, target, c, start, duration)
+
+    def compute(group, status: str) -> dict:
+        value, found = _search_one(suite, method, store, target, c, start, duration)
+        return {"result": {"value": value, "status": found}}
+
+    run_step(results, Step(step, to_jsonable(config), compute), force)
+    got = results.group(step).attrs["result"]
+    return got["value"], got["status"]
 
 
 def _search_one(suite: Suite, method: Method, store: Store, target: Target, c: dict, start: int, duration: int) -> tuple[float, str]:
@@ -213,26 +213,27 @@ def evaluate_control(
         block = block.model_copy(update={k: v for k, v in unset.items() if getattr(block, k) is None})
     described = {k: v.model_dump() if hasattr(v, "model_dump") else (vars(v) if v is not None else None) for k, v in methods.items()}
     config = {"block": block.model_dump(exclude_unset=True), "commands": described, "policy": suite.policy}
-    with results.writing(kind):
-        group, status = results.begin(kind, to_jsonable(config), force)
-        if status != "cached":
-            if kind == "shared_control":
-                rows = shared_control.drive(suite.policy, methods, block, workers=default_workers(shared_control.DRIVE_ENV))
-            else:
-                filmed = (block.video, video) if block.video and video is not None else None
-                # one process per core: a course episode is one env stepped alone (default_workers' 1 for MuJoCo
-                # is for lockstep branches, which use every core in threads)
-                rows = course.course(suite.policy, methods, block, env=suite.env, env_kwargs=suite.env_kwargs, video=filmed,
-                                     workers=os.cpu_count() or 1)  # fmt: skip
-            for k, row in enumerate(rows):
-                paths = row.pop("paths", None)
-                if paths:
-                    longest = max(len(p) for p in paths)
-                    padded = np.full((len(paths), longest, 2), np.nan)
-                    for e, p in enumerate(paths):
-                        padded[e, : len(p)] = p
-                    results.array(group, f"paths_{k}", padded.shape, padded.shape, "float64", np.nan)[...] = padded
-            results.complete(kind, rows=to_jsonable(rows))
+
+    def compute(group, status: str) -> dict:
+        if kind == "shared_control":
+            rows = shared_control.drive(suite.policy, methods, block, workers=default_workers(shared_control.DRIVE_ENV))
+        else:
+            filmed = (block.video, video) if block.video and video is not None else None
+            # one process per core: a course episode is one env stepped alone (default_workers' 1 for MuJoCo
+            # is for lockstep branches, which use every core in threads)
+            rows = course.course(suite.policy, methods, block, env=suite.env, env_kwargs=suite.env_kwargs, video=filmed,
+                                 workers=os.cpu_count() or 1)  # fmt: skip
+        for k, row in enumerate(rows):
+            paths = row.pop("paths", None)
+            if paths:
+                longest = max(len(p) for p in paths)
+                padded = np.full((len(paths), longest, 2), np.nan)
+                for e, p in enumerate(paths):
+                    padded[e, : len(p)] = p
+                results.array(group, f"paths_{k}", padded.shape, padded.shape, "float64", np.nan)[...] = padded
+        return {"rows": to_jsonable(rows)}
+
+    run_step(results, Step(kind, to_jsonable(config), compute), force)
     return results.group(kind).attrs["rows"]
 
 

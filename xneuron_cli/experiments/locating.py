@@ -27,6 +27,7 @@ from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.units import Progress
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import DISSECT, INTERPRET, ROLLOUT, InterveneInfo, LocatedSet, RolloutInfo
+from xneuron_cli.store.steps import Step, run_step
 
 
 @dataclass
@@ -275,16 +276,17 @@ def evaluate_locating(
                     "method": method.model_dump(), "behaviour": behaviour.model_dump(), "edit": suite.edit.model_dump(),
                     "top": suite.top, "rollout": made.config, "upstream": upstream,
                 }  # fmt: skip
-                with results.writing(step):
-                    _, status = results.begin(step, to_jsonable(config), force)
-                    if status != "cached":
-                        cell = _locate_and_try(store, method, behaviour, suite, seed, heldout, memo)
-                        results.complete(step, result=to_jsonable(cell))
+                run_step(results, _cell_step(step, config, store, method, behaviour, suite, seed, heldout, memo), force)
                 cells[(method.name, behaviour.name, seed)] = results.group(step).attrs["result"]
                 if progress:
                     progress(1)
     return {m.name: {b.name: pool_cell([cells[(m.name, b.name, s)] for s in method_seeds(suite, m)], b.success.episodes_share)
                      for b in behaviours} for m in suite.methods}  # fmt: skip
+
+
+def _cell_step(step: str, config: dict, *cell: object) -> Step:
+    """One (method, behaviour, rollout seed) cell as a step of the results store: :func:`_locate_and_try` of ``cell``."""
+    return Step(step, to_jsonable(config), lambda group, status: {"result": to_jsonable(_locate_and_try(*cell))})
 
 
 def episode_passes(per_seed: list[dict], share: float) -> tuple[list[list[list[int]]], float] | None:

@@ -28,12 +28,13 @@ from xneuron_cli.method.search import Evaluation, SearchResult, bound_of, estima
 from xneuron_cli.neurons import flat_index
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.pair import open_from_store
-from xneuron_cli.sim.units import Runtime
+from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import (
     INTERPRET, INTERVENE, ROLLOUT, EditResult, InterveneInfo, LocatedSet, LocateInfo, RolloutInfo, edit_step, locate_step,
     manual_name,
 )  # fmt: skip
+from xneuron_cli.store.steps import Step, run_step
 
 #: Steps the edit stays on when ``duration`` is not given (at most to the episodes' end).
 DEFAULT_DURATION = 10
@@ -142,14 +143,13 @@ def edit(store: Store, target: Target | str | None, config: EditConfig | None = 
     if not usable:
         raise XNeuronError(f"no recorded episode lasts {config.start + config.duration} steps; use an earlier --start or shorter --duration")
     if target is not None and config.neuron is None and not store.has(locate_step(target.name)):
-        locate(store, target, LocateConfig(top=config.candidates), rt)
+        locate(store, target, LocateConfig(top=config.candidates), upstream_runtime(rt))
+        store.notes.append(f"located {target.name} first, with locate's defaults (top {config.candidates})")
     step = edit_step(target.name if target else manual_name(config.neuron))
     upstream = store.root[INTERVENE].attrs["config"] if INTERVENE in store.root else None
     tried_candidates = candidates(store, target, vector, config)
-    with store.writing(step):
-        group, status = store.begin(step, {**config.stored(target), "intervene": upstream}, rt.force)
-        if status == "cached":
-            return EditResult.of(group), status
+
+    def compute(group, status: str) -> dict:
         env, pol = open_from_store(store, rt.policy)
         try:
             result, runner, chosen = _edit_with(store, env, pol, tried_candidates, vector, usable[: config.episodes], config,
@@ -163,9 +163,10 @@ def edit(store: Store, target: Target | str | None, config: EditConfig | None = 
         store.array(group, "trace_baseline", trace_baseline.shape, trace_baseline.shape, "float64", np.nan)[...] = trace_baseline
         for name, values in (("context_edited", edited), ("context_baseline", baseline)):
             store.array(group, name, values.shape, values.shape, "float64", np.nan)[...] = values
-        result = EditResult.from_json(result.to_json())  # the stored (JSON) values, as a cache hit returns them
-        store.complete(step, result=result.to_json())
-    return result, "new"
+        return {"result": result.to_json()}
+
+    ran = run_step(store, Step(step, {**config.stored(target), "intervene": upstream}, compute), rt.force)
+    return EditResult.of(store.group(step)), "new" if ran.status == "resumed" else ran.status  # the stored (JSON) values
 
 
 def after_window(edited: np.ndarray, baseline: np.ndarray, off: int, names: list[str]) -> tuple[dict | None, dict | None]:

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from xneuron_cli.sim.units import Runtime
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import INTERPRET, INTERVENE, ROLLOUT, InterveneInfo, RolloutInfo
+from xneuron_cli.store.steps import Step, ensure, run_step
 
 
 def effect(delta: np.ndarray) -> np.ndarray:
@@ -62,21 +64,20 @@ def scale_of(store: Store) -> np.ndarray:
 
 def interpret(store: Store, runtime: Runtime | None = None) -> str:
     """Fill ``store/interpret`` from ``store/intervene`` (its config is the intervention's). Returns ``"cached"`` or
-    ``"new"``."""
+    ``"new"``; runs ``intervene`` with its defaults first where the store has none."""
+    ensure(store, INTERVENE, lambda: intervene(store, None, upstream_runtime(runtime)))
     source = store.group(INTERVENE)
     made = InterveneInfo.of(source)
-    with store.writing(INTERPRET):
-        group, status = store.begin(INTERPRET, {"intervene": made.config}, (runtime or Runtime()).force)
-        if status == "cached":
-            return status
+
+    def compute(group, status: str) -> None:
         scale = attribute_scale(store.group(ROLLOUT)["attributes"][:], made.normalize)
         e = effect(source["delta"][:] / scale)
         p = preference(e)
         arrays = {"effect": e, "impact": impact(e), "preference": p, "preference_factor": preference_factor(p), "scale": scale}
         for name, values in arrays.items():
             store.array(group, name, values.shape, values.shape, "float64", np.nan)[...] = values
-        store.complete(INTERPRET)
-    return "new"
+
+    return run_step(store, Step(INTERPRET, {"intervene": made.config}, compute), (runtime or Runtime()).force).status
 
 
 def table(store: Store) -> list[dict]:

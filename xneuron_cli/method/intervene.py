@@ -32,6 +32,7 @@ from xneuron_cli.sim.snapshots import MomentSnapshots, moment_snapshot
 from xneuron_cli.sim.units import Runtime, check_scheduler, current, keep_opened, open_cached, run_units
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import INTERVENE, ROLLOUT, InterveneInfo, RolloutInfo
+from xneuron_cli.store.steps import Step, run_step
 
 #: The default intervention is this many times the mean |activation| of the rollout (the paper: "an order
 #: of magnitude larger than activation values").
@@ -146,11 +147,9 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
     check_scheduler(rt.scheduler, rt.tls)
     env, pol = open_from_store(store, rt.policy)  # fail early on a moved or changed policy
     keep_opened(made.env, made.env_kwargs, pol, (env, pol))
-    with store.writing(INTERVENE):
-        group, status = store.begin(INTERVENE, config.model_dump(), rt.force, units=("done", 2))
-        if status == "cached":
-            return status
-        resolved = config.magnitude if config.magnitude is not None else default_magnitude(made)
+    resolved = config.magnitude if config.magnitude is not None else default_magnitude(made)
+
+    def compute(group, status: str) -> dict:
         # units open the policy from here: the rollout's own path, or the --policy given for a moved file
         if status == "new":
             group.attrs["lockstep"] = bool(rt.lockstep)
@@ -173,5 +172,6 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
                         rt.progress(1)
         except KeyboardInterrupt as exc:  # what is kept is what the store marks done (the signal may land between the two)
             raise Interrupted(INTERVENE, int(np.count_nonzero(done[:])), len(units), "episode-moments") from exc
-        store.complete(INTERVENE, magnitude=float(resolved), episodes_used=int(usable.sum()))
-    return "resumed" if status == "resume" else "new"
+        return {"magnitude": float(resolved), "episodes_used": int(usable.sum())}
+
+    return run_step(store, Step(INTERVENE, config.model_dump(), compute, units=("done", 2)), rt.force).status

@@ -11,10 +11,11 @@ import numpy as np
 
 from xneuron_cli.config import LocateConfig, Target, as_target
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.method.interpret import scale_of
-from xneuron_cli.sim.units import Runtime
+from xneuron_cli.method.interpret import interpret, scale_of
+from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import INTERPRET, LocatedSet, LocateInfo, RolloutInfo, locate_step
+from xneuron_cli.store.steps import Step, ensure, run_step
 
 #: Default alpha, as a share of the largest Impact Factor: the paper gives no value, and I_n carries the
 #: attributes' units, so an absolute default could not fit every env. docs/method.md says why 0.02.
@@ -109,18 +110,19 @@ def locate(store: Store, target: Target | str, config: LocateConfig | None = Non
 
     The whole ranking is stored, so ``top`` only decides how much of it is returned. ``signed`` also matches each
     neuron's preference against the negated target (the neuron is then edited negatively). ``neurons`` > 1 also
-    finds the set of up to that many neurons whose combined effect fits the target.
+    finds the set of up to that many neurons whose combined effect fits the target. Where the store has no
+    ``interpret`` (or ``intervene``), they are run first with their defaults.
     """
     config, target = config or LocateConfig(), as_target(target)
+    ensure(store, INTERPRET, lambda: interpret(store, upstream_runtime(runtime)))
     interp, info = store.group(INTERPRET), RolloutInfo.read(store)
     vector = target_vector(target, info.attribute_names, info.env)
     _warn_unmoved(target, info.attribute_names, interp["effect"][:])
     step = locate_step(target.name)
-    with store.writing(step):
-        group, status = store.begin(step, {**config.stored(target), "interpret": interp.attrs["config"]}, (runtime or Runtime()).force)
-        if status != "cached":
-            _rank_into(store, step, group, target, vector / scale_of(store), config)
-    return ranking(store, target.name, config.top), status
+    compute = lambda group, status: _rank_into(store, step, group, target, vector / scale_of(store), config)  # noqa: E731
+    key = {**config.stored(target), "interpret": interp.attrs["config"]}
+    ran = run_step(store, Step(step, key, compute), (runtime or Runtime()).force)
+    return ranking(store, target.name, config.top), ran.status
 
 
 def _warn_unmoved(target: Target, names: list[str], effect: np.ndarray) -> None:
@@ -134,8 +136,9 @@ def _warn_unmoved(target: Target, names: list[str], effect: np.ndarray) -> None:
                       "the ranking can only match the other attributes", RuntimeWarning, stacklevel=3)  # fmt: skip
 
 
-def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarray, config: LocateConfig) -> None:
-    """``vector`` is the target in the units interpret used (raw, or rollout std)."""
+def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarray, config: LocateConfig) -> dict:
+    """Fill ``group`` with the ranking; returns what ``locate/<target>`` records. ``vector`` is the target in the units
+    interpret used (raw, or rollout std)."""
     interp = store.group(INTERPRET)
     imp, pf, pref = interp["impact"][:], interp["preference_factor"][:], interp["preference"][:]
     alpha, beta = (DEFAULT_ALPHA_SHARE * float(imp.max()) if config.alpha is None else config.alpha), config.beta
@@ -154,8 +157,7 @@ def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarra
     if config.neurons > 1:
         index, coef, residual = select_set(interp["effect"][:], ranked[:SET_POOL], vector, config.neurons, config.signed)
         chosen = LocatedSet(index, coef.tolist(), residual / float(np.linalg.norm(vector)))
-    located = LocateInfo({}, alpha, beta, int(ranked.size), dict(target.delta), config.signed, chosen)
-    store.complete(step, **located.attrs())
+    return LocateInfo({}, alpha, beta, int(ranked.size), dict(target.delta), config.signed, chosen).attrs()
 
 
 def ranking(store: Store, name: str, top: int) -> dict:

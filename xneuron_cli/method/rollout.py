@@ -20,6 +20,7 @@ from xneuron_cli.sim.pair import open_pair
 from xneuron_cli.sim.units import Runtime, check_scheduler, keep_opened, open_cached, run_units
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import ROLLOUT, RolloutInfo
+from xneuron_cli.store.steps import Step, run_step
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -74,17 +75,12 @@ def rollout(store: Store, config: RolloutConfig, policy: str | Policy, runtime: 
             raise XNeuronError("an in-memory policy runs in this process only; use workers=1 and no scheduler, or save it to a file")
         keep_opened(config.env, config.env_kwargs, pol, open_pair(config.env, config.env_kwargs, pol))
     stored = config.stored(pol.fingerprint)
-    with store.writing(ROLLOUT):
-        group, status = store.begin(ROLLOUT, stored, rt.force, units=("done", 1))
-        if status == "cached":
-            sim.close()
-            return status
+
+    def compute(group, status: str) -> dict:
         info = RolloutInfo(stored, pol.source, sim.attribute_names, sim.attribute_units, pol.neuron_names, pol.layer_sizes,
                            pol.describe(), sim.describe(), activation)  # fmt: skip
         group.attrs.update(info.attrs())
-        arrays = _arrays(store, group, sim, pol, config.episodes, config.steps)
-        sim.close()
-        done = arrays["done"]
+        done = _arrays(store, group, sim, pol, config.episodes, config.steps)["done"]
         finished = done[:]
         if rt.on_start:
             rt.on_start(total=config.episodes, already=int(finished.sum()))
@@ -98,8 +94,12 @@ def rollout(store: Store, config: RolloutConfig, policy: str | Policy, runtime: 
                         rt.progress(1)
         except KeyboardInterrupt as exc:  # what is kept is what the store marks done (the signal may land between the two)
             raise Interrupted(ROLLOUT, int(np.count_nonzero(done[:])), config.episodes, "episodes") from exc
-        store.complete(ROLLOUT, mean_abs_activation=_mean_abs(group["activations"]))
-    return "resumed" if status == "resume" else "new"
+        return {"mean_abs_activation": _mean_abs(group["activations"])}
+
+    try:
+        return run_step(store, Step(ROLLOUT, stored, compute, units=("done", 1)), rt.force).status
+    finally:
+        sim.close()
 
 
 def rollout_unit(store_path: str, s: int) -> int:

@@ -10,6 +10,7 @@ arrays.
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import functools
 import json
 import multiprocessing
@@ -44,6 +45,12 @@ class Runtime:
     scheduler: str | None = None
     tls: dict[str, str] | None = None
     lockstep: bool = True
+
+
+def upstream_runtime(runtime: Runtime | None) -> Runtime:
+    """How an upstream step a later one runs for itself runs: where and with which policy as the later one, but
+    not forced and without the later one's progress reports."""
+    return dataclasses.replace(runtime or Runtime(), force=False, progress=None, on_start=None)
 
 
 #: Per-process cache of opened (env, policy) pairs, so a worker opens them once for many units.
