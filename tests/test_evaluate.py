@@ -17,7 +17,7 @@ from xneuron_cli.errors import XNeuronError
 from xneuron_cli.method.rollout import rollout
 from xneuron_cli.method.runner import EditRunner
 from xneuron_cli.experiments.judging import passes
-from xneuron_cli.experiments.locating import eq5_pool, random_draws
+from xneuron_cli.experiments.locating import random_draws, random_pool
 from xneuron_cli.experiments.suites import evaluate, load_suite
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.store import Store
@@ -148,7 +148,7 @@ def test_random_draws_are_reproducible_and_from_the_eq5_pool(small):
     method = next(m for m in suite.methods if m.kind == "random")
     draws = random_draws(store, method, 3, 0)
     assert draws == random_draws(store, method, 3, 0) and draws != random_draws(store, method, 3, 1)
-    pool = set(eq5_pool(store).tolist())
+    pool = set(random_pool(store).tolist())
     interp = store.group("interpret")
     alpha = 0.02 * interp["impact"][:].max()
     assert pool == {n for n in range(len(interp["impact"][:])) if interp["impact"][n] > alpha and interp["preference_factor"][n] > 0.1}

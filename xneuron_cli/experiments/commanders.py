@@ -217,13 +217,12 @@ def _turn(side: int) -> str:
 
 # --------------------------------------------------------------------------------------------- course
 def heading(env: Env) -> float:
-    """Yaw of the root body (rad, counter-clockwise from +x) from its free joint's quaternion (w, x, y, z)."""
-    w, x, y, z = env.env.data.qpos[3:7]
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    """Yaw of the root body (rad, counter-clockwise from +x)."""
+    return env.root_yaw()
 
 
 def position(env: Env) -> np.ndarray:
-    return np.array(env.env.data.qpos[:2], np.float64)
+    return env.root_position()
 
 
 #: Steps over which the direction of travel is taken (1 s of Ant-v5), and the least distance (m) the

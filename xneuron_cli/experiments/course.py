@@ -97,9 +97,7 @@ def course_episode(
         reward += r
         path.append(position(env))
         if frames is not None and (len(path) - 1) % every == 0:
-            viewer = getattr(getattr(env.env, "mujoco_renderer", None), "viewer", None)
-            if viewer is not None:  # follow the walker
-                viewer.cam.lookat[:] = env.env.data.qpos[:3]
+            env.follow()
             frames.append(env.frame())
         reached += _reached(path[-1], len(path) - 1, checkpoints[len(reached)], run.radius)
         if done:

@@ -17,10 +17,10 @@ from xneuron_cli.config import LocateConfig, Method, Suite, Target
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.experiments.judging import check_criteria, passes
 from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
-from xneuron_cli.method.edit import neuron_candidate, set_candidate
+from xneuron_cli.method.edit import neuron_candidate, set_candidate, set_direction
 from xneuron_cli.method.interpret import attribute_scale
 from xneuron_cli.method.intervene import default_magnitude
-from xneuron_cli.method.locate import DEFAULT_ALPHA_SHARE, locate, target_vector
+from xneuron_cli.method.locate import eq5_alpha, eq5_pool, locate, target_vector
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
 from xneuron_cli.method.search import SearchResult, bound_of, drive_many, searcher, secant_search, share
 from xneuron_cli.sim.pair import open_from_store
@@ -82,26 +82,23 @@ def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: 
     ranked, _ = locate(store, named, LocateConfig(top=top, signed=method.signed, neurons=method.neurons))
     if method.neurons > 1:
         members = ranked["set"]["neurons"]
-        magnitude = InterveneInfo.read(store).magnitude
-        direction = np.zeros(n)
-        for member in members:
-            direction[member["index"]] = magnitude * member["coefficient"]
-        return [Candidate([m["index"] for m in members], direction, 1, [(m["index"], m["coefficient"]) for m in members])]
+        located = LocatedSet([m["index"] for m in members], [m["coefficient"] for m in members], 0.0)
+        direction = set_direction(n, InterveneInfo.read(store).magnitude, located)
+        return [Candidate(located.index, direction, 1, list(zip(located.index, located.coefficient)))]
     return [Candidate([c["index"]], _one_hot(n, c["index"]), c.get("sign", 1)) for c in ranked["candidates"]]
 
 
-def eq5_pool(store: Store, alpha: float | None = None, beta: float = 0.1) -> np.ndarray:
-    """Every neuron that passes Eq. 5 (I_n > alpha, P_n > beta, locate's defaults): the pool random draws come from."""
-    interp = store.group(INTERPRET)
-    impact, pf = interp["impact"][:], interp["preference_factor"][:]
-    alpha = DEFAULT_ALPHA_SHARE * float(impact.max()) if alpha is None else alpha
-    return np.flatnonzero((impact > alpha) & (pf > beta))
+def random_pool(store: Store) -> np.ndarray:
+    """Every neuron of the store that passes Eq. 5 with locate's defaults: the pool random draws come from."""
+    interp, defaults = store.group(INTERPRET), LocateConfig()
+    impact = interp["impact"][:]
+    return eq5_pool(impact, interp["preference_factor"][:], eq5_alpha(impact, defaults.alpha), defaults.beta)
 
 
 def random_draws(store: Store, method: Method, top: int, seed: int) -> list[list[tuple[int, int]]]:
     """``method.draws`` draws of ``top`` distinct neurons, uniform over the Eq. 5 pool, each with a sign drawn
     uniformly too (a random neuron carries no sign): the same draws for every behaviour of a rollout seed."""
-    pool = eq5_pool(store)
+    pool = random_pool(store)
     rng = np.random.default_rng([method.random_seed, seed])
     draws = []
     for _ in range(method.draws):

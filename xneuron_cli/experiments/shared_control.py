@@ -55,7 +55,7 @@ def drive_episode(env: Env, policy: Policy, agent: CommandedAgent | None, seed: 
     return {
         "seed": seed, "success": bool(info["success"]), "total_cost": float(info["total_cost"]),
         "crashes": int(info["crashes"]), "off_road": bool(info["off_road"]), "steps": steps,
-        "time_s": steps / env.env.config["policy_frequency"], "reward": reward,
+        "time_s": steps / env.real_time_fps(), "reward": reward,
         "commands": count.onsets, "command_steps": count.steps, "lane_changes": int(info["lane_changes"]),
     }  # fmt: skip
 

@@ -89,16 +89,23 @@ def neuron_candidate(store: Store, index: int, vector: np.ndarray, sign: int | N
     return Candidate(names[index], index, direction, int(sign), limit, estimates, rank, estimator)
 
 
+def set_direction(n: int, magnitude: float, located: LocatedSet) -> np.ndarray:
+    """A located set's edit per unit of its scale λ: ê_n = i c_n on its members (the set's linear estimate)."""
+    direction = np.zeros(n)
+    for j, coefficient in zip(located.index, located.coefficient):
+        direction[j] = magnitude * coefficient
+    return direction
+
+
 def set_candidate(store: Store, located: LocatedSet, bound: float | None = None) -> Candidate:
     """A located set, edited together: e_n = λ · i · c_n, λ searched from the linear estimate λ = 1; λ's bound
     keeps every member inside its own neuron's bound."""
     magnitude = InterveneInfo.read(store).magnitude
     rollout = store.group(ROLLOUT)
     names = RolloutInfo.of(rollout).neuron_names
-    direction = np.zeros(len(names))
+    direction = set_direction(len(names), magnitude, located)
     limits = []
-    for j, coefficient in zip(located.index, located.coefficient):
-        direction[j] = magnitude * coefficient  # ê_n = i c_n: the set's linear estimate
+    for j in located.index:
         own = float(bound) if bound else bound_of(magnitude, store.read(ROLLOUT, "activations")[:, :, j])
         limits.append(own / abs(direction[j]) if direction[j] else np.inf)
     name = ",".join(names[j] for j in located.index)

@@ -98,9 +98,19 @@ def select_set(effect: np.ndarray, pool: np.ndarray, target: np.ndarray, k: int,
     return chosen, coef, residual
 
 
+def eq5_alpha(impact: np.ndarray, alpha: float | None) -> float:
+    """Eq. 5's alpha: as given, or ``DEFAULT_ALPHA_SHARE`` of the largest Impact Factor."""
+    return DEFAULT_ALPHA_SHARE * float(impact.max()) if alpha is None else float(alpha)
+
+
+def eq5_pool(impact: np.ndarray, pref_factor: np.ndarray, alpha: float, beta: float) -> np.ndarray:
+    """The neurons that pass Eq. 5 (I_n > alpha and P_n > beta), by flat index: the candidates and random draws' pool."""
+    return np.flatnonzero((impact > alpha) & (pref_factor > beta))
+
+
 def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: float, beta: float) -> np.ndarray:
     """Eq. 5 candidates, nearest first (ties broken by the smaller flat index)."""
-    candidates = np.flatnonzero((impact > alpha) & (pref_factor > beta))
+    candidates = eq5_pool(impact, pref_factor, alpha, beta)
     return candidates[np.argsort(dist[candidates], kind="stable")]
 
 
@@ -141,7 +151,7 @@ def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarra
     interpret used (raw, or rollout std)."""
     interp = store.group(INTERPRET)
     imp, pf, pref = interp["impact"][:], interp["preference_factor"][:], interp["preference"][:]
-    alpha, beta = (DEFAULT_ALPHA_SHARE * float(imp.max()) if config.alpha is None else config.alpha), config.beta
+    alpha, beta = eq5_alpha(imp, config.alpha), config.beta
     dist, sign = signed_distances(pref, vector) if config.signed else (distances(pref, vector), np.ones(len(pref), np.int8))
     ranked = rank(imp, pf, dist, alpha, beta)
     if ranked.size == 0:

@@ -28,6 +28,7 @@ Every branch only touches its own state, so the result does not depend on the nu
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 from collections.abc import Callable
@@ -153,6 +154,23 @@ class MujocoEnv(Env):
         self._offsets: np.ndarray | None = None  # and where those fields are in an mjData
         self._decided = False  # whether the path is settled (the C path's first step checked against the other)
         self._first = threading.Lock()
+
+    # -- where the walker is: the course's commanders and camera ------------------------------------------------
+
+    def root_position(self) -> np.ndarray:
+        """The root body's (x, y) in the world (m): its free joint's position."""
+        return np.array(self.data.qpos[:2], np.float64)
+
+    def root_yaw(self) -> float:
+        """The root body's yaw (rad, counter-clockwise from +x) from its free joint's quaternion (w, x, y, z)."""
+        w, x, y, z = self.data.qpos[3:7]
+        return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+    def follow(self) -> None:
+        """Point the off-screen camera at the root body (a video of a walker that would leave the frame)."""
+        viewer = getattr(getattr(self.env, "mujoco_renderer", None), "viewer", None)
+        if viewer is not None:
+            viewer.cam.lookat[:] = self.data.qpos[:3]
 
     def _actuated_joints(self) -> list[int]:
         """Hinge and slide joints driven by an actuator, in actuator order, each once."""
