@@ -240,12 +240,8 @@ def edit(
     with bar("edit (search rounds)", max_iterations if value is None else 1) as progress:
         result, done = run(st, goal, config, Runtime(force=force, policy=policy, progress=progress))
     _edit_outputs(open_store(store), result, plot, video, policy)
-    if as_json:
-        keys = ("target", "status", "neuron", "index", "rank", "sign", "bound", "estimate", "estimates", "value", "iterations",
-                "evaluations", "share", "target_change", "achieved_change", "steady_change", "heldout_share", "heldout_change",
-                "heldout_steady_change", "heldout_ended", "heldout_episodes", "edits", "tried", "start", "duration", "ended_during_edit",
-                "after_change", "after_peak", "context")  # fmt: skip
-        print_json({k: result.to_json()[k] for k in keys})
+    if as_json:  # the record as the store keeps it: every field, written once (store/records.py: EditResult)
+        print_json(result.to_json())
         return
     notes(st)
     status(f"edit {result.target or result.neuron}", done, store)
