@@ -195,3 +195,16 @@ def test_commanded_env_takes_a_policy_object():
         commanded.close()
     np.testing.assert_array_equal(runs[0], runs[1])
     assert by_object.policy is policy
+
+
+def test_a_steps_arrays_come_back_labelled_and_steps_say_how_they_ran(drive):
+    store, result, _ = drive
+    interpretation = store.dataset("interpret")
+    impact = interpretation.impact.sel(neuron=result.neuron).values
+    assert impact == store.read("interpret", "impact")[result.index]
+    names = xn.Store(store.path).group("rollout").attrs["attribute_names"]
+    assert list(interpretation.attribute.values) == names
+    again = xn.interpret(store)
+    assert again == "cached" and again.cached
+    with pytest.raises(XNeuronError, match="has no dissect yet"):
+        store.dataset("dissect")

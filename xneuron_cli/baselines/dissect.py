@@ -27,7 +27,7 @@ from xneuron_cli.errors import XNeuronError
 from xneuron_cli.sim.units import Runtime
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import DISSECT, ROLLOUT, DissectInfo, RolloutInfo
-from xneuron_cli.store.steps import Step, run_step
+from xneuron_cli.store.steps import Step, new_or_cached, run_step
 
 #: The original's STFT: librosa.stft(n_fft=32) and librosa's default hop, n_fft // 4.
 FAITHFUL_FFT, FAITHFUL_HOP = 32, 8
@@ -171,7 +171,7 @@ def dissect(store: Store, config: DissectConfig | None = None, runtime: Runtime 
             store.array(group, name, values.shape, values.shape, dtype, 0)[...] = values
 
     ran = run_step(store, Step(DISSECT, stored, compute), (runtime or Runtime()).force)
-    return matches(store), "new" if ran.status == "resumed" else ran.status
+    return matches(store), new_or_cached(ran)
 
 
 def matches(store: Store) -> dict:

@@ -34,7 +34,7 @@ from xneuron_cli.store.records import (
     INTERPRET, INTERVENE, ROLLOUT, EditResult, InterveneInfo, LocatedSet, LocateInfo, RolloutInfo, edit_step, locate_step,
     manual_name,
 )  # fmt: skip
-from xneuron_cli.store.steps import Step, run_step
+from xneuron_cli.store.steps import Step, new_or_cached, run_step
 
 #: Steps the edit stays on when ``duration`` is not given (at most to the episodes' end).
 DEFAULT_DURATION = 10
@@ -173,7 +173,7 @@ def edit(store: Store, target: Target | str | None, config: EditConfig | None = 
         return {"result": result.to_json()}
 
     ran = run_step(store, Step(step, {**config.stored(target), "intervene": upstream}, compute), rt.force)
-    return EditResult.of(store.group(step)), "new" if ran.status == "resumed" else ran.status  # the stored (JSON) values
+    return EditResult.of(store.group(step)), new_or_cached(ran)  # the stored (JSON) values
 
 
 def after_window(edited: np.ndarray, baseline: np.ndarray, off: int, names: list[str]) -> tuple[dict | None, dict | None]:

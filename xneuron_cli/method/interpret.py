@@ -8,7 +8,7 @@ from xneuron_cli.method.intervene import intervene
 from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import INTERPRET, INTERVENE, ROLLOUT, InterveneInfo, RolloutInfo
-from xneuron_cli.store.steps import Step, ensure, run_step
+from xneuron_cli.store.steps import Step, ensure, new_or_cached, run_step
 
 
 def effect(delta: np.ndarray) -> np.ndarray:
@@ -77,7 +77,7 @@ def interpret(store: Store, runtime: Runtime | None = None) -> str:
         for name, values in arrays.items():
             store.array(group, name, values.shape, values.shape, "float64", np.nan)[...] = values
 
-    return run_step(store, Step(INTERPRET, {"intervene": made.config}, compute), (runtime or Runtime()).force).status
+    return new_or_cached(run_step(store, Step(INTERPRET, {"intervene": made.config}, compute), (runtime or Runtime()).force))
 
 
 def table(store: Store) -> list[dict]:

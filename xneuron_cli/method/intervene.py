@@ -174,4 +174,4 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
             raise Interrupted(INTERVENE, int(np.count_nonzero(done[:])), len(units), "episode-moments") from exc
         return {"magnitude": float(resolved), "episodes_used": int(usable.sum())}
 
-    return run_step(store, Step(INTERVENE, config.model_dump(), compute, units=("done", 2)), rt.force).status
+    return run_step(store, Step(INTERVENE, config.model_dump(), compute, units=("done", 2)), rt.force)

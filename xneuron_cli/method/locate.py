@@ -132,7 +132,7 @@ def locate(store: Store, target: Target | str, config: LocateConfig | None = Non
     compute = lambda group, status: _rank_into(store, step, group, target, vector / scale_of(store), config)  # noqa: E731
     key = {**config.stored(target), "interpret": interp.attrs["config"]}
     ran = run_step(store, Step(step, key, compute), (runtime or Runtime()).force)
-    return ranking(store, target.name, config.top), ran.status
+    return ranking(store, target.name, config.top), ran
 
 
 def _warn_unmoved(target: Target, names: list[str], effect: np.ndarray) -> None:

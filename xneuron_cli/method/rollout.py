@@ -97,7 +97,7 @@ def rollout(store: Store, config: RolloutConfig, policy: str | Policy, runtime: 
         return {"mean_abs_activation": _mean_abs(group["activations"])}
 
     try:
-        return run_step(store, Step(ROLLOUT, stored, compute, units=("done", 1)), rt.force).status
+        return run_step(store, Step(ROLLOUT, stored, compute, units=("done", 1)), rt.force)
     finally:
         sim.close()
 

@@ -30,15 +30,13 @@ class Step:
     units: tuple[str, int] | None = None
 
 
-@dataclass(frozen=True)
-class Ran:
-    """How a step ran: ``"cached"`` (the store held it with this key), ``"new"`` or ``"resumed"``."""
-
-    status: str
+class Ran(str):
+    """How a step ran: ``"cached"`` (the store held it with this key), ``"new"`` or ``"resumed"``; a ``str``, so it
+    compares as one, with ``.cached``."""
 
     @property
     def cached(self) -> bool:
-        return self.status == "cached"
+        return self == "cached"
 
 
 def run_step(store: Store, step: Step, force: bool = False) -> Ran:
@@ -49,6 +47,11 @@ def run_step(store: Store, step: Step, force: bool = False) -> Ran:
         if status != "cached":
             store.complete(step.name, **(step.compute(group, status) or {}))
     return Ran("resumed" if status == "resume" else status)
+
+
+def new_or_cached(ran: Ran) -> Ran:
+    """``ran`` for a step without units, which reports a finished rerun of a killed one as new."""
+    return Ran("new") if ran == "resumed" else ran
 
 
 def ensure(store: Store, name: str, make: Callable[[], object]) -> None:

@@ -635,6 +635,16 @@ class Store:
                  for t in (self.targets(step) if step in (LOCATE, EDIT) else [None])]  # fmt: skip
         return [name for name in names if self.has(name)]
 
+    def dataset(self, step: str) -> Any:
+        """A complete step's arrays as an ``xarray.Dataset``, labelled by their dimensions and coordinates (``neuron``
+        by its L:i names, ``attribute`` by name): ``store.dataset("interpret").impact.sel(neuron="0:87")``."""
+        try:
+            import xarray as xr
+        except ImportError:
+            raise XNeuronError("Store.dataset needs xarray; pip install xarray (or read arrays with Store.read)") from None
+        self.group(step)  # a one-line error for a missing or incomplete step
+        return xr.open_zarr(self.path, group=step, consolidated=False)
+
     def __repr__(self) -> str:
         return f"Store({str(self.path)!r}, steps=[{', '.join(self.steps())}])"
 
