@@ -133,13 +133,10 @@ def test_edit_cli_video_and_plot_leave_the_edit_bit_identical_and_json_unchanged
     video, png = tmp_path / "edit.mp4", tmp_path / "edit.png"
     proc = cli("edit", "--store", filmed.path, "--neuron", "0:3", "--value", 2.0, "--start", 12, "--duration", 6,
                "--json", "--plot", png, "--video", video, check=True)  # fmt: skip
-    keys = ["target", "status", "neuron", "index", "rank", "sign", "bound", "estimate", "estimates", "value", "iterations",
-            "evaluations", "share", "target_change", "achieved_change", "steady_change", "heldout_share", "heldout_change",
-            "heldout_steady_change", "heldout_ended", "heldout_episodes", "edits", "tried", "start", "duration", "ended_during_edit",
-            "after_change", "after_peak", "context"]  # fmt: skip
     printed = json.loads(proc.stdout)
-    assert list(printed) == keys and printed["status"] == "applied" and printed["edits"] == {"0:3": 2.0}
+    assert printed["status"] == "applied" and printed["edits"] == {"0:3": 2.0}
     a, b = plain.group("edit/manual-0-3"), filmed.group("edit/manual-0-3")
+    assert printed == b.attrs["result"]  # --json is the record as the store keeps it, every field
     for name in ("trace_edited", "trace_baseline", "context_edited", "context_baseline"):
         assert a[name][:].tobytes() == b[name][:].tobytes(), name
     assert a.attrs["result"] == b.attrs["result"]
