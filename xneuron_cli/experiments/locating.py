@@ -17,16 +17,17 @@ from xneuron_cli.config import LocateConfig, Method, Suite, Target
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.experiments.judging import check_criteria, passes
 from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
-from xneuron_cli.method.edit import neuron_candidate, set_candidate
+from xneuron_cli.method.edit import neuron_candidate, set_candidate, set_direction
 from xneuron_cli.method.interpret import attribute_scale
 from xneuron_cli.method.intervene import default_magnitude
-from xneuron_cli.method.locate import DEFAULT_ALPHA_SHARE, locate, target_vector
+from xneuron_cli.method.locate import eq5_alpha, eq5_pool, locate, target_vector
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
 from xneuron_cli.method.search import SearchResult, bound_of, drive_many, searcher, secant_search, share
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.units import Progress
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import DISSECT, INTERPRET, ROLLOUT, InterveneInfo, LocatedSet, RolloutInfo
+from xneuron_cli.store.steps import Step, run_step
 
 
 @dataclass
@@ -81,26 +82,23 @@ def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: 
     ranked, _ = locate(store, named, LocateConfig(top=top, signed=method.signed, neurons=method.neurons))
     if method.neurons > 1:
         members = ranked["set"]["neurons"]
-        magnitude = InterveneInfo.read(store).magnitude
-        direction = np.zeros(n)
-        for member in members:
-            direction[member["index"]] = magnitude * member["coefficient"]
-        return [Candidate([m["index"] for m in members], direction, 1, [(m["index"], m["coefficient"]) for m in members])]
+        located = LocatedSet([m["index"] for m in members], [m["coefficient"] for m in members], 0.0)
+        direction = set_direction(n, InterveneInfo.read(store).magnitude, located)
+        return [Candidate(located.index, direction, 1, list(zip(located.index, located.coefficient)))]
     return [Candidate([c["index"]], _one_hot(n, c["index"]), c.get("sign", 1)) for c in ranked["candidates"]]
 
 
-def eq5_pool(store: Store, alpha: float | None = None, beta: float = 0.1) -> np.ndarray:
-    """Every neuron that passes Eq. 5 (I_n > alpha, P_n > beta, locate's defaults): the pool random draws come from."""
-    interp = store.group(INTERPRET)
-    impact, pf = interp["impact"][:], interp["preference_factor"][:]
-    alpha = DEFAULT_ALPHA_SHARE * float(impact.max()) if alpha is None else alpha
-    return np.flatnonzero((impact > alpha) & (pf > beta))
+def random_pool(store: Store) -> np.ndarray:
+    """Every neuron of the store that passes Eq. 5 with locate's defaults: the pool random draws come from."""
+    interp, defaults = store.group(INTERPRET), LocateConfig()
+    impact = interp["impact"][:]
+    return eq5_pool(impact, interp["preference_factor"][:], eq5_alpha(impact, defaults.alpha), defaults.beta)
 
 
 def random_draws(store: Store, method: Method, top: int, seed: int) -> list[list[tuple[int, int]]]:
     """``method.draws`` draws of ``top`` distinct neurons, uniform over the Eq. 5 pool, each with a sign drawn
     uniformly too (a random neuron carries no sign): the same draws for every behaviour of a rollout seed."""
-    pool = eq5_pool(store)
+    pool = random_pool(store)
     rng = np.random.default_rng([method.random_seed, seed])
     draws = []
     for _ in range(method.draws):
@@ -275,16 +273,17 @@ def evaluate_locating(
                     "method": method.model_dump(), "behaviour": behaviour.model_dump(), "edit": suite.edit.model_dump(),
                     "top": suite.top, "rollout": made.config, "upstream": upstream,
                 }  # fmt: skip
-                with results.writing(step):
-                    _, status = results.begin(step, to_jsonable(config), force)
-                    if status != "cached":
-                        cell = _locate_and_try(store, method, behaviour, suite, seed, heldout, memo)
-                        results.complete(step, result=to_jsonable(cell))
+                run_step(results, _cell_step(step, config, store, method, behaviour, suite, seed, heldout, memo), force)
                 cells[(method.name, behaviour.name, seed)] = results.group(step).attrs["result"]
                 if progress:
                     progress(1)
     return {m.name: {b.name: pool_cell([cells[(m.name, b.name, s)] for s in method_seeds(suite, m)], b.success.episodes_share)
                      for b in behaviours} for m in suite.methods}  # fmt: skip
+
+
+def _cell_step(step: str, config: dict, *cell: object) -> Step:
+    """One (method, behaviour, rollout seed) cell as a step of the results store: :func:`_locate_and_try` of ``cell``."""
+    return Step(step, to_jsonable(config), lambda group, status: {"result": to_jsonable(_locate_and_try(*cell))})
 
 
 def episode_passes(per_seed: list[dict], share: float) -> tuple[list[list[list[int]]], float] | None:

@@ -11,10 +11,11 @@ import numpy as np
 
 from xneuron_cli.config import LocateConfig, Target, as_target
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.method.interpret import scale_of
-from xneuron_cli.sim.units import Runtime
+from xneuron_cli.method.interpret import interpret, scale_of
+from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import INTERPRET, LocatedSet, LocateInfo, RolloutInfo, locate_step
+from xneuron_cli.store.steps import Step, ensure, run_step
 
 #: Default alpha, as a share of the largest Impact Factor: the paper gives no value, and I_n carries the
 #: attributes' units, so an absolute default could not fit every env. docs/method.md says why 0.02.
@@ -97,9 +98,19 @@ def select_set(effect: np.ndarray, pool: np.ndarray, target: np.ndarray, k: int,
     return chosen, coef, residual
 
 
+def eq5_alpha(impact: np.ndarray, alpha: float | None) -> float:
+    """Eq. 5's alpha: as given, or ``DEFAULT_ALPHA_SHARE`` of the largest Impact Factor."""
+    return DEFAULT_ALPHA_SHARE * float(impact.max()) if alpha is None else float(alpha)
+
+
+def eq5_pool(impact: np.ndarray, pref_factor: np.ndarray, alpha: float, beta: float) -> np.ndarray:
+    """The neurons that pass Eq. 5 (I_n > alpha and P_n > beta), by flat index: the candidates and random draws' pool."""
+    return np.flatnonzero((impact > alpha) & (pref_factor > beta))
+
+
 def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: float, beta: float) -> np.ndarray:
     """Eq. 5 candidates, nearest first (ties broken by the smaller flat index)."""
-    candidates = np.flatnonzero((impact > alpha) & (pref_factor > beta))
+    candidates = eq5_pool(impact, pref_factor, alpha, beta)
     return candidates[np.argsort(dist[candidates], kind="stable")]
 
 
@@ -109,18 +120,19 @@ def locate(store: Store, target: Target | str, config: LocateConfig | None = Non
 
     The whole ranking is stored, so ``top`` only decides how much of it is returned. ``signed`` also matches each
     neuron's preference against the negated target (the neuron is then edited negatively). ``neurons`` > 1 also
-    finds the set of up to that many neurons whose combined effect fits the target.
+    finds the set of up to that many neurons whose combined effect fits the target. Where the store has no
+    ``interpret`` (or ``intervene``), they are run first with their defaults.
     """
     config, target = config or LocateConfig(), as_target(target)
+    ensure(store, INTERPRET, lambda: interpret(store, upstream_runtime(runtime)))
     interp, info = store.group(INTERPRET), RolloutInfo.read(store)
     vector = target_vector(target, info.attribute_names, info.env)
     _warn_unmoved(target, info.attribute_names, interp["effect"][:])
     step = locate_step(target.name)
-    with store.writing(step):
-        group, status = store.begin(step, {**config.stored(target), "interpret": interp.attrs["config"]}, (runtime or Runtime()).force)
-        if status != "cached":
-            _rank_into(store, step, group, target, vector / scale_of(store), config)
-    return ranking(store, target.name, config.top), status
+    compute = lambda group, status: _rank_into(store, step, group, target, vector / scale_of(store), config)  # noqa: E731
+    key = {**config.stored(target), "interpret": interp.attrs["config"]}
+    ran = run_step(store, Step(step, key, compute), (runtime or Runtime()).force)
+    return ranking(store, target.name, config.top), ran
 
 
 def _warn_unmoved(target: Target, names: list[str], effect: np.ndarray) -> None:
@@ -134,11 +146,12 @@ def _warn_unmoved(target: Target, names: list[str], effect: np.ndarray) -> None:
                       "the ranking can only match the other attributes", RuntimeWarning, stacklevel=3)  # fmt: skip
 
 
-def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarray, config: LocateConfig) -> None:
-    """``vector`` is the target in the units interpret used (raw, or rollout std)."""
+def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarray, config: LocateConfig) -> dict:
+    """Fill ``group`` with the ranking; returns what ``locate/<target>`` records. ``vector`` is the target in the units
+    interpret used (raw, or rollout std)."""
     interp = store.group(INTERPRET)
     imp, pf, pref = interp["impact"][:], interp["preference_factor"][:], interp["preference"][:]
-    alpha, beta = (DEFAULT_ALPHA_SHARE * float(imp.max()) if config.alpha is None else config.alpha), config.beta
+    alpha, beta = eq5_alpha(imp, config.alpha), config.beta
     dist, sign = signed_distances(pref, vector) if config.signed else (distances(pref, vector), np.ones(len(pref), np.int8))
     ranked = rank(imp, pf, dist, alpha, beta)
     if ranked.size == 0:
@@ -154,8 +167,7 @@ def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarra
     if config.neurons > 1:
         index, coef, residual = select_set(interp["effect"][:], ranked[:SET_POOL], vector, config.neurons, config.signed)
         chosen = LocatedSet(index, coef.tolist(), residual / float(np.linalg.norm(vector)))
-    located = LocateInfo({}, alpha, beta, int(ranked.size), dict(target.delta), config.signed, chosen)
-    store.complete(step, **located.attrs())
+    return LocateInfo({}, alpha, beta, int(ranked.size), dict(target.delta), config.signed, chosen).attrs()
 
 
 def ranking(store: Store, name: str, top: int) -> dict:
