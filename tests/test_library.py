@@ -122,6 +122,7 @@ def drive(tmp_path_factory):
     return store, result, status
 
 
+@pytest.mark.slow  # a second pipeline, by hand: make test stays under 5 minutes
 def test_edit_right_after_rollout_runs_the_steps_between_as_the_readme_does(drive, tmp_path):
     store, result, _ = drive
     assert store.notes == ["ran intervene first, with its defaults (the store had none)",
@@ -171,6 +172,7 @@ def test_a_found_edit_in_ones_own_gymnasium_loop_is_the_stored_edited_run(drive)
     assert not policy.editing and repr(policy).startswith("Policy('metadrive-like'")
 
 
+@pytest.mark.slow  # its own rollout and edit in a subprocess; CI runs it with the slow tests
 def test_the_notebook_example_runs(tmp_path):
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "PYTHONPATH": str(ROOT)}
     done = subprocess.run([sys.executable, str(ROOT / "examples/notebook.py")], cwd=tmp_path, env=env, capture_output=True,
