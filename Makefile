@@ -64,11 +64,11 @@ reproduce-smoke: $(STAMP)
 
 # The precise-edits table: the edit search on every bundled and external policy (needs ../shared for the latter).
 precise-edits: $(STAMP)
-	$(BIN)/python -m xneuron_cli.experiments.precision examples/precision.yaml --out runs/precision --markdown docs/precise-edits.md
+	$(BIN)/python -m xneuron_cli.cli.precise_edits examples/precision.yaml --out runs/precision --markdown docs/precise-edits.md
 
 # Reproduces the bundled driving policy (docs/policies.md has the measured figures).
 train-driver: $(STAMP)
-	$(BIN)/python -m xneuron_cli.training.driver --steps 500000 --seed 0 --out xneuron_cli/policies/data/metadrive-like.zip --eval-episodes 20
+	$(BIN)/python -m xneuron_cli.cli.train_driver --steps 500000 --seed 0 --out xneuron_cli/policies/data/metadrive-like.zip --eval-episodes 20
 
 # The locomotion zoo (docs/policies.md has the measured figures and which quality targets are met).
 # Each writes the best actor by evaluation return to policies/data as it trains; Ctrl-C (or SIGTERM) stops

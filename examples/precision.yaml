@@ -1,7 +1,7 @@
 # The precise-edits table (docs/precise-edits.md): every bundled and external policy, its project targets
 # edited for about half a second of simulated time (10 steps at dt = 0.05 s; 50 for Walker2d's 0.008 s; 25 for
 # BipedalWalker's 0.02 s), and sustained (from the edit's start to the episodes' end) speed and turn targets.
-#   python -m xneuron_cli.experiments.precision examples/precision.yaml --out runs/precision --markdown docs/precise-edits.md
+#   python -m xneuron_cli.cli.precise_edits examples/precision.yaml --out runs/precision --markdown docs/precise-edits.md
 # Policy paths outside the package are relative to the repository root; `requires` skips a case whose file is absent.
 episodes: 8
 steps: 200

@@ -9,6 +9,7 @@ the leaf module itself at the top (``errors``); the package's own ``__init__``/`
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -162,3 +163,79 @@ def test_the_call_checker_sees_a_call(tmp_path):
     path = tmp_path / "m.py"
     path.write_text("def f(store):\n    store.begin('x', {})\n    begin = 1\n")
     assert calls_of(path, {"begin", "complete"}) == [2]
+
+
+FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
+
+
+def flag_texts(path: Path) -> list[tuple[int, str]]:
+    """Command-line flags (``--window``) in the string literals of ``path`` a user can see: every string but the
+    docstrings (which may say how the CLI spells a field), f-strings included."""
+    tree = ast.parse(path.read_text(), str(path))
+    docstrings = {id(node.body[0].value) for node in ast.walk(tree)
+                  if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body
+                  and isinstance(node.body[0], ast.Expr) and isinstance(node.body[0].value, ast.Constant)}  # fmt: skip
+    return [(node.lineno, hit) for node in ast.walk(tree)
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings
+            for hit in FLAG.findall(node.value)]  # fmt: skip
+
+
+def test_no_command_line_flag_is_named_outside_the_cli():
+    """The library names config fields (``errors.field``); only ``cli/`` knows them as flags."""
+    found = {module: hits for module, path in modules().items() if layer(module) not in ("cli", ROOT) and (hits := flag_texts(path))}
+    assert found == {}
+
+
+def test_the_flag_checker_sees_flags_in_strings_but_not_in_docstrings(tmp_path):
+    path = tmp_path / "m.py"
+    path.write_text('"""Run with --force."""\n\n\ndef f(x):\n    """``--window``."""\n    raise ValueError(f"bad --window {x}; | --- |")\n')
+    assert flag_texts(path) == [(6, "--window")]
+
+
+def command_params() -> dict[str, list]:
+    """Every ``xneuron`` command's click parameters, as Typer builds them."""
+    import typer
+
+    from xneuron_cli.cli import pipeline, tools  # noqa: F401 (registers the commands)
+    from xneuron_cli.cli.app import app
+
+    return {name: command.params for name, command in typer.main.get_command(app).commands.items()}
+
+
+def config_models() -> dict[str, tuple]:
+    """The config models each command's flags come from."""
+    from xneuron_cli import config as c
+
+    return {"rollout": (c.RolloutConfig,), "intervene": (c.InterveneConfig,), "interpret": (c.InterpretView,),
+            "locate": (c.LocateConfig,), "edit": (c.EditConfig,), "report": (c.ReportView,), "dissect": (c.DissectConfig,),
+            "evaluate": (c.EvaluateRun,), "train": (c.TrainConfig,), "play": (c.PlayConfig,)}  # fmt: skip
+
+
+#: Flags that are the command line's own: where a command keeps its store when no --store is given (the library
+#: takes a Store), and --help.
+CLI_ONLY = {"store", "help"}
+#: Fields a flag gives as JSON text: unset (None) is the model's default.
+AS_JSON = {"env_kwargs"}
+
+
+def test_every_cli_default_and_help_is_read_from_a_config_model():
+    """A flag that has a default sets a config field: the default and the help are the field's, written once."""
+    wrong, models = [], config_models()
+    for command, params in command_params().items():
+        fields = {name: f for model in models.get(command, ()) for name, f in model.model_fields.items()}
+        for p in params:
+            name = {"out_file": "out"}.get(p.name, p.name)
+            if name in fields:
+                f = fields[name]
+                value = p.default.value if hasattr(p.default, "value") and not isinstance(p.default, Path) else p.default
+                help_text = (f.description or "")[:1].upper() + (f.description or "")[1:] + "."
+                unset = (p.required and f.is_required()) or (p.name in AS_JSON and value is None)
+                if (value != f.default and not unset) or p.help != help_text:
+                    wrong.append(f"{command} {p.opts[0]}: default {value!r} vs {f.default!r}, help {p.help!r} vs {help_text!r}")
+            elif not (p.default is None or p.default is False or p.name in CLI_ONLY):
+                wrong.append(f"{command} {p.opts[0]}: default {p.default!r} is no config model's")
+    assert wrong == []
+
+
+def test_the_default_checker_knows_every_command_with_settings():
+    assert set(config_models()) <= set(command_params())

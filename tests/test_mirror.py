@@ -116,14 +116,14 @@ def test_symmetry_by_training_is_a_plain_actor_on_the_mirrored_buffer():
     model = build_model("sac", ENV, {}, seed=0, steps=1000, mirror_buffer=True)
     assert type(model.policy) is SACPolicy and isinstance(model.replay_buffer, MirrorReplayBuffer)
     assert model.replay_buffer.buffer_size == 2000
-    with pytest.raises(XNeuronError, match="--mirror-buffer needs --algo sac"):
+    with pytest.raises(XNeuronError, match="mirror_buffer needs algo=sac"):
         build_model("ppo", ENV, {}, seed=0, steps=1000, mirror_buffer=True)
 
 
 def test_mirror_needs_an_env_that_declares_one_and_sac():
     with pytest.raises(XNeuronError, match="declares no mirror symmetry"):
         build_model("sac", "gym:Walker2d-v5", {}, seed=0, steps=1000, mirror=True)
-    with pytest.raises(XNeuronError, match="--mirror needs --algo sac"):
+    with pytest.raises(XNeuronError, match="mirror needs algo=sac"):
         build_model("ppo", ENV, {}, seed=0, steps=1000, mirror=True)
 
 

@@ -101,7 +101,7 @@ def test_cache_hit_refusal_and_force(tmp_path, walker_npz):
     assert rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=20), str(walker_npz)) == "cached"
     assert intervene(store, InterveneConfig(window=1, repeats=1)) == "new"
     assert intervene(store, InterveneConfig(window=1, repeats=1)) == "cached"
-    with pytest.raises(XNeuronError, match=r"another config \(window: 1 stored, 2 now\).*--force"):
+    with pytest.raises(XNeuronError, match=r"another config \(window: 1 stored, 2 now\).*force=True"):
         intervene(store, InterveneConfig(window=2, repeats=1))
     with pytest.raises(XNeuronError, match="another config"):
         rollout(store, RolloutConfig(env=WALKER, episodes=2, steps=20), str(walker_npz))
@@ -214,7 +214,7 @@ def test_a_moved_policy_file_is_named_and_can_be_passed_again(tmp_path, walker_n
     rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=12), str(original))
     moved = tmp_path / "elsewhere.npz"
     original.rename(moved)
-    with pytest.raises(XNeuronError, match=f"made with, {original}, is gone; pass --policy"):
+    with pytest.raises(XNeuronError, match=f"made with, {original}, is gone; pass policy with that file"):
         intervene(store, InterveneConfig(window=1, repeats=1))
     assert intervene(store, InterveneConfig(window=1, repeats=1), Runtime(policy=str(moved), workers=2)) == "new"
     assert store.has("intervene")

@@ -27,7 +27,7 @@ def test_a_small_precision_file_fills_every_row(tmp_path):
     assert all(abs(r["value"]) <= r["bound"] and r["status"] in ("reached", "not_reached") for r in rows)
     assert all(r["heldout_episodes"] == 4 and r["heldout_share"] is not None for r in rows)
     assert result["skipped"] == ["x.npz"] and result["summary"]["pairs"] == 2
-    text = markdown(result, "python -m xneuron_cli.experiments.precision precision.yaml")
+    text = markdown(result, "python -m xneuron_cli.cli.precise_edits precision.yaml")
     assert "| `metadrive-like` | `metadrive-like` | turn_left | 20-29 |" in text and "## The estimate of e*" in text
     with pytest.raises(Exception, match="absent"):
         run(path, tmp_path / "out", require_shared=True)

@@ -142,7 +142,7 @@ def test_a_statistics_file_that_would_run_code_is_refused_without_running_it(zoo
     monkeypatch.chdir(tmp_path)
     bad = tmp_path / "vecnormalize.pkl"
     bad.write_bytes(pickle.dumps({"obs_rms": _Trap()}))
-    with pytest.raises(XNeuronError, match="--trust-policy-code") as caught:
+    with pytest.raises(XNeuronError, match=r"allow it with a trusting\(\) block") as caught:
         read_vecnormalize(bad)
     assert "os.system" in str(caught.value) or "posix.system" in str(caught.value)
     assert not (tmp_path / "TRAPPED").exists()

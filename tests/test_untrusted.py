@@ -121,7 +121,7 @@ def test_torchscript_needs_trust(tmp_path):
     path = tmp_path / "m.pt"
     torch.jit.script(net).save(str(path))
     low, high = np.array([-2.0], np.float32), np.array([2.0], np.float32)
-    with pytest.raises(XNeuronError, match="--trust-policy-code"):
+    with pytest.raises(XNeuronError, match=r"allow it with a trusting\(\) block"):
         load_policy(str(path), low, high)
     assert load_policy(str(path), low, high, trust=True).n_neurons == 8
 

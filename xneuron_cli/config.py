@@ -14,7 +14,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 
 ModelT = TypeVar("ModelT", bound=BaseModel)
 
@@ -27,11 +27,11 @@ class RolloutConfig(_Config):
     """``rollout``: S episodes of T steps of ``env``, seeded. The policy is given beside it: the store keeps its
     weights' fingerprint in the stored config (:meth:`stored`), so a moved file with the same weights still fits."""
 
-    env: str
-    env_kwargs: dict[str, Any] = {}
+    env: str = Field(description="the env: metadrive-like or gym:<ID>, e.g. gym:Walker2d-v5")
+    env_kwargs: dict[str, Any] = Field(default={}, description="JSON kwargs for the env, e.g. '{\"density\": 1}'")
     episodes: int = Field(default=4, gt=0, description="S: episodes to record")
     steps: int = Field(default=200, gt=1, description="T: steps per episode")
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, description="seed of the episodes")
 
     def stored(self, policy_fingerprint: str) -> dict[str, Any]:
         """The config the rollout group keeps: this one with the policy's fingerprint."""
@@ -40,22 +40,24 @@ class RolloutConfig(_Config):
 
 
 class InterveneConfig(_Config):
-    magnitude: float | None = Field(default=None, description="intervention i; None: 10 x mean |activation|")
+    magnitude: float | None = Field(default=None, description="intervention i (default: 10 x mean |activation|)")
     window: int = Field(default=1, ge=0, description="w: steps after t0 summed into the effect")
     repeats: int = Field(default=4, gt=0, description="R: moments t0 per episode")
-    seed: int = Field(default=0, ge=0)
-    normalize: Literal["none", "std"] = Field(default="none", description="std: attributes in rollout std units")
+    seed: int = Field(default=0, ge=0, description="seed of the moments t0")
+    normalize: Literal["none", "std"] = Field(
+        default="none", description="attribute units for Eq. 1: none (raw) or std (each attribute's rollout std)"
+    )
 
 
 class LocateConfig(_Config):
     """``locate``: the Eq. 5 thresholds, how many candidates to return, and the matching options. The target is
     given beside it (the stored config keeps its ``delta``)."""
 
-    alpha: float | None = Field(default=None, description="minimum I_n; None: 0.02 x max I_n")
-    beta: float = Field(default=0.1, ge=0, le=1, description="minimum P_n")
-    top: int = Field(default=10, gt=0, description="candidates returned (the whole ranking is stored)")
-    signed: bool = False
-    neurons: int = Field(default=1, ge=1, le=4, description="also a set of up to K neurons edited together")
+    alpha: float | None = Field(default=None, description="minimum Impact Factor (default: 0.02 x max I_n)")
+    beta: float = Field(default=0.1, ge=0, le=1, description="minimum Preference Factor")
+    top: int = Field(default=10, gt=0, description="candidates returned and shown (the whole ranking is stored)")
+    signed: bool = Field(default=False, description="also match the negated target (edited with a negative value)")
+    neurons: int = Field(default=1, ge=1, le=4, description="also find a set of up to K (<= 4) neurons edited together")
 
     def stored(self, target: Target) -> dict[str, Any]:
         """The config the locate group keeps (``top`` only trims what is returned)."""
@@ -72,17 +74,21 @@ class EditConfig(_Config):
     ``episodes`` left None are resolved against the rollout (:meth:`resolved`)."""
 
     neuron: str | None = Field(default=None, description="edit this neuron (L:i) instead of the located ones")
-    value: float | None = Field(default=None, description="apply this value as is (no search)")
-    start: int | None = Field(default=None, ge=0, description="the step the edit starts at; None: T/4")
-    duration: PositiveInt | Literal["end"] | None = Field(default=None, description="steps it stays on; None: 10; end: to the episodes' end")
-    episodes: PositiveInt | None = Field(default=None, description="tuning episodes; None: up to 8 of the rollout's")
-    max_iterations: int = Field(default=8, gt=0, description="rounds of the search; the batched grid is one")
-    tolerance: float = Field(default=0.1, gt=0)
-    bound: float | None = Field(default=None, gt=0, description="largest |e|; None: 10 x max(i, q99 |h_n|)")
-    allow_flip: bool = False
-    candidates: int = Field(default=3, gt=0, description="located candidates tried down the ranking")
-    heldout: int = Field(default=4, ge=0, description="fresh episodes the value is judged on")
-    estimator: Literal["paper", "projected"] = "paper"
+    value: float | None = Field(default=None, description="apply this edit value as is (no search)")
+    start: int | None = Field(default=None, ge=0, description="step the edit starts at (default: T/4)")
+    duration: PositiveInt | Literal["end"] | None = Field(
+        default=None, description="steps the edit stays on (default: 10), or 'end': to the episodes' end"
+    )
+    episodes: PositiveInt | None = Field(default=None, description="tuning episodes (default: up to 8 of the rollout's)")
+    max_iterations: int = Field(default=8, gt=0, description="search rounds per candidate (the batched grid is the first)")
+    tolerance: float = Field(default=0.1, gt=0, description="reached when the achieved share of the target is within this of 1")
+    bound: float | None = Field(default=None, gt=0, description="largest |e| searched (default: 10 x max(i, q99 |h_n|))")
+    allow_flip: bool = Field(default=False, description="also search the sign opposite to the located one")
+    candidates: int = Field(default=3, gt=0, description="located candidates to try down the ranking until one reaches the target")
+    heldout: int = Field(default=4, ge=0, description="fresh episodes (not used to tune) the value is judged on")
+    estimator: Literal["paper", "projected"] = Field(
+        default="paper", description="estimate put in the grid: paper (i|Δ|/I_n) or projected (i|Δ|²/<I_n,Δ>)"
+    )
 
     def stored(self, target: Target | None) -> dict[str, Any]:
         """The config the edit group keeps (resolved first: every value is a number)."""
@@ -94,7 +100,49 @@ class DissectConfig(_Config):
     """``dissect``: the STFT window of xneuron's reading, or ``faithful``: as metadriverse/policydissect computes it."""
 
     window: int = Field(default=32, ge=4, description="STFT window (steps)")
-    faithful: bool = False
+    faithful: bool = Field(default=False, description="as metadriverse/policydissect computes it (docs/method.md)")
+
+
+class InterpretView(_Config):
+    """What ``interpret`` shows (its result has no settings)."""
+
+    top: int = Field(default=10, gt=0, description="rows to show, and radar charts to plot")
+
+
+class ReportView(_Config):
+    """Where ``report`` writes and how many neurons it charts."""
+
+    out: Path = Field(default=Path("report.html"), description="the HTML file to write")
+    top: int = Field(default=8, gt=0, description="radar charts of this many neurons by Impact Factor")
+
+
+class TrainConfig(_Config):
+    """How ``train`` runs besides its env, algorithm, length and output (``training.locomotion.train``)."""
+
+    seed: int = Field(default=0, ge=0, description="seed: the same seed and settings give the same weights")
+    eval_every: int = Field(default=10_000, gt=0, description="evaluate (deterministic action, fixed seeds) every N steps")
+    eval_episodes: int = Field(default=5, gt=0, description="episodes per periodic evaluation (seeds 1000, 1001, ...)")
+    checkpoint_every: int = Field(default=50_000, ge=0, description="save the full checkpoint every N steps (0: only at the end)")
+    mirror: bool = Field(default=False, description="SAC: a mirror-equivariant actor (twin neurons), trained on mirrored transitions too")
+    mirror_buffer: bool = Field(default=False, description="SAC: a plain actor trained on each transition and its mirror (symmetry by training)")
+
+
+class PlayConfig(_Config):
+    """How ``play`` runs its episodes."""
+
+    seed: int = Field(default=0, ge=0, description="seed: episode e is reset like rollout's episode e")
+    steps: int = Field(default=800, ge=1, description="T: steps per episode (then the next one starts)")
+
+
+class EvaluateRun(_Config):
+    """How ``evaluate`` spreads its suites."""
+
+    jobs: int = Field(default=1, ge=1, description="suites run at once, each in its own process (2 on 2 cores: less wall time, the same tables)")
+
+
+def default(model: type[BaseModel], name: str) -> Any:
+    """The default of a config model's field: the one place it is written, which functions and flags read."""
+    return model.model_fields[name].default
 
 
 class Criterion(_Config):
@@ -352,23 +400,23 @@ def as_target(target: Target | str | Path | None) -> Target | None:
 
 
 def parse_env_kwargs(text: str | None) -> dict[str, Any]:
-    """``--env-kwargs`` JSON as a dict."""
+    """The env's kwargs given as JSON text (``--env-kwargs``), as a dict."""
     if not text:
         return {}
     try:
         value = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise XNeuronError(f"--env-kwargs is not valid JSON ({exc.msg} at character {exc.pos}); e.g. '{{\"density\": 2}}'") from None
+        raise XNeuronError(f"{setting('env_kwargs')} is not valid JSON ({exc.msg} at character {exc.pos}); e.g. '{{\"density\": 2}}'") from None
     if not isinstance(value, dict):
-        raise XNeuronError("--env-kwargs must be a JSON object, e.g. '{\"density\": 2}'")
+        raise XNeuronError(f"{setting('env_kwargs')} must be a JSON object, e.g. '{{\"density\": 2}}'")
     return value
 
 
 def validated(model: type[_Config], **values: Any) -> Any:
-    """Build a config, turning a validation error into a one-line message naming the flag."""
+    """Build a config, turning a validation error into a one-line message naming the field (the CLI: its flag)."""
     try:
         return model(**values)
     except ValidationError as exc:
         err = exc.errors()[0]
-        flag = "--" + str(err["loc"][0]).replace("_", "-") if err["loc"] else "value"
-        raise XNeuronError(f"{flag}: {err['msg']}") from None
+        where = setting(str(err["loc"][0])) if err["loc"] else "value"
+        raise XNeuronError(f"{where}: {err['msg']}") from None

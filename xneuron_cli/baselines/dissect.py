@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from xneuron_cli.config import DissectConfig
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 from xneuron_cli.sim.units import Runtime
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import DISSECT, ROLLOUT, DissectInfo, RolloutInfo
@@ -99,7 +99,7 @@ def stft(traces: np.ndarray, window: int) -> np.ndarray:
     """Hann-windowed STFT with hop window/2 along axis 0 of ``traces (T, ...)``: ``(frames, window//2+1, ...)``."""
     t = traces.shape[0]
     if t < window:
-        raise XNeuronError(f"episodes of {t} steps are shorter than the STFT window {window}; use longer episodes or --window")
+        raise XNeuronError(f"episodes of {t} steps are shorter than the STFT window {window}; use longer episodes or a smaller {setting('window')}")
     hop = window // 2
     starts = np.arange(0, t - window + 1, hop)
     frames = np.stack([traces[s : s + window] for s in starts])  # (F, window, ...)

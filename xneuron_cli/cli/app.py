@@ -24,7 +24,8 @@ from pydantic import BaseModel
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.config import default  # noqa: F401 (the commands read their defaults through it)
+from xneuron_cli.errors import XNeuronError, flag_name, render
 
 app = typer.Typer(
     add_completion=True,
@@ -57,9 +58,11 @@ for _console in (out, err):  # piped or redirected: one line per message, never 
         _console.soft_wrap, _console.width = True, 200
 
 
-def default(model: type[BaseModel], field: str) -> Any:
-    """The default of a config model's field: a flag's default is its model's (the one place it is written)."""
-    return model.model_fields[field].default
+def option(model: type[BaseModel], name: str, *decls: str, **kwargs: Any) -> Any:
+    """The flag of config field ``name``: its help is the field's description, written once in the model. The
+    parameter's default is ``default(model, name)`` (tests/test_layout.py checks both, for every command)."""
+    text = model.model_fields[name].description or ""
+    return typer.Option(*decls, help=f"{text[:1].upper()}{text[1:]}.", **kwargs)
 
 
 class Normalize(str, Enum):
@@ -186,6 +189,31 @@ def notes(store) -> None:
         out.print(f"note: {note}")
 
 
+#: Fields whose flag is not their name with dashes: the library's ``names`` of edits, and the TLS files together.
+_FLAG_OF = {"names": "--from-edits", "tls": "--tls-*"}
+
+
+def flag(field: str) -> str:
+    """The flag that sets a config field: the commands' own option names (``out_file`` -> ``--out``), else
+    ``--`` and the name with dashes."""
+    if not _FLAGS:
+        command = typer.main.get_command(app)
+        for sub in command.commands.values():
+            for param in sub.params:
+                if param.opts and param.opts[0].startswith("--"):
+                    _FLAGS.setdefault(param.name, param.opts[0])
+        _FLAGS.update(_FLAG_OF)
+    return _FLAGS.get(field) or flag_name(field)
+
+
+_FLAGS: dict[str, str] = {}
+
+
+def flags_of(exc: XNeuronError) -> str:
+    """A library error as the command line says it: its fields as flags, its steps as ``xneuron`` commands."""
+    return render(str(exc.args[0]) if exc.args else "", flags=True, flag_of=flag)
+
+
 def print_json(value) -> None:
     sys.stdout.write(json.dumps(value, indent=2) + "\n")
 
@@ -288,7 +316,7 @@ def main() -> None:
             _interrupted(None)
         raise
     except XNeuronError as exc:
-        err.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
+        err.print(f"error: {flags_of(exc)}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(1)
     except (ValueError, RuntimeError) as exc:
         from xneuron_cli.store.zarr_store import is_damage

@@ -12,16 +12,16 @@ import typer
 from xneuron_cli.cli import tables
 from xneuron_cli.cli.app import (
     DEFAULT_STORE, Estimator, ForceOpt, JsonOpt, Normalize, PlotDirOpt, PolicyOverride, SchedulerOpt, StoreOpt, TlsCaOpt,
-    TlsCertOpt, TlsKeyOpt, TrustOpt, VideoOpt, WorkersOpt, app, bar, default, err, notes, open_store, out, print_json, status,
+    TlsCertOpt, TlsKeyOpt, TrustOpt, VideoOpt, WorkersOpt, app, bar, default, err, notes, open_store, option, out, print_json, status,
     tls, trust,
 )  # fmt: skip
-from xneuron_cli.config import DissectConfig, EditConfig, InterveneConfig, LocateConfig, RolloutConfig
+from xneuron_cli.config import DissectConfig, EditConfig, InterpretView, InterveneConfig, LocateConfig, ReportView, RolloutConfig
 from xneuron_cli.errors import XNeuronError
 
 
 @app.command()
 def rollout(
-    env: Annotated[str, typer.Option(help="metadrive-like or gym:<ID>, e.g. gym:Walker2d-v5.")],
+    env: Annotated[str, option(RolloutConfig, "env")],
     store: StoreOpt = DEFAULT_STORE,
     policy: Annotated[
         Optional[str], typer.Option(help="Bundled name, SB3 .zip (a vecnormalize.pkl beside it is applied), an rl-zoo3 model folder, "
@@ -30,10 +30,10 @@ def rollout(
     vecnormalize: Annotated[
         Optional[Path], typer.Option(help="VecNormalize statistics (vecnormalize.pkl) saved with the model, where not beside it.")
     ] = None,
-    episodes: Annotated[int, typer.Option(help="S: episodes to record.")] = default(RolloutConfig, "episodes"),
-    steps: Annotated[int, typer.Option(help="T: steps per episode.")] = default(RolloutConfig, "steps"),
-    seed: Annotated[int, typer.Option(help="Seed of the episodes.")] = default(RolloutConfig, "seed"),
-    env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env, e.g. '{\"density\": 1}'.")] = None,
+    episodes: Annotated[int, option(RolloutConfig, "episodes")] = default(RolloutConfig, "episodes"),
+    steps: Annotated[int, option(RolloutConfig, "steps")] = default(RolloutConfig, "steps"),
+    seed: Annotated[int, option(RolloutConfig, "seed")] = default(RolloutConfig, "seed"),
+    env_kwargs: Annotated[Optional[str], option(RolloutConfig, "env_kwargs")] = None,
     force: ForceOpt = False,
     workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
@@ -68,9 +68,8 @@ def rollout(
 
         wrote = str(rollout_video(st, video))
     if as_json:
-        print_json({"status": done, "store": str(store), "env": env, "policy": info.policy, "episodes": len(lengths),
-                    "lengths": lengths.tolist(), "neurons": len(info.neuron_names), "attributes": info.attribute_names,
-                    "notes": st.notes, "video": wrote})  # fmt: skip
+        # the record as the store keeps it (store/records.py: RolloutInfo), and what this run did
+        print_json({"status": done, "store": str(store), **info.to_json(), "lengths": lengths.tolist(), "notes": st.notes, "video": wrote})
         return
     notes(st)
     status("rollout", done, store)
@@ -87,13 +86,11 @@ def rollout(
 @app.command()
 def intervene(
     store: StoreOpt = DEFAULT_STORE,
-    window: Annotated[int, typer.Option(help="w: steps after t0 summed into the effect.")] = default(InterveneConfig, "window"),
-    repeats: Annotated[int, typer.Option(help="R: moments t0 per episode.")] = default(InterveneConfig, "repeats"),
-    magnitude: Annotated[Optional[float], typer.Option(help="Intervention i (default: 10 x mean |activation|).")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the moments t0.")] = default(InterveneConfig, "seed"),
-    normalize: Annotated[
-        Normalize, typer.Option(help="Attribute units for Eq. 1: none (raw) or std (each attribute's rollout std).")
-    ] = Normalize(default(InterveneConfig, "normalize")),
+    window: Annotated[int, option(InterveneConfig, "window")] = default(InterveneConfig, "window"),
+    repeats: Annotated[int, option(InterveneConfig, "repeats")] = default(InterveneConfig, "repeats"),
+    magnitude: Annotated[Optional[float], option(InterveneConfig, "magnitude")] = default(InterveneConfig, "magnitude"),
+    seed: Annotated[int, option(InterveneConfig, "seed")] = default(InterveneConfig, "seed"),
+    normalize: Annotated[Normalize, option(InterveneConfig, "normalize")] = Normalize(default(InterveneConfig, "normalize")),
     force: ForceOpt = False,
     policy: PolicyOverride = None,
     workers: WorkersOpt = None,
@@ -119,8 +116,7 @@ def intervene(
         done = run(st, config, runtime)
     info = InterveneInfo.read(st)
     if as_json:
-        print_json({"status": done, "store": str(store), "magnitude": info.magnitude, "window": window, "repeats": repeats,
-                    "episodes_used": info.episodes_used, "notes": st.notes})  # fmt: skip
+        print_json({"status": done, "store": str(store), **info.to_json(), "notes": st.notes})  # the stored record: InterveneInfo
         return
     notes(st)
     status("intervene", done, store)
@@ -130,7 +126,7 @@ def intervene(
 @app.command()
 def interpret(
     store: StoreOpt = DEFAULT_STORE,
-    top: Annotated[int, typer.Option(help="Rows to show.")] = 10,
+    top: Annotated[int, option(InterpretView, "top")] = default(InterpretView, "top"),
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     plot: PlotDirOpt = None,
@@ -160,13 +156,11 @@ def interpret(
 def locate(
     target: Annotated[Path, typer.Option(help="Target YAML (name, optional env, delta per attribute), or a bundled target's name (turn_left).")],
     store: StoreOpt = DEFAULT_STORE,
-    alpha: Annotated[Optional[float], typer.Option(help="Minimum Impact Factor (default: 0.02 x max I_n).")] = None,
-    beta: Annotated[float, typer.Option(help="Minimum Preference Factor.")] = default(LocateConfig, "beta"),
-    top: Annotated[int, typer.Option(help="Candidates to show.")] = default(LocateConfig, "top"),
-    signed: Annotated[bool, typer.Option("--signed", help="Also match the negated target (edited with a negative value).")] = False,
-    neurons: Annotated[int, typer.Option("--neurons", help="Also find a set of up to K (<= 4) neurons edited together.")] = default(
-        LocateConfig, "neurons"
-    ),
+    alpha: Annotated[Optional[float], option(LocateConfig, "alpha")] = default(LocateConfig, "alpha"),
+    beta: Annotated[float, option(LocateConfig, "beta")] = default(LocateConfig, "beta"),
+    top: Annotated[int, option(LocateConfig, "top")] = default(LocateConfig, "top"),
+    signed: Annotated[bool, option(LocateConfig, "signed", "--signed")] = default(LocateConfig, "signed"),
+    neurons: Annotated[int, option(LocateConfig, "neurons")] = default(LocateConfig, "neurons"),
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -193,26 +187,18 @@ def locate(
 def edit(
     store: StoreOpt = DEFAULT_STORE,
     target: Annotated[Optional[Path], typer.Option(help="Target YAML or a bundled target's name; the X-neuron comes from `locate`.")] = None,
-    neuron: Annotated[Optional[str], typer.Option(help="Edit this neuron (L:i) instead of the located one.")] = None,
-    value: Annotated[Optional[float], typer.Option(help="Apply this edit value as is (no search).")] = None,
-    start: Annotated[Optional[int], typer.Option(help="Step the edit starts at (default: T/4).")] = None,
-    duration: Annotated[Optional[str], typer.Option(help="Steps the edit stays on (default: 10), or 'end': to the episodes' end.")] = None,
-    episodes: Annotated[Optional[int], typer.Option(help="Tuning episodes (default: up to 8 of the rollout's).")] = None,
-    max_iterations: Annotated[int, typer.Option(help="Search rounds per candidate (the batched grid is the first).")] = default(
-        EditConfig, "max_iterations"
-    ),
-    tolerance: Annotated[float, typer.Option(help="Reached when the achieved share of the target is within this of 1.")] = default(
-        EditConfig, "tolerance"
-    ),
-    bound: Annotated[Optional[float], typer.Option(help="Largest |e| searched (default: 10 x max(i, q99 |h_n|)).", min=0)] = None,
-    allow_flip: Annotated[bool, typer.Option("--allow-flip", help="Also search the sign opposite to the located one.")] = False,
-    candidates: Annotated[int, typer.Option(help="Located candidates to try down the ranking until one reaches the target.", min=1)] = default(
-        EditConfig, "candidates"
-    ),
-    heldout: Annotated[int, typer.Option(help="Fresh episodes (not used to tune) the value is judged on.", min=0)] = default(EditConfig, "heldout"),
-    estimator: Annotated[Estimator, typer.Option(help="Estimate put in the grid: paper (i|Δ|/I_n) or projected (i|Δ|²/<I_n,Δ>).")] = Estimator(
-        default(EditConfig, "estimator")
-    ),
+    neuron: Annotated[Optional[str], option(EditConfig, "neuron")] = default(EditConfig, "neuron"),
+    value: Annotated[Optional[float], option(EditConfig, "value")] = default(EditConfig, "value"),
+    start: Annotated[Optional[int], option(EditConfig, "start")] = default(EditConfig, "start"),
+    duration: Annotated[Optional[str], option(EditConfig, "duration")] = default(EditConfig, "duration"),
+    episodes: Annotated[Optional[int], option(EditConfig, "episodes")] = default(EditConfig, "episodes"),
+    max_iterations: Annotated[int, option(EditConfig, "max_iterations")] = default(EditConfig, "max_iterations"),
+    tolerance: Annotated[float, option(EditConfig, "tolerance")] = default(EditConfig, "tolerance"),
+    bound: Annotated[Optional[float], option(EditConfig, "bound", min=0)] = default(EditConfig, "bound"),
+    allow_flip: Annotated[bool, option(EditConfig, "allow_flip", "--allow-flip")] = default(EditConfig, "allow_flip"),
+    candidates: Annotated[int, option(EditConfig, "candidates", min=1)] = default(EditConfig, "candidates"),
+    heldout: Annotated[int, option(EditConfig, "heldout", min=0)] = default(EditConfig, "heldout"),
+    estimator: Annotated[Estimator, option(EditConfig, "estimator")] = Estimator(default(EditConfig, "estimator")),
     force: ForceOpt = False,
     policy: PolicyOverride = None,
     as_json: JsonOpt = False,
@@ -266,8 +252,8 @@ def _edit_outputs(st, result, plot: Path | None, video: Path | None, policy: str
 @app.command()
 def report(
     store: StoreOpt = DEFAULT_STORE,
-    out_file: Annotated[Path, typer.Option("--out", help="The HTML file to write.")] = Path("report.html"),
-    top: Annotated[int, typer.Option(help="Radar charts of this many neurons by Impact Factor.")] = 8,
+    out_file: Annotated[Path, option(ReportView, "out", "--out")] = default(ReportView, "out"),
+    top: Annotated[int, option(ReportView, "top")] = default(ReportView, "top"),
     as_json: JsonOpt = False,
 ) -> None:
     """Write one self-contained HTML report: summary, sortable neuron table, radar charts, locate and edit results (each
@@ -285,8 +271,8 @@ def report(
 @app.command()
 def dissect(
     store: StoreOpt = DEFAULT_STORE,
-    window: Annotated[int, typer.Option(help="STFT window (steps).", min=4)] = default(DissectConfig, "window"),
-    faithful: Annotated[bool, typer.Option("--faithful", help="As metadriverse/policydissect computes it (docs/method.md).")] = False,
+    window: Annotated[int, option(DissectConfig, "window", min=4)] = default(DissectConfig, "window"),
+    faithful: Annotated[bool, option(DissectConfig, "faithful", "--faithful")] = default(DissectConfig, "faithful"),
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:

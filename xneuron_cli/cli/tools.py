@@ -12,7 +12,8 @@ import typer
 from rich.markup import escape
 
 from xneuron_cli.cli import tables
-from xneuron_cli.cli.app import DEFAULT_STORE, Algo, JsonOpt, StoreOpt, TrustOpt, app, bar, open_store, out, print_json, trust
+from xneuron_cli.cli.app import DEFAULT_STORE, Algo, JsonOpt, StoreOpt, TrustOpt, app, bar, open_store, option, out, print_json, trust
+from xneuron_cli.config import EvaluateRun, PlayConfig, TrainConfig, default
 from xneuron_cli.errors import XNeuronError
 
 
@@ -30,9 +31,7 @@ def evaluate(
     update: Annotated[
         bool, typer.Option("--update", help="Recompute only the results whose settings changed; the rest stay cached.")
     ] = False,
-    jobs: Annotated[
-        int, typer.Option("--jobs", min=1, help="Suites run at once, each in its own process (2 on 2 cores: less wall time, the same tables).")
-    ] = 1,
+    jobs: Annotated[int, option(EvaluateRun, "jobs", min=1)] = default(EvaluateRun, "jobs"),
     as_json: JsonOpt = False,
     trust_policy_code: TrustOpt = False,
 ) -> None:
@@ -141,15 +140,15 @@ def train(
     algo: Annotated[Algo, typer.Option(help="ppo or sac (stable-baselines3).")],
     steps: Annotated[int, typer.Option(help="Environment steps to train for.")],
     out_file: Annotated[Path, typer.Option("--out", help="Where to write the best policy (.zip, loads with --policy FILE).")],
-    seed: Annotated[int, typer.Option(help="Seed: the same seed and settings give the same weights.")] = 0,
+    seed: Annotated[int, option(TrainConfig, "seed")] = default(TrainConfig, "seed"),
     env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env.")] = None,
-    eval_every: Annotated[int, typer.Option(help="Evaluate (deterministic action, fixed seeds) every N steps.")] = 10_000,
-    eval_episodes: Annotated[int, typer.Option(help="Episodes per periodic evaluation (seeds 1000, 1001, ...).")] = 5,
+    eval_every: Annotated[int, option(TrainConfig, "eval_every")] = default(TrainConfig, "eval_every"),
+    eval_episodes: Annotated[int, option(TrainConfig, "eval_episodes")] = default(TrainConfig, "eval_episodes"),
     checkpoints: Annotated[Optional[Path], typer.Option(help="Full last model + replay buffer (default <out>.checkpoints).")] = None,
     resume: Annotated[Optional[Path], typer.Option(help="Continue from the checkpoints dir of an earlier run.")] = None,
-    checkpoint_every: Annotated[int, typer.Option(help="Save the full checkpoint every N steps (0: only at the end).")] = 50_000,
-    mirror: Annotated[bool, typer.Option(help="SAC: a mirror-equivariant actor (twin neurons), trained on mirrored transitions too.")] = False,
-    mirror_buffer: Annotated[bool, typer.Option(help="SAC: a plain actor trained on each transition and its mirror (symmetry by training).")] = False,
+    checkpoint_every: Annotated[int, option(TrainConfig, "checkpoint_every")] = default(TrainConfig, "checkpoint_every"),
+    mirror: Annotated[bool, option(TrainConfig, "mirror")] = default(TrainConfig, "mirror"),
+    mirror_buffer: Annotated[bool, option(TrainConfig, "mirror_buffer")] = default(TrainConfig, "mirror_buffer"),
     as_json: JsonOpt = False,
 ) -> None:
     """Train a locomotion policy (2x256 tanh MLP) with stable-baselines3; keep the best one by evaluation return."""
@@ -239,8 +238,8 @@ def play(
     commands_file: Annotated[Path, typer.Option("--commands", help="Commands YAML (`xneuron commands` writes one).")],
     env: Annotated[Optional[str], typer.Option(help="metadrive-like or gym:<ID> (default: the commands file's env).")] = None,
     env_kwargs: Annotated[Optional[str], typer.Option(help="JSON kwargs for the env.")] = None,
-    seed: Annotated[int, typer.Option(help="Seed: episode e is reset like rollout's episode e.", min=0)] = 0,
-    steps: Annotated[int, typer.Option(help="T: steps per episode (then the next one starts).", min=1)] = 800,
+    seed: Annotated[int, option(PlayConfig, "seed", min=0)] = default(PlayConfig, "seed"),
+    steps: Annotated[int, option(PlayConfig, "steps", min=1)] = default(PlayConfig, "steps"),
     script: Annotated[Optional[Path], typer.Option(help="Play this timed command list, no window (docs/play.md).")] = None,
     record: Annotated[Optional[Path], typer.Option(help="Run record JSON (default: beside the commands' store).")] = None,
     fps: Annotated[Optional[float], typer.Option(help="Window steps per second (default: real time; 0: as fast as possible).", min=0)] = None,

@@ -20,7 +20,7 @@ import yaml
 from pydantic import Field, ValidationError, field_validator, model_validator
 
 from xneuron_cli.config import _Config, one_line, read_model
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting, step_call
 from xneuron_cli.neurons import flat_index
 from xneuron_cli.store.records import EDIT, EditResult, RolloutInfo, edit_step
 
@@ -125,7 +125,7 @@ def message(exc: ValidationError) -> str:
 
 def load_commands(path: str | Path) -> CommandsFile:
     """Read and validate a commands file (docs/play.md)."""
-    hint = "write one with `xneuron commands --store STORE --from-edits NAME ...`"
+    hint = f"write one with `{step_call('commands', store='STORE', names='NAME', rest='...')}`"
     return read_model(Path(path), CommandsFile, "commands file", hint, "with a `commands:` mapping; see docs/play.md", message)
 
 
@@ -139,7 +139,7 @@ def assign_keys(names: Sequence[str], keys: dict[str, str]) -> dict[str, str]:
     """Keys for ``names``: the given ones, then :data:`DEFAULT_KEYS`, then the free digits 1-9, 0."""
     unknown = sorted(set(keys) - set(names))
     if unknown:
-        raise XNeuronError(f"--keys names {', '.join(unknown)}, which is not among --from-edits; drop it or add the edit")
+        raise XNeuronError(f"{setting('keys')} names {', '.join(unknown)}, which is not among the edits named ({setting('names')}); drop it or add the edit")
     chosen = {n: keys[n] for n in names if n in keys}
     for n in names:
         if n not in chosen and DEFAULT_KEYS.get(n) not in chosen.values() and n in DEFAULT_KEYS:
@@ -148,7 +148,7 @@ def assign_keys(names: Sequence[str], keys: dict[str, str]) -> dict[str, str]:
     for n in names:
         if n not in chosen:
             if not digits:
-                raise XNeuronError("more than 10 commands need keys; give them with --keys NAME=KEY")
+                raise XNeuronError(f"more than 10 commands need keys; give them with {setting('keys', 'NAME=KEY')}")
             chosen[n] = digits.pop(0)
     return chosen
 
@@ -161,7 +161,7 @@ def commands_from_store(store, names: Sequence[str], keys: dict[str, str] | None
     to the end of the episodes (``edit --duration end``) becomes a sustained command.
     """
     if not names:
-        raise XNeuronError("name at least one edit with --from-edits, e.g. --from-edits turn_left turn_right")
+        raise XNeuronError(f"name at least one edit ({setting('names')}), e.g. turn_left turn_right")
     info = RolloutInfo.read(store)
     assigned = assign_keys(names, keys or {})
     commands = {}
@@ -171,7 +171,7 @@ def commands_from_store(store, names: Sequence[str], keys: dict[str, str] | None
             example = Path("examples/targets") / f"{name}.yaml"
             target = example if example.is_file() else f"TARGET.yaml (a target file with name: {name})"
             raise XNeuronError(
-                f"{store.path} has no finished {EDIT} {name!r}; make it with `xneuron edit --store {store.path} --target {target}`"
+                f"{store.path} has no finished {EDIT} {name!r}; make it with `{step_call('edit', store=store.path, target=target)}`"
             )
         result = EditResult.read(store, name)
         sustained = result.start + result.duration >= info.steps
@@ -190,13 +190,13 @@ def commands_from_store(store, names: Sequence[str], keys: dict[str, str] | None
             commands=commands,
         )
     except ValidationError as exc:
-        raise XNeuronError(f"--keys: {message(exc)}") from None
+        raise XNeuronError(f"{setting('keys')}: {message(exc)}") from None
 
 
 def check_fits(commands: CommandsFile, source: str, env_spec: str, policy: Policy) -> None:
     """Refuse commands made for another env or other weights, and neurons the policy does not have."""
     if commands.env is not None and commands.env != env_spec:
-        raise XNeuronError(f"{source} was made for env {commands.env}, not {env_spec}; pass --env {commands.env}")
+        raise XNeuronError(f"{source} was made for env {commands.env}, not {env_spec}; pass {setting('env', commands.env)}")
     if commands.policy_fingerprint is not None and commands.policy_fingerprint not in (policy.fingerprint, policy.file_sha256):
         raise XNeuronError(
             f"{source} was made for other policy weights than {policy.source}; pass the policy its store was made with"

@@ -24,7 +24,7 @@ from xneuron_cli.commands.agent import SUSTAINED, CommandedAgent
 from xneuron_cli.commands.files import CommandsFile, check_fits, load_commands, message
 from xneuron_cli.config import read_yaml
 from xneuron_cli.envs import Env
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 from xneuron_cli.method.rollout import episode_seed
 from xneuron_cli.policies import Policy
 from xneuron_cli.policies.base import file_fingerprint
@@ -68,7 +68,7 @@ def load_script(path: str | Path, commands: CommandsFile, steps: int) -> list[tu
         command = commands.commands[entry.command]
         end = entry.end if entry.end is not None else steps if command.sustained else entry.start + command.hold
         if entry.start >= steps:
-            raise XNeuronError(f"{path}: entry {k + 1} starts at step {entry.start} but the play has {steps} steps; raise --steps")
+            raise XNeuronError(f"{path}: entry {k + 1} starts at step {entry.start} but the play has {steps} steps; raise {setting('steps')}")
         entries.append((entry.command, entry.start, end))
     entries.sort(key=lambda e: e[1])
     for (a, a0, a1), (b, b0, _) in itertools.pairwise(entries):
@@ -227,7 +227,7 @@ def record(game: Game, setup: Setup, mode: str, policy: Policy, traces_path: Pat
 
 
 def record_paths(record_path: Path | None, commands: CommandsFile) -> tuple[Path, Path]:
-    """The record and traces files: ``--record`` (traces beside it as .npz), else beside the commands' store."""
+    """The record and traces files: ``record_path`` (traces beside it as .npz), else beside the commands' store."""
     if record_path is None:
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         folder = Path(f"{commands.store}.plays") if commands.store else Path("plays")
@@ -237,7 +237,7 @@ def record_paths(record_path: Path | None, commands: CommandsFile) -> tuple[Path
             record_path, k = folder / f"play-{stamp}-{k}.json", k + 1
     record_path = Path(record_path)
     if record_path.is_dir():
-        raise XNeuronError(f"--record {record_path} is a directory; give a file name, e.g. {record_path}/play.json")
+        raise XNeuronError(f"{setting('record', record_path)} is a directory; give a file name, e.g. {record_path}/play.json")
     return record_path, record_path.with_suffix(".npz")
 
 
@@ -270,7 +270,7 @@ def play_script(setup: Setup, record_path: Path | None = None) -> tuple[dict, Pa
     """Play one episode of ``setup.steps`` steps with the script's commands, no window. Returns the record and
     the record and traces paths."""
     if setup.steps < 1:
-        raise XNeuronError("--steps must be at least 1")
+        raise XNeuronError(f"{setting('steps')} must be at least 1")
     env, policy, commands, agent = open_play(setup, render=False)
     try:
         schedule = load_script(setup.script_path, commands, setup.steps)
@@ -325,7 +325,7 @@ class LivePlayer:
         try:
             return self.env.frame()
         except XNeuronError as exc:
-            raise XNeuronError(f"{exc}; or play --script without a window") from None
+            raise XNeuronError(f"{exc.args[0]}; or play a {setting('script')} without a window") from None
 
     def handle(self, event) -> None:
         pg = self.pg

@@ -9,7 +9,7 @@ import warnings
 from typing import Any
 
 from xneuron_cli.envs.base import Env
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 
 #: Envs ``xneuron envs`` describes by default, with the kwargs they are used with.
 KNOWN: dict[str, dict[str, Any]] = {
@@ -38,7 +38,7 @@ def make_env(spec: str, kwargs: dict[str, Any] | None = None) -> Env:
         try:
             return DrivingEnv(make_driving(**kwargs), spec)
         except TypeError as exc:
-            raise XNeuronError(f"bad --env-kwargs for metadrive-like: {exc}") from None
+            raise XNeuronError(f"bad {setting('env_kwargs')} for metadrive-like: {exc}") from None
     if spec.startswith("gym:"):
         return _make_gym(spec, spec[4:], kwargs)
     raise XNeuronError(f"unknown env {spec!r}; use metadrive-like or gym:<ID> (e.g. gym:Walker2d-v5); `xneuron envs` lists them")
@@ -55,7 +55,7 @@ def make_gym(env_id: str, kwargs: dict[str, Any]) -> Any:
     except gym.error.Error as exc:
         raise XNeuronError(f"cannot make gymnasium env {env_id!r}: {str(exc).splitlines()[0]}") from None
     except (TypeError, ValueError) as exc:
-        raise XNeuronError(f"bad --env-kwargs for {env_id}: {exc}") from None
+        raise XNeuronError(f"bad {setting('env_kwargs')} for {env_id}: {exc}") from None
     except ImportError as exc:
         raise XNeuronError(f"{env_id} needs a package that is not installed: {exc}") from None
 

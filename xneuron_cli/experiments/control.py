@@ -15,7 +15,7 @@ from pydantic import ValidationError
 from xneuron_cli.baselines.dissect import matches
 from xneuron_cli.commands.files import DEFAULT_HOLD, CommandsFile, assign_keys, message
 from xneuron_cli.config import Course, CoursePid, CourseTune, EditConfig, LocateConfig, Method, SharedControl, Suite, Target
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, step_call
 from xneuron_cli.experiments import course, shared_control
 from xneuron_cli.experiments.commanders import HeadingPID
 from xneuron_cli.experiments.locating import edit_text, located_name, variant
@@ -263,7 +263,7 @@ def dissection_commands(
     phase sign), a stand-in for the searched value the baseline tunes by trial and error.
     """
     if not store.has(DISSECT):
-        raise XNeuronError(f"{store.path} has no dissect step; run `xneuron dissect --store {store.path}` first")
+        raise XNeuronError(f"{store.path} has no dissect step; run `{step_call('dissect', store=store.path)}` first")
     matched = {m["attribute"]: m for m in matches(store)["matches"]}
     info = RolloutInfo.read(store)
     acts = store.group(ROLLOUT)["activations"][:].reshape(-1, len(info.neuron_names))

@@ -7,12 +7,11 @@ steps) or sustained (to the episodes' end). Each row reports the status, the val
 share of the target on the tuning episodes and on the held-out ones, and held-out falls or crashes; the
 summary counts the pairs that meet the precise-edits bar, and compares the two estimates of e*.
 
-    make precise-edits   # python -m xneuron_cli.experiments.precision examples/precision.yaml --out runs/precision --markdown docs/precise-edits.md
+    make precise-edits   # python -m xneuron_cli.cli.precise_edits examples/precision.yaml --out runs/precision --markdown docs/precise-edits.md
 """
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 from typing import Any, Literal
@@ -176,29 +175,3 @@ def markdown(result: dict, command: str) -> str:
         within = "—" if k["within_factor_2"] is None else f"{k['within_factor_2']:.0%}"
         lines.append(f"| {label} | {k['pairs']} | {median} | {within} | {k['wrong_sign']} |")
     return "\n".join(lines) + "\n"
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m xneuron_cli.experiments.precision", description=__doc__.splitlines()[0])
-    parser.add_argument("precision", type=Path, help="a precision file, e.g. examples/precision.yaml")
-    parser.add_argument("--out", type=Path, required=True, help="directory for the run stores")
-    parser.add_argument("--markdown", type=Path, help="write the table here (e.g. docs/precise-edits.md)")
-    args = parser.parse_args(argv)
-    import os
-    import sys
-
-    try:
-        result = run(args.precision, args.out, os.environ.get("XNEURON_REQUIRE_SHARED") == "1")
-    except XNeuronError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    if args.markdown:
-        command = "python -m xneuron_cli.experiments.precision " + " ".join(sys.argv[1:] if argv is None else argv)
-        args.markdown.write_text(markdown(result, command))
-    s = result["summary"]
-    print(f"{s['reached']} of {s['pairs']} pairs reached; {s['heldout_in_band']} also held out within {HELDOUT_BAND}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

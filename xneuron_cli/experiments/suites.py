@@ -18,8 +18,8 @@ import time
 from pathlib import Path
 
 from xneuron_cli.baselines.dissect import dissect
-from xneuron_cli.config import DissectConfig, InterveneConfig, RolloutConfig, Suite, Target, load_target, read_model
-from xneuron_cli.errors import StaleStepError, XNeuronError
+from xneuron_cli.config import DissectConfig, EvaluateRun, InterveneConfig, RolloutConfig, Suite, Target, default, load_target, read_model
+from xneuron_cli.errors import StaleStepError, XNeuronError, setting
 from xneuron_cli.experiments.control import KINDS, course_paths, evaluate_control
 from xneuron_cli.experiments.locating import contrasts, evaluate_locating, method_seeds, variant
 from xneuron_cli.experiments.tables import control_markdown, markdown, plot_results
@@ -99,9 +99,9 @@ def evaluate(
         return _evaluate(suite_path, Path(out), force, progress, smoke, update)
     except StaleStepError as exc:
         if Path(exc.path) == Path(out) / "results":
-            raise XNeuronError(f"result {exc.step} of {exc.path} was computed with other settings ({exc.diff}); pass --update "
-                               "to recompute the results whose settings changed, or --force to recompute them all") from None  # fmt: skip
-        raise XNeuronError(f"{exc.path} was made with other settings ({exc.diff}); delete it (or use another --out-dir) "
+            raise XNeuronError(f"result {exc.step} of {exc.path} was computed with other settings ({exc.diff}); pass {setting('update', True)} "
+                               f"to recompute the results whose settings changed, or {setting('force', True)} to recompute them all") from None  # fmt: skip
+        raise XNeuronError(f"{exc.path} was made with other settings ({exc.diff}); delete it (or use another {setting('out_dir', python='out')}) "
                            "to make it again with the suite's") from None  # fmt: skip
 
 
@@ -138,7 +138,7 @@ def _evaluate(suite_path: str | Path, out: Path, force: bool, progress: Progress
 
 
 def evaluate_suites(suite_paths: list[Path], out: Path, force: bool = False, progress: Progress | None = None, smoke: bool = False,
-                    update: bool = False, jobs: int = 1) -> list[dict]:  # fmt: skip
+                    update: bool = False, jobs: int = default(EvaluateRun, "jobs")) -> list[dict]:  # fmt: skip
     """:func:`evaluate` of every suite into ``out/<name>`` (``-smoke`` with ``smoke``), their summaries in order.
 
     ``jobs`` > 1 runs that many suites at once, each in its own process (``progress`` then counts whole

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from xneuron_cli.config import Course, Method, Suite, Target
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 from xneuron_cli.experiments.locating import edit_text
 
 
@@ -22,14 +22,14 @@ def check_filled(summary: dict) -> None:
             cell = row.get(b)
             filled = cell and cell["candidates"] and all(np.isfinite(cell[k]) for k in ("success_rate", "mean_iterations", "flipped_share"))
             if not filled or not all(np.isfinite(cell["interval"][k]) for k in ("low", "high")):
-                raise XNeuronError(f"suite {summary['suite']}: the table has no result for {method} on {b}; rerun it with --force")
+                raise XNeuronError(f"suite {summary['suite']}: the table has no result for {method} on {b}; rerun it with {setting('force', True)}")
     for row in summary.get("contrasts", []):
         if not all(np.isfinite(row[k]) for k in ("mean", "low", "high")):
             raise XNeuronError(f"suite {summary['suite']}: the contrast {row['minuend']} - {row['subtrahend']} on {row['behaviour']} is empty")
     for kind, keys in (("shared_control", DRIVE_KEYS), ("course", COURSE_KEYS)):
         rows = summary.get(kind)
         if rows is not None and (not rows or any(r.get(k) is None for r in rows for k in keys)):
-            raise XNeuronError(f"suite {summary['suite']}: the {kind} table has an empty cell; rerun it with --force")
+            raise XNeuronError(f"suite {summary['suite']}: the {kind} table has an empty cell; rerun it with {setting('force', True)}")
 
 
 #: The cells of the shared-control and course tables that every row must fill (time_s may be empty:

@@ -20,7 +20,7 @@ import numpy as np
 
 from xneuron_cli.config import EditConfig, LocateConfig, Target, as_target, validated
 from xneuron_cli.envs import Env
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting, step_call
 from xneuron_cli.method.interpret import scale_of
 from xneuron_cli.method.locate import locate, ranking, target_vector
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
@@ -123,7 +123,7 @@ def resolved(config: EditConfig, info: RolloutInfo, episodes: int) -> EditConfig
     duration = steps - start if config.duration == "end" else config.duration
     duration = min(DEFAULT_DURATION, steps - start) if duration is None else int(duration)
     if start + duration > steps:
-        raise XNeuronError(f"--start {start} + --duration {duration} runs past the {steps}-step episodes; shorten them")
+        raise XNeuronError(f"{setting('start', start)} + {setting('duration', duration)} runs past the {steps}-step episodes; shorten them")
     wanted = min(episodes, DEFAULT_EPISODES) if config.episodes is None else config.episodes
     return validated(EditConfig, **{**config.model_dump(), "start": start, "duration": duration, "episodes": wanted})
 
@@ -140,7 +140,7 @@ def edit(store: Store, target: Target | str | None, config: EditConfig | None = 
     rollout = store.group(ROLLOUT)
     info = RolloutInfo.of(rollout)
     if target is None and (config.neuron is None or config.value is None):
-        raise XNeuronError("edit needs --target FILE, or both --neuron L:i and --value E to apply a given edit")
+        raise XNeuronError(f"edit needs a {setting('target')}, or both {setting('neuron', 'L:i')} and {setting('value', 'E')} to apply a given edit")
     vector = target_vector(target, info.attribute_names, info.env) if target else None
     lengths = rollout["length"][:]
     config = resolved(config, info, len(lengths))
@@ -148,7 +148,7 @@ def edit(store: Store, target: Target | str | None, config: EditConfig | None = 
         flat_index(config.neuron, info.layer_sizes)  # a one-line error for a neuron the policy does not have
     usable = [s for s in range(len(lengths)) if lengths[s] >= config.start + config.duration]
     if not usable:
-        raise XNeuronError(f"no recorded episode lasts {config.start + config.duration} steps; use an earlier --start or shorter --duration")
+        raise XNeuronError(f"no recorded episode lasts {config.start + config.duration} steps; use an earlier {setting('start')} or shorter {setting('duration')}")
     if target is not None and config.neuron is None and not store.has(locate_step(target.name)):
         locate(store, target, LocateConfig(top=config.candidates), upstream_runtime(rt))
         store.notes.append(f"located {target.name} first, with locate's defaults (top {config.candidates})")
@@ -190,7 +190,7 @@ def after_window(edited: np.ndarray, baseline: np.ndarray, off: int, names: list
 
 def candidates(store: Store, target: Target | None, vector, config: EditConfig) -> list[Candidate]:
     """What ``edit`` tries, in order: the given neuron, or ``locate``'s set, or its top ``config.candidates`` neurons
-    (a one-line error naming ``xneuron locate`` where the target has not been located)."""
+    (a one-line error naming ``locate`` where the target has not been located)."""
     info = RolloutInfo.read(store)
     if config.neuron is not None:
         index = flat_index(config.neuron, info.layer_sizes)
@@ -198,7 +198,7 @@ def candidates(store: Store, target: Target | None, vector, config: EditConfig) 
     if not store.has(locate_step(target.name)):
         raise XNeuronError(
             f"{store.path} has no locate/{target.name} yet: edit searches the located candidates; run "
-            f"`xneuron locate --store {store.path} --target ...` first (`xneuron edit` runs it for you)"
+            f"`{step_call('locate', store=store.path, target='...')}` first (`{step_call('edit', rest='...')}` runs it for you)"
         )
     located = LocateInfo.read(store, target.name)
     if located.set:

@@ -24,7 +24,7 @@ import numpy as np
 from xneuron_cli.config import InterveneConfig
 from xneuron_cli.envs import Env
 from xneuron_cli.envs.base import attribute_change
-from xneuron_cli.errors import Interrupted, XNeuronError
+from xneuron_cli.errors import Interrupted, XNeuronError, setting
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.branching import Edit, Lanes, branch, branches
 from xneuron_cli.sim.pair import open_from_store
@@ -140,17 +140,17 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
     made = RolloutInfo.of(rollout)
     lengths = rollout["length"][:]
     if window >= made.steps:
-        raise XNeuronError(f"--window {window} is not shorter than the episodes ({made.steps} steps); use a window below {made.steps}")
+        raise XNeuronError(f"{setting('window', window)} is not shorter than the episodes ({made.steps} steps); use a window below {made.steps}")
     usable = lengths > window
     if not usable.any():
-        raise XNeuronError(f"every episode ends within {window} steps; use a smaller --window or longer episodes")
+        raise XNeuronError(f"every episode ends within {window} steps; use a smaller {setting('window')} or longer episodes")
     check_scheduler(rt.scheduler, rt.tls)
     env, pol = open_from_store(store, rt.policy)  # fail early on a moved or changed policy
     keep_opened(made.env, made.env_kwargs, pol, (env, pol))
     resolved = config.magnitude if config.magnitude is not None else default_magnitude(made)
 
     def compute(group, status: str) -> dict:
-        # units open the policy from here: the rollout's own path, or the --policy given for a moved file
+        # units open the policy from here: the rollout's own path, or the policy given for a moved file
         if status == "new":
             group.attrs["lockstep"] = bool(rt.lockstep)
         group.attrs.update({"magnitude": float(resolved), "policy_path": pol.source})

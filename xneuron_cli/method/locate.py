@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from xneuron_cli.config import LocateConfig, Target, as_target
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 from xneuron_cli.method.interpret import interpret, scale_of
 from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store, to_jsonable
@@ -157,7 +157,7 @@ def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarra
     if ranked.size == 0:
         store.remove(step)
         raise XNeuronError(
-            f"no neuron has I_n > {alpha:.4g} and P_n > {beta}; lower --alpha or --beta "
+            f"no neuron has I_n > {alpha:.4g} and P_n > {beta}; lower {setting('alpha')} or {setting('beta')} "
             f"(the largest I_n is {imp.max():.4g}, the largest P_n {pf.max():.3g})"
         )
     store.array(group, "ranking", ranked.shape, ranked.shape, "int64", -1)[...] = ranked

@@ -18,6 +18,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
+from xneuron_cli.config import InterpretView, default
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import INTERPRET, EditResult, RolloutInfo
@@ -123,7 +124,7 @@ def heatmap(effect: np.ndarray, impact: np.ndarray, neurons: list[str], attribut
     return fig
 
 
-def interpret_plots(store: Store, out_dir: str | Path, top: int = 10) -> list[Path]:
+def interpret_plots(store: Store, out_dir: str | Path, top: int = default(InterpretView, "top")) -> list[Path]:
     """Write ``radar_<rank>_<neuron>.png`` for the ``top`` neurons by I_n and ``heatmap.png`` into ``out_dir``."""
     out_dir = Path(out_dir)
     group, info = store.group(INTERPRET), RolloutInfo.read(store)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from xneuron_cli.config import ReportView, default
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.method.interpret import table
 from xneuron_cli.method.locate import ranking
@@ -166,7 +167,7 @@ def interpret_section(store: Store, top: int) -> str:
 def locate_section(store: Store) -> str:
     names = store.targets(LOCATE)
     if not names:
-        return "<h2>Locate</h2><p class=\"muted\">no target located yet (xneuron locate --target FILE).</p>"
+        return "<h2>Locate</h2><p class=\"muted\">no target located yet (locate a target first).</p>"
     parts = ["<h2>Locate: X-neuron candidates</h2>"]
     interp, attrs = store.group(INTERPRET), RolloutInfo.read(store).attribute_names
     for name in names:
@@ -215,7 +216,7 @@ def edit_section(store: Store) -> str:
     change, the unasked ones and the steps after the edit included, and its traces."""
     names = [n for n in store.targets(EDIT) if store.has(edit_step(n))]
     if not names:
-        return "<h2>Edit</h2><p class=\"muted\">no edit yet (xneuron edit --target FILE).</p>"
+        return "<h2>Edit</h2><p class=\"muted\">no edit yet (edit a target first).</p>"
     info = RolloutInfo.read(store)
     attrs, units = info.attribute_names, info.attribute_units
     parts = [f"<h2>Edit results</h2><p class=\"muted\">{_e(EditResult.SHARE_MEANING)}.</p>"]
@@ -327,7 +328,7 @@ def render(store: Store, top: int = 8) -> str:
     )
 
 
-def write_report(store: Store, out: str | Path, top: int = 8) -> Path:
+def write_report(store: Store, out: str | Path, top: int = default(ReportView, "top")) -> Path:
     """Write the report of ``store`` to ``out``."""
     out = Path(out)
     text = render(store, top)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 from xneuron_cli.policies.base import Policy
 from xneuron_cli.policies.normalize import beside, model_in_folder, read_vecnormalize, statistics_in_folder
 from xneuron_cli.policies.loaders import load_rllib_npz, load_sb3, load_sb3_safe, load_torchscript, trusted, trusting, untrusted  # noqa: F401
@@ -50,7 +50,7 @@ def default_policy(env: str) -> str:
     names = [name for name, (_, spec, _) in BUNDLED.items() if spec == env]
     if not names:
         have = ", ".join(f"{spec} ({name})" for name, (_, spec, _) in BUNDLED.items())
-        raise XNeuronError(f"{env} has no bundled policy; pass --policy FILE (bundled: {have})")
+        raise XNeuronError(f"{env} has no bundled policy; pass {setting('policy', 'FILE')} (bundled: {have})")
     return names[0]
 
 

@@ -21,8 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from xneuron_cli.errors import XNeuronError
-from xneuron_cli.policies.trust import _TRUST, TRUST_ENV, TRUST_FLAG, trusted, trusting, untrusted  # noqa: F401
+from xneuron_cli.errors import XNeuronError, setting
+from xneuron_cli.policies.trust import _TRUST, TRUST_ENV, trusted, trusting, untrusted  # noqa: F401
 from xneuron_cli.policies.base import (
     ACTIVATION_TYPES,
     Policy,
@@ -202,7 +202,7 @@ def _class_text(value) -> str | None:
 
 def _activation_class(path: Path, name: str) -> type:
     if name not in _ACTIVATIONS:
-        raise untrusted(path, f"its activation {name!r} is none xneuron knows ({', '.join(_ACTIVATIONS)}); or pass --activation")
+        raise untrusted(path, f"its activation {name!r} is none xneuron knows ({', '.join(_ACTIVATIONS)}); or pass {setting('activation')}")
     return _ACTIVATIONS[name]
 
 

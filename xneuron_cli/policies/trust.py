@@ -9,9 +9,8 @@ from contextlib import contextmanager
 from contextvars import ContextVar
 from pathlib import Path
 
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 
-TRUST_FLAG = "--trust-policy-code"
 TRUST_ENV = "XNEURON_TRUST_POLICY_CODE"
 
 
@@ -39,5 +38,5 @@ def trusted(trust: bool | None = None) -> bool:
 
 def untrusted(path: Path, why: str) -> XNeuronError:
     return XNeuronError(
-        f"{path}: {why}; opening it would run code from the file: pass {TRUST_FLAG} (or set {TRUST_ENV}=1) if you trust its author"
+        f"{path}: {why}; opening it would run code from the file: allow it with {setting('trust_policy_code', True, python='a trusting() block')} (or {TRUST_ENV}=1) if you trust its author"
     )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from xneuron_cli.envs import Env, make_env
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 from xneuron_cli.policies import BUNDLED, Policy, load_policy
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import RolloutInfo
@@ -26,7 +26,7 @@ def fit_policy(env: Env, policy: str | Policy, activation: str | None = None, no
     if loaded.obs_size != env.observation_size:
         raise XNeuronError(
             f"policy {policy if isinstance(policy, str) else loaded.source} expects {loaded.obs_size} observations but "
-            f"{env.name} gives {env.observation_size}; use the env (and --env-kwargs) the policy was trained on"
+            f"{env.name} gives {env.observation_size}; use the env (and {setting('env_kwargs')}) the policy was trained on"
         )
     return loaded
 
@@ -48,10 +48,10 @@ def open_from_store(store: Store, policy_spec: str | Policy | None = None, rende
     info = RolloutInfo.read(store)
     recorded = info.policy
     if policy_spec is None and recorded.startswith("<in-memory"):
-        raise XNeuronError(f"{store.path} was made with an in-memory policy; pass it again: the Policy (runtime policy=) "
-                           "or a file with its weights (--policy FILE on the command line)")  # fmt: skip
+        raise XNeuronError(f"{store.path} was made with an in-memory policy; pass it again, with "
+                           f"{setting('policy', 'FILE', python='Runtime(policy=...)')}: a file with its weights (or the Policy itself)")  # fmt: skip
     if policy_spec is None and recorded not in BUNDLED and not Path(recorded).exists():
-        raise XNeuronError(f"the policy {store.path} was made with, {recorded}, is gone; pass --policy with that file (same weights)")
+        raise XNeuronError(f"the policy {store.path} was made with, {recorded}, is gone; pass {setting('policy')} with that file (same weights)")
     kwargs = {**info.env_kwargs, "render_mode": "rgb_array"} if render else info.env_kwargs
     env, policy = open_pair(info.env, kwargs, policy_spec or recorded, info.policy_activation, info.policy_normalizer)
     if info.policy_fingerprint not in (policy.fingerprint, policy.file_sha256):
@@ -59,12 +59,12 @@ def open_from_store(store: Store, policy_spec: str | Policy | None = None, rende
         stats = " or observation statistics (vecnormalize.pkl)" if policy.normalizer is not None or info.policy_info.get("normalizer") else ""
         raise XNeuronError(
             f"policy {policy.source} has other weights{stats} than the one {store.path} was made with; "
-            "pass --policy with the original file or rerun rollout with --force"
+            f"pass {setting('policy')} with the original file or rerun rollout with {setting('force', True)}"
         )
     if info.attribute_names != list(env.attribute_names):
         env.close()
         raise XNeuronError(
             f"{store.path} was recorded with other attributes than {info.env} measures in this version "
-            f"({len(info.attribute_names)} then, {len(env.attribute_names)} now); rerun rollout with --force"
+            f"({len(info.attribute_names)} then, {len(env.attribute_names)} now); rerun rollout with {setting('force', True)}"
         )
     return env, policy

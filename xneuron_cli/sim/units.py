@@ -20,7 +20,7 @@ from collections.abc import Callable, Hashable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 
 Unit = Hashable
 #: A progress callback: called with the number of work items just finished.
@@ -98,7 +98,7 @@ def keep_opened(env: str, env_kwargs: dict, policy: Any, pair: tuple[Any, Any]) 
 
 
 def default_workers(env: str | None = None) -> int:
-    """``--workers`` when not given: 1 for MuJoCo envs, whose lockstep branches already use every core in
+    """The worker processes when none are asked for: 1 for MuJoCo envs, whose lockstep branches already use every core in
     threads (docs/performance.md: 2 processes were 2-3x slower), else the number of cores."""
     if env and env.startswith("gym:") and _is_mujoco(env[4:]):
         return 1
@@ -299,18 +299,18 @@ def security(scheduler: str, tls: dict[str, str] | None, warn: bool = True) -> A
     if address.scheme == "tls":
         missing = [k for k in ("ca_file", "cert", "key") if not (tls or {}).get(k)]
         if missing:
-            raise XNeuronError(f"a tls:// scheduler needs --tls-ca-file, --tls-cert and --tls-key (missing: {', '.join(missing)})")
+            raise XNeuronError(f"a tls:// scheduler needs {setting('tls_ca_file')}, {setting('tls_cert')} and {setting('tls_key')} (missing: {', '.join(missing)})")
         for k, v in tls.items():
             if not os.path.isfile(v):
-                raise XNeuronError(f"--tls-{k.replace('_', '-')} {v} does not exist; pass the PEM file")
+                raise XNeuronError(f"{setting('tls_' + k, v)} does not exist; pass the PEM file")
         try:
             from distributed.security import Security
         except ImportError:
-            raise XNeuronError("--scheduler needs the `distributed` package; pip install 'xneuron_cli[dask]'") from None
+            raise XNeuronError(f"{setting('scheduler')} needs the `distributed` package; pip install 'xneuron_cli[dask]'") from None
 
         return Security(tls_ca_file=tls["ca_file"], tls_client_cert=tls["cert"], tls_client_key=tls["key"], require_encryption=True)
     if tls:
-        raise XNeuronError(f"--tls-* files are for a tls:// scheduler, not {scheduler}; use tls://HOST:PORT")
+        raise XNeuronError(f"{setting('tls')} files are for a tls:// scheduler, not {scheduler}; use tls://HOST:PORT")
     host = address.hostname or ""
     try:
         local = ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
@@ -327,7 +327,7 @@ def check_scheduler(scheduler: str | None, tls: dict[str, str] | None) -> None:
     if scheduler:
         security(scheduler, tls)
     elif tls:
-        raise XNeuronError("--tls-* files need --scheduler tls://HOST:PORT")
+        raise XNeuronError(f"{setting('tls')} files need {setting('scheduler', 'tls://HOST:PORT')}")
 
 
 def _on_dask(calls: list[Callable], store_path: str, units: list, scheduler: str, tls: dict[str, str] | None = None) -> Iterator[Any]:
@@ -335,12 +335,12 @@ def _on_dask(calls: list[Callable], store_path: str, units: list, scheduler: str
         from distributed import Client
         from distributed import as_completed as dask_completed
     except ImportError:
-        raise XNeuronError("--scheduler needs the `distributed` package; pip install 'xneuron_cli[dask]'") from None
+        raise XNeuronError(f"{setting('scheduler')} needs the `distributed` package; pip install 'xneuron_cli[dask]'") from None
     secure = security(scheduler, tls, warn=False)  # checked (and warned of) before any work: check_scheduler
     try:
         client = Client(scheduler, timeout="10s", security=secure) if secure else Client(scheduler, timeout="10s")
     except (OSError, TimeoutError) as exc:
-        raise XNeuronError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); start it with `dask scheduler` or drop --scheduler") from None
+        raise XNeuronError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); start it with `dask scheduler` or drop {setting('scheduler')}") from None
     with client:
         # retries: a unit whose worker died is run again elsewhere; it rewrites the same chunks, bit for bit
         futures = [client.submit(call, store_path, unit, pure=False, retries=3) for call, unit in zip(calls, units)]

@@ -32,13 +32,11 @@ import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
-from xneuron_cli.errors import StaleStepError, XNeuronError
+from xneuron_cli.errors import StaleStepError, XNeuronError, setting, step_call
 from xneuron_cli.store.records import DISSECT, EDIT, LOCATE, PIPELINE, ROLLOUT, RolloutInfo
 from xneuron_cli.version import __version__
 
 FORMAT_VERSION = 1
-#: The command that (re)makes each step, for messages that tell the user what to run.
-COMMANDS = {step: f"xneuron {step} --store {{store}}" for step in (*PIPELINE, DISSECT)}
 
 
 def _top(step: str) -> str:
@@ -202,9 +200,9 @@ class Store:
             raise XNeuronError(f"store {self.path} is a file, not a directory; pass a new or existing store directory")
         fresh = not (self.path / "zarr.json").exists()
         if fresh and self.path.exists() and any(self.path.iterdir()) and not _leftovers_only(self.path):
-            raise XNeuronError(f"{self.path} is a non-empty directory that is not an xneuron store; pass another --store")
+            raise XNeuronError(f"{self.path} is a non-empty directory that is not an xneuron store; pass another {setting('store')}")
         if fresh and not create:
-            raise XNeuronError(f"no store at {self.path}; make one with `xneuron rollout --store {self.path} ...`")
+            raise XNeuronError(f"no store at {self.path}; make one with `{step_call('rollout', store=self.path, rest='...')}`")
         self._root: zarr.Group | None = None
         self.notes: list[str] = []
         self._held: set[str] = set()
@@ -294,7 +292,7 @@ class Store:
 
     def damaged(self, step: str, what: str) -> XNeuronError:
         return XNeuronError(
-            f"{step} in {self.path} is damaged ({what}); `{self.command(step)} --force ...` recomputes it and the steps after "
+            f"{step} in {self.path} is damaged ({what}); `{self.command(step, force=True)}` recomputes it and the steps after "
             "it, and keeps the steps before it"
         )
 
@@ -313,7 +311,7 @@ class Store:
         """
         self.path.mkdir(parents=True, exist_ok=True)
         if not os.access(self.path, os.W_OK):
-            raise XNeuronError(f"store {self.path} is read-only; pass a writable --store (or copy it elsewhere)")
+            raise XNeuronError(f"store {self.path} is read-only; pass a writable {setting('store')} (or copy it elsewhere)")
         lock_path = self._lock_path(step)
         lock_path.parent.mkdir(exist_ok=True)
         handle = open(lock_path, "a+")  # noqa: SIM115 -- held open for the whole write
@@ -388,8 +386,9 @@ class Store:
             if target.exists():
                 fsync_path(target)
 
-    def command(self, step: str) -> str:
-        return COMMANDS[_top(step)].format(store=self.path)
+    def command(self, step: str, **args: object) -> str:
+        """The call that (re)makes ``step`` here, with ``args`` and the rest elided, for a message to name."""
+        return step_call(_top(step), store=self.path, **args, rest="...")
 
     def has(self, step: str) -> bool:
         if self._root is None and not (self.path / "zarr.json").exists():
@@ -403,9 +402,9 @@ class Store:
             return self._groups[step]
         group = self._step_group(step)
         if group is None:
-            raise XNeuronError(f"{self.path} has no {step} yet; run `{self.command(step)} ...` first")
+            raise XNeuronError(f"{self.path} has no {step} yet; run `{self.command(step)}` first")
         if not group.attrs.get("complete"):
-            raise XNeuronError(f"{step} in {self.path} is incomplete; rerun the same `{self.command(step)} ...` to resume it")
+            raise XNeuronError(f"{step} in {self.path} is incomplete; rerun the same `{self.command(step)}` to resume it")
         self._groups[step] = group
         return group
 

@@ -1,6 +1,6 @@
 """Train the bundled ``metadrive-like`` driving policy (SB3 PPO) and measure it.
 
-    python -m xneuron_cli.training.driver --steps N --seed K --out PATH.zip [--eval-episodes E]
+    python -m xneuron_cli.cli.train_driver --steps N --seed K --out PATH.zip [--eval-episodes E]
 
 Mild setting: traffic density drawn from {0, 1} per episode, no obstacles. Writes the SB3 ``.zip`` and, next
 to it, a ``.json`` with the command, steps, seed, wall time and the measured evaluation at density 0 and 1
@@ -9,10 +9,8 @@ to it, a ``.json`` with the command, steps, seed, wall time and the measured eva
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -143,30 +141,23 @@ def _episode(model: Any, env: Any, seed: int) -> dict:
     }
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="python -m xneuron_cli.training.driver", description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, required=True, help="PPO environment steps")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, required=True, help="where to write the SB3 .zip")
-    parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--envs", type=int, default=4, help="parallel training envs")
-    parser.add_argument("--subproc", action="store_true", help="SubprocVecEnv instead of DummyVecEnv")
-    args = parser.parse_args(argv)
-    out = args.out if args.out.suffix == ".zip" else args.out.with_suffix(".zip")
+def train_and_measure(steps: int, seed: int, out: Path, eval_episodes: int = 20, envs: int = 4, subproc: bool = False,
+                      command: str = "") -> dict:  # fmt: skip
+    """Train, save ``out`` (.zip) and, beside it, the ``.json`` report (``command`` is what made it); returns the report."""
+    out = out if out.suffix == ".zip" else out.with_suffix(".zip")
     out.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    model = train(args.steps, args.seed, n_envs=args.envs, subproc=args.subproc)
+    model = train(steps, seed, n_envs=envs, subproc=subproc)
     train_seconds = time.perf_counter() - start
     model.save(str(out))
-    seeds = list(range(EVAL_SEED0, EVAL_SEED0 + args.eval_episodes))
+    seeds = list(range(EVAL_SEED0, EVAL_SEED0 + eval_episodes))
     evaluation = {f"density_{d}": evaluate(out, d, seeds) for d in (0, 1)}
     report = {
-        "command": "python -m xneuron_cli.training.driver " + shlex.join(argv),
-        "steps": args.steps,
-        "seed": args.seed,
-        "envs": args.envs,
-        "vec_env": "SubprocVecEnv" if args.subproc else "DummyVecEnv",
+        "command": command,
+        "steps": steps,
+        "seed": seed,
+        "envs": envs,
+        "vec_env": "SubprocVecEnv" if subproc else "DummyVecEnv",
         "algorithm": "stable-baselines3 PPO MlpPolicy, " + POLICY_KWARGS_DOC,
         "train_densities": list(TRAIN_DENSITIES),
         "obstacles": 0,
@@ -176,9 +167,4 @@ def main(argv: Sequence[str] | None = None) -> int:
         "evaluation": evaluation,
     }
     out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
-    print(json.dumps(report, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return report

@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.config import TrainConfig, default
+from xneuron_cli.errors import XNeuronError, setting
 
 ALGOS = ("ppo", "sac")
 EVAL_SEED0 = 1000
@@ -51,9 +52,9 @@ def check_inputs(env: str, algo: str, steps: int, env_kwargs: dict[str, Any]) ->
     import gymnasium as gym
 
     if algo not in ALGOS:
-        raise XNeuronError(f"unknown --algo {algo!r}; use one of {', '.join(ALGOS)}")
+        raise XNeuronError(f"unknown {setting('algo', repr(algo))}; use one of {', '.join(ALGOS)}")
     if steps <= 0:
-        raise XNeuronError(f"--steps must be > 0 (got {steps})")
+        raise XNeuronError(f"{setting('steps')} must be > 0 (got {steps})")
     from xneuron_cli.envs import make_gym
 
     probe = make_gym(env_id(env), env_kwargs)
@@ -71,7 +72,7 @@ def env_mirror(env: str, env_kwargs: dict[str, Any]) -> tuple[Any, Any]:
     mirrors = getattr(probe.unwrapped, "observation_mirror", None), getattr(probe.unwrapped, "action_mirror", None)
     probe.close()
     if None in mirrors:
-        raise XNeuronError(f"{env_id(env)} declares no mirror symmetry (observation_mirror, action_mirror); drop --mirror")
+        raise XNeuronError(f"{env_id(env)} declares no mirror symmetry (observation_mirror, action_mirror); drop {setting('mirror')}")
     return mirrors
 
 
@@ -89,7 +90,7 @@ def build_model(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, step
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     if (mirror or mirror_buffer) and algo != "sac":
-        raise XNeuronError("--mirror needs --algo sac" if mirror else "--mirror-buffer needs --algo sac")
+        raise XNeuronError(f"{setting('mirror' if mirror else 'mirror_buffer')} needs {setting('algo', 'sac')}")
     torch.set_num_threads(1)
     venv = DummyVecEnv([lambda: Monitor(gym.make(env_id(env), **env_kwargs))])
     if algo == "sac":
@@ -231,19 +232,19 @@ def train(
     algo: str,
     steps: int,
     out: Path,
-    seed: int = 0,
+    seed: int = default(TrainConfig, "seed"),
     env_kwargs: dict[str, Any] | None = None,
-    eval_every: int = 10_000,
-    eval_episodes: int = 5,
+    eval_every: int = default(TrainConfig, "eval_every"),
+    eval_episodes: int = default(TrainConfig, "eval_episodes"),
     checkpoints: Path | None = None,
     resume: Path | None = None,
     on_step: StepCallback | None = None,
     on_eval: EvalCallback | None = None,
     command: str = "",
     final_episodes: int = 10,
-    checkpoint_every: int = 50_000,
-    mirror: bool = False,
-    mirror_buffer: bool = False,
+    checkpoint_every: int = default(TrainConfig, "checkpoint_every"),
+    mirror: bool = default(TrainConfig, "mirror"),
+    mirror_buffer: bool = default(TrainConfig, "mirror_buffer"),
 ) -> dict:
     """Train, evaluate every ``eval_every`` steps (and at the end), keep the best actor in ``out``; return the report.
 
@@ -257,7 +258,7 @@ def train(
     env_kwargs = dict(env_kwargs or {})
     check_inputs(env, algo, steps, env_kwargs)
     if eval_every <= 0 or eval_episodes <= 0:
-        raise XNeuronError("--eval-every and --eval-episodes must be > 0")
+        raise XNeuronError(f"{setting('eval_every')} and {setting('eval_episodes')} must be > 0")
     out = Path(out).with_suffix(".zip")
     checkpoints = Path(checkpoints) if checkpoints else out.with_suffix(".checkpoints")
     model = _load_or_build(algo, env, env_kwargs, seed, steps, resume, mirror, mirror_buffer)
@@ -329,7 +330,7 @@ def _load_or_build(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, s
 
     model_file = Path(resume) / "last.zip"
     if not model_file.exists():
-        raise XNeuronError(f"--resume {resume}: no last.zip there; pass the checkpoints dir a previous train wrote")
+        raise XNeuronError(f"{setting('resume', resume)}: no last.zip there; pass the checkpoints dir a previous train wrote")
     fresh = build_model(algo, env, env_kwargs, seed, steps, mirror, mirror_buffer)
     model = (SAC if algo == "sac" else PPO).load(str(model_file), env=fresh.get_env(), device="cpu")
     if seed != model.seed:  # loading reseeds with the checkpoint's seed: another seed makes a second, diverging continuation
@@ -365,20 +366,3 @@ def measure(policy: Path, env: str, env_kwargs: dict[str, Any] | None = None, no
         report["note"] = note
     report_path.write_text(json.dumps(report, indent=2) + "\n")
     return report
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m xneuron_cli.training.locomotion --measure FILE --env ENV [--note TEXT]``."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m xneuron_cli.training.locomotion", description=measure.__doc__.splitlines()[0])
-    parser.add_argument("--measure", type=Path, required=True, help="policy .zip to measure")
-    parser.add_argument("--env", required=True, help="e.g. gym:Ant-v5")
-    parser.add_argument("--note", default="", help="recorded in the report, e.g. which run and step it is from")
-    args = parser.parse_args(argv)
-    print(json.dumps(measure(args.measure, args.env, note=args.note)["evaluation"], indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
