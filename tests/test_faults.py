@@ -186,7 +186,7 @@ def test_every_torn_metadata_file_and_a_sample_of_torn_chunks_is_a_one_line_erro
             outcomes["repaired"] += 1
         except XNeuronError as exc:  # anything else would be a traceback
             message = str(exc)
-            assert "\n" not in message and "damaged" in message and "--force" in message, (victim, message)
+            assert "\n" not in message and "damaged" in message and "force=True" in message, (victim, message)
             named = message.split(" in ")[0]
             assert named.split("/")[0] == step, (victim, message)
             outcomes["error"] += 1

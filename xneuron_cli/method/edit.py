@@ -140,7 +140,7 @@ def edit(store: Store, target: Target | str | None, config: EditConfig | None = 
     rollout = store.group(ROLLOUT)
     info = RolloutInfo.of(rollout)
     if target is None and (config.neuron is None or config.value is None):
-        raise XNeuronError(f"edit needs a {setting('target')}, or both {setting('neuron', 'L:i')} and {setting('value', 'E')} to apply a given edit")
+        raise XNeuronError(f"edit needs {setting('target', 'FILE')}, or both {setting('neuron', 'L:i')} and {setting('value', 'E')} to apply a given edit")
     vector = target_vector(target, info.attribute_names, info.env) if target else None
     lengths = rollout["length"][:]
     config = resolved(config, info, len(lengths))
