@@ -29,11 +29,13 @@ def test_a_step_call_reads_as_a_call_or_as_a_command():
     assert render(message, flags=True) == "run `xneuron locate --store runs/x --target turn_left ...` first"
 
 
-def test_the_error_type_shows_the_library_words_and_keeps_the_marks_for_the_cli():
+def test_the_error_type_shows_the_library_words_and_the_cli_its_flags():
     exc = StaleStepError("intervene", "runs/x", "window: 1 stored, 2 now")
     assert str(exc).endswith("pass force=True to replace it and the steps after it, or use another store")
-    assert exc.for_cli().endswith("pass --force to replace it and the steps after it, or use another --store")
-    assert "\ue000" not in str(exc) and "\ue000" not in exc.for_cli()
+    from xneuron_cli.cli.app import flags_of
+
+    assert flags_of(exc).endswith("pass --force to replace it and the steps after it, or use another --store")
+    assert "\ue000" not in str(exc) and "\ue000" not in flags_of(exc)
 
 
 def test_the_cli_maps_a_field_to_the_flag_its_commands_spell():

@@ -2,7 +2,7 @@
 
 The library speaks in its own words: a message names config fields (``setting("window", 10)``) and steps to run
 (``step_call("locate", store=path)``), never command-line flags. Read as ``str(exc)`` (a notebook) they show as
-``window=10`` and ``locate(store='x.zarr')``; the CLI shows the same message with its flags, ``--window 10`` and
+``window=10`` and ``locate(Store('x.zarr'))``; the CLI shows the same message with its flags, ``--window 10`` and
 ``xneuron locate --store x.zarr`` (:func:`render` with ``flags``), so each message is written once.
 """
 
@@ -64,14 +64,10 @@ def render(message: str, flags: bool = False, flag_of: Callable[[str], str] = fl
 
 
 class XNeuronError(Exception):
-    """A user-facing error. The CLI prints its message on one line, in flags, and exits non-zero."""
+    """A user-facing error. The CLI prints its message on one line, in flags (``cli.app.flags_of``), and exits non-zero."""
 
     def __str__(self) -> str:
         return render(super().__str__())
-
-    def for_cli(self) -> str:
-        """The message as the command line says it (``--window 10``, ``xneuron locate --store ...``)."""
-        return render(super().__str__(), flags=True)
 
 
 class StaleStepError(XNeuronError):

@@ -24,7 +24,6 @@ from pydantic import BaseModel
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from xneuron_cli.config import default  # noqa: F401 (the commands read their defaults through it)
 from xneuron_cli.errors import XNeuronError, flag_name, render
 
 app = typer.Typer(
@@ -193,20 +192,21 @@ def notes(store) -> None:
 _FLAG_OF = {"names": "--from-edits", "tls": "--tls-*"}
 
 
+def _flags() -> dict[str, str]:
+    """Each option's name -> its flag, over the registered commands (built when an error is printed: no cache that
+    a call before the commands are registered could leave wrong)."""
+    found: dict[str, str] = {}
+    for sub in typer.main.get_command(app).commands.values():
+        for param in sub.params:
+            if param.opts and param.opts[0].startswith("--"):
+                found.setdefault(param.name, param.opts[0])
+    return {**found, **_FLAG_OF}
+
+
 def flag(field: str) -> str:
     """The flag that sets a config field: the commands' own option names (``out_file`` -> ``--out``), else
     ``--`` and the name with dashes."""
-    if not _FLAGS:
-        command = typer.main.get_command(app)
-        for sub in command.commands.values():
-            for param in sub.params:
-                if param.opts and param.opts[0].startswith("--"):
-                    _FLAGS.setdefault(param.name, param.opts[0])
-        _FLAGS.update(_FLAG_OF)
-    return _FLAGS.get(field) or flag_name(field)
-
-
-_FLAGS: dict[str, str] = {}
+    return _flags().get(field) or flag_name(field)
 
 
 def flags_of(exc: XNeuronError) -> str:

@@ -12,10 +12,10 @@ import typer
 from xneuron_cli.cli import tables
 from xneuron_cli.cli.app import (
     DEFAULT_STORE, Estimator, ForceOpt, JsonOpt, Normalize, PlotDirOpt, PolicyOverride, SchedulerOpt, StoreOpt, TlsCaOpt,
-    TlsCertOpt, TlsKeyOpt, TrustOpt, VideoOpt, WorkersOpt, app, bar, default, err, notes, open_store, option, out, print_json, status,
+    TlsCertOpt, TlsKeyOpt, TrustOpt, VideoOpt, WorkersOpt, app, bar, err, notes, open_store, option, out, print_json, status,
     tls, trust,
 )  # fmt: skip
-from xneuron_cli.config import DissectConfig, EditConfig, InterpretView, InterveneConfig, LocateConfig, ReportView, RolloutConfig
+from xneuron_cli.config import DissectConfig, EditConfig, InterpretView, InterveneConfig, LocateConfig, ReportView, RolloutConfig, default
 from xneuron_cli.errors import XNeuronError
 
 

@@ -10,6 +10,8 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
+    from xneuron_cli.cli import pipeline, tools  # noqa: F401 (registers the commands, whose flags errors name)
+    from xneuron_cli.cli.app import flags_of
     from xneuron_cli.errors import XNeuronError
     from xneuron_cli.experiments.precision import HELDOUT_BAND, markdown, run
 
@@ -21,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = run(args.precision, args.out, os.environ.get("XNEURON_REQUIRE_SHARED") == "1")
     except XNeuronError as exc:
-        print(f"error: {exc.for_cli()}", file=sys.stderr)
+        print(f"error: {flags_of(exc)}", file=sys.stderr)
         return 1
     if args.markdown:
         command = "python -m xneuron_cli.cli.precise_edits " + " ".join(sys.argv[1:] if argv is None else argv)
