@@ -8,8 +8,6 @@ its own variant store (:func:`variant`) of every rollout seed it uses.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from xneuron_cli.baselines.dissect import nearest
@@ -17,7 +15,7 @@ from xneuron_cli.config import LocateConfig, Method, Suite, Target
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.experiments.judging import check_criteria, passes
 from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
-from xneuron_cli.method.edit import neuron_candidate, set_candidate, set_direction
+from xneuron_cli.method.edit import Candidate, neuron_candidate, set_candidate
 from xneuron_cli.method.interpret import attribute_scale
 from xneuron_cli.method.intervene import default_magnitude
 from xneuron_cli.method.locate import eq5_alpha, eq5_pool, locate, target_vector
@@ -26,16 +24,8 @@ from xneuron_cli.method.search import SearchResult, bound_of, drive_many, search
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.units import Progress
 from xneuron_cli.store import Store, to_jsonable
-from xneuron_cli.store.records import DISSECT, INTERPRET, ROLLOUT, InterveneInfo, LocatedSet, RolloutInfo
+from xneuron_cli.store.records import DISSECT, INTERPRET, ROLLOUT, LocatedSet, RolloutInfo
 from xneuron_cli.store.steps import Step, run_step
-
-
-@dataclass
-class Candidate:
-    neurons: list[int]
-    direction: np.ndarray  # (N,) per unit of the searched value
-    sign: int = 1
-    coefficients: list[tuple[int, float]] | None = None  # a located set's (index, c_n)
 
 
 def variant(method: Method) -> str:
@@ -63,29 +53,42 @@ def locating_step(method: Method, behaviour: Target, seed: int) -> str:
     return f"locating/{method.name}/{behaviour.name}/s{seed}"
 
 
-def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: int = 0) -> list[Candidate]:
-    """The method's top candidates for the behaviour, each with its edit direction (random: every draw's, in order)."""
-    roll = store.group(ROLLOUT)
-    info = RolloutInfo.of(roll)
-    n = len(info.neuron_names)
+def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: int = 0, bound: float | None = None) -> list[Candidate]:
+    """The method's top candidates for the behaviour, as ``edit`` makes them (random: every draw's, in order);
+    ``bound``: the suite's edit bound, else each neuron's own."""
+    info = RolloutInfo.read(store)
     vector = target_vector(behaviour, info.attribute_names, info.env)
     if method.kind == "dissect":
-        # Policy Dissection matches one attribute: the one the target asks most of, in rollout std units
-        scaled = np.abs(vector) / attribute_scale(roll["attributes"][:], "std")
-        m = int(np.argmax(scaled))
-        order, signs = nearest(store, m, top)
-        signs = signs * int(np.sign(vector[m]))
-        return [Candidate([int(j)], _one_hot(n, j), int(s)) for j, s in zip(order, signs)]
+        return dissect_candidates(store, vector, top, bound)
     if method.kind == "random":
-        return [Candidate([j], _one_hot(n, j), s) for draw in random_draws(store, method, top, seed) for j, s in draw]
+        draws = [pick for draw in random_draws(store, method, top, seed) for pick in draw]
+        return [neuron_candidate(store, j, vector, s, rank, bound=bound) for rank, (j, s) in enumerate(draws, start=1)]
     named = behaviour.model_copy(update={"name": located_name(behaviour.name, method)})
     ranked, _ = locate(store, named, LocateConfig(top=top, signed=method.signed, neurons=method.neurons))
     if method.neurons > 1:
         members = ranked["set"]["neurons"]
         located = LocatedSet([m["index"] for m in members], [m["coefficient"] for m in members], 0.0)
-        direction = set_direction(n, InterveneInfo.read(store).magnitude, located)
-        return [Candidate(located.index, direction, 1, list(zip(located.index, located.coefficient)))]
-    return [Candidate([c["index"]], _one_hot(n, c["index"]), c.get("sign", 1)) for c in ranked["candidates"]]
+        return [set_candidate(store, located, bound)]
+    return [neuron_candidate(store, c["index"], vector, c.get("sign", 1), rank, bound=bound)
+            for rank, c in enumerate(ranked["candidates"], start=1)]  # fmt: skip
+
+
+def dissect_candidates(store: Store, vector: np.ndarray, top: int, bound: float | None = None) -> list[Candidate]:
+    """Policy Dissection's candidates: the neurons nearest in spectrum to the one attribute the target asks most of
+    (in rollout std units), each searched from the intervention magnitude with the sign of the match."""
+    rollout = store.group(ROLLOUT)
+    info = RolloutInfo.of(rollout)
+    scaled = np.abs(vector) / attribute_scale(rollout["attributes"][:], "std")
+    m = int(np.argmax(scaled))
+    order, signs = nearest(store, m, top)
+    signs = signs * int(np.sign(vector[m]))
+    magnitude, out = default_magnitude(info), []
+    for rank, (j, s) in enumerate(zip(order, signs), start=1):
+        direction = np.zeros(len(info.neuron_names))
+        direction[int(j)] = 1.0
+        limit = bound or bound_of(magnitude, store.read(ROLLOUT, "activations")[:, :, int(j)])
+        out.append(Candidate(info.neuron_names[int(j)], int(j), direction, int(s), limit, {"dissect": int(s) * magnitude}, rank, "dissect"))
+    return out
 
 
 def random_pool(store: Store) -> np.ndarray:
@@ -108,46 +111,21 @@ def random_draws(store: Store, method: Method, top: int, seed: int) -> list[list
     return draws
 
 
-def _one_hot(n: int, j: int) -> np.ndarray:
-    v = np.zeros(n)
-    v[int(j)] = 1.0
-    return v
+def _searches(method: Method, cands: list[Candidate], vector: np.ndarray, suite: Suite, failure_ok: bool) -> list:
+    """Each candidate's search from its estimate within its bound (a :func:`searcher` generator, or
+    :func:`secant_search` for the secant variant)."""
+    e = suite.edit
+    if method.search == "secant":
+        return [secant_search(vector, c.estimate, e.max_iterations, e.tolerance) for c in cands]
+    return [searcher(vector, (c.sign,), c.bound, e.tolerance, e.max_iterations, [c.estimate], failure_ok) for c in cands]
 
 
-def _searches(store: Store, method: Method, behaviour: Target, cands: list[Candidate], suite: Suite) -> list[tuple]:
-    """Each candidate's bound, start value and search (a :func:`searcher` generator, or :func:`secant_search` for the
-    secant variant)."""
-    roll = store.group(ROLLOUT)
-    info = RolloutInfo.of(roll)
-    vector = target_vector(behaviour, info.attribute_names, info.env)
-    e, failure_ok = suite.edit, not behaviour.success.no_failure
-    out = []
-    for cand in cands:
-        if method.kind == "dissect":
-            magnitude = default_magnitude(info)
-            bound = e.bound or bound_of(magnitude, store.read(ROLLOUT, "activations")[:, :, cand.neurons[0]])
-            start = cand.sign * magnitude
-        elif method.neurons > 1:
-            members = LocatedSet([j for j, _ in cand.coefficients], [c for _, c in cand.coefficients], 0.0)
-            located = set_candidate(store, members, e.bound)
-            bound, start = located.bound, 1.0
-        else:
-            located = neuron_candidate(store, cand.neurons[0], vector, cand.sign, bound=e.bound)
-            bound, start = located.bound, located.estimate
-        if method.search == "secant":
-            steps = secant_search(vector, start, e.max_iterations, e.tolerance)
-        else:
-            steps = searcher(vector, (cand.sign,), bound, e.tolerance, e.max_iterations, [start], failure_ok)
-        out.append((bound, start, steps))
-    return out
-
-
-def _tune(runner: EditRunner, cands: list[Candidate], searches: list[tuple]) -> list[SearchResult]:
+def _tune(runner: EditRunner, cands: list[Candidate], searches: list) -> list[SearchResult]:
     """Every candidate's search on the tuning episodes, in lockstep: each round, every unfinished search's values
     (the bounded search's grid or bracket, the secant variant's one value) in one batch."""
     directions = np.stack([c.direction for c in cands])
     rows = lambda batch: runner.evaluate([v for _, v in batch], directions[[k for k, _ in batch]])  # noqa: E731
-    return drive_many([steps for _, _, steps in searches], rows)
+    return drive_many(searches, rows)
 
 
 def _judge(runner: EditRunner, cands: list[Candidate], values: list[float], behaviour: Target, steps: int, names: list[str]) -> list[list[bool]]:
@@ -201,9 +179,8 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
         base = np.nanmean(store.read(ROLLOUT, "activations")[:].reshape(-1, policy.n_neurons), axis=0).astype(np.float64) if method.kind == "dissect" else None
         tuning = EditRunner.from_rollout(env, policy, roll, usable, e.start, e.duration, zeros, horizon=judged, base=base, memo=memo)
         held, held_seeds = _heldout(store, env, policy, seed, suite, judged, base, heldout, memo)
-        cands = candidates(store, method, behaviour, suite.top, seed)
-        searches = _searches(store, method, behaviour, cands, suite)
-        outcomes = _tune(tuning, cands, searches)
+        cands = candidates(store, method, behaviour, suite.top, seed, e.bound)
+        outcomes = _tune(tuning, cands, _searches(method, cands, vector, suite, not behaviour.success.no_failure))
         values = [o.best.value for o in outcomes]
         in_sample = _judge(tuning, cands, values, behaviour, judged, names)
         held_out = _judge(held, cands, values, behaviour, judged, names)
@@ -217,12 +194,12 @@ def _locate_and_try(store: Store, method: Method, behaviour: Target, suite: Suit
     for k, (cand, outcome) in enumerate(zip(cands, outcomes)):
         best = outcome.best
         tried.append({
-            "neurons": [info.neuron_names[j] for j in cand.neurons],
+            "neurons": cand.neurons,
             "sign": cand.sign,
             "value": best.value,
             "mode": "set" if method.kind == "dissect" else "add",
-            "base": float(base[cand.neurons[0]]) if base is not None else None,
-            "bound": searches[k][0],
+            "base": float(base[cand.index]) if base is not None else None,
+            "bound": cand.bound,
             "status": outcome.status,
             "iterations": outcome.rounds,
             "evaluations": len(outcome.history),
