@@ -28,7 +28,7 @@ from xneuron_cli.errors import XNeuronError
 from xneuron_cli.policies import load_policy
 from xneuron_cli.method.rollout import episode_seed, rollout
 from xneuron_cli.config import CourseRun, DEFAULT_CHECKPOINTS, DissectConfig, DriveRun, RolloutConfig
-from xneuron_cli.experiments.commanders import DrivingCommander, heading, lane_of, travel_heading
+from xneuron_cli.experiments.commanders import DrivingCommander, travel_heading
 from xneuron_cli.experiments.control import dissection_commands
 from xneuron_cli.experiments.course import course, course_episode
 from xneuron_cli.experiments.shared_control import drive
@@ -144,15 +144,15 @@ def test_commander_changes_lane_round_an_obstacle(road):
         raw = env.env
         raw.place_obstacle(45.0)
         commander, agent = DrivingCommander(XN_DRIVE.commands), CommandedAgent(policy, XN_DRIVE)
-        assert commander(raw) == expected  # lane 0 has no lane to its left: the commander goes right
+        assert commander(env.road()) == expected  # lane 0 has no lane to its left: the commander goes right
         given = []
         for _ in range(60):
-            name = commander(raw)
+            name = commander(env.road())
             given.append(name)
             agent.trigger(name, 1) if name else agent.cancel()
             obs, _, done, info = env.step(agent.act(obs))
             assert not done
-        assert lane_of(raw, raw.vehicle) == new_lane and info["total_cost"] == 0.0  # passed it in the next lane
+        assert env.road().lane == new_lane and info["total_cost"] == 0.0  # passed it in the next lane
         done_at = next(k for k, name in enumerate(given) if name != expected)
         assert done_at > 3 and expected not in given[done_at:]  # one closed-loop change, then no more turning
     env.env.configure({"ego_lane": 1})
@@ -165,11 +165,11 @@ def test_commander_decelerates_when_no_lane_is_free(road):
     for lane in (0, 1, 2):
         raw.place_obstacle(150.0, lane)
     commander = DrivingCommander(XN_DRIVE.commands)
-    assert commander(raw) is None  # far enough to stop behind: nothing to do yet
+    assert commander(env.road()) is None  # far enough to stop behind: nothing to do yet
     for lane in (0, 1, 2):
         raw.place_obstacle(40.0, lane)
-    assert commander(raw) == "decelerate"
-    assert DrivingCommander(["turn_left", "turn_right"])(raw) is None  # a method without the command never gets it
+    assert commander(env.road()) == "decelerate"
+    assert DrivingCommander(["turn_left", "turn_right"])(env.road()) is None  # a method without the command never gets it
 
 
 # ------------------------------------------------------------------------------------------ drive
@@ -313,11 +313,11 @@ def test_the_course_commander_steers_by_the_direction_of_travel_not_the_torso_ya
         path.append(position_of(env))
     (x0, y0), (x1, y1) = path[-21], path[-1]
     assert travel_heading(path, env) == pytest.approx(math.atan2(y1 - y0, x1 - x0))
-    gap = (travel_heading(path, env) - heading(env) + math.pi) % (2 * math.pi) - math.pi
+    gap = (travel_heading(path, env) - env.root_yaw() + math.pi) % (2 * math.pi) - math.pi
     assert abs(gap) > 0.1  # the torso's yaw says something else here
-    assert travel_heading(path[:5], env) == heading(env)  # before a second of walking: the yaw
+    assert travel_heading(path[:5], env) == env.root_yaw()  # before a second of walking: the yaw
     still = [np.zeros(2)] * 30
-    assert travel_heading(still, env) == heading(env)  # not moving: the yaw
+    assert travel_heading(still, env) == env.root_yaw()  # not moving: the yaw
 
 
 def position_of(env) -> np.ndarray:

@@ -84,6 +84,8 @@ class Env:
     #: Lanes of lockstep branches worth running in threads at once: > 1 where ``step_many`` releases the GIL
     #: for its physics, so that one lane's policy forward overlaps another's physics.
     lanes = 1
+    #: Whether the body has a free root joint (a walker on open ground, with ``root_position``/``root_yaw``).
+    free_root = False
 
     def restore_many(self, states: list[Any]) -> None:
         """Set branches ``0..len(states)-1`` (kept by the env, reused across calls) to one state each."""

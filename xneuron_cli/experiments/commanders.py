@@ -1,7 +1,7 @@
 """The scripted commanders that stand in for the human in the control experiments (so the same inputs give the same
 rows and every method meets the same situations), and Policy Dissection's heading PID.
 
-Driving commander (``metadrive-like``; it reads the env's road, lanes and objects directly). Each step,
+Driving commander (``metadrive-like``; it reads the env's :class:`~xneuron_cli.envs.driving.adapter.Road`). Each step,
 in this order:
 
 1. A lane change in progress goes on: it keeps commanding ``turn_left``/``turn_right`` until the ego's
@@ -44,13 +44,13 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
 from xneuron_cli.commands.agent import CommandedAgent
 from xneuron_cli.commands.files import CommandsFile, check_fits
 from xneuron_cli.envs import Env
+from xneuron_cli.envs.driving.adapter import Road
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.policies import Policy
 
@@ -98,26 +98,17 @@ class Neighbour:
     static: bool
 
 
-def _others(env: Any) -> list:
-    return [v for v in env.road.vehicles if v is not env.vehicle] + list(env.road.objects)
-
-
-def lane_of(env: Any, obj: Any) -> int:
-    """The lane an object's centre is in (lane 0 is the leftmost; highway-env's y points right)."""
-    return int(np.clip(round(obj.position[1] / env.config["lane_width"]), 0, env.config["lanes"] - 1))
-
-
-def neighbours(env: Any, lane: int, path: bool = False) -> tuple[Neighbour | None, Neighbour | None]:
+def neighbours(road: Road, lane: int, path: bool = False) -> tuple[Neighbour | None, Neighbour | None]:
     """Nearest (front, rear) in ``lane``; ``path`` also counts objects ahead whose width overlaps the ego's."""
-    ego = env.vehicle
+    ego = road.ego
     front: Neighbour | None = None
     rear: Neighbour | None = None
-    for o in _others(env):
-        ds = o.position[0] - ego.position[0]
-        overlaps = path and ds >= 0 and abs(o.position[1] - ego.position[1]) < (o.WIDTH + ego.WIDTH) / 2
-        if lane_of(env, o) != lane and not overlaps:
+    for o in road.others:
+        ds = o.x - ego.x
+        overlaps = path and ds >= 0 and abs(o.y - ego.y) < (o.width + ego.width) / 2
+        if road.lane_of(o) != lane and not overlaps:
             continue
-        n = Neighbour(max(abs(ds) - (o.LENGTH + ego.LENGTH) / 2, 0.0), o.speed * math.cos(o.heading), o.speed < 0.5)
+        n = Neighbour(max(abs(ds) - (o.length + ego.length) / 2, 0.0), o.speed * math.cos(o.heading), o.speed < 0.5)
         if ds >= 0 and (front is None or n.gap < front.gap):
             front = n
         elif ds < 0 and (rear is None or n.gap < rear.gap):
@@ -127,7 +118,7 @@ def neighbours(env: Any, lane: int, path: bool = False) -> tuple[Neighbour | Non
 
 @dataclass
 class DrivingCommander:
-    """The scripted driver (module docstring): ``__call__(env)`` gives this step's command or None."""
+    """The scripted driver (module docstring): ``__call__(road)`` gives this step's command or None."""
 
     names: Iterable[str] = DRIVE_COMMANDS
     rules: DriveRules = field(default_factory=DriveRules)
@@ -142,21 +133,21 @@ class DrivingCommander:
         self.cooldown = 0
         self.accelerating = False
 
-    def __call__(self, env: Any) -> str | None:
-        """``env``: the raw ``MetaDriveLikeEnv`` (``Env.env``) after the last step."""
+    def __call__(self, road: Road) -> str | None:
+        """``road``: the driving env's :meth:`~xneuron_cli.envs.driving.adapter.DrivingEnv.road` after the last step."""
         self.cooldown = max(self.cooldown - 1, 0)
-        lane, speed = env.vehicle.lane_index[2], float(env.vehicle.speed)
+        lane, speed = road.lane, road.ego.speed
         if self.target is not None:
-            command = self._continue_change(env, lane, speed)
+            command = self._continue_change(road, lane, speed)
             if command:
                 return command
-        front, _ = neighbours(env, lane)
-        free = [side for side in (-1, 1) if self._free(env, lane + side, speed, front)]
+        front, _ = neighbours(road, lane)
+        free = [side for side in (-1, 1) if self._free(road, lane + side, speed, front)]
         turns = [s for s in free if _turn(s) in self.names]
         if turns and not self.cooldown and speed >= self.rules.min_change_speed and self._blocked(front, speed):
             self.target, self.change_steps = lane + turns[0], 1
             return _turn(turns[0])
-        path, _ = neighbours(env, lane, path=True)
+        path, _ = neighbours(road, lane, path=True)
         if not turns and "decelerate" in self.names and self._too_close(path, speed):
             return "decelerate"
         return "accelerate" if self._speed_up(path, speed) else None
@@ -168,13 +159,13 @@ class DrivingCommander:
         self.accelerating = "accelerate" in self.names and clear and speed < limit
         return self.accelerating
 
-    def _continue_change(self, env: Any, lane: int, speed: float) -> str | None:
+    def _continue_change(self, road: Road, lane: int, speed: float) -> str | None:
         target = self.target
         assert target is not None
         if lane == target:
             self.target = None
             return None
-        if self.change_steps >= self.rules.max_change_steps or not self._safe(env, target, speed):
+        if self.change_steps >= self.rules.max_change_steps or not self._safe(road, target, speed):
             self.target, self.cooldown = None, self.rules.cooldown
             return None
         self.change_steps += 1
@@ -186,21 +177,21 @@ class DrivingCommander:
             return False
         return front.gap < max(r.trigger_gap + r.trigger_time * max(speed - front.speed, 0.0), r.follow_gap)
 
-    def _safe(self, env: Any, lane: int, speed: float) -> bool:
+    def _safe(self, road: Road, lane: int, speed: float) -> bool:
         """Nothing in ``lane`` within the safe gap ahead, nor behind (more if it is faster than the ego)."""
-        if not 0 <= lane < env.config["lanes"]:
+        if not 0 <= lane < road.lanes:
             return False
         r = self.rules
-        front, rear = neighbours(env, lane)
+        front, rear = neighbours(road, lane)
         if front is not None and front.gap < r.gap_ahead:
             return False
         return rear is None or rear.gap >= r.gap_behind + r.rear_time * max(rear.speed - speed, 0.0)
 
-    def _free(self, env: Any, lane: int, speed: float, current: Neighbour | None) -> bool:
+    def _free(self, road: Road, lane: int, speed: float, current: Neighbour | None) -> bool:
         """Safe, and better than the current lane: its leader is farther than the current one by ``better_by``."""
-        if not self._safe(env, lane, speed):
+        if not self._safe(road, lane, speed):
             return False
-        front, _ = neighbours(env, lane)
+        front, _ = neighbours(road, lane)
         return front is None or current is None or front.gap >= current.gap + self.rules.better_by
 
     def _too_close(self, front: Neighbour | None, speed: float) -> bool:
@@ -216,15 +207,6 @@ def _turn(side: int) -> str:
 
 
 # --------------------------------------------------------------------------------------------- course
-def heading(env: Env) -> float:
-    """Yaw of the root body (rad, counter-clockwise from +x)."""
-    return env.root_yaw()
-
-
-def position(env: Env) -> np.ndarray:
-    return env.root_position()
-
-
 #: Steps over which the direction of travel is taken (1 s of Ant-v5), and the least distance (m) the
 #: walker must have covered in them for it to count (before that, the torso's yaw stands in).
 TRAVEL_WINDOW, TRAVEL_MIN = 20, 0.2
@@ -241,7 +223,7 @@ def travel_heading(path: Sequence[np.ndarray], env: Env) -> float:
         dx, dy = np.asarray(path[-1]) - np.asarray(path[-1 - TRAVEL_WINDOW])
         if math.hypot(dx, dy) > TRAVEL_MIN:
             return math.atan2(dy, dx)
-    return heading(env)
+    return env.root_yaw()
 
 
 @dataclass

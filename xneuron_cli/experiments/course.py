@@ -14,7 +14,7 @@ from xneuron_cli.config import CourseRun
 from xneuron_cli.envs import Env, make_env
 from xneuron_cli.errors import XNeuronError
 from xneuron_cli.experiments.commanders import (
-    COURSE_ALIASES, CommandCount, CourseCommander, GradedCommander, HeadingPID, agents, bearing_error, position, travel_heading,
+    COURSE_ALIASES, CommandCount, CourseCommander, GradedCommander, HeadingPID, agents, bearing_error, travel_heading,
 )  # fmt: skip
 from xneuron_cli.method.rollout import episode_seed
 from xneuron_cli.policies import Policy
@@ -80,7 +80,7 @@ def course_episode(
         agent.reset()
     checkpoints = run.checkpoints
     obs, count, reward, done = env.reset(seed), CommandCount(), 0.0, False
-    path, reached = [position(env)], []
+    path, reached = [env.root_position()], []
     while len(path) <= run.max_steps and len(reached) < len(checkpoints):
         target = checkpoints[len(reached)]
         if commander is not None:
@@ -95,7 +95,7 @@ def course_episode(
             action = policy.act(obs)[0]
         obs, r, done, _ = env.step(action)
         reward += r
-        path.append(position(env))
+        path.append(env.root_position())
         if frames is not None and (len(path) - 1) % every == 0:
             env.follow()
             frames.append(env.frame())
@@ -152,8 +152,7 @@ def _parts(policy: Policy | str, methods: Mapping, run: CourseRun, env: str, env
     """Each part on one env: ``("row", method)`` its row of the table, ``("video", method, file)`` the film."""
     sim = make_env(env, env_kwargs)
     try:
-        model = getattr(sim.env, "model", None)
-        if model is None or not model.njnt or int(model.jnt_type[0]) != 0:  # 0: mjJNT_FREE
+        if not sim.free_root:
             raise XNeuronError(f"the checkpoint course needs a MuJoCo walker with a free root joint (e.g. {COURSE_ENV}), not {env}")
         pol = fit_policy(sim, policy)
         pids = {name: m for name, m in methods.items() if isinstance(m, HeadingPID)}

@@ -46,7 +46,7 @@ def drive_episode(env: Env, policy: Policy, agent: CommandedAgent | None, seed: 
     commander = DrivingCommander(agent.names if agent else (), rules or DriveRules())
     obs, count, reward, steps = env.reset(seed), CommandCount(), 0.0, 0
     while True:
-        command = commander(env.env) if agent else None
+        command = commander(env.road()) if agent else None
         count.add(command)
         obs, r, done, info = env.step(_step(agent, policy, obs, command))
         reward, steps = reward + r, steps + 1

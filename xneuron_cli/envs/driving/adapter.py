@@ -11,11 +11,44 @@ from __future__ import annotations
 
 import copy
 import pickle
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from xneuron_cli.envs.base import Env
+
+
+@dataclass(frozen=True)
+class RoadUser:
+    """A vehicle or obstacle as a scripted driver sees it: centre (x along the road, y to the right; m), size (m),
+    speed (m/s) and heading (rad from the road's direction)."""
+
+    x: float
+    y: float
+    length: float
+    width: float
+    speed: float
+    heading: float
+
+
+@dataclass(frozen=True)
+class Road:
+    """The road after the last step: the ego, the lane it is in (0 is the leftmost), everyone else, the lanes."""
+
+    ego: RoadUser
+    lane: int
+    others: tuple[RoadUser, ...]
+    lanes: int
+    lane_width: float
+
+    def lane_of(self, user: RoadUser) -> int:
+        """The lane a road user's centre is in."""
+        return int(min(max(round(user.y / self.lane_width), 0), self.lanes - 1))
+
+
+def _user(obj: Any) -> RoadUser:
+    return RoadUser(float(obj.position[0]), float(obj.position[1]), float(obj.LENGTH), float(obj.WIDTH), float(obj.speed), float(obj.heading))
 
 
 class DrivingEnv(Env):
@@ -32,6 +65,13 @@ class DrivingEnv(Env):
 
     def attributes(self) -> np.ndarray:
         return np.asarray(self.env.attributes(), np.float64)
+
+    def road(self) -> Road:
+        """The road as the control experiments' scripted driver reads it (the simulator's objects stay inside)."""
+        env = self.env
+        ego = env.vehicle
+        others = [v for v in env.road.vehicles if v is not ego] + list(env.road.objects)
+        return Road(_user(ego), int(ego.lane_index[2]), tuple(map(_user, others)), int(env.config["lanes"]), float(env.config["lane_width"]))
 
     def failed(self, info: dict) -> bool:
         """A collision or leaving the road; reaching the destination also ends an episode but is no failure."""

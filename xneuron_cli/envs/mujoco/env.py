@@ -131,6 +131,7 @@ class MujocoEnv(Env):
         super().__init__(gym_env, name)
         self.model, self.data = gym_env.unwrapped.model, gym_env.unwrapped.data
         self.root = int(self.model.jnt_bodyid[0]) if self.model.njnt else 0
+        self.free_root = bool(self.model.njnt) and int(self.model.jnt_type[0]) == int(mujoco.mjtJoint.mjJNT_FREE)
         self.joints = self._actuated_joints()
         units = {int(mujoco.mjtJoint.mjJNT_HINGE): "rad", int(mujoco.mjtJoint.mjJNT_SLIDE): "m"}
         self.attribute_names = [
