@@ -165,6 +165,31 @@ def test_the_call_checker_sees_a_call(tmp_path):
     assert calls_of(path, {"begin", "complete"}) == [2]
 
 
+#: What an xneuron Env wraps: the gymnasium env and, below it, the simulator's own objects.
+SIMULATOR = {"env", "unwrapped", "model", "data"}
+
+
+def simulator_reaches(path: Path) -> list[int]:
+    """Lines of ``path`` that reach past an :class:`~xneuron_cli.envs.Env` (named ``env`` or ``sim``) into what it
+    wraps (``env.env``, ``sim.unwrapped.data``) instead of calling its methods."""
+    return [node.lineno for node in ast.walk(ast.parse(path.read_text(), str(path)))
+            if isinstance(node, ast.Attribute) and node.attr in SIMULATOR and isinstance(node.value, ast.Name)
+            and node.value.id in ("env", "sim")]  # fmt: skip
+
+
+def test_experiments_reach_the_simulator_only_through_env_methods():
+    """The control experiments read the road (``DrivingEnv.road``) and the walker (``root_position``, ``root_yaw``,
+    ``free_root``) through the Env, so another simulator behind the same methods runs them unchanged."""
+    found = {module: lines for module, path in modules().items() if layer(module) == "experiments" and (lines := simulator_reaches(path))}
+    assert found == {}
+
+
+def test_the_simulator_checker_sees_a_reach(tmp_path):
+    path = tmp_path / "m.py"
+    path.write_text("def f(env, sim, info):\n    a = env.env.road\n    b = sim.model.njnt\n    c = info.env, env.road()\n")
+    assert simulator_reaches(path) == [2, 3]
+
+
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
 
 
@@ -239,3 +264,38 @@ def test_every_cli_default_and_help_is_read_from_a_config_model():
 
 def test_the_default_checker_knows_every_command_with_settings():
     assert set(config_models()) <= set(command_params())
+
+
+#: A suite's field that says more than the step's own description (and may narrow its type).
+SUITE_WORDING = {"duration"}
+
+
+def test_a_suite_restates_a_steps_settings_with_the_steps_defaults():
+    """A suite's ``rollout`` and ``edit`` blocks are the steps' settings of the same names: the same defaults and
+    bounds (a suite may only narrow them), so no default is written twice."""
+    from xneuron_cli import config as c
+
+    wrong = []
+    for suite_model, step_model in ((c.SuiteRollout, c.RolloutConfig), (c.SuiteEdit, c.EditConfig)):
+        for name in suite_model.model_fields.keys() & step_model.model_fields.keys():
+            ours, theirs = suite_model.model_fields[name], step_model.model_fields[name]
+            if ours.default != theirs.default or not all(m in ours.metadata for m in theirs.metadata):
+                wrong.append(f"{suite_model.__name__}.{name}: {ours.default!r} {ours.metadata} vs {theirs.default!r} {theirs.metadata}")
+            if name not in SUITE_WORDING and ours.description != theirs.description:
+                wrong.append(f"{suite_model.__name__}.{name}: {ours.description!r} vs {theirs.description!r}")
+    assert wrong == []
+    assert set(c.SuiteEdit.model_fields) - set(c.EditConfig.model_fields) == set()
+
+
+@pytest.mark.parametrize("steps, episodes, given, expected", [
+    (200, 4, {}, (50, 10, 4)),        # T/4, 10 steps, all 4 recorded episodes
+    (120, 10, {}, (30, 10, 8)),       # at most 8 tuning episodes
+    (12, 2, {}, (3, 9, 2)),           # 10 steps would run past the end: to the end
+    (120, 10, {"start": 100, "episodes": 3}, (100, 10, 3)),
+])  # fmt: skip
+def test_a_suite_resolves_the_edits_computed_defaults_against_its_rollout(steps, episodes, given, expected):
+    from xneuron_cli.config import Suite
+
+    suite = Suite(name="s", env="metadrive-like", policy="metadrive-like", behaviours=["b.yaml"], methods=[{"name": "m"}],
+                  rollout={"steps": steps, "episodes": episodes}, edit=given)  # fmt: skip
+    assert (suite.edit.start, suite.edit.duration, suite.edit.episodes) == expected

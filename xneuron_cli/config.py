@@ -12,7 +12,8 @@ from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic.fields import FieldInfo
 
 from xneuron_cli.errors import XNeuronError, setting
 
@@ -66,6 +67,23 @@ class LocateConfig(_Config):
 
 PositiveInt = Annotated[int, Field(gt=0)]
 NonNegativeInt = Annotated[int, Field(ge=0)]
+
+
+#: Steps an edit stays on when ``duration`` is not given (at most to the episodes' end).
+EDIT_DURATION = 10
+#: Tuning episodes when ``episodes`` is not given: up to this many of the recorded ones (a 10-step edit's effect on
+#: a walker varies a lot from one episode to the next: measured per-episode shares of -0.5 to 3.3 around a mean of
+#: 1 on ant-forward's turn).
+EDIT_EPISODES = 8
+
+
+def edit_timing(start: int | None, duration: int | str | None, episodes: int | None, steps: int, recorded: int) -> tuple[int, int, int]:
+    """An edit's ``start`` (default T/4), ``duration`` (default 10, at most to the end; ``end``: to the end) and tuning
+    ``episodes`` (default up to 8 of the ``recorded``) as numbers, for ``steps``-step episodes: ``edit``'s rule and
+    the suites'."""
+    start = steps // 4 if start is None else start
+    duration = steps - start if duration == "end" else min(EDIT_DURATION, steps - start) if duration is None else int(duration)
+    return start, duration, min(recorded, EDIT_EPISODES) if episodes is None else episodes
 
 
 class EditConfig(_Config):
@@ -145,6 +163,12 @@ def default(model: type[BaseModel], name: str) -> Any:
     return model.model_fields[name].default
 
 
+def like(model: type[BaseModel], name: str, **override: Any) -> Any:
+    """A field that is ``model``'s field ``name`` (its default, bounds and description) changed only by ``override``,
+    written beside it: how a suite restates a step's setting without writing its default a second time."""
+    return FieldInfo.merge_field_infos(model.model_fields[name], Field(**override))
+
+
 class Criterion(_Config):
     """One test of an edited episode against its unedited twin, on one attribute (docs/evaluate.md).
 
@@ -201,9 +225,11 @@ class Target(_Config):
 
 
 class SuiteRollout(_Config):
-    episodes: int = Field(default=8, gt=0)
-    steps: int = Field(default=200, gt=1)
-    seed: int = Field(default=0, ge=0)
+    """A suite's rollouts: ``rollout``'s settings of the same names, and the seeds (one run store each)."""
+
+    episodes: int = like(RolloutConfig, "episodes")
+    steps: int = like(RolloutConfig, "steps")
+    seed: int = like(RolloutConfig, "seed")
     seeds: list[int] | None = Field(default=None, min_length=1, description="rollout seeds (one run store each); None: [seed]")
 
     @property
@@ -213,15 +239,17 @@ class SuiteRollout(_Config):
 
 class SuiteEdit(_Config):
     """Where and how long each candidate is edited, on how many recorded episodes it is tuned, with what search
-    budget (rounds: the batched grid is one), and on how many fresh episodes it is judged."""
+    budget (rounds: the batched grid is one), and on how many fresh episodes it is judged: ``edit``'s settings of the
+    same names and defaults (``start``, ``duration`` and ``episodes`` resolved against the suite's rollout by
+    :func:`edit_timing`). A suite judges every candidate, so it needs held-out episodes, and edits for a number of steps."""
 
-    start: int = Field(default=50, ge=0)
-    duration: int = Field(default=10, gt=0)
-    episodes: int = Field(default=4, gt=0)
-    max_iterations: int = Field(default=8, gt=0)
-    tolerance: float = Field(default=0.1, gt=0)
-    heldout: int = Field(default=4, gt=0, description="fresh episodes each candidate is judged on")
-    bound: float | None = Field(default=None, gt=0, description="largest |e|; None: the edit's rule, per neuron")
+    start: int | None = like(EditConfig, "start")
+    duration: PositiveInt | None = like(EditConfig, "duration", description="steps each candidate is edited (default: 10)")
+    episodes: PositiveInt | None = like(EditConfig, "episodes")
+    max_iterations: int = like(EditConfig, "max_iterations")
+    tolerance: float = like(EditConfig, "tolerance")
+    heldout: int = like(EditConfig, "heldout", gt=0)
+    bound: float | None = like(EditConfig, "bound")
 
 
 class Method(_Config):
@@ -335,10 +363,20 @@ class Suite(_Config):
     behaviours: list[str] = Field(min_length=1, description="target files with a success block, relative to the suite")
     methods: list[Method] = Field(min_length=1)
     top: int = Field(default=10, gt=0, description="candidates per method and behaviour")
-    edit: SuiteEdit = SuiteEdit()
+    edit: SuiteEdit = Field(default_factory=SuiteEdit, validate_default=True)
     shared_control: SharedControl | None = Field(default=None, description="the drive experiment (Fig. 3)")
     course: Course | None = Field(default=None, description="the checkpoint course (Table I)")
     paper: dict[str, dict[str, float]] | None = Field(default=None, description="the paper's success rates, by method and behaviour")
+
+    @field_validator("edit")
+    @classmethod
+    def _edit_timing(cls, edit: SuiteEdit, info: ValidationInfo) -> SuiteEdit:
+        """The edit's computed defaults made numbers against this suite's rollout, as ``edit`` makes them."""
+        rollout = info.data.get("rollout")
+        if rollout is None:  # the rollout block is invalid: its own error says so
+            return edit
+        start, duration, episodes = edit_timing(edit.start, edit.duration, edit.episodes, rollout.steps, rollout.episodes)
+        return edit.model_copy(update={"start": start, "duration": duration, "episodes": episodes})
 
 
 def one_line(exc: ValidationError) -> str:

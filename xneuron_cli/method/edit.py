@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from xneuron_cli.config import EditConfig, LocateConfig, Target, as_target, validated
+from xneuron_cli.config import EditConfig, LocateConfig, Target, as_target, edit_timing, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError, setting, step_call
 from xneuron_cli.method.interpret import scale_of
@@ -35,13 +35,6 @@ from xneuron_cli.store.records import (
     manual_name,
 )  # fmt: skip
 from xneuron_cli.store.steps import Step, new_or_cached, run_step
-
-#: Steps the edit stays on when ``duration`` is not given (at most to the episodes' end).
-DEFAULT_DURATION = 10
-#: Tuning episodes: up to this many of the rollout's (a 10-step edit's effect on a walker varies a lot from one
-#: episode to the next: measured per-episode shares of -0.5 to 3.3 around a mean of 1 on ant-forward's turn).
-DEFAULT_EPISODES = 8
-
 
 # -- one candidate: what to edit, how far, which way ---------------------------------------------------------
 
@@ -62,6 +55,11 @@ class Candidate:
     @property
     def estimate(self) -> float | None:
         return self.estimates.get(self.estimator)
+
+    @property
+    def neurons(self) -> list[str]:
+        """The edited neurons' names (one, or a set's members)."""
+        return self.name.split(",")
 
 
 def neuron_candidate(store: Store, index: int, vector: np.ndarray, sign: int | None, rank: int = 1, estimator: str = "paper",
@@ -116,15 +114,11 @@ def set_candidate(store: Store, located: LocatedSet, bound: float | None = None)
 
 
 def resolved(config: EditConfig, info: RolloutInfo, episodes: int) -> EditConfig:
-    """``config`` with ``start`` (default T/4), ``duration`` (default 10, ``end``: to the episodes' end) and ``episodes``
-    (default up to 8 of the rollout's ``episodes``) made numbers, as the store keeps them."""
-    steps = info.steps
-    start = steps // 4 if config.start is None else config.start
-    duration = steps - start if config.duration == "end" else config.duration
-    duration = min(DEFAULT_DURATION, steps - start) if duration is None else int(duration)
-    if start + duration > steps:
-        raise XNeuronError(f"{setting('start', start)} + {setting('duration', duration)} runs past the {steps}-step episodes; shorten them")
-    wanted = min(episodes, DEFAULT_EPISODES) if config.episodes is None else config.episodes
+    """``config`` with ``start``, ``duration`` and ``episodes`` made numbers (:func:`~xneuron_cli.config.edit_timing`
+    against the rollout's ``episodes``), as the store keeps them."""
+    start, duration, wanted = edit_timing(config.start, config.duration, config.episodes, info.steps, episodes)
+    if start + duration > info.steps:
+        raise XNeuronError(f"{setting('start', start)} + {setting('duration', duration)} runs past the {info.steps}-step episodes; shorten them")
     return validated(EditConfig, **{**config.model_dump(), "start": start, "duration": duration, "episodes": wanted})
 
 
