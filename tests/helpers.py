@@ -99,8 +99,10 @@ def nested_unit(store_path: str, unit: int) -> int:
 
 
 def sleepy_unit(store_path: str, unit: int) -> int:
-    """A work unit that takes a second (so that workers are busy when a test interrupts their run)."""
+    """A work unit that takes a second (so that workers are busy when a test interrupts their run), then leaves a
+    file ``done-<unit>`` in ``store_path`` (so the test counts the units that ran, whatever the machine's speed)."""
     import time
 
     time.sleep(1.0)
+    (Path(store_path) / f"done-{unit}").touch()
     return unit

@@ -249,8 +249,8 @@ raise KeyboardInterrupt  # with the run's generator still held, suspended, not c
 def test_workers_of_a_run_left_open_are_stopped_at_exit(tmp_path):
     """multiprocessing waits at exit for the children it started: workers of a run whose generator is still held at
     exit must be stopped before that, or the process waits for them forever."""
-    start = time.monotonic()
-    proc = subprocess.run([sys.executable, "-c", ABANDONED, str(Path(__file__).parent)], capture_output=True, text=True, timeout=60,
+    proc = subprocess.run([sys.executable, "-c", ABANDONED, str(Path(__file__).parent)], capture_output=True, text=True, timeout=120,
                           cwd=tmp_path)  # fmt: skip
     assert proc.returncode != 0 and "KeyboardInterrupt" in proc.stderr
-    assert time.monotonic() - start < 15, "the 40 one-second units ran to the end: the workers were not stopped"
+    ran = len(list(tmp_path.glob("done-*")))
+    assert 1 <= ran < 10, f"{ran} of the 40 one-second units ran: the workers were not stopped at exit"

@@ -8,6 +8,8 @@ calls the library function and prints (its tables in ``tables``). Every step is 
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import os
 import signal
@@ -15,6 +17,7 @@ import sys
 import time
 import warnings
 from contextlib import contextmanager
+from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any, Optional
@@ -154,9 +157,43 @@ def bar(description: str, total: int | None = None, unit: str = "units"):
         yield Bar(p, description, total, unit)
 
 
-def tls(ca: Path | None, cert: Path | None, key: Path | None) -> dict[str, str] | None:
-    given = {k: str(v) for k, v in (("ca_file", ca), ("cert", cert), ("key", key)) if v is not None}
-    return given or None
+@dataclass(frozen=True)
+class ScaleOut:
+    """Where a step's work units run: ``--workers`` local processes, or a ``--scheduler`` and its ``--tls-*`` files."""
+
+    workers: int | None = None
+    scheduler: str | None = None
+    tls: dict[str, str] | None = None
+
+    def runtime(self, env: str, **settings: Any) -> Any:
+        """The library's Runtime for a step on ``env`` (its default workers where none are given)."""
+        from xneuron_cli.sim.units import Runtime, default_workers
+
+        return Runtime(workers=self.workers or default_workers(env), scheduler=self.scheduler, tls=self.tls, **settings)
+
+
+_SCALE_OUT_FLAGS = {"workers": WorkersOpt, "scheduler": SchedulerOpt, "tls_ca_file": TlsCaOpt, "tls_cert": TlsCertOpt, "tls_key": TlsKeyOpt}
+
+
+def scale_out_options(command: Any) -> Any:
+    """Give a command the scale-out flags in place of its ``scale_out`` parameter, which receives them as one
+    :class:`ScaleOut` (Typer has no parameter groups: the flags are declared once here for every step that runs
+    work units)."""
+    signature = inspect.signature(command, eval_str=True)
+    flags = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=kind) for name, kind in _SCALE_OUT_FLAGS.items()]
+    params = []
+    for p in signature.parameters.values():
+        params += flags if p.name == "scale_out" else [p.replace(kind=inspect.Parameter.KEYWORD_ONLY)]
+
+    @functools.wraps(command)
+    def with_scale_out(**kwargs: Any) -> Any:
+        given = {name: kwargs.pop(name) for name in _SCALE_OUT_FLAGS}
+        files = {k: str(given[flag]) for k, flag in (("ca_file", "tls_ca_file"), ("cert", "tls_cert"), ("key", "tls_key")) if given[flag]}
+        return command(**kwargs, scale_out=ScaleOut(given["workers"], given["scheduler"], files or None))
+
+    with_scale_out.__signature__ = signature.replace(parameters=params)  # type: ignore[attr-defined]
+    with_scale_out.__annotations__ = {p.name: p.annotation for p in params}
+    return with_scale_out
 
 
 def trust(flag: bool) -> None:

@@ -11,15 +11,15 @@ import typer
 
 from xneuron_cli.cli import tables
 from xneuron_cli.cli.app import (
-    DEFAULT_STORE, Estimator, ForceOpt, JsonOpt, Normalize, PlotDirOpt, PolicyOverride, SchedulerOpt, StoreOpt, TlsCaOpt,
-    TlsCertOpt, TlsKeyOpt, TrustOpt, VideoOpt, WorkersOpt, app, bar, err, notes, open_store, option, out, print_json, status,
-    tls, trust,
+    DEFAULT_STORE, Estimator, ForceOpt, JsonOpt, Normalize, PlotDirOpt, PolicyOverride, ScaleOut, StoreOpt, TrustOpt, VideoOpt,
+    app, bar, err, notes, open_store, option, out, print_json, scale_out_options, status, trust,
 )  # fmt: skip
 from xneuron_cli.config import DissectConfig, EditConfig, InterpretView, InterveneConfig, LocateConfig, ReportView, RolloutConfig, default
 from xneuron_cli.errors import XNeuronError
 
 
 @app.command()
+@scale_out_options
 def rollout(
     env: Annotated[str, option(RolloutConfig, "env")],
     store: StoreOpt = DEFAULT_STORE,
@@ -35,14 +35,10 @@ def rollout(
     seed: Annotated[int, option(RolloutConfig, "seed")] = default(RolloutConfig, "seed"),
     env_kwargs: Annotated[Optional[str], option(RolloutConfig, "env_kwargs")] = None,
     force: ForceOpt = False,
-    workers: WorkersOpt = None,
-    scheduler: SchedulerOpt = None,
+    scale_out: ScaleOut = ScaleOut(),
     video: VideoOpt = None,
     trust_policy_code: TrustOpt = False,
     activation: Annotated[Optional[str], typer.Option(help="The hidden activation of an SB3 zip that does not say it (e.g. Tanh).")] = None,
-    tls_ca_file: TlsCaOpt = None,
-    tls_cert: TlsCertOpt = None,
-    tls_key: TlsKeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Record neuron activations and kinematic attributes over S episodes of T steps."""
@@ -50,15 +46,13 @@ def rollout(
     from xneuron_cli.config import parse_env_kwargs, validated
     from xneuron_cli.method.rollout import rollout as run
     from xneuron_cli.policies import default_policy
-    from xneuron_cli.sim.units import Runtime, default_workers
     from xneuron_cli.store.records import ROLLOUT, RolloutInfo
 
     config = validated(RolloutConfig, env=env, env_kwargs=parse_env_kwargs(env_kwargs), episodes=episodes, steps=steps, seed=seed)
     policy = policy or default_policy(env)
     st = open_store(store, create=True)
     with bar("rollout (episodes)", episodes, unit="episodes") as progress:
-        runtime = Runtime(force=force, progress=progress, on_start=progress.start, workers=workers or default_workers(env),
-                          scheduler=scheduler, tls=tls(tls_ca_file, tls_cert, tls_key))  # fmt: skip
+        runtime = scale_out.runtime(env, force=force, progress=progress, on_start=progress.start)
         done = run(st, config, policy, runtime, activation, str(vecnormalize) if vecnormalize else None)
     info = RolloutInfo.read(st)
     lengths = st.group(ROLLOUT)["length"][:]
@@ -84,6 +78,7 @@ def rollout(
 
 
 @app.command()
+@scale_out_options
 def intervene(
     store: StoreOpt = DEFAULT_STORE,
     window: Annotated[int, option(InterveneConfig, "window")] = default(InterveneConfig, "window"),
@@ -93,26 +88,20 @@ def intervene(
     normalize: Annotated[Normalize, option(InterveneConfig, "normalize")] = Normalize(default(InterveneConfig, "normalize")),
     force: ForceOpt = False,
     policy: PolicyOverride = None,
-    workers: WorkersOpt = None,
-    scheduler: SchedulerOpt = None,
+    scale_out: ScaleOut = ScaleOut(),
     trust_policy_code: TrustOpt = False,
-    tls_ca_file: TlsCaOpt = None,
-    tls_cert: TlsCertOpt = None,
-    tls_key: TlsKeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Perturb each neuron for one step at random moments and record how the attributes deviate."""
     trust(trust_policy_code)
     from xneuron_cli.config import validated
     from xneuron_cli.method.intervene import intervene as run
-    from xneuron_cli.sim.units import Runtime, default_workers
     from xneuron_cli.store.records import InterveneInfo, RolloutInfo
 
     config = validated(InterveneConfig, magnitude=magnitude, window=window, repeats=repeats, seed=seed, normalize=normalize.value)
     st = open_store(store)
     with bar("intervene (episode-moments)", unit="episode-moments") as progress:
-        runtime = Runtime(force=force, policy=policy, progress=progress, on_start=progress.start, scheduler=scheduler,
-                          workers=workers or default_workers(RolloutInfo.read(st).env), tls=tls(tls_ca_file, tls_cert, tls_key))  # fmt: skip
+        runtime = scale_out.runtime(RolloutInfo.read(st).env, force=force, policy=policy, progress=progress, on_start=progress.start)
         done = run(st, config, runtime)
     info = InterveneInfo.read(st)
     if as_json:

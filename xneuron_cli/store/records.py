@@ -81,6 +81,11 @@ class Record:
         return {k: to_jsonable(getattr(self, k)) for k in self.keys()}
 
 
+def stored(name: str, kind: type = int) -> property:
+    """A record's property that reads setting ``name`` of its stored config (``info.steps``)."""
+    return property(lambda self: kind(self.config[name]), doc=f"The stored config's {name}.")
+
+
 # -- rollout ---------------------------------------------------------------------------------------------
 
 
@@ -122,17 +127,9 @@ class RolloutInfo(Record):
         file = (self.policy_info.get("normalizer") or {}).get("file")
         return file if file and Path(file).is_file() else None
 
-    @property
-    def episodes(self) -> int:
-        return int(self.config["episodes"])
-
-    @property
-    def steps(self) -> int:
-        return int(self.config["steps"])
-
-    @property
-    def seed(self) -> int:
-        return int(self.config["seed"])
+    episodes = stored("episodes")
+    steps = stored("steps")
+    seed = stored("seed")
 
     @classmethod
     def of(cls, group: zarr.Group) -> RolloutInfo:
@@ -171,17 +168,9 @@ class InterveneInfo(Record):
     lockstep: bool = True
     episodes_used: int | None = None
 
-    @property
-    def window(self) -> int:
-        return int(self.config["window"])
-
-    @property
-    def repeats(self) -> int:
-        return int(self.config["repeats"])
-
-    @property
-    def seed(self) -> int:
-        return int(self.config["seed"])
+    window = stored("window")
+    repeats = stored("repeats")
+    seed = stored("seed")
 
     @property
     def normalize(self) -> str:
@@ -384,9 +373,7 @@ class DissectInfo(Record):
     config: dict[str, Any]
     traces: list[str] | None = None
 
-    @property
-    def window(self) -> int:
-        return int(self.config["window"])
+    window = stored("window")
 
     @property
     def faithful(self) -> bool:
