@@ -90,6 +90,25 @@ def test_locks_live_beside_the_store(finished):
     assert not [p for p in finished.rglob("*") if p.name.endswith(".xneuron-tmp")]
 
 
+def test_a_new_stores_root_is_written_once_with_its_format(tmp_path, monkeypatch):
+    """A kill can fall between any two writes: the root's metadata is never on disk without the store's format
+    (a kill storm once left a root written by zarr and killed before the format was added: no run opened it)."""
+    from xneuron_cli.store import zarr_store
+
+    roots, real = [], zarr_store.durable_write
+
+    def recording(path, data):
+        if Path(path) == tmp_path / "s" / "zarr.json":
+            roots.append(json.loads(bytes(data)))
+        return real(path, data)
+
+    monkeypatch.setattr(zarr_store, "durable_write", recording)
+    store = Store(tmp_path / "s")
+    store.root.create_group("rollout")
+    assert roots and all(r["attributes"].get("xneuron_format") == zarr_store.FORMAT_VERSION for r in roots)
+    assert Store(tmp_path / "s", create=False).root.attrs["xneuron_format"] == zarr_store.FORMAT_VERSION
+
+
 def test_a_torn_root_metadata_file_is_rewritten_and_every_step_kept(finished, tmp_path):
     path = shutil.copytree(finished, tmp_path / "run")
     before = {k: v for k, v in tree_digest(path).items() if k != "zarr.json"}

@@ -219,11 +219,12 @@ class Store:
         try:
             # consolidated metadata is written for readers such as xarray (:meth:`complete`); xneuron reads the
             # members themselves, which are always current
-            self._root = zarr.open_group(store=DurableStore(self.path), mode="a", zarr_format=3, use_consolidated=False)
+            # a new store's root is written once, with its format: a kill between creating it and marking it
+            # would leave a store that no later run opens
+            attrs = {"xneuron_format": FORMAT_VERSION, "xneuron_version": __version__} if fresh else None
+            self._root = zarr.open_group(store=DurableStore(self.path), mode="a", zarr_format=3, use_consolidated=False, attributes=attrs)
         except (OSError, ValueError) as exc:
             raise XNeuronError(f"cannot open store {self.path}: {exc}") from None
-        if fresh:
-            self._root.attrs.update({"xneuron_format": FORMAT_VERSION, "xneuron_version": __version__})
         version = self._root.attrs.get("xneuron_format")
         if version != FORMAT_VERSION:
             raise XNeuronError(
