@@ -97,12 +97,17 @@ train-ant-bodyframe: $(STAMP)
 
 # The mirror-equivariant body-frame Ant (xneuron_cli/training/mirror.py): every neuron has a twin with the mirrored
 # effect, so it can be steered both ways (docs/policies.md). One phase, the env's default reward; Ctrl-C or SIGTERM
-# stops it cleanly and `--resume runs/checkpoints/ant-mirror` continues it.
+# stops it cleanly and the same target continues it: from this machine's checkpoint (model and replay buffer,
+# runs/checkpoints/NAME) where there is one, else from the weights-only one committed at the last stop
+# (checkpoints/NAME/last.zip: actor, critics and optimisers, no buffer), else from scratch. --steps counts the
+# steps of this run, on top of the checkpoint's.
+resume_of = $(if $(wildcard runs/checkpoints/$(1)/last.zip),--resume runs/checkpoints/$(1),$(if $(wildcard checkpoints/$(1)/last.zip),--resume checkpoints/$(1)))
+
 train-ant-mirror: $(STAMP)
-	$(TRAIN_AB) --mirror --steps 1000000 --checkpoint-every 20000 --out xneuron_cli/policies/data/ant-mirror.zip --checkpoints runs/checkpoints/ant-mirror
+	$(TRAIN_AB) --mirror --steps 1000000 --checkpoint-every 20000 $(call resume_of,ant-mirror) --out xneuron_cli/policies/data/ant-mirror.zip --checkpoints runs/checkpoints/ant-mirror
 
 train-ant-mirror-buffer: $(STAMP)
-	$(TRAIN_AB) --mirror-buffer --steps 1000000 --checkpoint-every 20000 --out xneuron_cli/policies/data/ant-mirror-buffer.zip --checkpoints runs/checkpoints/ant-mirror-buffer
+	$(TRAIN_AB) --mirror-buffer --steps 1000000 --checkpoint-every 20000 $(call resume_of,ant-mirror-buffer) --out xneuron_cli/policies/data/ant-mirror-buffer.zip --checkpoints runs/checkpoints/ant-mirror-buffer
 
 clean:
 	rm -rf $(DEMO) $(DEMO).commands.yaml $(DEMO).plays runs/reproduce .pytest_cache
