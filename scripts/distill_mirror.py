@@ -21,8 +21,8 @@ import torch
 from torch.nn.utils import parametrize
 
 import xneuron_cli.envs  # noqa: F401  (registers xneuron/AntBodyFrame-v0)
+from xneuron_cli.envs.mujoco.ant_bodyframe import MIRROR_OBSERVATION
 from xneuron_cli.policies import load_policy
-from xneuron_cli.envs.mujoco.ant_bodyframe import MIRROR_ACTION, MIRROR_OBSERVATION
 from xneuron_cli.training.locomotion import build_model, save_actor
 from xneuron_cli.training.mirror import apply
 
@@ -105,16 +105,17 @@ def main() -> None:
             return actor(torch.as_tensor(obs, dtype=torch.float32)[None], deterministic=True)[0].numpy()
 
     data_obs, data_act = np.zeros((0, 26), np.float32), np.zeros((0, 8), np.float32)
+    teacher_obs = data_obs
     for round_ in range(args.rounds):
         start = time.perf_counter()
         act, noise = (lambda o: teacher.act(o)[0], args.noise) if round_ == 0 else (student, 0.0)
         obs, stats = rollout(env, act, args.steps_per_round, 100_000 * (args.seed + 1) + 1000 * round_, noise, rng)
-        if round_ > 0 and args.label == "nearest":
+        if round_ == 0:
+            teacher_obs = obs  # the teacher's own states: the chirality every later state is labelled in
+        elif args.label == "nearest":
             canonical = nearest_chirality(obs, teacher_obs)
             stats["mirrored_fraction"] = round(float(np.mean(np.any(canonical != obs, axis=1))), 3)
             obs = canonical
-        elif round_ == 0:
-            teacher_obs = obs
         labels = teacher.act(obs)[0]  # the teacher's deterministic action on every (possibly mirrored) visited state
         data_obs, data_act = np.concatenate([data_obs, obs]), np.concatenate([data_act, labels])
         collected = time.perf_counter() - start
