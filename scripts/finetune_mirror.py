@@ -154,7 +154,7 @@ def main() -> None:
             for p in actor:
                 p.requires_grad_(True)
             seconds = round(time.perf_counter() - start, 1)
-            print(json.dumps({"filled": args.fill, "critic_steps": args.critic_steps, "wall_seconds": seconds}), flush=True)
+            print(json.dumps({"filled": args.fill, "critic_steps": args.critic_steps, "wall_seconds": seconds}), flush=True)  # fmt: skip
             measure(model, args, start)
         end = args.fill + args.steps
         while model.num_timesteps < end:
