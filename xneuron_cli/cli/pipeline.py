@@ -212,7 +212,8 @@ def edit(
                        tolerance=tolerance, bound=bound, allow_flip=allow_flip, candidates=candidates, heldout=heldout,
                        estimator=estimator.value)  # fmt: skip
     st = open_store(store)
-    with bar("edit (search rounds)", max_iterations if value is None else 1) as progress:
+    # the rounds' number is known only at the end (each candidate down the ranking until one reaches the target)
+    with bar("edit (search rounds)", None if value is None else 1, unit="rounds") as progress:
         result, done = run(st, goal, config, Runtime(force=force, policy=policy, progress=progress))
     _edit_outputs(open_store(store), result, plot, video, policy)
     if as_json:  # the record as the store keeps it: every field, written once (store/records.py: EditResult)
