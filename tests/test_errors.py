@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import pickle
 import subprocess
 import sys
 
 import pytest
 
 from xneuron_cli.config import parse_env_kwargs
-from xneuron_cli.errors import StaleStepError, XNeuronError, render, setting, step_call
+from xneuron_cli.errors import Interrupted, StaleStepError, XNeuronError, render, setting, step_call
 
 
 def test_a_setting_reads_as_a_field_in_python_and_as_a_flag_on_the_command_line():
@@ -55,3 +56,15 @@ def test_the_same_bad_input_in_python_and_on_the_command_line(tmp_path):
                            "--store", str(tmp_path / "s")], capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 1 and proc.stderr.startswith("error: --env-kwargs must be a JSON object"), proc.stderr
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("error", [
+    StaleStepError("rollout", "runs/x", "episodes: 4 stored, 8 now"),
+    Interrupted("intervene", 3, 8, "episode-moments"),
+    XNeuronError(f"{setting('window', 10)} is too long"),
+])  # fmt: skip
+def test_an_error_raised_in_a_worker_process_reaches_the_parent_whole(error):
+    """Work units run in other processes (``evaluate --jobs``, Dask): their errors are pickled back to the parent,
+    which must get the same error, not a TypeError from rebuilding it."""
+    back = pickle.loads(pickle.dumps(error))
+    assert type(back) is type(error) and str(back) == str(error) and vars(back) == vars(error)

@@ -80,6 +80,10 @@ class StaleStepError(XNeuronError):
             f"pass {setting('force', True)} to replace it and the steps after it, or use another {setting('store')}"
         )
 
+    def __reduce__(self) -> tuple:
+        """Rebuilt from its parts: a worker process (``evaluate --jobs``, a Dask worker) sends it to its parent."""
+        return type(self), (self.step, self.path, self.diff)
+
 
 class Interrupted(KeyboardInterrupt):
     """Ctrl-C (or SIGTERM, in the command) stopped a step: what it wrote is kept, and running it again resumes.
@@ -94,3 +98,6 @@ class Interrupted(KeyboardInterrupt):
         self.step, self.done, self.total, self.units = step, done, total, units
         Interrupted.latest = self
         super().__init__(f"{step}: {done} of {total} {units} done and kept; run it again to resume")
+
+    def __reduce__(self) -> tuple:
+        return type(self), (self.step, self.done, self.total, self.units)
