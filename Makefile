@@ -9,7 +9,7 @@ DEMO   := runs/demo
 TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: install test test-slow test-all test-other-cpu demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe train-ant-mirror train-ant-mirror-buffer clean
+.PHONY: install test test-slow test-all test-other-cpu demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe train-ant-mirror train-ant-mirror-buffer train-halfcheetah-wide clean
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
@@ -108,6 +108,11 @@ train-ant-mirror: $(STAMP)
 
 train-ant-mirror-buffer: $(STAMP)
 	$(TRAIN_AB) --mirror-buffer --steps 1000000 --checkpoint-every 20000 $(call resume_of,ant-mirror-buffer) --out xneuron_cli/policies/data/ant-mirror-buffer.zip --checkpoints runs/checkpoints/ant-mirror-buffer
+
+# A wide walker (2x1024 actor, 2048 neurons; critics 2x256) for screening neurons before branching them
+# (docs/performance.md). Resumes like the mirror Ants.
+train-halfcheetah-wide: $(STAMP)
+	$(BIN)/xneuron train --algo sac --seed 0 --eval-every 10000 --eval-episodes 5 --env gym:HalfCheetah-v5 --width 1024 --steps 300000 --checkpoint-every 10000 $(call resume_of,halfcheetah-wide) --out xneuron_cli/policies/data/halfcheetah-wide.zip --checkpoints runs/checkpoints/halfcheetah-wide
 
 clean:
 	rm -rf $(DEMO) $(DEMO).commands.yaml $(DEMO).plays runs/reproduce .pytest_cache

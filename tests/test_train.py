@@ -78,6 +78,15 @@ def test_cli_train_prints_evaluations_and_writes_a_loadable_ppo_policy(tmp_path)
     assert "512 neurons (256 + 256)" in listed.stdout
 
 
+def test_width_sets_the_actors_hidden_layers_and_leaves_the_critics(tmp_path):
+    out = tmp_path / "wide.zip"
+    report = train(CHEETAH, "sac", 120, out, width=48, **SHORT)
+    listed = cli("policies", out, "--env", CHEETAH, check=True)
+    assert "96 neurons (48 + 48)" in listed.stdout and report["hidden"] == "2x48 tanh"
+    full = weights(tmp_path / "wide.checkpoints" / "last.zip")
+    assert full["actor.latent_pi.0.weight"].shape == (48, 17) and full["critic.qf0.0.weight"].shape == (256, 17 + 6)
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

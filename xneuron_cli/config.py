@@ -143,6 +143,7 @@ class TrainConfig(_Config):
     checkpoint_every: int = Field(default=50_000, ge=0, description="save the full checkpoint every N steps (0: only at the end)")
     mirror: bool = Field(default=False, description="SAC: a mirror-equivariant actor (twin neurons), trained on mirrored transitions too")
     mirror_buffer: bool = Field(default=False, description="SAC: a plain actor trained on each transition and its mirror (symmetry by training)")
+    width: int = Field(default=256, ge=2, description="units in each of the actor's two hidden layers (the critics stay 2x256)")
 
 
 class PlayConfig(_Config):

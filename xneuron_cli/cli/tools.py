@@ -149,9 +149,10 @@ def train(
     checkpoint_every: Annotated[int, option(TrainConfig, "checkpoint_every")] = default(TrainConfig, "checkpoint_every"),
     mirror: Annotated[bool, option(TrainConfig, "mirror")] = default(TrainConfig, "mirror"),
     mirror_buffer: Annotated[bool, option(TrainConfig, "mirror_buffer")] = default(TrainConfig, "mirror_buffer"),
+    width: Annotated[int, option(TrainConfig, "width")] = default(TrainConfig, "width"),
     as_json: JsonOpt = False,
 ) -> None:
-    """Train a locomotion policy (2x256 tanh MLP) with stable-baselines3; keep the best one by evaluation return."""
+    """Train a locomotion policy (2x256 tanh MLP, or --width) with stable-baselines3; keep the best one by evaluation return."""
     from xneuron_cli.config import parse_env_kwargs
     from xneuron_cli.training.locomotion import train as run
 
@@ -168,7 +169,7 @@ def train(
     with bar(f"train {algo.value} on {env} (steps)", steps) as progress:
         report = run(env, algo.value, steps, out_file, seed, parse_env_kwargs(env_kwargs), eval_every, eval_episodes,
                      checkpoints, resume, on_step=progress, on_eval=line, command=command,
-                     checkpoint_every=checkpoint_every, mirror=mirror, mirror_buffer=mirror_buffer)  # fmt: skip
+                     checkpoint_every=checkpoint_every, mirror=mirror, mirror_buffer=mirror_buffer, width=width)  # fmt: skip
     best = report["best"]
     if as_json:
         print_json(report)

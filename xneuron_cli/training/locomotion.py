@@ -77,8 +77,11 @@ def env_mirror(env: str, env_kwargs: dict[str, Any]) -> tuple[Any, Any]:
 
 
 def build_model(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int, mirror: bool = False,
-                mirror_buffer: bool = False) -> Any:  # fmt: skip
+                mirror_buffer: bool = False, width: int = 256) -> Any:  # fmt: skip
     """SB3 model with 2x256 tanh hidden layers (the actor xneuron hooks); standard MuJoCo hyperparameters.
+
+    ``width``: the actor's hidden width (a wide policy for screening, issue 31); the critics stay 2x256, since only
+    the actor's neurons are read and the critics' cost is paid every gradient step.
 
     ``mirror`` (SAC only): a mirror-equivariant actor and a replay buffer of each transition and its mirror
     (``xneuron_cli.training.mirror``), for an env that declares its mirror symmetry. ``mirror_buffer``: a plain actor
@@ -94,7 +97,7 @@ def build_model(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, step
     torch.set_num_threads(1)
     venv = DummyVecEnv([lambda: Monitor(gym.make(env_id(env), **env_kwargs))])
     if algo == "sac":
-        kwargs: dict[str, Any] = {"net_arch": [256, 256], "activation_fn": torch.nn.Tanh}
+        kwargs: dict[str, Any] = {"net_arch": _net_arch(width), "activation_fn": torch.nn.Tanh}
         policy, extra, buffer = "MlpPolicy", {}, min(1_000_000, steps)  # sized to the run: a short run's checkpoint stays small
         if mirror or mirror_buffer:
             from xneuron_cli.training.mirror import MirrorReplayBuffer, MirrorSACPolicy
@@ -108,9 +111,14 @@ def build_model(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, step
                      "replay_buffer_kwargs": {"observation_mirror": observation_mirror, "action_mirror": action_mirror}}  # fmt: skip
         return SAC(policy, venv, buffer_size=buffer, learning_starts=min(10_000, max(100, steps // 10)), policy_kwargs=kwargs,
                    seed=seed, device="cpu", verbose=0, **extra)  # fmt: skip
-    kwargs = {"net_arch": {"pi": [256, 256], "vf": [256, 256]}, "activation_fn": torch.nn.Tanh, "log_std_init": -1.0}
+    kwargs = {"net_arch": {"pi": [width, width], "vf": [256, 256]}, "activation_fn": torch.nn.Tanh, "log_std_init": -1.0}
     return PPO("MlpPolicy", venv, n_steps=min(2048, max(64, steps)), batch_size=64, n_epochs=10, learning_rate=3e-4,
                gae_lambda=0.95, gamma=0.99, policy_kwargs=kwargs, seed=seed, device="cpu", verbose=0)  # fmt: skip
+
+
+def _net_arch(width: int) -> list[int] | dict[str, list[int]]:
+    """SB3's ``net_arch``: the plain list at the default width, so earlier runs' settings and weights stay the same."""
+    return [256, 256] if width == 256 else {"pi": [width, width], "qf": [256, 256]}
 
 
 def save_actor(model: Any, path: Path) -> None:
@@ -245,6 +253,7 @@ def train(
     checkpoint_every: int = default(TrainConfig, "checkpoint_every"),
     mirror: bool = default(TrainConfig, "mirror"),
     mirror_buffer: bool = default(TrainConfig, "mirror_buffer"),
+    width: int = default(TrainConfig, "width"),
 ) -> dict:
     """Train, evaluate every ``eval_every`` steps (and at the end), keep the best actor in ``out``; return the report.
 
@@ -253,7 +262,7 @@ def train(
     ``checkpoint_every`` steps and at the end. The report's
     ``evaluation`` measures the saved best actor, loaded as the pipeline loads it, over ``final_episodes`` seeds.
     ``mirror``: a mirror-equivariant actor trained on mirrored transitions too; ``mirror_buffer``: a plain actor trained
-    on them (:func:`build_model`).
+    on them; ``width``: the actor's hidden width (:func:`build_model`).
     """
     env_kwargs = dict(env_kwargs or {})
     check_inputs(env, algo, steps, env_kwargs)
@@ -261,7 +270,7 @@ def train(
         raise XNeuronError(f"{setting('eval_every')} and {setting('eval_episodes')} must be > 0")
     out = Path(out).with_suffix(".zip")
     checkpoints = Path(checkpoints) if checkpoints else out.with_suffix(".checkpoints")
-    model = _load_or_build(algo, env, env_kwargs, seed, steps, resume, mirror, mirror_buffer)
+    model = _load_or_build(algo, env, env_kwargs, seed, steps, resume, mirror, mirror_buffer, width)
     from xneuron_cli.envs import make_env
 
     xenv = make_env("gym:" + env_id(env), env_kwargs)
@@ -281,7 +290,7 @@ def train(
         "algo": algo,
         "steps": int(model.num_timesteps),
         "seed": seed,
-        "hidden": "2x256 tanh" + (", mirror-equivariant (units i and i+128 of a layer are twins)" if mirror else ""),
+        "hidden": f"2x{width} tanh" + (f", mirror-equivariant (units i and i+{width // 2} of a layer are twins)" if mirror else ""),
         **({"trained_on": "each transition and its mirror (symmetry by training)"} if mirror_buffer else {}),
         "train_wall_seconds": round(seconds, 1),
         "interrupted": interrupted,
@@ -321,17 +330,17 @@ def _interrupt(signum: int, frame: Any) -> None:
 
 
 def _load_or_build(algo: str, env: str, env_kwargs: dict[str, Any], seed: int, steps: int, resume: Path | None,
-                   mirror: bool = False, mirror_buffer: bool = False) -> Any:  # fmt: skip
+                   mirror: bool = False, mirror_buffer: bool = False, width: int = 256) -> Any:  # fmt: skip
     """A fresh model, or the full checkpoint (and replay buffer) a previous run left in ``resume``, its random
     generators and env reseeded with ``seed`` where that is not the checkpoint's own."""
     if resume is None:
-        return build_model(algo, env, env_kwargs, seed, steps, mirror, mirror_buffer)
+        return build_model(algo, env, env_kwargs, seed, steps, mirror, mirror_buffer, width)
     from stable_baselines3 import PPO, SAC
 
     model_file = Path(resume) / "last.zip"
     if not model_file.exists():
         raise XNeuronError(f"{setting('resume', resume)}: no last.zip there; pass the checkpoints dir a previous train wrote")
-    fresh = build_model(algo, env, env_kwargs, seed, steps, mirror, mirror_buffer)
+    fresh = build_model(algo, env, env_kwargs, seed, steps, mirror, mirror_buffer, width)
     model = (SAC if algo == "sac" else PPO).load(str(model_file), env=fresh.get_env(), device="cpu")
     if seed != model.seed:  # loading reseeds with the checkpoint's seed: another seed makes a second, diverging continuation
         model.seed = seed
