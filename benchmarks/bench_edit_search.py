@@ -49,7 +49,7 @@ def main() -> None:
         rollout(store, RolloutConfig(env="gym:Ant-v4", env_kwargs={"use_contact_forces": True}, episodes=4, steps=200, seed=0), str(ANT))
         intervene(store, InterveneConfig(window=1, repeats=4))
         interpret(store)
-        located, _ = locate(store, TARGET, LocateConfig(top=1))
+        located = locate(store, TARGET, LocateConfig(top=1))
         vector = target_vector(TARGET, store.group("rollout").attrs["attribute_names"], "gym:Ant-v4")
         cand = neuron_candidate(store, located["candidates"][0]["index"], vector, 1)
         values = grid(cand.bound, cand.sign) + [cand.estimate]

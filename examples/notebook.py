@@ -7,7 +7,7 @@ import xneuron_cli as xn
 
 store = xn.Store("runs/notebook")
 xn.rollout(store, xn.RolloutConfig(env="metadrive-like", episodes=4, steps=120, seed=0), "metadrive-like")
-result, _ = xn.edit(store, "turn_left")  # a bundled target by name: intervene, interpret and locate run first
+result = xn.edit(store, "turn_left")  # a bundled target by name: intervene, interpret and locate run first
 print(store, result.sentence(), sep="\n")
 
 # %% the found edit in our own gymnasium loop: on at the steps it was found for, off again after

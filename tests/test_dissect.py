@@ -34,8 +34,8 @@ def test_distance_equals_a_direct_loop(tmp_path, walker_npz):
 
     store = Store(tmp_path / "d")
     rollout(store, RolloutConfig(env="gym:Walker2d-v5", episodes=2, steps=64, seed=1), str(walker_npz))
-    result, status = dissect(store)
-    assert status == "new" and len(result["matches"]) == len(store.group("rollout").attrs["attribute_names"]) == 20
+    result = dissect(store)
+    assert result.ran == "new" and len(result["matches"]) == len(store.group("rollout").attrs["attribute_names"]) == 20
     roll = store.group("rollout")
     h, a = roll["activations"][:].astype(np.float64), roll["attributes"][:]
     z = lambda x: (x - x.mean()) / (x.std() if x.std() > 0 else 1.0)  # noqa: E731
@@ -46,7 +46,7 @@ def test_distance_equals_a_direct_loop(tmp_path, walker_npz):
             total += ((sh - sa) ** 2).sum()
             count += sh.size
         assert store.group("dissect")["distance"][n, m] == pytest.approx(np.sqrt(total / count), rel=1e-9)
-    assert dissect(store)[1] == "cached"
+    assert dissect(store).cached
     rollout(store, RolloutConfig(env="gym:Walker2d-v5", episodes=1, steps=64, seed=1), str(walker_npz), Runtime(force=True))
     assert "dissect" not in store.root  # a forced rollout drops what was made from it
 

@@ -74,7 +74,7 @@ def test_batched_grid_equals_one_at_a_time_on_driving(tmp_path):
 
 def test_the_search_stays_in_its_bound_and_judges_on_fresh_episodes(walker):
     locate(walker, FASTER)
-    result, _ = edit(walker, FASTER, EditConfig(start=10, duration=20, episodes=2, heldout=3))
+    result = edit(walker, FASTER, EditConfig(start=10, duration=20, episodes=2, heldout=3))
     bound = result["bound"]
     assert bound > 0 and all(abs(h["value"]) <= bound for h in result["history"])
     assert result["status"] in ("reached", "not_reached") and np.sign(result["value"]) == result["sign"]
@@ -87,7 +87,7 @@ def test_the_search_stays_in_its_bound_and_judges_on_fresh_episodes(walker):
 def test_an_unreachable_target_goes_down_the_ranking_and_says_so(walker):
     tiny = Target(name="faster_tiny", delta={"speed": 0.5})
     locate(walker, tiny)
-    result, _ = edit(walker, tiny, EditConfig(start=10, duration=10, episodes=2, bound=1e-4, candidates=3, heldout=1, max_iterations=2))
+    result = edit(walker, tiny, EditConfig(start=10, duration=10, episodes=2, bound=1e-4, candidates=3, heldout=1, max_iterations=2))
     assert result["status"] == "not_reached" and len(result["tried"]) == 3
     assert [t["rank"] for t in result["tried"]] == [1, 2, 3] and all(t["status"] == "not_reached" for t in result["tried"])
     assert [t["neuron"] for t in result["tried"]] == [c["neuron"] for c in ranking(walker, "faster_tiny", 3)["candidates"]]
@@ -117,10 +117,10 @@ def test_commands_from_a_sustained_edit_and_from_a_set(walker, tmp_path):
 
     long = Target(name="faster_long", delta={"speed": 0.3})
     locate(walker, long)
-    held, _ = edit(walker, long, EditConfig(start=20, duration="end", heldout=1, max_iterations=2))
+    held = edit(walker, long, EditConfig(start=20, duration="end", heldout=1, max_iterations=2))
     pair = Target(name="faster_pair", delta={"speed": 0.5})
     locate(walker, pair, LocateConfig(neurons=2))
-    together, _ = edit(walker, pair, EditConfig(start=10, duration=10, heldout=1, max_iterations=2))
+    together = edit(walker, pair, EditConfig(start=10, duration=10, heldout=1, max_iterations=2))
     commands = commands_from_store(walker, ["faster_long", "faster_pair"])
     sustained, short = commands.commands["faster_long"], commands.commands["faster_pair"]
     assert sustained.sustained and not short.sustained and held["duration"] == 40

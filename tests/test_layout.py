@@ -299,3 +299,22 @@ def test_a_suite_resolves_the_edits_computed_defaults_against_its_rollout(steps,
     suite = Suite(name="s", env="metadrive-like", policy="metadrive-like", behaviours=["b.yaml"], methods=[{"name": "m"}],
                   rollout={"steps": steps, "episodes": episodes}, edit=given)  # fmt: skip
     assert (suite.edit.start, suite.edit.duration, suite.edit.episodes) == expected
+
+
+def test_the_step_graph_is_declared_once_and_everything_reads_it(tmp_path):
+    """The order of steps, what replacing one makes stale and what a step runs first come from ``UPSTREAM``: listed by
+    hand here, and a store's step list follows it."""
+    from xneuron_cli.store import Store
+    from xneuron_cli.store.records import PIPELINE, STEPS, dependents
+    from xneuron_cli.store.steps import upstream_of
+
+    assert STEPS == ("rollout", "intervene", "interpret", "locate", "edit", "dissect")
+    assert PIPELINE == STEPS[:5]
+    assert dependents("rollout") == ["intervene", "interpret", "locate", "edit", "dissect"]
+    assert dependents("intervene") == ["interpret", "locate", "edit"] and dependents("dissect") == []
+    assert dependents("locate/turn_left") == ["edit/turn_left"] and dependents("edit/turn_left") == []
+    assert [upstream_of(s) for s in ("rollout", "interpret", "edit/x", "locate/x", "dissect")] == [None, "intervene", "locate/x", "interpret", "rollout"]
+    store = Store(tmp_path / "s", create=True)
+    for name in ("dissect", "edit/b", "locate/b", "interpret", "rollout"):  # created out of order
+        store.root.create_group(name, attributes={"config": {}, "complete": True})
+    assert store.steps() == ["rollout", "interpret", "locate/b", "edit/b", "dissect"]

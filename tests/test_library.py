@@ -118,8 +118,8 @@ def drive(tmp_path_factory):
     between with their defaults, and takes the target by name."""
     store = xn.Store(tmp_path_factory.mktemp("lib") / "drive")
     xn.rollout(store, xn.RolloutConfig(env="metadrive-like", episodes=4, steps=120, seed=0), "metadrive-like")
-    result, status = xn.edit(store, "turn_left")
-    return store, result, status
+    result = xn.edit(store, "turn_left")
+    return store, result, result.ran
 
 
 @pytest.mark.slow  # a second pipeline, by hand: make test stays under 5 minutes
@@ -133,15 +133,21 @@ def test_edit_right_after_rollout_runs_the_steps_between_as_the_readme_does(driv
     xn.intervene(by_hand, xn.InterveneConfig(window=1, repeats=4))
     xn.interpret(by_hand)
     xn.locate(by_hand, "turn_left", xn.LocateConfig(top=5))
-    again, _ = xn.edit(by_hand, "turn_left")
+    again = xn.edit(by_hand, "turn_left")
     np.testing.assert_array_equal(by_hand.read("intervene", "delta"), store.read("intervene", "delta"))
     assert again.to_json() == result.to_json()
 
 
 def test_edit_takes_a_target_by_name_and_locates_it_first(drive):
     store, result, status = drive
-    assert status == "new" and result.target == "turn_left" and result.status == "reached"
-    assert result.neuron == xn.locate(store, "turn_left")[0]["candidates"][0]["neuron"]  # the top located candidate
+    assert status == "new" and result.target == "turn_left" and result.status == "reached" and not result.cached
+    located = xn.locate(store, "turn_left")
+    assert located.cached and result.neuron == located.neurons[0] == located["candidates"][0]["neuron"]  # the top one
+    assert repr(located).startswith(f"Ranking('turn_left', {located.n_candidates} candidates, best ['{result.neuron}'")
+    assert xn.edit(store, "turn_left").cached and xn.EditResult.read(store, "turn_left").ran is None  # read back: no run
+    assert repr(result) == (f"EditResult('turn_left', reached, neuron {result.neuron} + {result.value:.3g}, "
+                            f"share {result.share:.2f}, held out {result.heldout_share:.2f})")  # fmt: skip
+    assert repr(xn.RolloutInfo.read(store)) == "RolloutInfo('metadrive-like', policy='metadrive-like', 4x120 steps, 256 neurons [128, 128], 6 attributes)"
     assert repr(store) == f"Store({str(store.path)!r}, steps=[rollout, intervene, interpret, locate/turn_left, edit/turn_left])"
 
 
@@ -207,6 +213,6 @@ def test_a_steps_arrays_come_back_labelled_and_steps_say_how_they_ran(drive):
     names = xn.Store(store.path).group("rollout").attrs["attribute_names"]
     assert list(interpretation.attribute.values) == names
     again = xn.interpret(store)
-    assert again == "cached" and again.cached
+    assert again.ran == "cached" and again.cached and again.config == store.group("interpret").attrs["config"]
     with pytest.raises(XNeuronError, match="has no dissect yet"):
         store.dataset("dissect")

@@ -48,8 +48,8 @@ def test_the_bundled_policy_keeps_its_lane(drive):
 @pytest.mark.parametrize("name, sign", [("turn_left", +1), ("turn_right", -1)])
 def test_located_neuron_turns_the_car_while_speed_holds(drive, name, sign):
     target = load_target(TARGETS / f"{name}.yaml")
-    located, _ = locate(drive, target)
-    result, _ = edit(drive, target)
+    located = locate(drive, target)
+    result = edit(drive, target)
     assert result["neuron"] == located["candidates"][0]["neuron"]
     achieved = result["achieved_change"]
     # the edit turns the car the asked way, by at least half the asked yaw rate ...
@@ -65,7 +65,7 @@ def test_accelerate_and_decelerate(drive):
     for name, sign in [("accelerate", +1), ("decelerate", -1)]:
         target = load_target(TARGETS / f"{name}.yaml")
         locate(drive, target)
-        result, _ = edit(drive, target)
+        result = edit(drive, target)
         assert sign * result["achieved_change"]["acceleration"] > 0.5
         assert abs(result["achieved_change"]["yaw_rate"]) < 0.05
 

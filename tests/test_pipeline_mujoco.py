@@ -97,16 +97,16 @@ def test_same_seed_same_arrays_bit_for_bit(tmp_path, walker_store, walker_npz):
 
 def test_cache_hit_refusal_and_force(tmp_path, walker_npz):
     store = Store(tmp_path / "cache")
-    assert rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=20), str(walker_npz)) == "new"
-    assert rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=20), str(walker_npz)) == "cached"
-    assert intervene(store, InterveneConfig(window=1, repeats=1)) == "new"
-    assert intervene(store, InterveneConfig(window=1, repeats=1)) == "cached"
+    assert rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=20), str(walker_npz)).ran == "new"
+    assert rollout(store, RolloutConfig(env=WALKER, episodes=1, steps=20), str(walker_npz)).ran == "cached"
+    assert intervene(store, InterveneConfig(window=1, repeats=1)).ran == "new"
+    assert intervene(store, InterveneConfig(window=1, repeats=1)).ran == "cached"
     with pytest.raises(XNeuronError, match=r"another config \(window: 1 stored, 2 now\).*force=True"):
         intervene(store, InterveneConfig(window=2, repeats=1))
     with pytest.raises(XNeuronError, match="another config"):
         rollout(store, RolloutConfig(env=WALKER, episodes=2, steps=20), str(walker_npz))
     assert store.has("intervene")  # the refusal kept what was stored
-    assert rollout(store, RolloutConfig(env=WALKER, episodes=2, steps=20), str(walker_npz), Runtime(force=True)) == "new"
+    assert rollout(store, RolloutConfig(env=WALKER, episodes=2, steps=20), str(walker_npz), Runtime(force=True)).ran == "new"
     assert not store.has("intervene") and "intervene" not in store.root  # forced rollout dropped its dependents
     assert store.group("rollout")["activations"].shape[0] == 2
 
@@ -125,7 +125,7 @@ def test_edit_of_one_step_equals_the_window_zero_intervention(tmp_path, walker_n
     intervene(store, InterveneConfig(window=0, repeats=1))
     g = store.group("intervene")
     t0, magnitude = int(g["t0"][0, 0]), g.attrs["magnitude"]
-    result, _ = edit(store, None, EditConfig(neuron="1:10", value=magnitude, start=t0, duration=1, episodes=1))
+    result = edit(store, None, EditConfig(neuron="1:10", value=magnitude, start=t0, duration=1, episodes=1))
     got = np.array(list(result["achieved_change"].values()))
     np.testing.assert_array_equal(got, g["delta"][0, 0, 256 + 10])
 
@@ -190,9 +190,9 @@ def test_bipedal_walker_branches_by_exact_replay(tmp_path, bipedal_npz):
 def test_walker_interpret_locate_edit(walker_store):
     interpret(walker_store)
     target = Target(name="speed_up", delta={"vel_x": 0.5})
-    top3, status = locate(walker_store, target, LocateConfig(top=3))
-    top5, again = locate(walker_store, target, LocateConfig(top=5))
-    assert (status, again) == ("new", "cached")  # --top only trims the stored ranking
+    top3 = locate(walker_store, target, LocateConfig(top=3))
+    top5 = locate(walker_store, target, LocateConfig(top=5))
+    assert (top3.ran, top5.ran) == ("new", "cached")  # --top only trims the stored ranking
     assert top5["candidates"][:3] == top3["candidates"] and len(top5["candidates"]) == 5
     # the winner minimises the distance over the Eq. 5 candidates, computed here independently
     g = walker_store.group("interpret")
@@ -202,7 +202,7 @@ def test_walker_interpret_locate_edit(walker_store):
     want[0] = 1.0
     dist = np.where(ok, ((pref - want) ** 2).sum(axis=1), np.inf)
     assert top3["candidates"][0]["index"] == int(np.argmin(dist))
-    result, _ = edit(walker_store, target, EditConfig(max_iterations=3, candidates=1))
+    result = edit(walker_store, target, EditConfig(max_iterations=3, candidates=1))
     assert result["neuron"] == top3["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 3
     assert result["value"] in [h["value"] for h in result["history"]]
 
@@ -216,7 +216,7 @@ def test_a_moved_policy_file_is_named_and_can_be_passed_again(tmp_path, walker_n
     original.rename(moved)
     with pytest.raises(XNeuronError, match=f"made with, {original}, is gone; pass policy with that file"):
         intervene(store, InterveneConfig(window=1, repeats=1))
-    assert intervene(store, InterveneConfig(window=1, repeats=1), Runtime(policy=str(moved), workers=2)) == "new"
+    assert intervene(store, InterveneConfig(window=1, repeats=1), Runtime(policy=str(moved), workers=2)).ran == "new"
     assert store.has("intervene")
 
 
@@ -235,22 +235,22 @@ def test_normalized_and_signed_locate(tmp_path, walker_npz):
     g, names = store.group("interpret"), store.group("rollout").attrs["attribute_names"]
     n = int(np.argmax(g["impact"][:] * (g["preference_factor"][:] > 0.1)))
     negated = Target(name="negated", delta=dict(zip(names, (-g["preference"][n] * g["scale"][:]).tolist())))
-    plain, _ = locate(store, negated)
-    signed, _ = locate(store, Target(name="negated_signed", delta=negated.delta), LocateConfig(signed=True))
+    plain = locate(store, negated)
+    signed = locate(store, Target(name="negated_signed", delta=negated.delta), LocateConfig(signed=True))
     best = signed["candidates"][0]
     assert (best["index"], best["sign"]) == (n, -1) and best["distance"] == pytest.approx(0.0, abs=1e-12)
     assert plain["candidates"][0]["distance"] >= best["distance"] and "sign" not in plain["candidates"][0]
-    result, _ = edit(store, Target(name="negated_signed", delta=negated.delta), EditConfig(max_iterations=1, candidates=1))
+    result = edit(store, Target(name="negated_signed", delta=negated.delta), EditConfig(max_iterations=1, candidates=1))
     assert result["neuron"] == best["neuron"] and result["estimate"] < 0
 
 
 def test_a_located_set_is_edited_together(walker_store):
     interpret(walker_store)
     target = Target(name="speed_up_set", delta={"vel_x": 0.5})
-    located, _ = locate(walker_store, target, LocateConfig(neurons=2))
+    located = locate(walker_store, target, LocateConfig(neurons=2))
     members = located["set"]["neurons"]
     assert 1 <= len(members) <= 2 and all(m["coefficient"] > 0 for m in members)
-    result, _ = edit(walker_store, target, EditConfig(max_iterations=2))
+    result = edit(walker_store, target, EditConfig(max_iterations=2))
     assert result["neuron"] == ",".join(m["neuron"] for m in members) and result["estimate"] == 1.0
     magnitude = walker_store.group("intervene").attrs["magnitude"]
     want = {m["neuron"]: result["value"] * magnitude * m["coefficient"] for m in members}

@@ -62,8 +62,8 @@ def test_trained_policy_runs_through_the_pipeline(runs, tmp_path):
     intervene(store, InterveneConfig(window=1, repeats=1))
     interpret(store)
     target = load_target(TARGETS / "speed_up.yaml")
-    located, _ = locate(store, target, LocateConfig(top=3))
-    result, _ = edit(store, target, EditConfig(max_iterations=2))
+    located = locate(store, target, LocateConfig(top=3))
+    result = edit(store, target, EditConfig(max_iterations=2))
     assert store.group("rollout")["activations"].shape == (1, 40, 512)
     assert result["tried"][0]["neuron"] == located["candidates"][0]["neuron"] and 1 <= result["iterations"] <= 2
 

@@ -238,7 +238,7 @@ def two_edits(drive, tmp_path_factory) -> Path:
     store = Store(shutil.copytree(drive.path, tmp_path_factory.mktemp("two") / "run"))
     impossible = Target(name="spin_left", delta={"yaw_rate": 5.0})
     locate(store, impossible)
-    result, _ = edit(store, impossible, EditConfig(start=12, duration=6, max_iterations=2, candidates=1))
+    result = edit(store, impossible, EditConfig(start=12, duration=6, max_iterations=2, candidates=1))
     assert result.status == "not_reached"
     dissect(store)
     return write_report(store, store.path.parent / "report.html", top=1)

@@ -54,8 +54,8 @@ def test_bundled_policy_runs_through_the_pipeline(tmp_path, name, target):
     intervene(store, InterveneConfig(window=1, repeats=2))
     interpret(store)
     goal = load_target(TARGETS / f"{target}.yaml")
-    located, _ = locate(store, goal, LocateConfig(top=3))
-    result, _ = edit(store, goal, EditConfig(max_iterations=2))
+    located = locate(store, goal, LocateConfig(top=3))
+    result = edit(store, goal, EditConfig(max_iterations=2))
     roll = store.group("rollout")
     assert roll["activations"].shape == (1, 50, 512) and np.nanmax(np.abs(roll["activations"][:])) <= 1.0
     assert np.any(store.group("intervene")["delta"][:] != 0.0)  # perturbing the neurons moves the body

@@ -9,7 +9,7 @@ The pipeline, one function per step (each reads and writes a :class:`Store`, and
     intervene(store)
     interpret(store)
     locate(store, "turn_left", LocateConfig(top=5))   # a Target, a file, or a bundled target by name
-    result, _ = edit(store, "turn_left")     # result.edits: neuron -> the value added to it (located first if need be)
+    result = edit(store, "turn_left")        # an EditResult (.ran, .cached; located first if need be)
 
     policy = load_policy("metadrive-like", low, high)
     with policy.edited(result):              # scoped: every forward inside is the edited agent's
@@ -55,6 +55,11 @@ _API = {
     "DissectConfig": "xneuron_cli.config",
     "Runtime": "xneuron_cli.sim.units",
     "EditResult": "xneuron_cli.store.records",
+    "RolloutInfo": "xneuron_cli.store.records",
+    "InterveneInfo": "xneuron_cli.store.records",
+    "InterpretInfo": "xneuron_cli.store.records",
+    "Ranking": "xneuron_cli.store.records",
+    "Matches": "xneuron_cli.store.records",
     "Edit": "xneuron_cli.sim.branching",
     "Policy": "xneuron_cli.policies",
     "load_policy": "xneuron_cli.policies",

@@ -26,7 +26,7 @@ from xneuron_cli.config import DissectConfig
 from xneuron_cli.errors import XNeuronError, setting
 from xneuron_cli.sim.units import Runtime
 from xneuron_cli.store import Store, to_jsonable
-from xneuron_cli.store.records import DISSECT, ROLLOUT, DissectInfo, RolloutInfo
+from xneuron_cli.store.records import DISSECT, ROLLOUT, DissectInfo, Matches, RolloutInfo
 from xneuron_cli.store.steps import Step, new_or_cached, run_step
 
 #: The original's STFT: librosa.stft(n_fft=32) and librosa's default hop, n_fft // 4.
@@ -147,9 +147,9 @@ def _signs(h: np.ndarray, a: np.ndarray, dominant: np.ndarray) -> np.ndarray:
     return sign
 
 
-def dissect(store: Store, config: DissectConfig | None = None, runtime: Runtime | None = None) -> tuple[dict, str]:
+def dissect(store: Store, config: DissectConfig | None = None, runtime: Runtime | None = None) -> Matches:
     """Match every attribute to its nearest neuron by spectrum into ``store/dissect`` (``faithful``: as the
-    original computes it; module docstring)."""
+    original computes it; module docstring). Returns the matches (``ran`` set)."""
     config = config or DissectConfig()
     rollout = store.group(ROLLOUT)
     info = RolloutInfo.of(rollout)
@@ -171,26 +171,19 @@ def dissect(store: Store, config: DissectConfig | None = None, runtime: Runtime 
             store.array(group, name, values.shape, values.shape, dtype, 0)[...] = values
 
     ran = run_step(store, Step(DISSECT, stored, compute), (runtime or Runtime()).force)
-    return matches(store), new_or_cached(ran)
+    return matches(store).as_ran(new_or_cached(ran))
 
 
-def matches(store: Store) -> dict:
+def matches(store: Store) -> Matches:
     """For each attribute, its matched neuron (smallest spectral distance) and the sign, as ``dissect --json``."""
     group, info, made = store.group(DISSECT), RolloutInfo.read(store), DissectInfo.read(store)
     names, attrs = info.neuron_names, info.attribute_names
     dist, sign = group["distance"][:], group["sign"][:]
     best = np.argmin(dist, axis=0)
     traces = made.traces or attrs
-    return to_jsonable(
-        {
-            "window": made.window,
-            "faithful": made.faithful,
-            "matches": [
-                {"attribute": a, "trace": traces[m], "neuron": names[n], "index": int(n), "distance": dist[n, m], "sign": int(sign[n, m])}
-                for m, (a, n) in enumerate(zip(attrs, best))
-            ],
-        }
-    )
+    rows = [{"attribute": a, "trace": traces[m], "neuron": names[n], "index": int(n), "distance": dist[n, m], "sign": int(sign[n, m])}
+            for m, (a, n) in enumerate(zip(attrs, best))]  # fmt: skip
+    return Matches(int(made.window), bool(made.faithful), to_jsonable(rows))
 
 
 def nearest(store: Store, attribute: int, top: int) -> tuple[np.ndarray, np.ndarray]:

@@ -46,15 +46,14 @@ def rollout(
     from xneuron_cli.config import parse_env_kwargs, validated
     from xneuron_cli.method.rollout import rollout as run
     from xneuron_cli.policies import default_policy
-    from xneuron_cli.store.records import ROLLOUT, RolloutInfo
+    from xneuron_cli.store.records import ROLLOUT
 
     config = validated(RolloutConfig, env=env, env_kwargs=parse_env_kwargs(env_kwargs), episodes=episodes, steps=steps, seed=seed)
     policy = policy or default_policy(env)
     st = open_store(store, create=True)
     with bar("rollout (episodes)", episodes, unit="episodes") as progress:
         runtime = scale_out.runtime(env, force=force, progress=progress, on_start=progress.start)
-        done = run(st, config, policy, runtime, activation, str(vecnormalize) if vecnormalize else None)
-    info = RolloutInfo.read(st)
+        info = run(st, config, policy, runtime, activation, str(vecnormalize) if vecnormalize else None)
     lengths = st.group(ROLLOUT)["length"][:]
     wrote = None
     if video is not None:
@@ -63,10 +62,10 @@ def rollout(
         wrote = str(rollout_video(st, video))
     if as_json:
         # the record as the store keeps it (store/records.py: RolloutInfo), and what this run did
-        print_json({"status": done, "store": str(store), **info.to_json(), "lengths": lengths.tolist(), "notes": st.notes, "video": wrote})
+        print_json({"status": info.ran, "store": str(store), **info.to_json(), "lengths": lengths.tolist(), "notes": st.notes, "video": wrote})
         return
     notes(st)
-    status("rollout", done, store)
+    status("rollout", info.ran, store)
     out.print(
         f"{env}: {len(lengths)} episodes, {int(lengths.min())}-{int(lengths.max())} steps, "
         f"{len(info.neuron_names)} neurons, {len(info.attribute_names)} attributes"
@@ -96,19 +95,18 @@ def intervene(
     trust(trust_policy_code)
     from xneuron_cli.config import validated
     from xneuron_cli.method.intervene import intervene as run
-    from xneuron_cli.store.records import InterveneInfo, RolloutInfo
+    from xneuron_cli.store.records import RolloutInfo
 
     config = validated(InterveneConfig, magnitude=magnitude, window=window, repeats=repeats, seed=seed, normalize=normalize.value)
     st = open_store(store)
     with bar("intervene (episode-moments)", unit="episode-moments") as progress:
         runtime = scale_out.runtime(RolloutInfo.read(st).env, force=force, policy=policy, progress=progress, on_start=progress.start)
-        done = run(st, config, runtime)
-    info = InterveneInfo.read(st)
+        info = run(st, config, runtime)
     if as_json:
-        print_json({"status": done, "store": str(store), **info.to_json(), "notes": st.notes})  # the stored record: InterveneInfo
+        print_json({"status": info.ran, "store": str(store), **info.to_json(), "notes": st.notes})  # the stored record: InterveneInfo
         return
     notes(st)
-    status("intervene", done, store)
+    status("intervene", info.ran, store)
     out.print(f"intervention i = {info.magnitude:.4g}, window w = {window}, repeats R = {repeats}")
 
 
@@ -126,7 +124,7 @@ def interpret(
     from xneuron_cli.sim.units import Runtime
 
     st = open_store(store)
-    done = run(st, Runtime(force=force))
+    done = run(st, Runtime(force=force)).ran
     notes(st)
     rows = table(st)
     if plot is not None:
@@ -161,15 +159,15 @@ def locate(
     goal = load_target(target)
     config = validated(LocateConfig, alpha=alpha, beta=beta, top=top, signed=signed, neurons=neurons)
     st = open_store(store)
-    result, done = run(st, goal, config, Runtime(force=force))
+    result = run(st, goal, config, Runtime(force=force))
     if as_json:
-        print_json({k: result[k] for k in ("target", "candidates", "set") if k in result})
+        print_json({k: v for k, v in result.to_json().items() if k in ("target", "candidates", "set")})
         return
     notes(st)
-    status(f"locate {goal.name}", done, store)
+    status(f"locate {goal.name}", result.ran, store)
     out.print(tables.locate_table(goal.name, result))
-    if "set" in result:
-        out.print(tables.set_sentence(result["set"]))
+    if result.set:
+        out.print(tables.set_sentence(result.set))
 
 
 @app.command()
@@ -214,13 +212,13 @@ def edit(
     st = open_store(store)
     # the rounds' number is known only at the end (each candidate down the ranking until one reaches the target)
     with bar("edit (search rounds)", None if value is None else 1, unit="rounds") as progress:
-        result, done = run(st, goal, config, Runtime(force=force, policy=policy, progress=progress))
+        result = run(st, goal, config, Runtime(force=force, policy=policy, progress=progress))
     _edit_outputs(open_store(store), result, plot, video, policy)
     if as_json:  # the record as the store keeps it: every field, written once (store/records.py: EditResult)
         print_json(result.to_json())
         return
     notes(st)
-    status(f"edit {result.target or result.neuron}", done, store)
+    status(f"edit {result.target or result.neuron}", result.ran, store)
     out.print(tables.edit_sentence(result), highlight=False, soft_wrap=True)
     if result.share is not None:
         out.print(result.SHARE_MEANING, highlight=False, soft_wrap=True)
@@ -271,9 +269,9 @@ def dissect(
     from xneuron_cli.config import validated
     from xneuron_cli.sim.units import Runtime
 
-    result, done = run(open_store(store), validated(DissectConfig, window=window, faithful=faithful), Runtime(force=force))
+    result = run(open_store(store), validated(DissectConfig, window=window, faithful=faithful), Runtime(force=force))
     if as_json:
-        print_json(result)
+        print_json(result.to_json())
         return
-    status("dissect", done, store)
+    status("dissect", result.ran, store)
     out.print(tables.dissect_table(result))

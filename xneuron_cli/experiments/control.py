@@ -126,7 +126,7 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
         if method.kind == "xneuron" and method.neurons == 1:
             located = target.model_copy(update={"name": f"{located_name(target.name, method)}.course"})
             locate(store, located, LocateConfig(top=3, signed=method.signed))
-            result, _ = edit(store, located, EditConfig(start=tune.start, duration=tune.duration))
+            result = edit(store, located, EditConfig(start=tune.start, duration=tune.duration))
             edits, status = [{"neuron": n, "value": v} for n, v in result.edits.items()], result.status
             text = ", ".join(f"{n} += {v:.3g}" for n, v in result.edits.items()) + f" ({status})"
         else:

@@ -64,7 +64,7 @@ def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: 
         draws = [pick for draw in random_draws(store, method, top, seed) for pick in draw]
         return [neuron_candidate(store, j, vector, s, rank, bound=bound) for rank, (j, s) in enumerate(draws, start=1)]
     named = behaviour.model_copy(update={"name": located_name(behaviour.name, method)})
-    ranked, _ = locate(store, named, LocateConfig(top=top, signed=method.signed, neurons=method.neurons))
+    ranked = locate(store, named, LocateConfig(top=top, signed=method.signed, neurons=method.neurons))
     if method.neurons > 1:
         members = ranked["set"]["neurons"]
         located = LocatedSet([m["index"] for m in members], [m["coefficient"] for m in members], 0.0)

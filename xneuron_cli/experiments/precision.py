@@ -77,7 +77,7 @@ def run(path: str | Path, out: str | Path, require_shared: bool = False) -> dict
             suffix = "" if case.duration != "end" else ".sustained"
             named = target.model_copy(update={"name": target.name + suffix})
             locate(store, named, LocateConfig(top=3))
-            result, _ = edit(store, named, EditConfig(start=case.start, duration=case.duration))
+            result = edit(store, named, EditConfig(start=case.start, duration=case.duration))
             rows.append(_row(case, target, result))
     seconds = round(time.perf_counter() - started, 1)
     return to_jsonable({"rows": rows, "summary": summarise(rows), "skipped": skipped, "seconds": seconds, "episodes": spec.episodes})

@@ -122,8 +122,8 @@ def resolved(config: EditConfig, info: RolloutInfo, episodes: int) -> EditConfig
     return validated(EditConfig, **{**config.model_dump(), "start": start, "duration": duration, "episodes": wanted})
 
 
-def edit(store: Store, target: Target | str | None, config: EditConfig | None = None, runtime: Runtime | None = None) -> tuple[EditResult, str]:
-    """Find (or apply) an edit into ``store/edit/<name>``. Returns the result and its status.
+def edit(store: Store, target: Target | str | None, config: EditConfig | None = None, runtime: Runtime | None = None) -> EditResult:
+    """Find (or apply) an edit into ``store/edit/<name>``. Returns the result (``ran`` set).
 
     ``target`` is a Target, a target file or a bundled target's name. With ``config.neuron`` and ``config.value`` the
     given edit is applied (``target`` may be None); with a neuron alone its value is searched for ``target``; otherwise
@@ -167,7 +167,7 @@ def edit(store: Store, target: Target | str | None, config: EditConfig | None = 
         return {"result": result.to_json()}
 
     ran = run_step(store, Step(step, {**config.stored(target), "intervene": upstream}, compute), rt.force)
-    return EditResult.of(store.group(step)), new_or_cached(ran)  # the stored (JSON) values
+    return EditResult.of(store.group(step)).as_ran(new_or_cached(ran))  # the stored (JSON) values
 
 
 def after_window(edited: np.ndarray, baseline: np.ndarray, off: int, names: list[str]) -> tuple[dict | None, dict | None]:

@@ -7,8 +7,8 @@ import numpy as np
 from xneuron_cli.method.intervene import intervene
 from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store
-from xneuron_cli.store.records import INTERPRET, INTERVENE, ROLLOUT, InterveneInfo, RolloutInfo
-from xneuron_cli.store.steps import Step, ensure, new_or_cached, run_step
+from xneuron_cli.store.records import INTERPRET, INTERVENE, ROLLOUT, InterpretInfo, InterveneInfo, RolloutInfo
+from xneuron_cli.store.steps import Step, ensure_upstream, new_or_cached, run_step
 
 
 def effect(delta: np.ndarray) -> np.ndarray:
@@ -62,10 +62,11 @@ def scale_of(store: Store) -> np.ndarray:
     return store.read(INTERPRET, "scale") if "scale" in group else np.ones(len(RolloutInfo.read(store).attribute_names))
 
 
-def interpret(store: Store, runtime: Runtime | None = None) -> str:
-    """Fill ``store/interpret`` from ``store/intervene`` (its config is the intervention's). Returns ``"cached"`` or
-    ``"new"``; runs ``intervene`` with its defaults first where the store has none."""
-    ensure(store, INTERVENE, lambda: intervene(store, None, upstream_runtime(runtime)))
+def interpret(store: Store, runtime: Runtime | None = None) -> InterpretInfo:
+    """Fill ``store/interpret`` from ``store/intervene`` (its config is the intervention's). Returns its record (``ran``:
+    ``"cached"`` or ``"new"``; the arrays, labelled: ``store.dataset("interpret")``); runs ``intervene`` with its
+    defaults first where the store has none."""
+    ensure_upstream(store, INTERPRET, lambda: intervene(store, None, upstream_runtime(runtime)))
     source = store.group(INTERVENE)
     made = InterveneInfo.of(source)
 
@@ -77,7 +78,8 @@ def interpret(store: Store, runtime: Runtime | None = None) -> str:
         for name, values in arrays.items():
             store.array(group, name, values.shape, values.shape, "float64", np.nan)[...] = values
 
-    return new_or_cached(run_step(store, Step(INTERPRET, {"intervene": made.config}, compute), (runtime or Runtime()).force))
+    ran = new_or_cached(run_step(store, Step(INTERPRET, {"intervene": made.config}, compute), (runtime or Runtime()).force))
+    return InterpretInfo.read(store).as_ran(ran)
 
 
 def table(store: Store) -> list[dict]:

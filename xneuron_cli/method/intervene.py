@@ -126,8 +126,8 @@ class InterveneRun:
         return self.episodes[s]
 
 
-def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runtime | None = None) -> str:
-    """Fill ``store/intervene``. Returns ``"cached"``, ``"resumed"`` or ``"new"``.
+def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runtime | None = None) -> InterveneInfo:
+    """Fill ``store/intervene``. Returns its record, whose ``ran`` says ``"cached"``, ``"resumed"`` or ``"new"``.
 
     The work units are (episode, moment) pairs, run here, in ``runtime.workers`` local processes or on a Dask
     ``runtime.scheduler``; each writes its own chunks, so the arrays are the same bit for bit wherever they ran.
@@ -174,4 +174,5 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
             raise Interrupted(INTERVENE, int(np.count_nonzero(done[:])), len(units), "episode-moments") from exc
         return {"magnitude": float(resolved), "episodes_used": int(usable.sum())}
 
-    return run_step(store, Step(INTERVENE, config.model_dump(), compute, units=("done", 2)), rt.force)
+    ran = run_step(store, Step(INTERVENE, config.model_dump(), compute, units=("done", 2)), rt.force)
+    return InterveneInfo.read(store).as_ran(ran)

@@ -14,8 +14,8 @@ from xneuron_cli.errors import XNeuronError, setting
 from xneuron_cli.method.interpret import interpret, scale_of
 from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store, to_jsonable
-from xneuron_cli.store.records import INTERPRET, LocatedSet, LocateInfo, RolloutInfo, locate_step
-from xneuron_cli.store.steps import Step, ensure, run_step
+from xneuron_cli.store.records import INTERPRET, LOCATE, LocatedSet, LocateInfo, Ranking, RolloutInfo, locate_step
+from xneuron_cli.store.steps import Step, ensure_upstream, run_step
 
 #: Default alpha, as a share of the largest Impact Factor: the paper gives no value, and I_n carries the
 #: attributes' units, so an absolute default could not fit every env. docs/method.md says why 0.02.
@@ -114,9 +114,9 @@ def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: f
     return candidates[np.argsort(dist[candidates], kind="stable")]
 
 
-def locate(store: Store, target: Target | str, config: LocateConfig | None = None, runtime: Runtime | None = None) -> tuple[dict, str]:
+def locate(store: Store, target: Target | str, config: LocateConfig | None = None, runtime: Runtime | None = None) -> Ranking:
     """Rank the X-neuron candidates for ``target`` (a Target, a target file or a bundled target's name) into
-    ``store/locate/<name>``; return the top ``config.top`` and status.
+    ``store/locate/<name>``; return the top ``config.top`` (a :class:`Ranking`, ``ran`` set).
 
     The whole ranking is stored, so ``top`` only decides how much of it is returned. ``signed`` also matches each
     neuron's preference against the negated target (the neuron is then edited negatively). ``neurons`` > 1 also
@@ -124,7 +124,7 @@ def locate(store: Store, target: Target | str, config: LocateConfig | None = Non
     ``interpret`` (or ``intervene``), they are run first with their defaults.
     """
     config, target = config or LocateConfig(), as_target(target)
-    ensure(store, INTERPRET, lambda: interpret(store, upstream_runtime(runtime)))
+    ensure_upstream(store, LOCATE, lambda: interpret(store, upstream_runtime(runtime)))
     interp, info = store.group(INTERPRET), RolloutInfo.read(store)
     vector = target_vector(target, info.attribute_names, info.env)
     _warn_unmoved(target, info.attribute_names, interp["effect"][:])
@@ -132,7 +132,7 @@ def locate(store: Store, target: Target | str, config: LocateConfig | None = Non
     compute = lambda group, status: _rank_into(store, step, group, target, vector / scale_of(store), config)  # noqa: E731
     key = {**config.stored(target), "interpret": interp.attrs["config"]}
     ran = run_step(store, Step(step, key, compute), (runtime or Runtime()).force)
-    return ranking(store, target.name, config.top), ran
+    return ranking(store, target.name, config.top).as_ran(ran)
 
 
 def _warn_unmoved(target: Target, names: list[str], effect: np.ndarray) -> None:
@@ -170,7 +170,7 @@ def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarra
     return LocateInfo({}, alpha, beta, int(ranked.size), dict(target.delta), config.signed, chosen).attrs()
 
 
-def ranking(store: Store, name: str, top: int) -> dict:
+def ranking(store: Store, name: str, top: int) -> Ranking:
     """The stored ranking for target ``name``, best first, as ``locate --json`` prints it."""
     located, interp = LocateInfo.read(store, name), store.group(INTERPRET)
     group = store.group(locate_step(name))
@@ -183,7 +183,5 @@ def ranking(store: Store, name: str, top: int) -> dict:
         | ({"sign": int(sign[n])} if located.signed else {})
         for n in ranked
     ]
-    result = {"target": name, "alpha": located.alpha, "beta": located.beta, "n_candidates": located.n_candidates, "candidates": candidates}
-    if located.set:
-        result["set"] = {"neurons": located.set.members(names), "relative_residual": located.set.residual}
-    return to_jsonable(result)
+    chosen = {"neurons": located.set.members(names), "relative_residual": located.set.residual} if located.set else None
+    return Ranking(name, float(located.alpha), float(located.beta), int(located.n_candidates), to_jsonable(candidates), to_jsonable(chosen))

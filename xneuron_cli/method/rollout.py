@@ -57,9 +57,9 @@ def run_episode(env: Env, policy: Policy, seed: int, steps: int) -> dict[str, np
 
 
 def rollout(store: Store, config: RolloutConfig, policy: str | Policy, runtime: Runtime | None = None,
-            activation: str | None = None, normalizer: str | None = None) -> str:  # fmt: skip
-    """Record ``config.episodes`` episodes of ``policy`` into ``store/rollout``. Returns ``"cached"``, ``"resumed"`` or
-    ``"new"``.
+            activation: str | None = None, normalizer: str | None = None) -> RolloutInfo:  # fmt: skip
+    """Record ``config.episodes`` episodes of ``policy`` into ``store/rollout``. Returns its record, whose ``ran`` says
+    ``"cached"``, ``"resumed"`` or ``"new"``.
 
     Episodes are the work units: ``runtime.workers`` local processes or a Dask ``runtime.scheduler`` run them, each
     writing its own chunks; the arrays are the same bit for bit wherever they ran. ``activation`` names the hidden
@@ -97,9 +97,10 @@ def rollout(store: Store, config: RolloutConfig, policy: str | Policy, runtime: 
         return {"mean_abs_activation": _mean_abs(group["activations"])}
 
     try:
-        return run_step(store, Step(ROLLOUT, stored, compute, units=("done", 1)), rt.force)
+        ran = run_step(store, Step(ROLLOUT, stored, compute, units=("done", 1)), rt.force)
     finally:
         sim.close()
+    return RolloutInfo.read(store).as_ran(ran)
 
 
 def rollout_unit(store_path: str, s: int) -> int:

@@ -9,7 +9,7 @@ before a field existed (the field then has its old meaning's value).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar
 
 import numpy as np
 
@@ -26,8 +26,36 @@ class Store(Protocol):
 
 ROLLOUT, INTERVENE, INTERPRET, DISSECT = "rollout", "intervene", "interpret", "dissect"
 LOCATE, EDIT = "locate", "edit"
-#: The pipeline's steps in order: each is made from the ones before it.
-PIPELINE = (ROLLOUT, INTERVENE, INTERPRET, LOCATE, EDIT)
+#: The step graph: each step and the one it is made from (its key holds that step's config). ``locate`` and ``edit``
+#: are one step per target (``locate/<t>``, ``edit/<t>``), and ``edit/<t>`` is made from ``locate/<t>`` alone.
+UPSTREAM: dict[str, str | None] = {ROLLOUT: None, INTERVENE: ROLLOUT, INTERPRET: INTERVENE, LOCATE: INTERPRET, EDIT: LOCATE,
+                                   DISSECT: ROLLOUT}  # fmt: skip
+#: Steps with one group per target.
+PER_TARGET = (LOCATE, EDIT)
+
+
+def _below(step: str | None) -> list[str]:
+    """``step``'s dependents, depth first, children in the order ``UPSTREAM`` declares them."""
+    out = []
+    for child in (s for s, up in UPSTREAM.items() if up == step):
+        out += [child, *_below(child)]
+    return out
+
+
+#: Every step, in the order the steps run (each after the one it is made from).
+STEPS = tuple(_below(None))
+#: The method's steps in order, rollout to edit (each is made from the one before it).
+PIPELINE = tuple(s for s in STEPS if s != DISSECT)
+
+
+def dependents(step: str) -> list[str]:
+    """The steps made from ``step``, directly or not (``locate/<t>`` feeds ``edit/<t>`` only): what replacing it
+    makes stale."""
+    top = step.split("/")[0]
+    if top in PER_TARGET:
+        below = [s for s in STEPS if UPSTREAM[s] == top]
+        return [f"{s}/{step.split('/', 1)[1]}" for s in below] if "/" in step else below
+    return _below(top)
 
 
 def locate_step(target: str) -> str:
@@ -63,8 +91,27 @@ def to_jsonable(value: Any) -> Any:
     return value
 
 
+R = TypeVar("R", bound="Record")
+
+
 class Record:
-    """A dataclass record, also readable as the JSON mapping it is stored as (``result["value"]``)."""
+    """A dataclass record, also readable as the JSON mapping it is stored as (``result["value"]``).
+
+    A step returns its record with ``ran`` set: ``"new"``, ``"resumed"`` or ``"cached"`` (the store held it with this
+    config); one read back from a store has ``ran`` None. ``ran`` is not a field: it is how this call went, not what
+    the step made, so it is neither stored nor printed by ``--json``."""
+
+    ran: ClassVar[str | None] = None
+
+    @property
+    def cached(self) -> bool:
+        """Whether the step was a cache hit: the store already held it with this config."""
+        return self.ran == "cached"
+
+    def as_ran(self: R, ran: str) -> R:
+        """This record, marked with how the step that returns it ran."""
+        object.__setattr__(self, "ran", str(ran))
+        return self
 
     def keys(self) -> list[str]:
         return [f.name for f in fields(self)]  # type: ignore[arg-type]
@@ -73,6 +120,9 @@ class Record:
         if key not in self.keys():
             raise KeyError(key)
         return getattr(self, key)
+
+    def __contains__(self, key: object) -> bool:
+        return key in self.keys()
 
     def get(self, key: str, default: Any = None) -> Any:
         return getattr(self, key) if key in self.keys() else default
@@ -144,6 +194,10 @@ class RolloutInfo(Record):
     def read(cls, store: Store) -> RolloutInfo:
         return cls.of(store.group(ROLLOUT))
 
+    def __repr__(self) -> str:
+        return (f"RolloutInfo({self.env!r}, policy={self.policy!r}, {self.episodes}x{self.steps} steps, "
+                f"{len(self.neuron_names)} neurons {self.layer_sizes}, {len(self.attribute_names)} attributes)")  # fmt: skip
+
     def attrs(self) -> dict[str, Any]:
         """What rollout writes when it begins (the config is the store's; the mean when it completes)."""
         return {
@@ -184,6 +238,26 @@ class InterveneInfo(Record):
     @classmethod
     def read(cls, store: Store) -> InterveneInfo:
         return cls.of(store.group(INTERVENE))
+
+
+# -- interpret -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InterpretInfo(Record):
+    """The interpretation: its stored config (the intervention's) and the attributes' units it divided by (``scale``,
+    ones for raw). Its arrays (effect, impact, preference, preference_factor) are read labelled by neuron and
+    attribute with ``store.dataset("interpret")``."""
+
+    config: dict[str, Any]
+
+    @classmethod
+    def of(cls, group: zarr.Group) -> InterpretInfo:
+        return cls(dict(group.attrs["config"]))
+
+    @classmethod
+    def read(cls, store: Store) -> InterpretInfo:
+        return cls.of(store.group(INTERPRET))
 
 
 # -- locate ----------------------------------------------------------------------------------------------
@@ -232,6 +306,32 @@ class LocateInfo(Record):
         extra = {"set": self.set.to_json()} if self.set else {}
         return {"alpha": self.alpha, "beta": self.beta, "signed": self.signed, "n_candidates": self.n_candidates,
                 "target_delta": self.target_delta, **extra}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Ranking(Record):
+    """A target's X-neuron candidates, best first, as ``locate`` returns them and ``locate --json`` prints them: each
+    ``{neuron, index, distance, impact, preference_factor}`` (and ``sign``, signed), the Eq. 5 thresholds, how many
+    neurons passed them, and the located set (``{neurons, relative_residual}``, ``--neurons K``) if one was asked."""
+
+    target: str
+    alpha: float
+    beta: float
+    n_candidates: int
+    candidates: list[dict[str, Any]]
+    set: dict[str, Any] | None = None
+
+    @property
+    def neurons(self) -> list[str]:
+        """The candidates' names, best first."""
+        return [c["neuron"] for c in self.candidates]
+
+    def to_json(self) -> dict[str, Any]:
+        value = super().to_json()
+        return value if self.set else {k: v for k, v in value.items() if k != "set"}
+
+    def __repr__(self) -> str:
+        return f"Ranking({self.target!r}, {self.n_candidates} candidates, best {self.neurons[:3]})"
 
 
 # -- edit ------------------------------------------------------------------------------------------------
@@ -312,6 +412,10 @@ class EditResult(Record):
             text += f". On {self.heldout_episodes} held-out episodes: {self.heldout_share:.0%}, {self.heldout_ended} ended"
         return text + "."
 
+    def __repr__(self) -> str:
+        shown = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+        return f"EditResult({self.name!r}, {self.status}, {self.label()}, share {shown(self.share)}, held out {shown(self.heldout_share)})"
+
     def change_rows(self) -> list[dict[str, Any]]:
         """Every attribute's change, edited minus unedited: asked (0 for one the target does not name: it is asked to
         stay), on the tuning episodes, held out, and after the edit (mean and largest)."""
@@ -387,3 +491,17 @@ class DissectInfo(Record):
     @classmethod
     def read(cls, store: Store) -> DissectInfo:
         return cls.of(store.group(DISSECT))
+
+
+@dataclass(frozen=True)
+class Matches(Record):
+    """Policy Dissection's result, as ``dissect`` returns it and ``dissect --json`` prints it: for each attribute its
+    nearest neuron by spectrum (``{attribute, trace, neuron, index, distance, sign}``), with the window used."""
+
+    window: int
+    faithful: bool
+    matches: list[dict[str, Any]]
+
+    def __repr__(self) -> str:
+        pairs = ", ".join(f"{m['attribute']}: {m['neuron']}" for m in self.matches[:3])
+        return f"Matches({pairs}{', ...' if len(self.matches) > 3 else ''})"

@@ -16,6 +16,7 @@ from typing import Any
 
 import zarr
 
+from xneuron_cli.store.records import PER_TARGET, UPSTREAM
 from xneuron_cli.store.zarr_store import Store
 
 
@@ -29,34 +30,40 @@ class Step:
     compute: Callable[[zarr.Group, str], dict[str, Any] | None]
     units: tuple[str, int] | None = None
 
-
-class Ran(str):
-    """How a step ran: ``"cached"`` (the store held it with this key), ``"new"`` or ``"resumed"``; a ``str``, so it
-    compares as one, with ``.cached``."""
-
     @property
-    def cached(self) -> bool:
-        return self == "cached"
+    def upstream(self) -> str | None:
+        """The step group this one is made from (``records.UPSTREAM``; ``edit/<t>``'s is ``locate/<t>``)."""
+        return upstream_of(self.name)
 
 
-def run_step(store: Store, step: Step, force: bool = False) -> Ran:
+def upstream_of(step: str) -> str | None:
+    """The group ``step`` is made from, by the step graph (``records.UPSTREAM``)."""
+    top, _, target = step.partition("/")
+    up = UPSTREAM[top]
+    return f"{up}/{target}" if up in PER_TARGET and target else up
+
+
+def run_step(store: Store, step: Step, force: bool = False) -> str:
     """Run ``step`` into ``store`` under its lock: a cache hit returns at once; otherwise it is computed (from where a
-    killed run left it, for a step with units) and marked complete after its last chunk is written."""
+    killed run left it, for a step with units) and marked complete after its last chunk is written. Returns how it
+    ran: ``"cached"`` (the store held it with this key), ``"new"`` or ``"resumed"``, which the step's record carries
+    as ``ran``."""
     with store.writing(step.name):
         group, status = store.begin(step.name, step.key, force, step.units)
         if status != "cached":
             store.complete(step.name, **(step.compute(group, status) or {}))
-    return Ran("resumed" if status == "resume" else status)
+    return "resumed" if status == "resume" else status
 
 
-def new_or_cached(ran: Ran) -> Ran:
+def new_or_cached(ran: str) -> str:
     """``ran`` for a step without units, which reports a finished rerun of a killed one as new."""
-    return Ran("new") if ran == "resumed" else ran
+    return "new" if ran == "resumed" else ran
 
 
-def ensure(store: Store, name: str, make: Callable[[], object]) -> None:
-    """Run the upstream step ``name`` with its defaults (``make``) where the store has none at all, so that ``edit``
+def ensure_upstream(store: Store, step: str, make: Callable[[], object]) -> None:
+    """Run ``step``'s upstream step with its defaults (``make``) where the store has none at all, so that ``edit``
     right after ``rollout`` does the steps between; an incomplete one is left to its own resume, as its error says."""
+    name = upstream_of(step)
     if name not in store.root:
         make()
         store.notes.append(f"ran {name} first, with its defaults (the store had none)")

@@ -33,23 +33,10 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
 from xneuron_cli.errors import StaleStepError, XNeuronError, setting, step_call
-from xneuron_cli.store.records import DISSECT, EDIT, LOCATE, PIPELINE, ROLLOUT, RolloutInfo
+from xneuron_cli.store.records import PER_TARGET, ROLLOUT, STEPS, RolloutInfo, dependents
 from xneuron_cli.version import __version__
 
 FORMAT_VERSION = 1
-
-
-def _top(step: str) -> str:
-    return step.split("/")[0]
-
-
-def dependents(step: str) -> list[str]:
-    """The steps made from ``step``; ``locate/<t>`` feeds ``edit/<t>`` only."""
-    top = _top(step)
-    if top == LOCATE:
-        return [f"{EDIT}/{step.split('/', 1)[1]}"]
-    after = list(PIPELINE[PIPELINE.index(top) + 1 :]) if top in PIPELINE else []
-    return [*after, DISSECT] if top == ROLLOUT else after
 
 
 def _diff(stored: dict, wanted: dict) -> str:
@@ -389,7 +376,7 @@ class Store:
 
     def command(self, step: str, **args: object) -> str:
         """The call that (re)makes ``step`` here, with ``args`` and the rest elided, for a message to name."""
-        return step_call(_top(step), store=self.path, **args, rest="...")
+        return step_call(step.split("/")[0], store=self.path, **args, rest="...")
 
     def has(self, step: str) -> bool:
         if self._root is None and not (self.path / "zarr.json").exists():
@@ -485,13 +472,11 @@ class Store:
     def find_damage(self) -> list[tuple[str, str]]:
         """Every step holding a chunk that fails to decode, with one such array: ``(step, array)``."""
         found = []
-        for top in (*PIPELINE, DISSECT):
-            names = [f"{top}/{t}" for t in self.targets(top)] if top in (LOCATE, EDIT) else [top]
-            for step in names:
-                group = self._step_group(step) if step in self.root else None
-                bad = self.damaged_chunks(group) if group is not None else []
-                if bad:
-                    found.append((step, bad[0][0]))
+        for step in self._step_names():
+            group = self._step_group(step) if step in self.root else None
+            bad = self.damaged_chunks(group) if group is not None else []
+            if bad:
+                found.append((step, bad[0][0]))
         return found
 
     def _begin(self, step: str, config: dict[str, Any], force: bool = False) -> str:
@@ -631,9 +616,12 @@ class Store:
         """The complete steps, pipeline order: ``rollout``, ..., ``locate/<target>``, ``edit/<target>``, ``dissect``."""
         if not (self.path / "zarr.json").exists():
             return []
-        names = [f"{step}/{t}" if step in (LOCATE, EDIT) else step for step in (*PIPELINE, DISSECT)
-                 for t in (self.targets(step) if step in (LOCATE, EDIT) else [None])]  # fmt: skip
-        return [name for name in names if self.has(name)]
+        return [name for name in self._step_names() if self.has(name)]
+
+    def _step_names(self) -> list[str]:
+        """Every step group the store may hold, in the steps' order (records.STEPS), one per target where per target."""
+        return [f"{step}/{t}" if step in PER_TARGET else step for step in STEPS
+                for t in (self.targets(step) if step in PER_TARGET else [None])]  # fmt: skip
 
     def dataset(self, step: str) -> Any:
         """A complete step's arrays as an ``xarray.Dataset``, labelled by their dimensions and coordinates (``neuron``
