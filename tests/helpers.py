@@ -78,7 +78,7 @@ def wait_until_done(done_path: Path, at_least: int, proc: subprocess.Popen, time
     deadline = time.time() + timeout
     count = 0
     while time.time() < deadline and proc.poll() is None:
-        if done_path.exists():
+        if (done_path / "zarr.json").exists():  # the folder comes first: the array exists once its metadata does
             count = int(zarr.open_array(str(done_path), mode="r")[:].sum())
             if count >= at_least:
                 break
