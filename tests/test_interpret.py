@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from xneuron_cli.method.interpret import effect, impact, preference, preference_factor
+from xneuron_cli.method.effects import effect, impact, preference, preference_factor
 
 
 def test_effect_is_the_mean_over_episodes_and_repeats():
@@ -36,7 +36,7 @@ def test_preference_factor_is_zero_when_all_attributes_share_equally():
 
 
 def test_attribute_scale_is_the_rollout_std_and_one_for_constant_attributes():
-    from xneuron_cli.method.interpret import attribute_scale
+    from xneuron_cli.method.effects import attribute_scale
 
     attrs = np.array([[[1.0, 5.0, 2.0], [3.0, 5.0, np.nan]]])  # (S=1, T=2, M=3)
     np.testing.assert_array_equal(attribute_scale(attrs, "none"), [1.0, 1.0, 1.0])

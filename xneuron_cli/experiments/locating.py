@@ -16,7 +16,7 @@ from xneuron_cli.errors import XNeuronError
 from xneuron_cli.experiments.judging import check_criteria, passes
 from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
 from xneuron_cli.method.edit import Candidate, neuron_candidate, set_candidate
-from xneuron_cli.method.interpret import attribute_scale
+from xneuron_cli.method.effects import attribute_scale
 from xneuron_cli.method.intervene import default_magnitude
 from xneuron_cli.method.locate import eq5_alpha, eq5_pool, locate, target_vector
 from xneuron_cli.method.runner import EditRunner, heldout_seeds

@@ -21,7 +21,7 @@ import numpy as np
 from xneuron_cli.config import EditConfig, LocateConfig, Target, as_target, edit_timing, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError, setting, step_call
-from xneuron_cli.method.interpret import scale_of
+from xneuron_cli.method.interpret import note_screened, scale_of
 from xneuron_cli.method.locate import locate, ranking, target_vector
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
 from xneuron_cli.method.search import Evaluation, SearchResult, bound_of, estimate, projected_estimate, search, share
@@ -167,6 +167,8 @@ def edit(store: Store, target: Target | str | None, config: EditConfig | None = 
         return {"result": result.to_json()}
 
     ran = run_step(store, Step(step, {**config.stored(target), "intervene": upstream}, compute), rt.force)
+    if config.neuron is None:
+        note_screened(store)
     return EditResult.of(store.group(step)).as_ran(new_or_cached(ran))  # the stored (JSON) values
 
 

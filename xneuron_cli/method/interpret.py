@@ -1,59 +1,16 @@
-"""Step 3, ``interpret``: Impact Factor, Preference Vector and Preference Factor of every neuron (Eqs. 1-4)."""
+"""Step 3, ``interpret``: Impact Factor, Preference Vector and Preference Factor of every neuron (Eqs. 1-4, in
+``method/effects.py``), into the store."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from xneuron_cli.method.effects import attribute_scale, effect, impact, preference, preference_factor
 from xneuron_cli.method.intervene import intervene
 from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import INTERPRET, INTERVENE, ROLLOUT, InterpretInfo, InterveneInfo, RolloutInfo
 from xneuron_cli.store.steps import Step, ensure_upstream, new_or_cached, run_step
-
-
-def effect(delta: np.ndarray) -> np.ndarray:
-    """Eq. 1: I_{n,m}, the mean over episodes and repeats of the window sums ``delta (S, R, N, M)``.
-
-    Episodes too short for the window are NaN and left out.
-    """
-    flat = delta.reshape(-1, *delta.shape[2:])
-    return flat[~np.isnan(flat).any(axis=(1, 2))].mean(axis=0)
-
-
-def impact(effect_nm: np.ndarray) -> np.ndarray:
-    """Eq. 2: I_n = sqrt(sum_m I_{n,m}^2)."""
-    return np.sqrt((effect_nm**2).sum(axis=1))
-
-
-def preference(effect_nm: np.ndarray) -> np.ndarray:
-    """Eq. 3: P_{n,m} = I_{n,m} / sum_j |I_{n,j}|; a neuron with no effect at all has P_n = 0."""
-    total = np.abs(effect_nm).sum(axis=1, keepdims=True)
-    return np.divide(effect_nm, total, out=np.zeros_like(effect_nm), where=total > 0)
-
-
-def preference_factor(pref: np.ndarray) -> np.ndarray:
-    """Eq. 4: P_n = 1 + (1 / log M) sum_m |P_{n,m}| log |P_{n,m}|, with 0 log 0 = 0.
-
-    1 when one attribute takes all the effect, 0 when all M share it equally. A neuron with no effect at
-    all gets 0 (Eq. 4 alone would give it 1, the most selective score, which would be a lie).
-    """
-    m = pref.shape[1]
-    a = np.abs(pref)
-    plogp = np.where(a > 0, a * np.log(np.where(a > 0, a, 1.0)), 0.0).sum(axis=1)
-    factor = 1.0 + plogp / np.log(m) if m > 1 else np.ones(len(pref))
-    return np.where(a.sum(axis=1) > 0, factor, 0.0)
-
-
-def attribute_scale(attributes: np.ndarray, how: str) -> np.ndarray:
-    """Per-attribute units for Eq. 1: 1 (raw), or the rollout's standard deviation (``std``).
-
-    An attribute that never varied in the rollout keeps unit 1 rather than dividing by zero.
-    """
-    m = attributes.shape[-1]
-    if how == "none":
-        return np.ones(m)
-    std = np.nanstd(attributes.reshape(-1, m), axis=0)
-    return np.where(std > 0, std, 1.0)
 
 
 def scale_of(store: Store) -> np.ndarray:
@@ -70,16 +27,39 @@ def interpret(store: Store, runtime: Runtime | None = None) -> InterpretInfo:
     source = store.group(INTERVENE)
     made = InterveneInfo.of(source)
 
-    def compute(group, status: str) -> None:
+    def compute(group, status: str) -> dict | None:
         scale = attribute_scale(store.group(ROLLOUT)["attributes"][:], made.normalize)
-        e = effect(source["delta"][:] / scale)
+        delta = source["delta"][:]
+        if made.branched is None:
+            e = effect(delta / scale)
+        else:  # a screened intervention: only the branched neurons have a measured effect; the others none (0)
+            e = np.zeros(delta.shape[2:])
+            e[made.branched] = effect(delta[:, :, made.branched] / scale)
         p = preference(e)
         arrays = {"effect": e, "impact": impact(e), "preference": p, "preference_factor": preference_factor(p), "scale": scale}
         for name, values in arrays.items():
             store.array(group, name, values.shape, values.shape, "float64", np.nan)[...] = values
+        if made.branched is not None:
+            return {"measured": len(made.branched)}
+        return None
 
     ran = new_or_cached(run_step(store, Step(INTERPRET, {"intervene": made.config}, compute), (runtime or Runtime()).force))
+    note_screened(store)
     return InterpretInfo.read(store).as_ran(ran)
+
+
+def note_screened(store: Store) -> None:
+    """A note, where the intervention was screened, of how many neurons have a measured effect (the rest cannot be
+    located or ranked: their effect is 0 by default, not by measurement)."""
+    made = InterveneInfo.read(store) if INTERVENE in store.root else None
+    if made is not None and made.branched is not None:
+        n, quality = len(RolloutInfo.read(store).neuron_names), made.screen_quality or {}
+        note = (f"the intervention was screened: {len(made.branched)} of {n} neurons were branched (the top "
+                           f"{len(made.screen_kept)} and {len(made.screen_checked or [])} at random); the other {n - len(made.branched)} "
+                           f"have no measured effect (screen's rank correlation {quality.get('spearman', float('nan')):.2f}, "
+                           f"top-{quality.get('top', 10)} recall about {quality.get('top_recall', float('nan')):.2f})")  # fmt: skip
+        if note not in store.notes:
+            store.notes.append(note)
 
 
 def table(store: Store) -> list[dict]:

@@ -25,6 +25,7 @@ from xneuron_cli.config import InterveneConfig
 from xneuron_cli.envs import Env
 from xneuron_cli.envs.base import attribute_change
 from xneuron_cli.errors import Interrupted, XNeuronError, setting
+from xneuron_cli.method.effects import attribute_scale, effect, impact
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.branching import Edit, Lanes, branch, branches
 from xneuron_cli.sim.pair import open_from_store
@@ -52,21 +53,24 @@ def default_magnitude(rollout: RolloutInfo) -> float:
 
 
 def intervene_moment(env: Env, policy: Policy, rollout, s: int, t0: int, magnitude: float, window: int, lockstep: bool = True,
-                     snapshot: tuple | None = None, lanes: Lanes | None = None) -> np.ndarray:  # fmt: skip
-    """``delta[s, r]`` for one moment: the ``(N, M)`` window sums of attribute deviations, one branch per neuron.
+                     snapshot: tuple | None = None, lanes: Lanes | None = None, neurons: list[int] | None = None) -> np.ndarray:  # fmt: skip
+    """``delta[s, r]`` for one moment: the ``(N, M)`` window sums of attribute deviations, one branch per neuron
+    (``neurons``: only those, the other rows NaN: a screened run).
 
     ``snapshot`` is the moment's ``(state, obs)`` if the caller has it (else it is read or replayed)."""
     snapshot = snapshot if snapshot is not None else moment_snapshot(env, rollout, s, t0)
     baseline = rollout["attributes"][s, t0 : t0 + window + 1]
     n = policy.n_neurons
+    rows = np.arange(n) if neurons is None else np.asarray(neurons, np.int64)
+    delta = np.full((n, len(env.attribute_names)), np.nan)
     if lockstep and env.lockstep:
-        offsets = np.zeros((n, n), np.float32)
-        np.fill_diagonal(offsets, magnitude)
+        offsets = np.zeros((len(rows), n), np.float32)
+        offsets[np.arange(len(rows)), rows] = magnitude
         attributes = branches(env, policy, snapshot, Edit(offsets), window + 1, lanes).attributes
-        return attribute_change(attributes, baseline, env.attribute_names).sum(axis=1)
-    delta = np.empty((n, len(env.attribute_names)))
+        delta[rows] = attribute_change(attributes, baseline, env.attribute_names).sum(axis=1)
+        return delta
     offset = np.zeros(n, np.float32)
-    for j in range(n):
+    for j in rows:
         offset[j] = magnitude
         attributes = branch(env, policy, snapshot, Edit(offset), window + 1).attributes
         delta[j] = attribute_change(attributes, baseline, env.attribute_names).sum(axis=0)
@@ -84,10 +88,29 @@ def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
                            made.policy_normalizer)  # fmt: skip
     episode = run.episode(s)  # episode s as the only episode (index 0)
     snapshot = run.snapshots.at(env, episode, 0, t0, (*run.key, s))
-    run.delta[s, r] = intervene_moment(env, pol, episode, 0, t0, info.magnitude, info.window, info.lockstep, snapshot, run.lanes)
+    run.delta[s, r] = intervene_moment(env, pol, episode, 0, t0, info.magnitude, info.window, info.lockstep, snapshot, run.lanes,
+                                       info.branched)  # fmt: skip
     run.t0[s, r] = t0
     Store.sync(run.delta, (s, r))
     Store.sync(run.t0, (s, r))
+    return unit
+
+
+def screen_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
+    """Screen moment r of episode s (``method/screen.py``) and write ``screen[s, r]`` (runs in any process)."""
+    from xneuron_cli.method.screen import screen_moment
+
+    s, r = unit
+    run = InterveneRun.current(store_path)
+    made, info = run.rollout_info, run.info
+    t0 = int(draw_moments(info.seed, s, int(run.lengths[s]), info.window, info.repeats)[r])
+    env, pol = open_cached(made.env, made.env_kwargs, info.policy_path, made.policy_fingerprint, made.policy_activation,
+                           made.policy_normalizer)  # fmt: skip
+    episode = run.episode(s)
+    snapshot = run.snapshots.at(env, episode, 0, t0, (*run.key, s))
+    baseline = episode["attributes"][0, t0 : t0 + info.window + 1]
+    run.group["screen"][s, r] = screen_moment(env, pol, snapshot, baseline, info.magnitude, info.window, run.lanes)
+    Store.sync(run.group["screen"], (s, r))
     return unit
 
 
@@ -104,7 +127,7 @@ class InterveneRun:
         self.rollout, group = store.root[ROLLOUT], store.root[INTERVENE]
         self.rollout_info, self.info = RolloutInfo.of(self.rollout), InterveneInfo.of(group)
         self.lengths = self.rollout["length"][:]
-        self.delta, self.t0 = group["delta"], group["t0"]
+        self.group, self.delta, self.t0 = group, group["delta"], group["t0"]
         self.names = [n for n in self.NAMES if n in self.rollout]
         self.episodes: dict[int, dict[str, np.ndarray]] = {}
         self.key = (store_path, json.dumps(self.rollout_info.config, sort_keys=True))  # + the episode: a snapshot's key
@@ -133,6 +156,11 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
     ``runtime.scheduler``; each writes its own chunks, so the arrays are the same bit for bit wherever they ran.
     ``runtime.lockstep`` is recorded in the group's attributes, not its config: both paths give the same deltas bit
     for bit, so a rerun with the other setting is a cache hit.
+
+    ``config.screen`` = K screens first (``method/screen.py``): every moment's estimate of every neuron's delta
+    (``screen``, its own units and ``screen_done``), then exact branches for the K neurons it ranks highest by
+    estimated I_n and ``config.screen_check`` others drawn at random (``screen_kept``, ``screen_checked``); the other
+    neurons' ``delta`` stays NaN. ``screen_quality`` says how the screen's ranking matched the exact one.
     """
     config, rt = config or InterveneConfig(), runtime or Runtime()
     window, repeats = config.window, config.repeats
@@ -158,21 +186,59 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
         store.array(group, "delta", (s_count, repeats, n, m), (1, 1, n, m), "float64", np.nan)
         store.array(group, "t0", (s_count, repeats), (1, 1), "int64", -1)
         done = store.array(group, "done", (s_count, repeats), (1, 1), "bool", False)
-        finished = done[:]
         units = [(s, r) for s in range(s_count) if usable[s] for r in range(repeats)]
-        todo = [u for u in units if not finished[u]]
-        if rt.on_start:
-            rt.on_start(total=len(units), already=len(units) - len(todo))
-        try:
-            with closing(run_units(intervene_unit, str(store.path), todo, rt.workers, rt.scheduler, rt.tls)) as finished_units:
-                for s, r in finished_units:  # closing: a Ctrl-C in this loop still stops the workers at once
-                    done[s, r] = True
-                    Store.sync(done, (s, r))
-                    if rt.progress:
-                        rt.progress(1)
-        except KeyboardInterrupt as exc:  # what is kept is what the store marks done (the signal may land between the two)
-            raise Interrupted(INTERVENE, int(np.count_nonzero(done[:])), len(units), "episode-moments") from exc
-        return {"magnitude": float(resolved), "episodes_used": int(usable.sum())}
+        extra = {}
+        if config.screen:
+            store.array(group, "screen", (s_count, repeats, n, m), (1, 1, n, m), "float64", np.nan)
+            screened = store.array(group, "screen_done", (s_count, repeats), (1, 1), "bool", False)
+            _run_units(store, screen_unit, units, screened, rt, "screen")
+            if "screen_kept" not in group.attrs:  # chosen once: a resumed run branches the same neurons
+                group.attrs.update(_screen_choice(store, group, made, config))
+        _run_units(store, intervene_unit, units, done, rt)
+        if config.screen:
+            extra["screen_quality"] = _screen_quality(store, group, made, config, InterveneInfo.of(group))
+        return {"magnitude": float(resolved), "episodes_used": int(usable.sum()), **extra}
 
-    ran = run_step(store, Step(INTERVENE, config.model_dump(), compute, units=("done", 2)), rt.force)
+    ran = run_step(store, Step(INTERVENE, config.stored(), compute, units=("done", 2)), rt.force)
     return InterveneInfo.read(store).as_ran(ran)
+
+
+def _run_units(store: Store, fn, units: list[tuple[int, int]], done, rt: Runtime, phase: str | None = None) -> None:
+    """Run ``fn`` on the ``units`` not yet ``done`` (here, in workers or on Dask), marking each done as it finishes."""
+    finished = done[:]
+    todo = [u for u in units if not finished[u]]
+    if rt.on_start:
+        rt.on_start(total=len(units), already=len(units) - len(todo))
+    try:
+        with closing(run_units(fn, str(store.path), todo, rt.workers, rt.scheduler, rt.tls)) as finished_units:
+            for s, r in finished_units:  # closing: a Ctrl-C in this loop still stops the workers at once
+                done[s, r] = True
+                Store.sync(done, (s, r))
+                if rt.progress:
+                    rt.progress(1)
+    except KeyboardInterrupt as exc:  # what is kept is what the store marks done (the signal may land between the two)
+        what = "episode-moments" if phase is None else f"episode-moments of the {phase}"
+        raise Interrupted(INTERVENE, int(np.count_nonzero(done[:])), len(units), what) from exc
+
+
+def _screened_impact(store: Store, values: np.ndarray, made: RolloutInfo, config: InterveneConfig) -> np.ndarray:
+    """I_n of every neuron from (S, R, N, M) deltas, in the units interpret uses (``config.normalize``)."""
+    scale = attribute_scale(store.group(ROLLOUT)["attributes"][:], config.normalize)
+    return impact(effect(values / scale))
+
+
+def _screen_choice(store: Store, group, made: RolloutInfo, config: InterveneConfig) -> dict:
+    from xneuron_cli.method.screen import choose
+
+    kept, checked = choose(_screened_impact(store, group["screen"][:], made, config), config.screen, config.screen_check, config.seed)
+    return {"screen_kept": kept.tolist(), "screen_checked": checked.tolist()}
+
+
+def _screen_quality(store: Store, group, made: RolloutInfo, config: InterveneConfig, info: InterveneInfo) -> dict:
+    from xneuron_cli.method.screen import quality
+
+    branched = np.asarray(info.branched)
+    exact = np.full(len(made.neuron_names), np.nan)
+    exact[branched] = _screened_impact(store, group["delta"][:][:, :, branched], made, config)
+    estimate = _screened_impact(store, group["screen"][:], made, config)
+    return quality(estimate, exact, np.asarray(info.screen_kept), np.asarray(info.screen_checked), len(exact))

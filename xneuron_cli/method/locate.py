@@ -11,7 +11,7 @@ import numpy as np
 
 from xneuron_cli.config import LocateConfig, Target, as_target
 from xneuron_cli.errors import XNeuronError, setting
-from xneuron_cli.method.interpret import interpret, scale_of
+from xneuron_cli.method.interpret import interpret, note_screened, scale_of
 from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import INTERPRET, LOCATE, LocatedSet, LocateInfo, Ranking, RolloutInfo, locate_step
@@ -132,6 +132,7 @@ def locate(store: Store, target: Target | str, config: LocateConfig | None = Non
     compute = lambda group, status: _rank_into(store, step, group, target, vector / scale_of(store), config)  # noqa: E731
     key = {**config.stored(target), "interpret": interp.attrs["config"]}
     ran = run_step(store, Step(step, key, compute), (runtime or Runtime()).force)
+    note_screened(store)
     return ranking(store, target.name, config.top).as_ran(ran)
 
 

@@ -34,11 +34,14 @@ from xneuron_cli.sim.snapshots import Snapshot
 class Edit:
     """What a branch does to the activations while the edit is on: ``offset`` (N,) added, ``overwrite`` (N,) written
     where it is not NaN; either may be None. For :func:`branches`, each may instead have one row per branch (B, N).
-    ``steps``: the edit is on for the branch's first ``steps`` steps (1: an intervention), None: every step."""
+    ``steps``: the edit is on for the branch's first ``steps`` steps (1: an intervention), None: every step.
+    ``action`` (A,) or (B, A): added to the policy's action instead, clipped to the env's bounds (the screen's
+    sensitivity of the attributes to the action, method/screen.py)."""
 
     offset: np.ndarray | None = None
     overwrite: np.ndarray | None = None
     steps: int | None = 1
+    action: np.ndarray | None = None
 
     def on(self, k: int) -> bool:
         """Whether the edit is on at step ``k`` of the branch."""
@@ -47,7 +50,8 @@ class Edit:
     @property
     def rows(self) -> int:
         """How many branches the rows are for."""
-        return len(self.offset) if self.offset is not None else len(self.overwrite)
+        rows = next(r for r in (self.offset, self.overwrite, self.action) if r is not None)
+        return len(rows)
 
     @classmethod
     def of_neurons(cls, edits: dict[str, float], layer_sizes: Sequence[int], steps: int | None) -> Edit:
@@ -84,6 +88,8 @@ def branch(env: Env, policy: Policy, snapshot: Snapshot, edit: Edit, steps: int,
             before_step(k)
         on = edit.on(k)
         action, _ = policy.act(obs, edit.offset if on else None, edit.overwrite if on else None)
+        if on and edit.action is not None:
+            action = _pushed(env, action, edit.action)
         obs, _, done, info = env.step(action)
         out[k] = env.attributes()
         failed[k] = env.failed(info)
@@ -138,6 +144,8 @@ def _lockstep(env: Env, policy: Policy, obs: np.ndarray, edit: Edit, rows: np.nd
         add = edit.offset[rows[live]] if on and edit.offset is not None else None
         write = edit.overwrite[rows[live]] if on and edit.overwrite is not None else None
         actions, _ = policy.act(observations[live], add, write, by_row=True)
+        if on and edit.action is not None:
+            actions = _pushed(env, actions, edit.action[rows[live]])
         observations[live], done, out[rows[live], k], failed[rows[live], k] = env.step_many(rows[live], actions)
         ended = rows[live[done]]
         was_ended[ended] = True
@@ -146,3 +154,8 @@ def _lockstep(env: Env, policy: Policy, obs: np.ndarray, edit: Edit, rows: np.nd
         live = live[~done]
         if not live.size:
             break
+
+
+def _pushed(env: Env, actions: np.ndarray, push: np.ndarray) -> np.ndarray:
+    """``actions`` plus ``push``, clipped to the env's action bounds as a policy's own actions are."""
+    return np.clip(actions + push, env.action_low, env.action_high).astype(actions.dtype)

@@ -221,10 +221,22 @@ class InterveneInfo(Record):
     policy_path: str
     lockstep: bool = True
     episodes_used: int | None = None
+    #: With a screen (``config["screen"]`` = K): the neurons it kept (its top K) and the random others checked, both
+    #: branched exactly (every other neuron's ``delta`` is NaN), and how good the screen was (``method/screen.quality``).
+    screen_kept: list[int] | None = None
+    screen_checked: list[int] | None = None
+    screen_quality: dict[str, Any] | None = None
 
     window = stored("window")
     repeats = stored("repeats")
     seed = stored("seed")
+
+    @property
+    def branched(self) -> list[int] | None:
+        """The neurons branched exactly, sorted; None: all of them (no screen)."""
+        if self.screen_kept is None:
+            return None
+        return sorted([*self.screen_kept, *(self.screen_checked or [])])
 
     @property
     def normalize(self) -> str:
@@ -233,7 +245,8 @@ class InterveneInfo(Record):
     @classmethod
     def of(cls, group: zarr.Group) -> InterveneInfo:
         a = group.attrs
-        return cls(dict(a["config"]), float(a["magnitude"]), a.get("policy_path", ""), bool(a.get("lockstep", True)), a.get("episodes_used"))
+        return cls(dict(a["config"]), float(a["magnitude"]), a.get("policy_path", ""), bool(a.get("lockstep", True)), a.get("episodes_used"),
+                   a.get("screen_kept"), a.get("screen_checked"), a.get("screen_quality"))  # fmt: skip
 
     @classmethod
     def read(cls, store: Store) -> InterveneInfo:

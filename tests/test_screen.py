@@ -1,0 +1,122 @@
+"""Screening before branching (``intervene --screen K``): its parts against independent computations, and a screened
+store against the full intervention of the same rollout."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from scipy.stats import spearmanr
+
+from xneuron_cli.config import InterveneConfig, LocateConfig, RolloutConfig, Target
+from xneuron_cli.envs.base import attribute_change
+from xneuron_cli.method.effects import effect, impact
+from xneuron_cli.method.interpret import interpret
+from xneuron_cli.method.intervene import intervene
+from xneuron_cli.method.locate import locate
+from xneuron_cli.method.rollout import rollout
+from xneuron_cli.method.screen import action_changes, action_sensitivity, choose, pushes, quality, spearman
+from xneuron_cli.sim.branching import Edit, branch, branches
+from xneuron_cli.sim.pair import open_from_store
+from xneuron_cli.sim.snapshots import moment_snapshot
+from xneuron_cli.store import Store
+from xneuron_cli.store.records import InterveneInfo
+
+CHEETAH = "gym:HalfCheetah-v5"
+SCREEN = InterveneConfig(window=1, repeats=2, screen=24, screen_check=16)
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    """One rollout, intervened in full and screened (two copies of the same store)."""
+    tmp = tmp_path_factory.mktemp("screen")
+    full = Store(tmp / "full")
+    rollout(full, RolloutConfig(env=CHEETAH, episodes=2, steps=40, seed=0), "halfcheetah-forward")
+    shutil.copytree(full.path, tmp / "screened")
+    screened = Store(tmp / "screened")
+    intervene(full, InterveneConfig(window=1, repeats=2))
+    intervene(screened, SCREEN)
+    return full, screened
+
+
+def test_action_changes_are_the_edited_policys_own_actions(stores):
+    full, _ = stores
+    env, policy = open_from_store(full)
+    obs = full.read("rollout", "observations")[0, 7].copy()
+    da = action_changes(policy, obs, 8.0)
+    assert da.shape == (policy.n_neurons, env.action_low.size)
+    for n in (0, 5, 300, 511):  # one forward each, as a single observation: the same numbers
+        offset = np.zeros(policy.n_neurons, np.float32)
+        offset[n] = 8.0
+        expected = policy.act(obs, offset)[0].astype(np.float64) - policy.act(obs)[0].astype(np.float64)
+        np.testing.assert_array_equal(da[n], expected)
+    assert np.abs(da).max() > 0.01  # the interventions do move the action
+    env.close()
+
+
+def test_action_sensitivity_is_the_central_difference_of_single_branches(stores):
+    full, _ = stores
+    env, policy = open_from_store(full)
+    rolled = full.group("rollout")
+    snapshot = moment_snapshot(env, rolled, 1, 10)
+    baseline = rolled["attributes"][1, 10:12]
+    eps = np.array([0.05, 0.1, 0.02, 0.05, 0.07, 0.03])
+    sens = action_sensitivity(env, policy, snapshot, baseline, 1, eps)
+    for k in (0, 4):  # by hand: one branch pushed up, one down, on the one-branch path
+        push = np.zeros(6, np.float32)
+        push[k] = eps[k]
+        up = attribute_change(branch(env, policy, snapshot, Edit(action=push), 2).attributes, baseline, env.attribute_names).sum(axis=0)
+        down = attribute_change(branch(env, policy, snapshot, Edit(action=-push), 2).attributes, baseline, env.attribute_names).sum(axis=0)
+        np.testing.assert_allclose(sens[:, k], (up - down) / (2 * eps[k]), rtol=1e-6, atol=1e-9)
+    # a zero push replays the recording: no change at all
+    still = branches(env, policy, snapshot, Edit(action=np.zeros((2, 6), np.float32)), 2).attributes
+    assert not attribute_change(still, baseline, env.attribute_names).any()
+    assert np.all(pushes(np.zeros((4, 3))) == 1e-3)
+    env.close()
+
+
+def test_screened_store_branches_its_chosen_neurons_exactly_and_no_others(stores):
+    full, screened = stores
+    info = InterveneInfo.read(screened)
+    n = len(info.branched)
+    assert len(info.screen_kept) == 24 and len(info.screen_checked) == 16 and n == 40
+    assert not set(info.screen_kept) & set(info.screen_checked)
+    delta, exact = screened.read("intervene", "delta"), full.read("intervene", "delta")
+    np.testing.assert_array_equal(delta[:, :, info.branched], exact[:, :, info.branched])  # bit for bit
+    others = np.setdiff1d(np.arange(512), info.branched)
+    assert np.isnan(delta[:, :, others]).all()
+    # the kept ones are the screen's top 24 by estimated I_n (recomputed here from the stored screen)
+    estimate = impact(effect(screened.read("intervene", "screen")))
+    assert info.screen_kept == sorted(np.argsort(-estimate, kind="stable")[:24].tolist())
+    # its quality figures, recomputed: scipy's rank correlation over the branched neurons
+    exact_impact = impact(effect(exact))
+    rho = spearmanr(estimate[info.branched], exact_impact[info.branched])[0]
+    assert info.screen_quality["spearman"] == pytest.approx(rho, abs=1e-12) and rho > 0.5
+    assert "screen" in screened.group("intervene").attrs["config"] and "screen" not in full.group("intervene").attrs["config"]
+
+
+def test_interpret_and_locate_see_only_the_branched_neurons(stores):
+    full, screened = stores
+    interpret(screened)
+    interpret(full)
+    info = InterveneInfo.read(screened)
+    screened_impact, full_impact = screened.read("interpret", "impact"), full.read("interpret", "impact")
+    others = np.setdiff1d(np.arange(512), info.branched)
+    assert (screened_impact[others] == 0).all()
+    np.testing.assert_allclose(screened_impact[info.branched], full_impact[info.branched], rtol=1e-12)
+    ranked = locate(screened, Target(name="speed_up", delta={"vel_x": 1.0}), LocateConfig(top=5))
+    assert {c["index"] for c in ranked.candidates} <= set(info.branched)
+    assert any(note.startswith("the intervention was screened: 40 of 512 neurons were branched") for note in screened.notes)
+
+
+def test_spearman_and_choose_by_hand():
+    x, y = np.array([1.0, 2.0, 2.0, 5.0, 3.0]), np.array([2.0, 1.0, 4.0, 4.0, 3.0])
+    assert spearman(x, y) == pytest.approx(spearmanr(x, y)[0], abs=1e-12)
+    kept, sample = choose(np.array([0.5, 3.0, 1.0, 3.0, 0.1, 2.0]), 3, 2, seed=0)
+    assert kept.tolist() == [1, 3, 5] and len(sample) == 2 and set(sample) <= {0, 2, 4}
+    got = quality(np.arange(6.0), np.array([0, 9, 1, 8, 7, 2.0]), np.array([1, 3]), np.array([0, 4]), 6, top=2)
+    # the 2nd largest kept exact I_n is 8: of the two checked (0, 7), none is above it; nothing missed
+    assert got["missed"] == 0 and got["top_recall"] == 1.0
+    got = quality(np.arange(6.0), np.array([0, 9, 1, 6, 7, 2.0]), np.array([1, 3]), np.array([0, 4]), 6, top=2)
+    assert got["missed"] == 1 and got["missed_estimate"] == 2.0 and got["top_recall"] == pytest.approx(0.5)

@@ -1,0 +1,114 @@
+"""Screening: a cheap estimate of every neuron's one-step effect, so that ``intervene --screen K`` branches only the
+neurons that matter (attribution patching's screen-then-patch, for a simulator; docs/method.md, "Screening").
+
+At a moment t0 the intervention on neuron n changes the action at t0 by ``da_n = pi(obs; h + i e_n) - pi(obs)``,
+computed exactly for all N neurons by one batched forward (no physics). What an action change at t0 does to the
+attributes over the window is then linearised: ``S`` (M, A), the window sums of attribute deviations per unit of
+action in each dimension, by central differences of 2A exact branches (the action pushed by +-eps_k at t0 only;
+eps_k is the RMS of ``da[:, k]`` over the neurons, the scale the interventions act at). The screen of neuron n is
+``S da_n``: 2A branches of the window instead of N. It is first order in the action change only; how good it is,
+the store measures on the neurons branched exactly (``intervene``'s ``screen_quality``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from xneuron_cli.envs import Env
+from xneuron_cli.envs.base import attribute_change
+from xneuron_cli.policies import Policy
+from xneuron_cli.sim.branching import Edit, Lanes, branches
+
+#: The smallest action push of the central differences, in action units (a dimension no neuron moves gets this one).
+MIN_PUSH = 1e-3
+
+
+def action_changes(policy: Policy, obs: np.ndarray, magnitude: float) -> np.ndarray:
+    """``da`` (N, A): how the action at this observation changes when ``magnitude`` is added to each neuron alone
+    (one row per neuron, each what a batch-1 forward gives)."""
+    n = policy.n_neurons
+    offsets = np.zeros((n, n), np.float32)
+    np.fill_diagonal(offsets, magnitude)
+    batch = np.repeat(obs[None].astype(np.float32), n, axis=0)
+    edited = policy.act(batch, offsets, by_row=True)[0]
+    plain = policy.act(obs[None].astype(np.float32), by_row=True)[0]
+    return edited.astype(np.float64) - plain.astype(np.float64)
+
+
+def pushes(da: np.ndarray) -> np.ndarray:
+    """eps_k (A,): the RMS action change of dimension k over the neurons, at least :data:`MIN_PUSH`."""
+    return np.maximum(np.sqrt((da**2).mean(axis=0)), MIN_PUSH)
+
+
+def action_sensitivity(env: Env, policy: Policy, snapshot: tuple, baseline: np.ndarray, window: int, eps: np.ndarray,
+                       lanes: Lanes | None = None) -> np.ndarray:  # fmt: skip
+    """``S`` (M, A): window sums of attribute deviations per unit of action in each dimension at t0, by central
+    differences of the exact branches pushed by +-``eps``. ``baseline`` (w + 1, M): the unedited attributes."""
+    a = len(eps)
+    push = np.concatenate([np.diag(eps), -np.diag(eps)]).astype(np.float32)  # (2A, A): +eps_k, then -eps_k
+    attributes = branches(env, policy, snapshot, Edit(action=push), window + 1, lanes).attributes
+    change = attribute_change(attributes, baseline, env.attribute_names).sum(axis=1)  # (2A, M)
+    return ((change[:a] - change[a:]) / (2 * eps[:, None])).T
+
+
+def screen_moment(env: Env, policy: Policy, snapshot: tuple, baseline: np.ndarray, magnitude: float, window: int,
+                  lanes: Lanes | None = None) -> np.ndarray:  # fmt: skip
+    """The screen of one moment: the estimated ``delta`` (N, M) of every neuron, ``S da_n``."""
+    da = action_changes(policy, snapshot[1], magnitude)
+    sens = action_sensitivity(env, policy, snapshot, baseline, window, pushes(da), lanes)
+    return da @ sens.T
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman's rank correlation (average ranks for ties); NaN for fewer than 3 points."""
+    if len(x) < 3:
+        return float("nan")
+    rx, ry = _ranks(np.asarray(x, float)), _ranks(np.asarray(y, float))
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    denom = np.sqrt((rx**2).sum() * (ry**2).sum())
+    return float((rx * ry).sum() / denom) if denom > 0 else float("nan")
+
+
+def _ranks(values: np.ndarray) -> np.ndarray:
+    """0-based ranks, each run of equal values given its mean rank."""
+    order = np.argsort(values, kind="stable")
+    ordered, ranks = values[order], np.empty(len(values))
+    starts = np.r_[0, np.flatnonzero(np.diff(ordered)) + 1]
+    for lo, hi in zip(starts, np.r_[starts[1:], len(values)]):
+        ranks[order[lo:hi]] = (lo + hi - 1) / 2
+    return ranks
+
+
+def choose(estimate: np.ndarray, top: int, check: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The neurons to branch exactly: the ``top`` with the largest estimated impact (ties by index), and ``check``
+    others drawn at random (seeded) to measure what the screen missed. Returns two sorted index arrays."""
+    n = len(estimate)
+    ranked = np.argsort(-estimate, kind="stable")
+    kept, rest = np.sort(ranked[:top]), ranked[top:]
+    rng = np.random.default_rng([seed, 0x5C4EE7])
+    sample = np.sort(rng.choice(rest, size=min(check, len(rest)), replace=False)) if len(rest) else np.zeros(0, int)
+    assert len(kept) + len(rest) == n
+    return kept.astype(np.int64), sample.astype(np.int64)
+
+
+def quality(screened_impact: np.ndarray, exact_impact: np.ndarray, kept: np.ndarray, sample: np.ndarray, n: int,
+            top: int = 10) -> dict:  # fmt: skip
+    """How good the screen was, measured on the neurons branched exactly (the kept top K and the random check sample).
+
+    ``spearman``: rank correlation of estimated and exact I_n over them. ``missed``: the sampled neurons whose exact
+    I_n is above the ``top``-th largest of the kept ones (each would be in the exact top ``top``);
+    ``missed_estimate``: that rate over all N - K screened-out neurons; ``top_recall``: the share of the exact top
+    ``top`` the kept neurons hold, ``top / (top + missed_estimate)`` (1 with no check sample to say otherwise)."""
+    branched = np.concatenate([kept, sample])
+    floor = np.sort(exact_impact[kept])[::-1][min(len(kept), top) - 1]
+    missed = int((exact_impact[sample] > floor).sum())
+    missed_estimate = missed / len(sample) * (n - len(kept)) if len(sample) else 0.0
+    return {
+        "spearman": spearman(screened_impact[branched], exact_impact[branched]),
+        "kept": int(len(kept)),
+        "checked": int(len(sample)),
+        "top": int(top),
+        "missed": missed,
+        "missed_estimate": float(missed_estimate),
+        "top_recall": float(top / (top + missed_estimate)),
+    }
