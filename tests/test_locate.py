@@ -5,7 +5,8 @@ import pytest
 
 from xneuron_cli.config import Target, load_target
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.method.locate import distances, rank, target_vector
+from xneuron_cli.method.effects import distances, rank
+from xneuron_cli.method.locate import target_vector
 
 ATTRS = ["speed", "yaw_rate", "steering"]
 
@@ -69,7 +70,7 @@ def test_shipped_targets_load():
 
 
 def test_signed_matching_uses_the_negated_target_when_nearer():
-    from xneuron_cli.method.locate import signed_distances
+    from xneuron_cli.method.effects import signed_distances
 
     pref = np.array([[0.0, -0.5, -0.5], [0.0, 0.5, 0.5], [1.0, 0.0, 0.0]])
     dist, sign = signed_distances(pref, np.array([0.0, 1.0, 1.0]))

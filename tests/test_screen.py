@@ -24,7 +24,7 @@ from xneuron_cli.store import Store
 from xneuron_cli.store.records import InterveneInfo
 
 CHEETAH = "gym:HalfCheetah-v5"
-SCREEN = InterveneConfig(window=1, repeats=2, screen=24, screen_check=16)
+SCREEN = InterveneConfig(window=1, repeats=2, screen=24, screen_per_direction=1, screen_check=16)
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def test_action_changes_are_the_edited_policys_own_actions(stores):
         offset = np.zeros(policy.n_neurons, np.float32)
         offset[n] = 8.0
         expected = policy.act(obs, offset)[0].astype(np.float64) - policy.act(obs)[0].astype(np.float64)
-        np.testing.assert_array_equal(da[n], expected)
+        np.testing.assert_allclose(da[n], expected, rtol=0, atol=1e-6)  # one batched matmul rounds a little otherwise
     assert np.abs(da).max() > 0.01  # the interventions do move the action
     env.close()
 
@@ -79,16 +79,22 @@ def test_action_sensitivity_is_the_central_difference_of_single_branches(stores)
 def test_screened_store_branches_its_chosen_neurons_exactly_and_no_others(stores):
     full, screened = stores
     info = InterveneInfo.read(screened)
-    n = len(info.branched)
-    assert len(info.screen_kept) == 24 and len(info.screen_checked) == 16 and n == 40
-    assert not set(info.screen_kept) & set(info.screen_checked)
+    assert len(info.screen_checked) == 16 and not set(info.screen_kept) & set(info.screen_checked)
     delta, exact = screened.read("intervene", "delta"), full.read("intervene", "delta")
     np.testing.assert_array_equal(delta[:, :, info.branched], exact[:, :, info.branched])  # bit for bit
     others = np.setdiff1d(np.arange(512), info.branched)
     assert np.isnan(delta[:, :, others]).all()
-    # the kept ones are the screen's top 24 by estimated I_n (recomputed here from the stored screen)
-    estimate = impact(effect(screened.read("intervene", "screen")))
-    assert info.screen_kept == sorted(np.argsort(-estimate, kind="stable")[:24].tolist())
+    # the kept ones are the screen's top 24 by estimated I_n and, for each attribute and sign, the nearest neuron to
+    # changing it alone among Eq. 5's pool: recomputed here from the stored screen, by brute force
+    e = effect(screened.read("intervene", "screen"))
+    estimate = np.sqrt((e**2).sum(axis=1))
+    p = e / np.abs(e).sum(axis=1, keepdims=True)
+    a = np.abs(p)
+    pf = 1 + (a * np.log(np.where(a > 0, a, 1))).sum(axis=1) / np.log(e.shape[1])
+    pool = np.flatnonzero((estimate > 0.02 * estimate.max()) & (pf > 0.1))
+    nearest = {int(pool[np.argmin(((p[pool] - s * np.eye(e.shape[1])[m]) ** 2).sum(axis=1))]) for m in range(e.shape[1]) for s in (1, -1)}
+    assert info.screen_kept == sorted(set(np.argsort(-estimate, kind="stable")[:24].tolist()) | nearest)
+    assert 24 < len(info.screen_kept) <= 24 + 2 * e.shape[1]
     # its quality figures, recomputed: scipy's rank correlation over the branched neurons
     exact_impact = impact(effect(exact))
     rho = spearmanr(estimate[info.branched], exact_impact[info.branched])[0]
@@ -107,13 +113,13 @@ def test_interpret_and_locate_see_only_the_branched_neurons(stores):
     np.testing.assert_allclose(screened_impact[info.branched], full_impact[info.branched], rtol=1e-12)
     ranked = locate(screened, Target(name="speed_up", delta={"vel_x": 1.0}), LocateConfig(top=5))
     assert {c["index"] for c in ranked.candidates} <= set(info.branched)
-    assert any(note.startswith("the intervention was screened: 40 of 512 neurons were branched") for note in screened.notes)
+    assert any(note.startswith(f"the intervention was screened: {len(info.branched)} of 512 neurons were branched") for note in screened.notes)
 
 
 def test_spearman_and_choose_by_hand():
     x, y = np.array([1.0, 2.0, 2.0, 5.0, 3.0]), np.array([2.0, 1.0, 4.0, 4.0, 3.0])
     assert spearman(x, y) == pytest.approx(spearmanr(x, y)[0], abs=1e-12)
-    kept, sample = choose(np.array([0.5, 3.0, 1.0, 3.0, 0.1, 2.0]), 3, 2, seed=0)
+    kept, sample = choose(np.array([[0.5, 0], [3.0, 0], [0, 1.0], [0, -3.0], [0.1, 0], [2.0, 0]]), 3, 0, 2, seed=0)
     assert kept.tolist() == [1, 3, 5] and len(sample) == 2 and set(sample) <= {0, 2, 4}
     got = quality(np.arange(6.0), np.array([0, 9, 1, 8, 7, 2.0]), np.array([1, 3]), np.array([0, 4]), 6, top=2)
     # the 2nd largest kept exact I_n is 8: of the two checked (0, 7), none is above it; nothing missed

@@ -50,13 +50,15 @@ class InterveneConfig(_Config):
     )
     screen: int | None = Field(default=None, gt=0, description="K: estimate every neuron's effect first (exact action "
                                "change, linearised physics; docs/method.md), then branch only the K it ranks highest")  # fmt: skip
+    screen_per_direction: int = Field(default=4, ge=0, description="with a screen: also branch, for each attribute and "
+                                      "sign, the this-many neurons it ranks first for changing that attribute alone")  # fmt: skip
     screen_check: int = Field(default=32, ge=0, description="with a screen: this many other neurons, drawn at random, "
                               "branched too, to measure what the screen missed")  # fmt: skip
 
     def stored(self) -> dict[str, Any]:
         """The config the intervene group keeps: the screen's settings only when it screens (so stores made before
         screening existed, or without it, keep their key)."""
-        return self.model_dump(exclude=None if self.screen else {"screen", "screen_check"})
+        return self.model_dump(exclude=None if self.screen else {"screen", "screen_per_direction", "screen_check"})
 
 
 class LocateConfig(_Config):

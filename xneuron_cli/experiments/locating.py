@@ -18,7 +18,8 @@ from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
 from xneuron_cli.method.edit import Candidate, neuron_candidate, set_candidate
 from xneuron_cli.method.effects import attribute_scale
 from xneuron_cli.method.intervene import default_magnitude
-from xneuron_cli.method.locate import eq5_alpha, eq5_pool, locate, target_vector
+from xneuron_cli.method.effects import eq5_alpha, eq5_pool
+from xneuron_cli.method.locate import locate, target_vector
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
 from xneuron_cli.method.search import SearchResult, bound_of, drive_many, searcher, secant_search, share
 from xneuron_cli.sim.pair import open_from_store

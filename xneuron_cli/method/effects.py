@@ -1,5 +1,5 @@
-"""Eqs. 1-4 of the paper as plain functions of the intervention's deltas: what ``interpret`` stores, and what the
-screen ranks neurons by before any is branched (``intervene --screen``)."""
+"""Eqs. 1-5 of the paper as plain functions of the intervention's deltas: what ``interpret`` stores and ``locate``
+ranks by, and what the screen ranks neurons by before any is branched (``intervene --screen``)."""
 
 from __future__ import annotations
 
@@ -49,3 +49,36 @@ def attribute_scale(attributes: np.ndarray, how: str) -> np.ndarray:
         return np.ones(m)
     std = np.nanstd(attributes.reshape(-1, m), axis=0)
     return np.where(std > 0, std, 1.0)
+
+
+#: Default alpha, as a share of the largest Impact Factor: the paper gives no value, and I_n carries the
+#: attributes' units, so an absolute default could not fit every env. docs/method.md says why 0.02.
+DEFAULT_ALPHA_SHARE = 0.02
+
+
+def distances(pref: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """sum_m (P_{n,m} - t_m)^2 for every neuron, t the L1-normalised target."""
+    t = target / np.abs(target).sum()
+    return ((pref - t) ** 2).sum(axis=1)
+
+
+def signed_distances(pref: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distances to the target and to its negative; a neuron nearer the negative is used with a negative edit."""
+    plus, minus = distances(pref, target), distances(pref, -target)
+    return np.minimum(plus, minus), np.where(minus < plus, -1, 1).astype(np.int8)
+
+
+def eq5_alpha(impact: np.ndarray, alpha: float | None) -> float:
+    """Eq. 5's alpha: as given, or ``DEFAULT_ALPHA_SHARE`` of the largest Impact Factor."""
+    return DEFAULT_ALPHA_SHARE * float(impact.max()) if alpha is None else float(alpha)
+
+
+def eq5_pool(impact: np.ndarray, pref_factor: np.ndarray, alpha: float, beta: float) -> np.ndarray:
+    """The neurons that pass Eq. 5 (I_n > alpha and P_n > beta), by flat index: the candidates and random draws' pool."""
+    return np.flatnonzero((impact > alpha) & (pref_factor > beta))
+
+
+def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: float, beta: float) -> np.ndarray:
+    """Eq. 5 candidates, nearest first (ties broken by the smaller flat index)."""
+    candidates = eq5_pool(impact, pref_factor, alpha, beta)
+    return candidates[np.argsort(dist[candidates], kind="stable")]

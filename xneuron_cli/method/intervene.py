@@ -221,16 +221,17 @@ def _run_units(store: Store, fn, units: list[tuple[int, int]], done, rt: Runtime
         raise Interrupted(INTERVENE, int(np.count_nonzero(done[:])), len(units), what) from exc
 
 
-def _screened_impact(store: Store, values: np.ndarray, made: RolloutInfo, config: InterveneConfig) -> np.ndarray:
-    """I_n of every neuron from (S, R, N, M) deltas, in the units interpret uses (``config.normalize``)."""
+def _screened_effect(store: Store, values: np.ndarray, config: InterveneConfig) -> np.ndarray:
+    """I_{n,m} of every neuron from (S, R, N, M) deltas, in the units interpret uses (``config.normalize``)."""
     scale = attribute_scale(store.group(ROLLOUT)["attributes"][:], config.normalize)
-    return impact(effect(values / scale))
+    return effect(values / scale)
 
 
 def _screen_choice(store: Store, group, made: RolloutInfo, config: InterveneConfig) -> dict:
     from xneuron_cli.method.screen import choose
 
-    kept, checked = choose(_screened_impact(store, group["screen"][:], made, config), config.screen, config.screen_check, config.seed)
+    kept, checked = choose(_screened_effect(store, group["screen"][:], config), config.screen, config.screen_per_direction,
+                           config.screen_check, config.seed)  # fmt: skip
     return {"screen_kept": kept.tolist(), "screen_checked": checked.tolist()}
 
 
@@ -239,6 +240,6 @@ def _screen_quality(store: Store, group, made: RolloutInfo, config: InterveneCon
 
     branched = np.asarray(info.branched)
     exact = np.full(len(made.neuron_names), np.nan)
-    exact[branched] = _screened_impact(store, group["delta"][:][:, :, branched], made, config)
-    estimate = _screened_impact(store, group["screen"][:], made, config)
+    exact[branched] = impact(_screened_effect(store, group["delta"][:][:, :, branched], config))
+    estimate = impact(_screened_effect(store, group["screen"][:], config))
     return quality(estimate, exact, np.asarray(info.screen_kept), np.asarray(info.screen_checked), len(exact))

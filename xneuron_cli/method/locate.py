@@ -11,15 +11,12 @@ import numpy as np
 
 from xneuron_cli.config import LocateConfig, Target, as_target
 from xneuron_cli.errors import XNeuronError, setting
+from xneuron_cli.method.effects import distances, eq5_alpha, rank, signed_distances
 from xneuron_cli.method.interpret import interpret, note_screened, scale_of
 from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import INTERPRET, LOCATE, LocatedSet, LocateInfo, Ranking, RolloutInfo, locate_step
 from xneuron_cli.store.steps import Step, ensure_upstream, run_step
-
-#: Default alpha, as a share of the largest Impact Factor: the paper gives no value, and I_n carries the
-#: attributes' units, so an absolute default could not fit every env. docs/method.md says why 0.02.
-DEFAULT_ALPHA_SHARE = 0.02
 
 
 def target_vector(target: Target, attribute_names: list[str], env: str) -> np.ndarray:
@@ -34,18 +31,6 @@ def target_vector(target: Target, attribute_names: list[str], env: str) -> np.nd
     if not np.abs(vector).sum() > 0:
         raise XNeuronError(f"target {target.name} asks for no change at all; give at least one non-zero delta")
     return vector
-
-
-def distances(pref: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """sum_m (P_{n,m} - t_m)^2 for every neuron, t the L1-normalised target."""
-    t = target / np.abs(target).sum()
-    return ((pref - t) ** 2).sum(axis=1)
-
-
-def signed_distances(pref: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distances to the target and to its negative; a neuron nearer the negative is used with a negative edit."""
-    plus, minus = distances(pref, target), distances(pref, -target)
-    return np.minimum(plus, minus), np.where(minus < plus, -1, 1).astype(np.int8)
 
 
 #: Candidates (nearest single-neuron matches first) searched for a multi-neuron set.
@@ -96,22 +81,6 @@ def select_set(effect: np.ndarray, pool: np.ndarray, target: np.ndarray, k: int,
             break
         chosen, coef, residual = [*chosen, n], c, r
     return chosen, coef, residual
-
-
-def eq5_alpha(impact: np.ndarray, alpha: float | None) -> float:
-    """Eq. 5's alpha: as given, or ``DEFAULT_ALPHA_SHARE`` of the largest Impact Factor."""
-    return DEFAULT_ALPHA_SHARE * float(impact.max()) if alpha is None else float(alpha)
-
-
-def eq5_pool(impact: np.ndarray, pref_factor: np.ndarray, alpha: float, beta: float) -> np.ndarray:
-    """The neurons that pass Eq. 5 (I_n > alpha and P_n > beta), by flat index: the candidates and random draws' pool."""
-    return np.flatnonzero((impact > alpha) & (pref_factor > beta))
-
-
-def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: float, beta: float) -> np.ndarray:
-    """Eq. 5 candidates, nearest first (ties broken by the smaller flat index)."""
-    candidates = eq5_pool(impact, pref_factor, alpha, beta)
-    return candidates[np.argsort(dist[candidates], kind="stable")]
 
 
 def locate(store: Store, target: Target | str, config: LocateConfig | None = None, runtime: Runtime | None = None) -> Ranking:

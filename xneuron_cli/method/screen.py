@@ -14,24 +14,28 @@ from __future__ import annotations
 
 import numpy as np
 
+from xneuron_cli.config import LocateConfig, default
 from xneuron_cli.envs import Env
 from xneuron_cli.envs.base import attribute_change
+from xneuron_cli.method.effects import distances, eq5_alpha, impact, preference, preference_factor, rank
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.branching import Edit, Lanes, branches
 
+#: Eq. 5's beta as locate has it by default: the per-direction screen ranks as locate would.
+DEFAULT_BETA = default(LocateConfig, "beta")
 #: The smallest action push of the central differences, in action units (a dimension no neuron moves gets this one).
 MIN_PUSH = 1e-3
 
 
 def action_changes(policy: Policy, obs: np.ndarray, magnitude: float) -> np.ndarray:
     """``da`` (N, A): how the action at this observation changes when ``magnitude`` is added to each neuron alone
-    (one row per neuron, each what a batch-1 forward gives)."""
+    (one batched forward of N rows: a screen needs no batch-1 rounding, so it takes the fast matmul)."""
     n = policy.n_neurons
     offsets = np.zeros((n, n), np.float32)
     np.fill_diagonal(offsets, magnitude)
-    batch = np.repeat(obs[None].astype(np.float32), n, axis=0)
-    edited = policy.act(batch, offsets, by_row=True)[0]
-    plain = policy.act(obs[None].astype(np.float32), by_row=True)[0]
+    batch = np.repeat(obs[None].astype(np.float32), n + 1, axis=0)
+    actions = policy.act(batch, np.concatenate([offsets, np.zeros((1, n), np.float32)]))[0]
+    edited, plain = actions[:n], actions[n:]
     return edited.astype(np.float64) - plain.astype(np.float64)
 
 
@@ -79,16 +83,33 @@ def _ranks(values: np.ndarray) -> np.ndarray:
     return ranks
 
 
-def choose(estimate: np.ndarray, top: int, check: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """The neurons to branch exactly: the ``top`` with the largest estimated impact (ties by index), and ``check``
-    others drawn at random (seeded) to measure what the screen missed. Returns two sorted index arrays."""
-    n = len(estimate)
-    ranked = np.argsort(-estimate, kind="stable")
-    kept, rest = np.sort(ranked[:top]), ranked[top:]
+def nearest_per_direction(effect_nm: np.ndarray, count: int) -> np.ndarray:
+    """For each attribute and sign, the ``count`` neurons locate would rank first for a target changing that attribute
+    alone (Eq. 5 at locate's defaults, then the preference distance to +-e_m): sorted flat indices of their union."""
+    if count <= 0:
+        return np.zeros(0, np.int64)
+    imp, pref = impact(effect_nm), preference(effect_nm)
+    pf, alpha, m = preference_factor(pref), eq5_alpha(imp, None), effect_nm.shape[1]
+    chosen: set[int] = set()
+    for j in range(m):
+        for sign in (1.0, -1.0):
+            target = np.zeros(m)
+            target[j] = sign
+            chosen.update(rank(imp, pf, distances(pref, target), alpha, DEFAULT_BETA)[:count].tolist())
+    return np.array(sorted(chosen), np.int64)
+
+
+def choose(effect_nm: np.ndarray, top: int, per_direction: int, check: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The neurons to branch exactly, from the screen's estimated effects ``(N, M)``: the ``top`` with the largest
+    estimated I_n (ties by index), those :func:`nearest_per_direction` keeps, and ``check`` others drawn at random
+    (seeded) to measure what the screen missed. Returns the kept and the checked, sorted."""
+    n = len(effect_nm)
+    by_impact = np.argsort(-impact(effect_nm), kind="stable")[:top]
+    kept = np.union1d(by_impact, nearest_per_direction(effect_nm, per_direction)).astype(np.int64)
+    rest = np.setdiff1d(np.arange(n), kept)
     rng = np.random.default_rng([seed, 0x5C4EE7])
     sample = np.sort(rng.choice(rest, size=min(check, len(rest)), replace=False)) if len(rest) else np.zeros(0, int)
-    assert len(kept) + len(rest) == n
-    return kept.astype(np.int64), sample.astype(np.int64)
+    return kept, sample.astype(np.int64)
 
 
 def quality(screened_impact: np.ndarray, exact_impact: np.ndarray, kept: np.ndarray, sample: np.ndarray, n: int,
