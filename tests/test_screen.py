@@ -126,3 +126,18 @@ def test_spearman_and_choose_by_hand():
     assert got["missed"] == 0 and got["top_recall"] == 1.0
     got = quality(np.arange(6.0), np.array([0, 9, 1, 6, 7, 2.0]), np.array([1, 3]), np.array([0, 4]), 6, top=2)
     assert got["missed"] == 1 and got["missed_estimate"] == 2.0 and got["top_recall"] == pytest.approx(0.5)
+
+
+def test_cli_screens_and_says_what_it_branched(stores, tmp_path):
+    from helpers import cli
+
+    full, _ = stores
+    shutil.copytree(full.path / "rollout", tmp_path / "s" / "rollout")
+    shutil.copy(full.path / "zarr.json", tmp_path / "s" / "zarr.json")
+    done = cli("intervene", "--store", tmp_path / "s", "--window", "1", "--repeats", "2", "--screen", "8",
+               "--screen-per-direction", "0", "--screen-check", "4", check=True)  # fmt: skip
+    assert "screen: branched 8 (its top 8 by I_n and the first 0 for each attribute and sign) and 4 others at random of 512" in done.stdout
+    again = cli("interpret", "--store", tmp_path / "s", check=True)
+    assert "note: the intervention was screened: 12 of 512 neurons were branched" in again.stdout
+    bad = cli("intervene", "--store", tmp_path / "s", "--screen", "0", "--force")
+    assert bad.returncode != 0 and "--screen" in bad.stderr and "Traceback" not in bad.stderr
