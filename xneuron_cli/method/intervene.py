@@ -78,16 +78,23 @@ def intervene_moment(env: Env, policy: Policy, rollout, s: int, t0: int, magnitu
     return delta
 
 
-def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
-    """Intervene at moment r of episode s and write ``delta[s, r]`` and ``t0[s, r]`` (runs in any process)."""
-    s, r = unit
+def _moment(store_path: str, s: int, r: int) -> tuple:
+    """What a unit at moment r of episode s works from, in any process: this process's run of the store, the env
+    and policy, episode s (as the only episode, index 0), the moment t0 and its snapshot."""
     run = InterveneRun.current(store_path)
     made, info = run.rollout_info, run.info
     t0 = int(draw_moments(info.seed, s, int(run.lengths[s]), info.window, info.repeats)[r])
     env, pol = open_cached(made.env, made.env_kwargs, info.policy_path, made.policy_fingerprint, made.policy_activation,
                            made.policy_normalizer)  # fmt: skip
-    episode = run.episode(s)  # episode s as the only episode (index 0)
-    snapshot = run.snapshots.at(env, episode, 0, t0, (*run.key, s))
+    episode = run.episode(s)
+    return run, env, pol, episode, t0, run.snapshots.at(env, episode, 0, t0, (*run.key, s))
+
+
+def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
+    """Intervene at moment r of episode s and write ``delta[s, r]`` and ``t0[s, r]`` (runs in any process)."""
+    s, r = unit
+    run, env, pol, episode, t0, snapshot = _moment(store_path, s, r)
+    info = run.info
     run.delta[s, r] = intervene_moment(env, pol, episode, 0, t0, info.magnitude, info.window, info.lockstep, snapshot, run.lanes,
                                        info.branched)  # fmt: skip
     run.t0[s, r] = t0
@@ -101,13 +108,8 @@ def screen_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
     from xneuron_cli.method.screen import screen_moment
 
     s, r = unit
-    run = InterveneRun.current(store_path)
-    made, info = run.rollout_info, run.info
-    t0 = int(draw_moments(info.seed, s, int(run.lengths[s]), info.window, info.repeats)[r])
-    env, pol = open_cached(made.env, made.env_kwargs, info.policy_path, made.policy_fingerprint, made.policy_activation,
-                           made.policy_normalizer)  # fmt: skip
-    episode = run.episode(s)
-    snapshot = run.snapshots.at(env, episode, 0, t0, (*run.key, s))
+    run, env, pol, episode, t0, snapshot = _moment(store_path, s, r)
+    info = run.info
     baseline = episode["attributes"][0, t0 : t0 + info.window + 1]
     run.group["screen"][s, r] = screen_moment(env, pol, snapshot, baseline, info.magnitude, info.window, run.lanes)
     Store.sync(run.group["screen"], (s, r))
