@@ -160,9 +160,10 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
     for bit, so a rerun with the other setting is a cache hit.
 
     ``config.screen`` = K screens first (``method/screen.py``): every moment's estimate of every neuron's delta
-    (``screen``, its own units and ``screen_done``), then exact branches for the K neurons it ranks highest by
-    estimated I_n and ``config.screen_check`` others drawn at random (``screen_kept``, ``screen_checked``); the other
-    neurons' ``delta`` stays NaN. ``screen_quality`` says how the screen's ranking matched the exact one.
+    (``screen``, its own units and ``screen_done``), then exact branches only for the neurons it keeps (the K it
+    ranks highest by estimated I_n and ``config.screen_per_direction`` per attribute and sign) and
+    ``config.screen_check`` others drawn at random (``screen_kept``, ``screen_checked``); the other neurons'
+    ``delta`` stays NaN. ``screen_quality`` says how the screen's ranking matched the exact one.
     """
     config, rt = config or InterveneConfig(), runtime or Runtime()
     window, repeats = config.window, config.repeats

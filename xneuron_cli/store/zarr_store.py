@@ -110,6 +110,8 @@ DIMENSIONS = {
     "intervene/delta": ("episode", "moment", "neuron", "attribute"),
     "intervene/t0": ("episode", "moment"),
     "intervene/done": ("episode", "moment"),
+    "intervene/screen": ("episode", "moment", "neuron", "attribute"),
+    "intervene/screen_done": ("episode", "moment"),
     "interpret/effect": ("neuron", "attribute"),
     "interpret/impact": ("neuron",),
     "interpret/preference": ("neuron", "attribute"),
