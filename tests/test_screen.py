@@ -7,6 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 from scipy.stats import spearmanr
 
 from xneuron_cli.config import InterveneConfig, LocateConfig, RolloutConfig, Target
@@ -16,6 +17,7 @@ from xneuron_cli.method.interpret import interpret
 from xneuron_cli.method.intervene import intervene
 from xneuron_cli.method.locate import locate
 from xneuron_cli.method.rollout import rollout
+from xneuron_cli.policies import Policy
 from xneuron_cli.method.screen import action_changes, action_sensitivity, choose, pushes, quality, spearman
 from xneuron_cli.sim.branching import Edit, branch, branches
 from xneuron_cli.sim.pair import open_from_store
@@ -50,7 +52,7 @@ def test_action_changes_are_the_edited_policys_own_actions(stores):
         offset = np.zeros(policy.n_neurons, np.float32)
         offset[n] = 8.0
         expected = policy.act(obs, offset)[0].astype(np.float64) - policy.act(obs)[0].astype(np.float64)
-        np.testing.assert_allclose(da[n], expected, rtol=0, atol=1e-6)  # one batched matmul rounds a little otherwise
+        np.testing.assert_allclose(da[n], expected, rtol=0, atol=1e-5)  # rank-one updates round a little otherwise
     assert np.abs(da).max() > 0.01  # the interventions do move the action
     env.close()
 
@@ -141,3 +143,23 @@ def test_cli_screens_and_says_what_it_branched(stores, tmp_path):
     assert "note: the intervention was screened: 12 of 512 neurons were branched" in again.stdout
     bad = cli("intervene", "--store", tmp_path / "s", "--screen", "0", "--force")
     assert bad.returncode != 0 and "--screen" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize("activation, squashed", [(torch.nn.Tanh, True), (torch.nn.ReLU, False)])
+def test_offset_actions_by_rank_one_updates_are_the_hooked_forwards(activation, squashed):
+    """Every row of ``offset_actions`` (the fast path on a plain MLP) is, to float32 rounding, ``act`` with that one
+    neuron offset; inside an ``edited`` block it takes the hooked path and still agrees."""
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(5, 16), activation(), torch.nn.Linear(16, 12), activation(), torch.nn.Linear(12, 3))
+    policy = Policy.from_module(net, -np.ones(3), np.ones(3), squashed=squashed)
+    obs = np.random.default_rng(0).normal(size=5).astype(np.float32)
+    got = policy.offset_actions(obs, 2.5)
+    assert policy._chain_tail is not False  # the fast path was taken
+    by_hand = np.stack([policy.act(obs, 2.5 * np.eye(28, dtype=np.float32)[n])[0] for n in range(28)])
+    np.testing.assert_allclose(got, by_hand, rtol=0, atol=1e-6)
+    assert np.abs(got - policy.act(obs)[0]).max() > 0.01
+    with policy.edited({"0:3": 1.0}):
+        inside = policy.offset_actions(obs, 2.5)
+        expected = np.stack([policy.act(obs, 2.5 * np.eye(28, dtype=np.float32)[n])[0] for n in range(28)])
+    np.testing.assert_allclose(inside, expected, rtol=0, atol=1e-6)
+    policy.close()

@@ -29,14 +29,9 @@ MIN_PUSH = 1e-3
 
 def action_changes(policy: Policy, obs: np.ndarray, magnitude: float) -> np.ndarray:
     """``da`` (N, A): how the action at this observation changes when ``magnitude`` is added to each neuron alone
-    (one batched forward of N rows: a screen needs no batch-1 rounding, so it takes the fast matmul)."""
-    n = policy.n_neurons
-    offsets = np.zeros((n, n), np.float32)
-    np.fill_diagonal(offsets, magnitude)
-    batch = np.repeat(obs[None].astype(np.float32), n + 1, axis=0)
-    actions = policy.act(batch, np.concatenate([offsets, np.zeros((1, n), np.float32)]))[0]
-    edited, plain = actions[:n], actions[n:]
-    return edited.astype(np.float64) - plain.astype(np.float64)
+    (``Policy.offset_actions``: rank-one updates on a plain MLP; a screen needs no batch-1 rounding)."""
+    edited = policy.offset_actions(obs, magnitude)
+    return edited.astype(np.float64) - policy.act(np.asarray(obs, np.float32))[0].astype(np.float64)
 
 
 def pushes(da: np.ndarray) -> np.ndarray:

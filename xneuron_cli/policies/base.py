@@ -203,6 +203,66 @@ class Policy:
         """The env's action(s) for an observation (batch): what an agent loop needs."""
         return self.act(obs)[0]
 
+    def offset_actions(self, obs: np.ndarray, magnitude: float) -> np.ndarray:
+        """The actions ``(N, A)`` for one observation with ``magnitude`` added to each neuron alone (row n: neuron n),
+        as ``act`` gives them up to float32 rounding: what the screen of ``intervene --screen`` starts from.
+
+        On a plain MLP (Linear, activation, ..., Linear) a neuron's offset changes the next pre-activation by a
+        rank-one term, so every row costs only the layers after its neuron: about one forward per layer instead
+        of N full forwards. Whether the actor is one is checked once, against its own forward (with no offset, and
+        with the first and the last neuron's); elsewhere (and inside ``edited``/``hooks`` blocks) it is N rows of
+        ``act``."""
+        obs = np.asarray(obs, np.float32)
+        if not self.editing and getattr(self, "_chain_tail", None) is not False:
+            fast = self._chain_offsets(obs, magnitude)
+            if fast is not None:
+                return fast
+        n = self.n_neurons
+        offsets = np.concatenate([np.eye(n, dtype=np.float32) * magnitude, np.zeros((1, n), np.float32)])
+        return self.act(np.repeat(obs[None], n + 1, axis=0), offsets)[0][:n]
+
+    def _chain_offsets(self, obs: np.ndarray, magnitude: float) -> np.ndarray | None:
+        """:meth:`offset_actions` by rank-one updates, or None where the actor is not a plain chain of its Linear
+        layers and activations (its own forward then gives other numbers)."""
+        linears, acts = self._linears, self._activation_modules
+        if len(linears) != len(acts) + 1:
+            return None
+        x = torch.as_tensor(np.atleast_2d(self.normalizer(obs) if self.normalizer is not None else obs), dtype=torch.float32)
+        apply = lambda k, z: acts[k].forward(z)  # noqa: E731 (forward, not __call__: no hooks)
+        linear = lambda k, a: torch.nn.functional.linear(a, linears[k].weight, linears[k].bias)  # noqa: E731
+        with torch.inference_mode(), self._torch_threads():
+            pre, a = [], x
+            for k in range(len(acts)):
+                pre.append(linear(k, a))
+                a = apply(k, pre[-1])
+            rows = []
+            for layer in range(len(acts)):  # the neurons of ``layer``: their offset enters the next pre-activation
+                z = pre[layer + 1] if layer + 1 < len(acts) else linear(len(acts), a)
+                z = z + magnitude * linears[layer + 1].weight.t()  # (N_layer, next)
+                for k in range(layer + 1, len(acts)):
+                    z = linear(k + 1, apply(k, z))
+                rows.append(z)
+            plain = linear(len(acts), a)
+            tail = getattr(self, "_chain_tail", None)
+            if tail is None:
+                with self._lock:
+                    own = self._forward(x)  # what follows the last Linear: nothing, a tanh squash, a (mean, log std) head's mean
+                fits = lambda t: t(plain, self.act_size).shape == own.shape and torch.allclose(t(plain, self.act_size), own, atol=1e-6)  # noqa: E731
+                tail = next((t for t in _TAILS if fits(t)), None)
+            if tail is None:
+                self._chain_tail = False
+                return None
+            raw = tail(torch.cat([*rows, plain]), self.act_size).numpy()
+        actions = self._postprocess(raw.astype(np.float32))
+        if getattr(self, "_chain_tail", None) is None:  # the first call: the rows against the policy's own forward
+            check = np.zeros((3, self.n_neurons), np.float32)  # no offset, the first neuron's, the last one's
+            check[1, 0] = check[2, -1] = magnitude
+            reference = self.act(np.repeat(obs[None], 3, axis=0), check)[0]
+            self._chain_tail = tail if np.allclose(actions[[-1, 0, -2]], reference, rtol=1e-4, atol=1e-5) else False
+            if self._chain_tail is False:
+                return None
+        return actions[:-1]
+
     def trace(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """The hidden activations of one forward, by layer name (``"0"``, ``"1"``, ...): ``trace(obs)["0"][..., 87]`` is
         neuron ``0:87``. Open ``edited`` and ``hooks`` blocks apply, as in the forward they trace."""
@@ -346,6 +406,10 @@ class Policy:
             "act_size": self.act_size,
             "layer_sizes": self.layer_sizes,
         }
+
+
+#: What a policy's forward may do after its last Linear layer (``Policy.offset_actions`` finds which by comparison).
+_TAILS = (lambda z, a: z, lambda z, a: torch.tanh(z), lambda z, a: z[:, :a], lambda z, a: torch.tanh(z[:, :a]))
 
 
 def squash_to_bounds(low: np.ndarray, high: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
