@@ -124,6 +124,7 @@ class Policy:
         self._lock = threading.RLock()  # a forward's offsets and captured activations live on self: one at a time
         self._bounds: list[tuple[int, int]] = []
         self._by_row = False
+        self._chain_tail: Callable | bool | None = None  # offset_actions' fast path: its output tail, False: none, None: untried
         me = weakref.ref(self)  # the modules hold the Policy weakly: dropping it (or close) leaves them as they were
         handles = [module.register_forward_hook(_activation_hook(me, layer)) for layer, module in enumerate(activations)]
         restores = [_row_by_row(me, linear) for linear in linears]
@@ -179,8 +180,7 @@ class Policy:
         batch-1 call gives, bit for bit (the rest of the forward is elementwise). Safe to call from several
         threads (intervene's lanes): the calls take turns.
         """
-        if self.closed:
-            raise XNeuronError(f"{self.source}: this Policy is closed (its hooks are removed); load or wrap it again")
+        self._check_open()
         single = np.ndim(obs) == 1
         if self.normalizer is not None:
             obs = self.normalizer(obs)
@@ -199,6 +199,10 @@ class Policy:
         actions = self._postprocess(raw.numpy().astype(np.float32))
         return (actions[0], acts[0]) if single else (actions, acts)
 
+    def _check_open(self) -> None:
+        if self.closed:
+            raise XNeuronError(f"{self.source}: this Policy is closed (its hooks are removed); load or wrap it again")
+
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """The env's action(s) for an observation (batch): what an agent loop needs."""
         return self.act(obs)[0]
@@ -212,8 +216,9 @@ class Policy:
         of N full forwards. Whether the actor is one is checked once, against its own forward (with no offset, and
         with the first and the last neuron's); elsewhere (and inside ``edited``/``hooks`` blocks) it is N rows of
         ``act``."""
+        self._check_open()
         obs = np.asarray(obs, np.float32)
-        if not self.editing and getattr(self, "_chain_tail", None) is not False:
+        if not self.editing and self._chain_tail is not False:
             fast = self._chain_offsets(obs, magnitude)
             if fast is not None:
                 return fast
@@ -243,7 +248,7 @@ class Policy:
                     z = linear(k + 1, apply(k, z))
                 rows.append(z)
             plain = linear(len(acts), a)
-            tail = getattr(self, "_chain_tail", None)
+            tail = self._chain_tail
             if tail is None:
                 with self._lock:
                     own = self._forward(x)  # what follows the last Linear: nothing, a tanh squash, a (mean, log std) head's mean
@@ -254,7 +259,7 @@ class Policy:
                 return None
             raw = tail(torch.cat([*rows, plain]), self.act_size).numpy()
         actions = self._postprocess(raw.astype(np.float32))
-        if getattr(self, "_chain_tail", None) is None:  # the first call: the rows against the policy's own forward
+        if self._chain_tail is None:  # the first call: the rows against the policy's own forward
             check = np.zeros((3, self.n_neurons), np.float32)  # no offset, the first neuron's, the last one's
             check[1, 0] = check[2, -1] = magnitude
             reference = self.act(np.repeat(obs[None], 3, axis=0), check)[0]
