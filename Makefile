@@ -110,7 +110,8 @@ train-ant-mirror-buffer: $(STAMP)
 	$(TRAIN_AB) --mirror-buffer --steps 1000000 --checkpoint-every 20000 $(call resume_of,ant-mirror-buffer) --out xneuron_cli/policies/data/ant-mirror-buffer.zip --checkpoints runs/checkpoints/ant-mirror-buffer
 
 # A wide walker (2x1024 actor, 2048 neurons; critics 2x256) for screening neurons before branching them
-# (docs/performance.md). Resumes like the mirror Ants.
+# (docs/performance.md). Resumes like the mirror Ants. checkpoints/halfcheetah-wide.zip is its best actor when it was
+# stopped at 69,839 steps (docs/policies.md, "The wide walker").
 train-halfcheetah-wide: $(STAMP)
 	$(BIN)/xneuron train --algo sac --seed 0 --eval-every 10000 --eval-episodes 5 --env gym:HalfCheetah-v5 --width 1024 --steps 300000 --checkpoint-every 10000 $(call resume_of,halfcheetah-wide) --out xneuron_cli/policies/data/halfcheetah-wide.zip --checkpoints runs/checkpoints/halfcheetah-wide
 
