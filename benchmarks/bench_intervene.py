@@ -4,6 +4,7 @@
     python benchmarks/bench_intervene.py --memory --json   # also S=20, T=1000: peak RSS of rollout + intervene
     python benchmarks/bench_intervene.py --env metadrive-like --json   # the bundled driving policy, empty road
     python benchmarks/bench_intervene.py --env metadrive-like --density 2 --json   # ... in traffic
+    python benchmarks/bench_intervene.py --screen 32 --json   # --screen K against the full run, on the 2048-neuron walker
 
 Figures:
 - branch_limit_steps_per_s (MuJoCo): the branches' own physics: `mujoco.rollout` from the state at every
@@ -294,8 +295,15 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="also say where intervene's time goes (workers=1)")
     parser.add_argument("--density", type=int, default=0, help="metadrive-like's traffic density (0: the empty road)")
     parser.add_argument("--rounds", type=int, default=3, help="rounds of (limit, intervene, limit); the median round is reported")
+    parser.add_argument("--screen", type=int, default=0, help="instead: intervene --screen K against the full run on the wide "
+                        "walker (checkpoints/halfcheetah-wide.zip), as benchmarks/bench_screen.py measures it")  # fmt: skip
     args = parser.parse_args()
-    if args.memory_only:
+    if args.screen:
+        from bench_screen import bench as screen_bench  # beside this file
+
+        result = screen_bench(str(ROOT / "checkpoints" / "halfcheetah-wide.zip"), "gym:HalfCheetah-v5", {}, args.episodes, args.steps,
+                              args.repeats, args.window, args.screen, 4, 32, [8, 16, 32, 64, 128, 256], ["speed_up", "stop", "jump"])  # fmt: skip
+    elif args.memory_only:
         result = {"memory": memory(args.workers)}
     else:
         result = bench(args.env, args.episodes, args.steps, args.repeats, args.window, args.workers, args.naive_neurons, args.profile, args.rounds, args.density)
