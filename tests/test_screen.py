@@ -123,10 +123,10 @@ def test_spearman_and_choose_by_hand():
     assert spearman(x, y) == pytest.approx(spearmanr(x, y)[0], abs=1e-12)
     kept, sample = choose(np.array([[0.5, 0], [3.0, 0], [0, 1.0], [0, -3.0], [0.1, 0], [2.0, 0]]), 3, 0, 2, seed=0)
     assert kept.tolist() == [1, 3, 5] and len(sample) == 2 and set(sample) <= {0, 2, 4}
-    got = quality(np.arange(6.0), np.array([0, 9, 1, 8, 7, 2.0]), np.array([1, 3]), np.array([0, 4]), 6, top=2)
+    got = quality(np.arange(6.0), np.array([0, 9, 1, 8, 7, 2.0]), np.array([1, 3]), np.array([0, 4]), top=2)
     # the 2nd largest kept exact I_n is 8: of the two checked (0, 7), none is above it; nothing missed
     assert got["missed"] == 0 and got["top_recall"] == 1.0
-    got = quality(np.arange(6.0), np.array([0, 9, 1, 6, 7, 2.0]), np.array([1, 3]), np.array([0, 4]), 6, top=2)
+    got = quality(np.arange(6.0), np.array([0, 9, 1, 6, 7, 2.0]), np.array([1, 3]), np.array([0, 4]), top=2)
     assert got["missed"] == 1 and got["missed_estimate"] == 2.0 and got["top_recall"] == pytest.approx(0.5)
 
 
@@ -140,7 +140,7 @@ def test_cli_screens_and_says_what_it_branched(stores, tmp_path):
                "--screen-per-direction", "0", "--screen-check", "4", check=True)  # fmt: skip
     assert "screen: branched 8 (its top 8 by I_n and the first 0 for each attribute and sign) and 4 others at random of 512" in done.stdout
     again = cli("interpret", "--store", tmp_path / "s", check=True)
-    assert "note: the intervention was screened: 12 of 512 neurons were branched" in again.stdout
+    assert "note: the intervention was screened: 12 of 512 neurons were branched (8 kept by the screen and 4 at random)" in again.stdout
     bad = cli("intervene", "--store", tmp_path / "s", "--screen", "0", "--force")
     assert bad.returncode != 0 and "--screen" in bad.stderr and "Traceback" not in bad.stderr
 

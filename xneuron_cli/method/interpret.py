@@ -27,7 +27,7 @@ def interpret(store: Store, runtime: Runtime | None = None) -> InterpretInfo:
     source = store.group(INTERVENE)
     made = InterveneInfo.of(source)
 
-    def compute(group, status: str) -> dict | None:
+    def compute(group, status: str) -> None:
         scale = attribute_scale(store.group(ROLLOUT)["attributes"][:], made.normalize)
         delta = source["delta"][:]
         if made.branched is None:
@@ -39,9 +39,6 @@ def interpret(store: Store, runtime: Runtime | None = None) -> InterpretInfo:
         arrays = {"effect": e, "impact": impact(e), "preference": p, "preference_factor": preference_factor(p), "scale": scale}
         for name, values in arrays.items():
             store.array(group, name, values.shape, values.shape, "float64", np.nan)[...] = values
-        if made.branched is not None:
-            return {"measured": len(made.branched)}
-        return None
 
     ran = new_or_cached(run_step(store, Step(INTERPRET, {"intervene": made.config}, compute), (runtime or Runtime()).force))
     note_screened(store)
@@ -54,10 +51,10 @@ def note_screened(store: Store) -> None:
     made = InterveneInfo.read(store) if INTERVENE in store.root else None
     if made is not None and made.branched is not None:
         n, quality = len(RolloutInfo.read(store).neuron_names), made.screen_quality or {}
-        note = (f"the intervention was screened: {len(made.branched)} of {n} neurons were branched (the top "
-                           f"{len(made.screen_kept)} and {len(made.screen_checked or [])} at random); the other {n - len(made.branched)} "
-                           f"have no measured effect (screen's rank correlation {quality.get('spearman', float('nan')):.2f}, "
-                           f"top-{quality.get('top', 10)} recall about {quality.get('top_recall', float('nan')):.2f})")  # fmt: skip
+        note = (f"the intervention was screened: {len(made.branched)} of {n} neurons were branched ({len(made.screen_kept)} "
+                f"kept by the screen and {len(made.screen_checked or [])} at random); the other {n - len(made.branched)} "
+                f"have no measured effect (screen's rank correlation {quality.get('spearman', float('nan')):.2f}, "
+                f"top-{quality.get('top', 10)} recall about {quality.get('top_recall', float('nan')):.2f})")  # fmt: skip
         if note not in store.notes:
             store.notes.append(note)
 

@@ -26,6 +26,7 @@ from xneuron_cli.envs import Env
 from xneuron_cli.envs.base import attribute_change
 from xneuron_cli.errors import Interrupted, XNeuronError, setting
 from xneuron_cli.method.effects import attribute_scale, effect, impact
+from xneuron_cli.method.screen import choose, quality, screen_moment
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.branching import Edit, Lanes, branch, branches
 from xneuron_cli.sim.pair import open_from_store
@@ -105,8 +106,6 @@ def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
 
 def screen_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
     """Screen moment r of episode s (``method/screen.py``) and write ``screen[s, r]`` (runs in any process)."""
-    from xneuron_cli.method.screen import screen_moment
-
     s, r = unit
     run, env, pol, episode, t0, snapshot = _moment(store_path, s, r)
     info = run.info
@@ -191,15 +190,18 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
         done = store.array(group, "done", (s_count, repeats), (1, 1), "bool", False)
         units = [(s, r) for s in range(s_count) if usable[s] for r in range(repeats)]
         extra = {}
-        if config.screen:
+        if config.screen:  # in the units interpret uses (``config.normalize``)
+            scale = attribute_scale(rollout["attributes"][:], config.normalize)
             store.array(group, "screen", (s_count, repeats, n, m), (1, 1, n, m), "float64", np.nan)
             screened = store.array(group, "screen_done", (s_count, repeats), (1, 1), "bool", False)
             _run_units(store, screen_unit, units, screened, rt, "screen")
             if "screen_kept" not in group.attrs:  # chosen once: a resumed run branches the same neurons
-                group.attrs.update(_screen_choice(store, group, made, config))
+                kept, checked = choose(effect(group["screen"][:] / scale), config.screen, config.screen_per_direction,
+                                       config.screen_check, config.seed)  # fmt: skip
+                group.attrs.update({"screen_kept": kept.tolist(), "screen_checked": checked.tolist()})
         _run_units(store, intervene_unit, units, done, rt)
         if config.screen:
-            extra["screen_quality"] = _screen_quality(store, group, made, config, InterveneInfo.of(group))
+            extra["screen_quality"] = _screen_quality(group, scale, InterveneInfo.of(group))
         return {"magnitude": float(resolved), "episodes_used": int(usable.sum()), **extra}
 
     ran = run_step(store, Step(INTERVENE, config.stored(), compute, units=("done", 2)), rt.force)
@@ -224,25 +226,9 @@ def _run_units(store: Store, fn, units: list[tuple[int, int]], done, rt: Runtime
         raise Interrupted(INTERVENE, int(np.count_nonzero(done[:])), len(units), what) from exc
 
 
-def _screened_effect(store: Store, values: np.ndarray, config: InterveneConfig) -> np.ndarray:
-    """I_{n,m} of every neuron from (S, R, N, M) deltas, in the units interpret uses (``config.normalize``)."""
-    scale = attribute_scale(store.group(ROLLOUT)["attributes"][:], config.normalize)
-    return effect(values / scale)
-
-
-def _screen_choice(store: Store, group, made: RolloutInfo, config: InterveneConfig) -> dict:
-    from xneuron_cli.method.screen import choose
-
-    kept, checked = choose(_screened_effect(store, group["screen"][:], config), config.screen, config.screen_per_direction,
-                           config.screen_check, config.seed)  # fmt: skip
-    return {"screen_kept": kept.tolist(), "screen_checked": checked.tolist()}
-
-
-def _screen_quality(store: Store, group, made: RolloutInfo, config: InterveneConfig, info: InterveneInfo) -> dict:
-    from xneuron_cli.method.screen import quality
-
-    branched = np.asarray(info.branched)
-    exact = np.full(len(made.neuron_names), np.nan)
-    exact[branched] = impact(_screened_effect(store, group["delta"][:][:, :, branched], config))
-    estimate = impact(_screened_effect(store, group["screen"][:], config))
-    return quality(estimate, exact, np.asarray(info.screen_kept), np.asarray(info.screen_checked), len(exact))
+def _screen_quality(group, scale: np.ndarray, info: InterveneInfo) -> dict:
+    """The screen's estimated I_n against the exact one of the branched neurons (``method/screen.quality``)."""
+    estimate = impact(effect(group["screen"][:] / scale))
+    exact = np.full(len(estimate), np.nan)
+    exact[info.branched] = impact(effect(group["delta"][:][:, :, info.branched] / scale))
+    return quality(estimate, exact, np.asarray(info.screen_kept), np.asarray(info.screen_checked))

@@ -2,7 +2,7 @@
 neurons that matter (attribution patching's screen-then-patch, for a simulator; docs/method.md, "Screening").
 
 At a moment t0 the intervention on neuron n changes the action at t0 by ``da_n = pi(obs; h + i e_n) - pi(obs)``,
-computed exactly for all N neurons by one batched forward (no physics). What an action change at t0 does to the
+computed for all N neurons at once, with no physics (``Policy.offset_actions``). What an action change at t0 does to the
 attributes over the window is then linearised: ``S`` (M, A), the window sums of attribute deviations per unit of
 action in each dimension, by central differences of 2A exact branches (the action pushed by +-eps_k at t0 only;
 eps_k is the RMS of ``da[:, k]`` over the neurons, the scale the interventions act at). The screen of neuron n is
@@ -107,8 +107,7 @@ def choose(effect_nm: np.ndarray, top: int, per_direction: int, check: int, seed
     return kept, sample.astype(np.int64)
 
 
-def quality(screened_impact: np.ndarray, exact_impact: np.ndarray, kept: np.ndarray, sample: np.ndarray, n: int,
-            top: int = 10) -> dict:  # fmt: skip
+def quality(screened_impact: np.ndarray, exact_impact: np.ndarray, kept: np.ndarray, sample: np.ndarray, top: int = 10) -> dict:
     """How good the screen was, measured on the neurons branched exactly (the kept top K and the random check sample).
 
     ``spearman``: rank correlation of estimated and exact I_n over them. ``missed``: the sampled neurons whose exact
@@ -118,7 +117,7 @@ def quality(screened_impact: np.ndarray, exact_impact: np.ndarray, kept: np.ndar
     branched = np.concatenate([kept, sample])
     floor = np.sort(exact_impact[kept])[::-1][min(len(kept), top) - 1]
     missed = int((exact_impact[sample] > floor).sum())
-    missed_estimate = missed / len(sample) * (n - len(kept)) if len(sample) else 0.0
+    missed_estimate = missed / len(sample) * (len(exact_impact) - len(kept)) if len(sample) else 0.0
     return {
         "spearman": spearman(screened_impact[branched], exact_impact[branched]),
         "kept": int(len(kept)),

@@ -223,8 +223,7 @@ class Policy:
             if fast is not None:
                 return fast
         n = self.n_neurons
-        offsets = np.concatenate([np.eye(n, dtype=np.float32) * magnitude, np.zeros((1, n), np.float32)])
-        return self.act(np.repeat(obs[None], n + 1, axis=0), offsets)[0][:n]
+        return self.act(np.repeat(obs[None], n, axis=0), np.eye(n, dtype=np.float32) * magnitude)[0]
 
     def _chain_offsets(self, obs: np.ndarray, magnitude: float) -> np.ndarray | None:
         """:meth:`offset_actions` by rank-one updates, or None where the actor is not a plain chain of its Linear

@@ -221,7 +221,7 @@ class InterveneInfo(Record):
     policy_path: str
     lockstep: bool = True
     episodes_used: int | None = None
-    #: With a screen (``config["screen"]`` = K): the neurons it kept (its top K) and the random others checked, both
+    #: With a screen (``config["screen"]`` = K): the neurons it kept (its top K by I_n and per direction) and the random others checked, both
     #: branched exactly (every other neuron's ``delta`` is NaN), and how good the screen was (``method/screen.quality``).
     screen_kept: list[int] | None = None
     screen_checked: list[int] | None = None
@@ -258,9 +258,9 @@ class InterveneInfo(Record):
 
 @dataclass(frozen=True)
 class InterpretInfo(Record):
-    """The interpretation: its stored config (the intervention's) and the attributes' units it divided by (``scale``,
-    ones for raw). Its arrays (effect, impact, preference, preference_factor) are read labelled by neuron and
-    attribute with ``store.dataset("interpret")``."""
+    """The interpretation: its stored config (the intervention's). Its arrays (effect, impact, preference,
+    preference_factor, and ``scale``: the attributes' units it divided by) are read labelled by neuron and attribute
+    with ``store.dataset("interpret")``."""
 
     config: dict[str, Any]
 

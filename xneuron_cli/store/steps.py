@@ -30,11 +30,6 @@ class Step:
     compute: Callable[[zarr.Group, str], dict[str, Any] | None]
     units: tuple[str, int] | None = None
 
-    @property
-    def upstream(self) -> str | None:
-        """The step group this one is made from (``records.UPSTREAM``; ``edit/<t>``'s is ``locate/<t>``)."""
-        return upstream_of(self.name)
-
 
 def upstream_of(step: str) -> str | None:
     """The group ``step`` is made from, by the step graph (``records.UPSTREAM``)."""
