@@ -67,6 +67,20 @@ def test_the_forward_reward_is_along_the_heading_at_reset():
     assert 0 < bonus.step(np.zeros(8))[4]["reward_straight"] <= 0.5
 
 
+def test_the_heading_cost_is_one_minus_the_cosine_of_the_turn_since_reset():
+    env = gym.make("xneuron/AntBodyFrame-v0", heading_cost_weight=2.0).unwrapped
+    env.reset(seed=3)
+    qpos, qvel = env.data.qpos.copy(), env.data.qvel.copy()
+    start = math.atan2(env._start_heading[1], env._start_heading[0])
+    qpos[3:7] = _yaw_quat(start + 0.9)  # a level torso turned 0.9 rad from its heading at reset
+    env.set_state(qpos, np.zeros_like(qvel))
+    info = env.step(np.zeros(8))[4]
+    yaw = math.atan2(*(rotation(env.data.qpos[3:7])[1::-1, 0]))
+    assert info["reward_heading"] == pytest.approx(-2.0 * (1 - math.cos(yaw - start)), rel=1e-9)
+    assert -2.0 * (1 - math.cos(0.8)) > info["reward_heading"] > -2.0 * (1 - math.cos(1.0))
+    assert gym.make("xneuron/AntBodyFrame-v0").unwrapped.step(np.zeros(8))[4]["reward_heading"] == 0.0  # off by default
+
+
 def test_the_course_scorer_counts_checkpoints_in_order():
     checkpoints = [(4.0, 0.0), (4.0, 4.0), (0.0, 4.0)]
     line = lambda a, b, n=41: np.linspace(a, b, n)  # noqa: E731  (steps of 0.1 m on these legs)

@@ -17,7 +17,8 @@ as legged_gym's forward-only ANYmal is trained to. Rewarding the speed along the
 instead let gaits that spin pay: measured at 90k-190k SAC steps, every run circled at 0.4-0.55 rad/s while
 walking 2.4-3.1 m/s along its current heading, with a straight-walking bonus (``straight_weight``, a
 kernel on the yaw rate averaged over ``drift_seconds``, like legged_gym's zero yaw-rate command; off by
-default) or a yaw-rate cost (``yaw_rate_cost_weight``, off) kept as options. Costs that make a step's
+default), a yaw-rate cost (``yaw_rate_cost_weight``, off) and a cost on the heading's turn away from the initial
+one (``heading_cost_weight`` times 1 - cos of that angle, off) kept as options. Costs that make a step's
 reward negative taught falling instead (a cost of 10 x the averaged yaw rate squared: 5 falls in 5 at 40k
 steps). ``heading_reward="current"`` restores the current-heading reward. There is no turning reward.
 Termination is Ant-v5's (torso height outside [0.2, 1.0]).
@@ -79,10 +80,12 @@ class AntBodyFrameEnv(AntEnv):
     observation_mirror, action_mirror = MIRROR_OBSERVATION, MIRROR_ACTION  # what ``xneuron train --mirror`` reads
 
     def __init__(self, heading_reward: str = "initial", straight_weight: float = 0.0, straight_scale: float = 0.1,
-                 drift_seconds: float = 1.0, yaw_rate_cost_weight: float = 0.0, **kwargs: Any) -> None:  # fmt: skip
+                 drift_seconds: float = 1.0, yaw_rate_cost_weight: float = 0.0, heading_cost_weight: float = 0.0,
+                 **kwargs: Any) -> None:  # fmt: skip
         kwargs.setdefault("include_cfrc_ext_in_observation", False)  # world-frame forces: not yaw-invariant
         super().__init__(**kwargs)
         self._straight_weight, self._straight_scale, self._yaw_rate_cost_weight = straight_weight, straight_scale, yaw_rate_cost_weight
+        self._heading_cost_weight = heading_cost_weight
         self._drift_rate, self._drift = self.dt / drift_seconds, 0.0  # the averaged yaw rate: only the reward reads it
         if heading_reward not in ("initial", "current"):
             raise ValueError(f"heading_reward must be 'initial' or 'current', not {heading_reward!r}")
@@ -109,12 +112,14 @@ class AntBodyFrameEnv(AntEnv):
         self._drift += (yaw_rate - self._drift) * self._drift_rate
         straight = self._straight_weight * float(np.exp(-((self._drift / self._straight_scale) ** 2)))
         yaw_cost = self._yaw_rate_cost_weight * yaw_rate**2
-        reward = self._forward_reward_weight * forward + healthy + straight - ctrl - contact - yaw_cost
+        heading_cost = self._heading_cost_weight * (1.0 - float(heading(self.data.qpos[3:7]) @ self._start_heading))
+        reward = self._forward_reward_weight * forward + healthy + straight - ctrl - contact - yaw_cost - heading_cost
         terminated = (not self.is_healthy) and self._terminate_when_unhealthy
         info = {
             "x_position": float(self.data.qpos[0]), "y_position": float(self.data.qpos[1]),
             "forward_velocity": forward, "yaw_rate": yaw_rate, "reward_forward": forward, "reward_ctrl": -ctrl,
             "reward_contact": -contact, "reward_survive": healthy, "reward_straight": straight, "reward_yaw_rate": -yaw_cost,
+            "reward_heading": -heading_cost,
         }  # fmt: skip
         if self.render_mode == "human":
             self.render()
