@@ -128,6 +128,9 @@ def test_spearman_and_choose_by_hand():
     assert got["missed"] == 0 and got["top_recall"] == 1.0
     got = quality(np.arange(6.0), np.array([0, 9, 1, 6, 7, 2.0]), np.array([1, 3]), np.array([0, 4]), top=2)
     assert got["missed"] == 1 and got["missed_estimate"] == 2.0 and got["top_recall"] == pytest.approx(0.5)
+    unchecked = quality(np.arange(6.0), np.array([0, 9, 1, 6, 7, 2.0]), [1, 3, 4], [], top=2)  # --screen-check 0
+    assert unchecked["checked"] == 0 and unchecked["missed"] == 0 and unchecked["top_recall"] == 1.0
+    assert unchecked["spearman"] == pytest.approx(spearmanr([1, 3, 4], [9, 6, 7])[0])
 
 
 def test_cli_screens_and_says_what_it_branched(stores, tmp_path):

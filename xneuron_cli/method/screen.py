@@ -114,6 +114,7 @@ def quality(screened_impact: np.ndarray, exact_impact: np.ndarray, kept: np.ndar
     I_n is above the ``top``-th largest of the kept ones (each would be in the exact top ``top``);
     ``missed_estimate``: that rate over all N - K screened-out neurons; ``top_recall``: the share of the exact top
     ``top`` the kept neurons hold, ``top / (top + missed_estimate)`` (1 with no check sample to say otherwise)."""
+    kept, sample = np.asarray(kept, np.int64), np.asarray(sample, np.int64)  # either may be empty (``--screen-check 0``)
     branched = np.concatenate([kept, sample])
     floor = np.sort(exact_impact[kept])[::-1][min(len(kept), top) - 1]
     missed = int((exact_impact[sample] > floor).sum())
