@@ -24,9 +24,10 @@ import numpy as np
 
 from xneuron_cli.config import InterveneConfig, LocateConfig, RolloutConfig, Target
 from xneuron_cli.method.edit import neuron_candidate
+from xneuron_cli.method.effects import target_vector
 from xneuron_cli.method.interpret import interpret
 from xneuron_cli.method.intervene import intervene
-from xneuron_cli.method.locate import locate, target_vector
+from xneuron_cli.method.locate import locate
 from xneuron_cli.method.rollout import rollout
 from xneuron_cli.method.runner import EditRunner
 from xneuron_cli.method.search import grid

@@ -21,6 +21,7 @@ from xneuron_cli.experiments.locating import random_draws, random_pool
 from xneuron_cli.experiments.suites import evaluate, load_suite
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.store import Store
+from xneuron_cli.store.records import InterveneInfo, RolloutInfo
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = ROOT / "examples" / "targets"
@@ -98,6 +99,7 @@ def suite_file(tmp_path: Path, **changes) -> Path:
             {"name": "random", "kind": "random", "draws": 2},
             {"name": "PD faithful", "kind": "dissect", "faithful": True, "seeds": "first"},
             {"name": "X-neuron secant", "window": 1, "search": "secant", "seeds": "first"},
+            {"name": "X-neuron screened", "window": 1, "screen": 4, "seeds": "first"},
         ],
         "top": 3,
         "edit": {"start": 40, "duration": 10, "episodes": 2, "max_iterations": 6, "heldout": 2},
@@ -118,13 +120,13 @@ def small(tmp_path_factory) -> tuple[Path, dict]:
 def test_small_suite_fills_every_cell(small):
     out, result = small
     table = result["locating"]
-    assert set(table) == {"Policy Dissection", "X-neuron w=1", "X-neuron K=2", "random", "PD faithful", "X-neuron secant"}
+    assert set(table) == {"Policy Dissection", "X-neuron w=1", "X-neuron K=2", "random", "PD faithful", "X-neuron secant", "X-neuron screened"}
     for method, row in table.items():
         assert set(row) == {"turn_left", "decelerate"}
         for cell in row.values():
             expected = {"X-neuron K=2": 1, "random": 6}.get(method, 3)
             assert len(cell["candidates"]) == expected
-            assert cell["seeds"] == ([0] if method in ("PD faithful", "X-neuron secant") else [0, 1])
+            assert cell["seeds"] == ([0] if method in ("PD faithful", "X-neuron secant", "X-neuron screened") else [0, 1])
             flat = [x for group in cell["groups"] for x in group]
             assert cell["success_rate"] == pytest.approx(np.mean(flat))
             assert cell["interval"]["low"] <= cell["success_rate"] <= cell["interval"]["high"]
@@ -136,8 +138,15 @@ def test_small_suite_fills_every_cell(small):
     assert "| X-neuron w=1 |" in text and "nan" not in text and "(1.0)" in text  # the paper's figure beside ours
     assert "X-neuron w=1 − random" in text and "X-neuron w=1 − Policy Dissection" in text
     assert {(d["subtrahend"], d["behaviour"]) for d in result["contrasts"]} == {
-        (m, b) for m in ("Policy Dissection", "random", "PD faithful", "X-neuron secant") for b in ("turn_left", "decelerate")
+        (m, b) for m in ("Policy Dissection", "random", "PD faithful", "X-neuron secant", "X-neuron screened") for b in ("turn_left", "decelerate")
     }
+    # the screened row has its own store, screened for the suite's behaviours, and its candidates were branched
+    screened = Store(out / "stores" / "s0" / "w1-screen4")
+    made = InterveneInfo.read(screened)
+    assert set(made.config["screen_targets"]) == {"turn_left", "decelerate"} and made.config["screen"] == 4
+    names = RolloutInfo.read(screened).neuron_names
+    for cell in table["X-neuron screened"].values():
+        assert {names.index(n) for c in cell["candidates"] for n in c["neurons"]} <= set(made.branched)
     assert (out / "img" / "small-locating.png").stat().st_size > 5000
 
 

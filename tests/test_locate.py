@@ -5,8 +5,7 @@ import pytest
 
 from xneuron_cli.config import Target, load_target
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.method.effects import distances, rank
-from xneuron_cli.method.locate import target_vector
+from xneuron_cli.method.effects import distances, rank, target_vector
 
 ATTRS = ["speed", "yaw_rate", "steering"]
 

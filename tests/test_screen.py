@@ -23,7 +23,7 @@ from xneuron_cli.sim.branching import Edit, branch, branches
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.snapshots import moment_snapshot
 from xneuron_cli.store import Store
-from xneuron_cli.store.records import InterveneInfo
+from xneuron_cli.store.records import InterveneInfo, RolloutInfo
 
 CHEETAH = "gym:HalfCheetah-v5"
 SCREEN = InterveneConfig(window=1, repeats=2, screen=24, screen_per_direction=1, screen_check=16)
@@ -128,6 +128,11 @@ def test_spearman_and_choose_by_hand():
     assert got["missed"] == 0 and got["top_recall"] == 1.0
     got = quality(np.arange(6.0), np.array([0, 9, 1, 6, 7, 2.0]), np.array([1, 3]), np.array([0, 4]), top=2)
     assert got["missed"] == 1 and got["missed_estimate"] == 2.0 and got["top_recall"] == pytest.approx(0.5)
+    # a target keeps its own nearest neurons: (3, 1) wants both attributes up in that ratio, as neuron 4 alone does
+    e = np.array([[0.5, 0], [3.0, 0], [0, 1.0], [0, -3.0], [0.6, 0.2], [2.0, 0]])
+    plain, _ = choose(e, 1, 0, 0, seed=0)
+    aimed, _ = choose(e, 1, 0, 0, seed=0, targets=np.array([[3.0, 1.0], [0.0, -2.0]]), per_target=1)
+    assert plain.tolist() == [1] and aimed.tolist() == [1, 3, 4]  # 3: the nearest to lowering the second alone
     unchecked = quality(np.arange(6.0), np.array([0, 9, 1, 6, 7, 2.0]), [1, 3, 4], [], top=2)  # --screen-check 0
     assert unchecked["checked"] == 0 and unchecked["missed"] == 0 and unchecked["top_recall"] == 1.0
     assert unchecked["spearman"] == pytest.approx(spearmanr([1, 3, 4], [9, 6, 7])[0])
@@ -146,6 +151,24 @@ def test_cli_screens_and_says_what_it_branched(stores, tmp_path):
     assert "note: the intervention was screened: 12 of 512 neurons were branched (8 kept by the screen and 4 at random)" in again.stdout
     bad = cli("intervene", "--store", tmp_path / "s", "--screen", "0", "--force")
     assert bad.returncode != 0 and "--screen" in bad.stderr and "Traceback" not in bad.stderr
+    aimed = cli("intervene", "--store", tmp_path / "s", "--window", "1", "--repeats", "2", "--screen", "8", "--screen-per-direction", "0",
+                "--screen-check", "4", "--screen-target", "speed_up", "--screen-target", "stop", "--screen-per-target", "3", "--force", check=True)  # fmt: skip
+    assert "and the first 3 for each of 2 targets" in aimed.stdout
+    info = InterveneInfo.read(Store(tmp_path / "s"))
+    e = effect(Store(tmp_path / "s").read("intervene", "screen"))
+    speed = RolloutInfo.read(Store(tmp_path / "s")).attribute_names.index("speed")
+    p = e / np.abs(e).sum(axis=1, keepdims=True)
+    for sign in (1, -1):  # each target's 3 nearest among Eq. 5's pool, recomputed by hand, were branched
+        pool = np.flatnonzero(np.sqrt((e**2).sum(axis=1)) > 0.02 * np.sqrt((e**2).sum(axis=1)).max())
+        a = np.abs(p[pool])
+        pool = pool[1 + (a * np.log(np.where(a > 0, a, 1))).sum(axis=1) / np.log(e.shape[1]) > 0.1]
+        want = np.eye(e.shape[1])[speed] * sign
+        assert set(pool[np.argsort(((p[pool] - want) ** 2).sum(axis=1), kind="stable")[:3]]) <= set(info.screen_kept)
+    assert Store(tmp_path / "s").group("intervene").attrs["config"]["screen_targets"] == {"speed_up": {"speed": 1.0}, "stop": {"speed": -1.0}}
+    (tmp_path / "fly.yaml").write_text("name: fly\ndelta: {wings: 1.0}\n")
+    unknown = cli("intervene", "--store", tmp_path / "s", "--screen", "8", "--screen-target", tmp_path / "fly.yaml", "--force")
+    assert unknown.returncode != 0 and "unknown attribute 'wings'" in unknown.stderr and "Traceback" not in unknown.stderr
+    assert InterveneInfo.read(Store(tmp_path / "s")).screen_kept == info.screen_kept  # the refused run lost nothing
 
 
 @pytest.mark.parametrize("activation, squashed", [(torch.nn.Tanh, True), (torch.nn.ReLU, False)])
@@ -166,3 +189,42 @@ def test_offset_actions_by_rank_one_updates_are_the_hooked_forwards(activation, 
         expected = np.stack([policy.act(obs, 2.5 * np.eye(28, dtype=np.float32)[n])[0] for n in range(28)])
     np.testing.assert_allclose(inside, expected, rtol=0, atol=1e-6)
     policy.close()
+
+
+@pytest.mark.slow
+def test_a_screened_run_killed_in_its_screen_resumes_to_the_uninterrupted_arrays(stores, tmp_path):
+    """SIGKILL while the screen runs (the test gate holds its last moment back), then a plain rerun: the screen, the
+    neurons it keeps and their exact deltas are the uninterrupted screened run's, bit for bit."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import zarr
+    from helpers import cli, wait_until_done
+
+    from xneuron_cli.errors import XNeuronError
+
+    full, screened = stores
+    killed = tmp_path / "killed"
+    shutil.copytree(full.path / "rollout", killed / "rollout")
+    shutil.copy(full.path / "zarr.json", killed / "zarr.json")
+    flags = ["--window", "1", "--repeats", "2", "--screen", "24", "--screen-per-direction", "1", "--screen-check", "16"]
+    proc = subprocess.Popen([sys.executable, "-m", "xneuron_cli.cli", "intervene", "--store", str(killed), *flags],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "XNEURON_TEST_GATE": str(tmp_path / "never")})  # fmt: skip
+    wait_until_done(killed / "intervene" / "screen_done", 1, proc, timeout=120)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    screened_so_far = zarr.open_array(str(killed / "intervene" / "screen_done"), mode="r")[:]
+    assert 1 <= screened_so_far.sum() < screened_so_far.size
+    assert not zarr.open_array(str(killed / "intervene" / "done"), mode="r")[:].any()  # no exact branch ran yet
+    with pytest.raises(XNeuronError, match="incomplete; rerun"):
+        Store(killed).group("intervene")
+    again = cli("intervene", "--store", killed, *flags, check=True)
+    assert "resuming" in again.stdout
+    got, want = Store(killed), screened
+    assert InterveneInfo.read(got).screen_kept == InterveneInfo.read(want).screen_kept
+    assert InterveneInfo.read(got).screen_checked == InterveneInfo.read(want).screen_checked
+    for name in ("screen", "delta", "t0"):
+        np.testing.assert_array_equal(got.read("intervene", name), want.read("intervene", name))

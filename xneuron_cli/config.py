@@ -54,11 +54,26 @@ class InterveneConfig(_Config):
                                       "sign, the this-many neurons it ranks first for changing that attribute alone")  # fmt: skip
     screen_check: int = Field(default=32, ge=0, description="with a screen: this many other neurons, drawn at random, "
                               "branched too, to measure what the screen missed")  # fmt: skip
+    screen_targets: dict[str, dict[str, float]] = Field(default={}, description="with a screen: targets (files or bundled "
+                                                        "names) to be located later, whose first candidates by the "
+                                                        "screen are branched too")  # fmt: skip
+    screen_per_target: int = Field(default=16, ge=0, description="with screen targets: the candidates kept for each")
+
+    @field_validator("screen_targets", mode="before")
+    @classmethod
+    def _resolve_targets(cls, value: Any) -> Any:
+        """A list of targets (Target objects, files or bundled names) becomes {name: delta}: the key keeps what each
+        asks, not where it was read from."""
+        if isinstance(value, (list, tuple)):
+            return {t.name: dict(t.delta) for t in map(as_target, value)}
+        return value
 
     def stored(self) -> dict[str, Any]:
-        """The config the intervene group keeps: the screen's settings only when it screens (so stores made before
-        screening existed, or without it, keep their key)."""
-        return self.model_dump(exclude=None if self.screen else {"screen", "screen_per_direction", "screen_check"})
+        """The config the intervene group keeps: the screen's settings only when it screens, its targets only when it
+        has some (so stores made before either existed, or without them, keep their key)."""
+        targets = {"screen_targets", "screen_per_target"}
+        exclude = (set() if self.screen_targets else targets) if self.screen else {"screen", "screen_per_direction", "screen_check", *targets}
+        return self.model_dump(exclude=exclude)
 
 
 class LocateConfig(_Config):
@@ -279,6 +294,14 @@ class Method(_Config):
     draws: int = Field(default=3, gt=0, description="random: draws of `top` neurons")
     random_seed: int = Field(default=0, ge=0)
     seeds: Literal["all", "first"] = Field(default="all", description="the suite's rollout seeds this row runs on")
+    screen: PositiveInt | None = Field(default=None, description="X-neuron: intervene with a screen of K, aimed at the "
+                                       "suite's behaviours (its own run store)")  # fmt: skip
+
+    @model_validator(mode="after")
+    def _screen_is_xneurons(self) -> Method:
+        if self.screen is not None and self.kind != "xneuron":
+            raise ValueError(f"method {self.name!r}: screen is an X-neuron option, not one for kind {self.kind}")
+        return self
 
 
 class DriveRun(_Config):

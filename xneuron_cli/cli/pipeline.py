@@ -88,6 +88,10 @@ def intervene(
     screen: Annotated[Optional[int], option(InterveneConfig, "screen", metavar="K")] = default(InterveneConfig, "screen"),
     screen_per_direction: Annotated[int, option(InterveneConfig, "screen_per_direction")] = default(InterveneConfig, "screen_per_direction"),
     screen_check: Annotated[int, option(InterveneConfig, "screen_check")] = default(InterveneConfig, "screen_check"),
+    screen_target: Annotated[Optional[list[str]], typer.Option(
+        "--screen-target", metavar="TARGET", help="With a screen: a target to be located later (file or bundled name; "
+        "repeat for more), whose first --screen-per-target candidates by the screen are branched too.")] = None,
+    screen_per_target: Annotated[int, option(InterveneConfig, "screen_per_target")] = default(InterveneConfig, "screen_per_target"),
     force: ForceOpt = False,
     policy: PolicyOverride = None,
     scale_out: ScaleOut = ScaleOut(),
@@ -101,7 +105,8 @@ def intervene(
     from xneuron_cli.store.records import RolloutInfo
 
     config = validated(InterveneConfig, magnitude=magnitude, window=window, repeats=repeats, seed=seed, normalize=normalize.value,
-                       screen=screen, screen_per_direction=screen_per_direction, screen_check=screen_check)  # fmt: skip
+                       screen=screen, screen_per_direction=screen_per_direction, screen_check=screen_check,
+                       screen_targets=screen_target or [], screen_per_target=screen_per_target)  # fmt: skip
     st = open_store(store)
     with bar("intervene (episode-moments)", unit="episode-moments") as progress:
         runtime = scale_out.runtime(RolloutInfo.read(st).env, force=force, policy=policy, progress=progress, on_start=progress.start)
@@ -114,7 +119,8 @@ def intervene(
     out.print(f"intervention i = {info.magnitude:.4g}, window w = {window}, repeats R = {repeats}")
     if info.screen_quality:
         q = info.screen_quality
-        out.print(f"screen: branched {q['kept']} (its top {screen} by I_n and the first {screen_per_direction} for each attribute and sign) and {q['checked']} others at random of {len(RolloutInfo.read(st).neuron_names)} "
+        targets = f", and the first {screen_per_target} for each of {len(config.screen_targets)} targets" if config.screen_targets else ""
+        out.print(f"screen: branched {q['kept']} (its top {screen} by I_n and the first {screen_per_direction} for each attribute and sign{targets}) and {q['checked']} others at random of {len(RolloutInfo.read(st).neuron_names)} "
                   f"neurons; rank correlation with the exact I_n {q['spearman']:.2f}; {q['missed']} of the {q['checked']} "
                   f"checked are in the exact top {q['top']} (top-{q['top']} recall about {q['top_recall']:.2f})", highlight=False, soft_wrap=True)  # fmt: skip
 

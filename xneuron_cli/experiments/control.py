@@ -20,7 +20,8 @@ from xneuron_cli.experiments import course, shared_control
 from xneuron_cli.experiments.commanders import HeadingPID
 from xneuron_cli.experiments.locating import edit_text, located_name, variant
 from xneuron_cli.method.edit import edit
-from xneuron_cli.method.locate import locate, target_vector
+from xneuron_cli.method.effects import target_vector
+from xneuron_cli.method.locate import locate
 from xneuron_cli.method.runner import EditRunner
 from xneuron_cli.method.search import drive_many, searcher
 from xneuron_cli.neurons import flat_index

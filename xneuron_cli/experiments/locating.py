@@ -16,10 +16,9 @@ from xneuron_cli.errors import XNeuronError
 from xneuron_cli.experiments.judging import check_criteria, passes
 from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
 from xneuron_cli.method.edit import Candidate, neuron_candidate, set_candidate
-from xneuron_cli.method.effects import attribute_scale
+from xneuron_cli.method.effects import attribute_scale, eq5_alpha, eq5_pool, target_vector
 from xneuron_cli.method.intervene import default_magnitude
-from xneuron_cli.method.effects import eq5_alpha, eq5_pool
-from xneuron_cli.method.locate import locate, target_vector
+from xneuron_cli.method.locate import locate
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
 from xneuron_cli.method.search import SearchResult, bound_of, drive_many, searcher, secant_search, share
 from xneuron_cli.sim.pair import open_from_store
@@ -34,7 +33,7 @@ def variant(method: Method) -> str:
     if method.kind == "dissect":
         return "dissect-faithful" if method.faithful else "dissect"
     window = 1 if method.kind == "random" else method.window
-    return f"w{window}" + ("-std" if method.normalize == "std" else "")
+    return f"w{window}" + ("-std" if method.normalize == "std" else "") + (f"-screen{method.screen}" if method.screen else "")
 
 
 def located_name(behaviour: str, method: Method) -> str:
@@ -299,13 +298,13 @@ def pool_cell(per_seed: list[dict], share: float | None = None) -> dict:
 
 
 def contrasts(suite: Suite, table: dict, behaviours: list[str]) -> list[dict]:
-    """X-neuron (the first X-neuron row) minus every Policy Dissection, random and secant row, per behaviour,
-    paired by seed, with bootstrap intervals."""
-    xs = [m for m in suite.methods if m.kind == "xneuron" and m.search == "bounded"]
+    """X-neuron (the first unscreened X-neuron row) minus every Policy Dissection, random, secant and screened row,
+    per behaviour, paired by seed, with bootstrap intervals."""
+    xs = [m for m in suite.methods if m.kind == "xneuron" and m.search == "bounded" and m.screen is None]
     if not xs:
         return []
     x = xs[0]
-    others = [m for m in suite.methods if m.kind in ("dissect", "random") or (m.kind == "xneuron" and m.search == "secant")]
+    others = [m for m in suite.methods if m.kind in ("dissect", "random") or (m.kind == "xneuron" and (m.search == "secant" or m.screen))]
     rows = []
     for other in others:
         for b in behaviours:

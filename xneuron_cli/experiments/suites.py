@@ -52,8 +52,10 @@ def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
     return suite, behaviours
 
 
-def prepare(suite: Suite, out: Path, progress: Progress | None = None, stores: dict | None = None) -> dict[tuple[int, str], Store]:
+def prepare(suite: Suite, behaviours: list[Target], out: Path, progress: Progress | None = None,
+            stores: dict | None = None) -> dict[tuple[int, str], Store]:  # fmt: skip
     """Every (rollout seed, variant) store the methods need, made (or found cached) by the ordinary pipeline steps.
+    A screened X-neuron row's intervention is aimed at the ``behaviours`` (``InterveneConfig.screen_targets``).
 
     A seed's variant stores share one rollout: the first store records it, and each other store gets a copy of
     its rollout step (the same config gives the same arrays bit for bit), which ``rollout`` then finds cached."""
@@ -75,7 +77,8 @@ def prepare(suite: Suite, out: Path, progress: Progress | None = None, stores: d
                 dissect(store, DissectConfig(faithful=method.faithful))
             else:
                 window = 1 if method.kind == "random" else method.window
-                intervene(store, InterveneConfig(window=window, repeats=suite.repeats, seed=seed, normalize=method.normalize))
+                screen = {"screen": method.screen, "screen_targets": behaviours} if method.screen else {}
+                intervene(store, InterveneConfig(window=window, repeats=suite.repeats, seed=seed, normalize=method.normalize, **screen))
                 interpret(store)
             if progress:
                 progress(1)
@@ -113,7 +116,7 @@ def _evaluate(suite_path: str | Path, out: Path, force: bool, progress: Progress
     stores: dict[tuple[int, str], Store] = {}
     results = Store(out / "results", replace_stale=update, consolidate_every=CONSOLIDATE_EVERY)
     try:
-        prepare(suite, out, progress, stores)
+        prepare(suite, behaviours, out, progress, stores)
         table = evaluate_locating(suite, behaviours, stores, results, force, progress)
         first = {variant: store for (seed, variant), store in stores.items() if seed == suite.rollout.all_seeds[0]}
         video = out / "img" / f"{suite.name}-course.mp4"

@@ -21,8 +21,9 @@ import numpy as np
 from xneuron_cli.config import EditConfig, LocateConfig, Target, as_target, edit_timing, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError, setting, step_call
+from xneuron_cli.method.effects import target_vector
 from xneuron_cli.method.interpret import note_screened, scale_of
-from xneuron_cli.method.locate import locate, ranking, target_vector
+from xneuron_cli.method.locate import locate, ranking
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
 from xneuron_cli.method.search import Evaluation, SearchResult, bound_of, estimate, projected_estimate, search, share
 from xneuron_cli.neurons import flat_index

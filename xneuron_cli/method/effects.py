@@ -1,9 +1,13 @@
-"""Eqs. 1-5 of the paper as plain functions of the intervention's deltas: what ``interpret`` stores and ``locate``
-ranks by, and what the screen ranks neurons by before any is branched (``intervene --screen``)."""
+"""Eqs. 1-5 of the paper as plain functions of the intervention's deltas, and a target as the vector they are
+matched against: what ``interpret`` stores and ``locate`` ranks by, and what the screen ranks neurons by before any
+is branched (``intervene --screen``)."""
 
 from __future__ import annotations
 
 import numpy as np
+
+from xneuron_cli.config import Target
+from xneuron_cli.errors import XNeuronError
 
 
 def effect(delta: np.ndarray) -> np.ndarray:
@@ -82,3 +86,17 @@ def rank(impact: np.ndarray, pref_factor: np.ndarray, dist: np.ndarray, alpha: f
     """Eq. 5 candidates, nearest first (ties broken by the smaller flat index)."""
     candidates = eq5_pool(impact, pref_factor, alpha, beta)
     return candidates[np.argsort(dist[candidates], kind="stable")]
+
+
+def target_vector(target: Target, attribute_names: list[str], env: str) -> np.ndarray:
+    """The target's desired change in the store's attribute order; unnamed attributes want 0."""
+    if target.env and target.env != env:
+        raise XNeuronError(f"target {target.name} is for env {target.env} but the store's env is {env}; use a target for {env}")
+    unknown = [a for a in target.delta if a not in attribute_names]
+    if unknown:
+        shown = ", ".join(attribute_names[:12]) + (", ..." if len(attribute_names) > 12 else "")
+        raise XNeuronError(f"target {target.name} names unknown attribute {unknown[0]!r}; {env} has: {shown}")
+    vector = np.array([target.delta.get(a, 0.0) for a in attribute_names])
+    if not np.abs(vector).sum() > 0:
+        raise XNeuronError(f"target {target.name} asks for no change at all; give at least one non-zero delta")
+    return vector

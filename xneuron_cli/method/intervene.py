@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from xneuron_cli.config import InterveneConfig
+from xneuron_cli.config import InterveneConfig, Target
 from xneuron_cli.envs import Env
 from xneuron_cli.envs.base import attribute_change
 from xneuron_cli.errors import Interrupted, XNeuronError, setting
-from xneuron_cli.method.effects import attribute_scale, effect, impact
+from xneuron_cli.method.effects import attribute_scale, effect, impact, target_vector
 from xneuron_cli.method.screen import choose, quality, screen_moment
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.branching import Edit, Lanes, branch, branches
@@ -160,7 +160,8 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
 
     ``config.screen`` = K screens first (``method/screen.py``): every moment's estimate of every neuron's delta
     (``screen``, its own units and ``screen_done``), then exact branches only for the neurons it keeps (the K it
-    ranks highest by estimated I_n and ``config.screen_per_direction`` per attribute and sign) and
+    ranks highest by estimated I_n, ``config.screen_per_direction`` per attribute and sign, and
+    ``config.screen_per_target`` for each of ``config.screen_targets``, the behaviours to be located later) and
     ``config.screen_check`` others drawn at random (``screen_kept``, ``screen_checked``); the other neurons'
     ``delta`` stays NaN. ``screen_quality`` says how the screen's ranking matched the exact one.
     """
@@ -178,6 +179,7 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
     env, pol = open_from_store(store, rt.policy)  # fail early on a moved or changed policy
     keep_opened(made.env, made.env_kwargs, pol, (env, pol))
     resolved = config.magnitude if config.magnitude is not None else default_magnitude(made)
+    targets = [target_vector(Target(name=name, delta=delta), made.attribute_names, made.env) for name, delta in config.screen_targets.items()]
 
     def compute(group, status: str) -> dict:
         # units open the policy from here: the rollout's own path, or the policy given for a moved file
@@ -197,7 +199,8 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
             _run_units(store, screen_unit, units, screened, rt, "screen")
             if "screen_kept" not in group.attrs:  # chosen once: a resumed run branches the same neurons
                 kept, checked = choose(effect(group["screen"][:] / scale), config.screen, config.screen_per_direction,
-                                       config.screen_check, config.seed)  # fmt: skip
+                                       config.screen_check, config.seed, np.array(targets).reshape(-1, m) / scale,
+                                       config.screen_per_target)  # fmt: skip
                 group.attrs.update({"screen_kept": kept.tolist(), "screen_checked": checked.tolist()})
         _run_units(store, intervene_unit, units, done, rt)
         if config.screen:

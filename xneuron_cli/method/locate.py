@@ -11,26 +11,12 @@ import numpy as np
 
 from xneuron_cli.config import LocateConfig, Target, as_target
 from xneuron_cli.errors import XNeuronError, setting
-from xneuron_cli.method.effects import distances, eq5_alpha, rank, signed_distances
+from xneuron_cli.method.effects import distances, eq5_alpha, rank, signed_distances, target_vector
 from xneuron_cli.method.interpret import interpret, note_screened, scale_of
 from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import INTERPRET, LOCATE, LocatedSet, LocateInfo, Ranking, RolloutInfo, locate_step
 from xneuron_cli.store.steps import Step, ensure_upstream, run_step
-
-
-def target_vector(target: Target, attribute_names: list[str], env: str) -> np.ndarray:
-    """The target's desired change in the store's attribute order; unnamed attributes want 0."""
-    if target.env and target.env != env:
-        raise XNeuronError(f"target {target.name} is for env {target.env} but the store's env is {env}; use a target for {env}")
-    unknown = [a for a in target.delta if a not in attribute_names]
-    if unknown:
-        shown = ", ".join(attribute_names[:12]) + (", ..." if len(attribute_names) > 12 else "")
-        raise XNeuronError(f"target {target.name} names unknown attribute {unknown[0]!r}; {env} has: {shown}")
-    vector = np.array([target.delta.get(a, 0.0) for a in attribute_names])
-    if not np.abs(vector).sum() > 0:
-        raise XNeuronError(f"target {target.name} asks for no change at all; give at least one non-zero delta")
-    return vector
 
 
 #: Candidates (nearest single-neuron matches first) searched for a multi-neuron set.

@@ -78,29 +78,34 @@ def _ranks(values: np.ndarray) -> np.ndarray:
     return ranks
 
 
-def nearest_per_direction(effect_nm: np.ndarray, count: int) -> np.ndarray:
-    """For each attribute and sign, the ``count`` neurons locate would rank first for a target changing that attribute
-    alone (Eq. 5 at locate's defaults, then the preference distance to +-e_m): sorted flat indices of their union."""
-    if count <= 0:
+def nearest(effect_nm: np.ndarray, targets: np.ndarray, count: int) -> np.ndarray:
+    """For each target vector (rows of ``targets``, in the effects' units), the ``count`` neurons locate would rank
+    first for it (Eq. 5 at locate's defaults, then the preference distance): sorted flat indices of their union."""
+    if count <= 0 or not len(targets):
         return np.zeros(0, np.int64)
     imp, pref = impact(effect_nm), preference(effect_nm)
-    pf, alpha, m = preference_factor(pref), eq5_alpha(imp, None), effect_nm.shape[1]
-    chosen: set[int] = set()
-    for j in range(m):
-        for sign in (1.0, -1.0):
-            target = np.zeros(m)
-            target[j] = sign
-            chosen.update(rank(imp, pf, distances(pref, target), alpha, DEFAULT_BETA)[:count].tolist())
+    pf, alpha = preference_factor(pref), eq5_alpha(imp, None)
+    chosen = {int(n) for t in targets for n in rank(imp, pf, distances(pref, t), alpha, DEFAULT_BETA)[:count]}
     return np.array(sorted(chosen), np.int64)
 
 
-def choose(effect_nm: np.ndarray, top: int, per_direction: int, check: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def directions(m: int) -> np.ndarray:
+    """The 2M targets that change one attribute alone, up then down: +-e_m."""
+    return np.concatenate([np.eye(m), -np.eye(m)])
+
+
+def choose(effect_nm: np.ndarray, top: int, per_direction: int, check: int, seed: int, targets: np.ndarray | None = None,
+           per_target: int = 0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The neurons to branch exactly, from the screen's estimated effects ``(N, M)``: the ``top`` with the largest
-    estimated I_n (ties by index), those :func:`nearest_per_direction` keeps, and ``check`` others drawn at random
+    estimated I_n (ties by index), the first ``per_direction`` :func:`nearest` each of the :func:`directions`, the
+    first ``per_target`` nearest each of ``targets`` (rows, the effects' units), and ``check`` others drawn at random
     (seeded) to measure what the screen missed. Returns the kept and the checked, sorted."""
-    n = len(effect_nm)
+    n, m = effect_nm.shape
     by_impact = np.argsort(-impact(effect_nm), kind="stable")[:top]
-    kept = np.union1d(by_impact, nearest_per_direction(effect_nm, per_direction)).astype(np.int64)
+    kept = np.union1d(by_impact, nearest(effect_nm, directions(m), per_direction))
+    if targets is not None:
+        kept = np.union1d(kept, nearest(effect_nm, targets, per_target))
+    kept = kept.astype(np.int64)
     rest = np.setdiff1d(np.arange(n), kept)
     rng = np.random.default_rng([seed, 0x5C4EE7])
     sample = np.sort(rng.choice(rest, size=min(check, len(rest)), replace=False)) if len(rest) else np.zeros(0, int)
