@@ -233,7 +233,7 @@ def config_models() -> dict[str, tuple]:
 
     return {"rollout": (c.RolloutConfig,), "intervene": (c.InterveneConfig,), "interpret": (c.InterpretView,),
             "locate": (c.LocateConfig,), "edit": (c.EditConfig,), "report": (c.ReportView,), "dissect": (c.DissectConfig,),
-            "evaluate": (c.EvaluateRun,), "train": (c.TrainConfig,), "play": (c.PlayConfig,)}  # fmt: skip
+            "evaluate": (c.EvaluateRun,), "train": (c.TrainConfig,), "play": (c.PlayConfig,), "features": (c.FeaturesConfig,)}  # fmt: skip
 
 
 #: Flags that are the command line's own: where a command keeps its store when no --store is given (the library
@@ -308,9 +308,9 @@ def test_the_step_graph_is_declared_once_and_everything_reads_it(tmp_path):
     from xneuron_cli.store.records import PIPELINE, STEPS, dependents
     from xneuron_cli.store.steps import upstream_of
 
-    assert STEPS == ("rollout", "intervene", "interpret", "locate", "edit", "dissect")
-    assert PIPELINE == STEPS[:5]
-    assert dependents("rollout") == ["intervene", "interpret", "locate", "edit", "dissect"]
+    assert STEPS == ("rollout", "features", "intervene", "interpret", "locate", "edit", "dissect")
+    assert PIPELINE == ("rollout", "intervene", "interpret", "locate", "edit")
+    assert dependents("rollout") == ["features", "intervene", "interpret", "locate", "edit", "dissect"]
     assert dependents("intervene") == ["interpret", "locate", "edit"] and dependents("dissect") == []
     assert dependents("locate/turn_left") == ["edit/turn_left"] and dependents("edit/turn_left") == []
     assert [upstream_of(s) for s in ("rollout", "interpret", "edit/x", "locate/x", "dissect")] == [None, "intervene", "locate/x", "interpret", "rollout"]

@@ -40,6 +40,7 @@ from xneuron_cli.version import __version__
 _API = {
     "Store": "xneuron_cli.store.zarr_store",
     "rollout": "xneuron_cli.method.rollout",
+    "features": "xneuron_cli.method.features",
     "intervene": "xneuron_cli.method.intervene",
     "interpret": "xneuron_cli.method.interpret",
     "locate": "xneuron_cli.method.locate",
@@ -50,6 +51,7 @@ _API = {
     "Target": "xneuron_cli.config",
     "RolloutConfig": "xneuron_cli.config",
     "InterveneConfig": "xneuron_cli.config",
+    "FeaturesConfig": "xneuron_cli.config",
     "LocateConfig": "xneuron_cli.config",
     "EditConfig": "xneuron_cli.config",
     "DissectConfig": "xneuron_cli.config",
@@ -57,6 +59,7 @@ _API = {
     "EditResult": "xneuron_cli.store.records",
     "RolloutInfo": "xneuron_cli.store.records",
     "InterveneInfo": "xneuron_cli.store.records",
+    "FeaturesInfo": "xneuron_cli.store.records",
     "InterpretInfo": "xneuron_cli.store.records",
     "Ranking": "xneuron_cli.store.records",
     "Matches": "xneuron_cli.store.records",

@@ -58,6 +58,8 @@ class InterveneConfig(_Config):
                                                         "names) to be located later, whose first candidates by the "
                                                         "screen are branched too")  # fmt: skip
     screen_per_target: int = Field(default=16, ge=0, description="with screen targets: the candidates kept for each")
+    units: Literal["neurons", "features"] = Field(default="neurons", description="what to intervene on: the neurons, or "
+                                                  "the store's sparse-autoencoder features (made by the features step)")  # fmt: skip
 
     @field_validator("screen_targets", mode="before")
     @classmethod
@@ -70,10 +72,23 @@ class InterveneConfig(_Config):
 
     def stored(self) -> dict[str, Any]:
         """The config the intervene group keeps: the screen's settings only when it screens, its targets only when it
-        has some (so stores made before either existed, or without them, keep their key)."""
+        has some, the units only when they are not the neurons (so stores made before these existed, or without
+        them, keep their key)."""
         targets = {"screen_targets", "screen_per_target"}
         exclude = (set() if self.screen_targets else targets) if self.screen else {"screen", "screen_per_direction", "screen_check", *targets}
-        return self.model_dump(exclude=exclude)
+        return self.model_dump(exclude=exclude | ({"units"} if self.units == "neurons" else set()))
+
+
+class FeaturesConfig(_Config):
+    """``features``: a top-k sparse autoencoder per layer, trained on the rollout's activations (method/features.py)."""
+
+    layers: list[int] | None = Field(default=None, description="layers to train a dictionary for (default: each)")
+    expansion: int = Field(default=4, gt=0, description="features per neuron of the layer (the dictionary's size)")
+    k: int = Field(default=8, gt=0, description="features active per step (top-k)")
+    epochs: int = Field(default=200, gt=0, description="passes over the recorded steps")
+    batch: int = Field(default=256, gt=0, description="steps per Adam step")
+    lr: float = Field(default=1e-3, gt=0, description="Adam's learning rate")
+    seed: int = Field(default=0, ge=0, description="seed of the initial dictionary and the batches")
 
 
 class LocateConfig(_Config):

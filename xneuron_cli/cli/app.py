@@ -72,6 +72,11 @@ class Normalize(str, Enum):
     std = "std"
 
 
+class Units(str, Enum):
+    neurons = "neurons"
+    features = "features"
+
+
 class Estimator(str, Enum):
     paper = "paper"
     projected = "projected"

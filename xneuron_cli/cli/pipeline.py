@@ -11,10 +11,10 @@ import typer
 
 from xneuron_cli.cli import tables
 from xneuron_cli.cli.app import (
-    DEFAULT_STORE, Estimator, ForceOpt, JsonOpt, Normalize, PlotDirOpt, PolicyOverride, ScaleOut, StoreOpt, TrustOpt, VideoOpt,
+    DEFAULT_STORE, Estimator, ForceOpt, JsonOpt, Normalize, PlotDirOpt, PolicyOverride, ScaleOut, StoreOpt, TrustOpt, Units, VideoOpt,
     app, bar, err, notes, open_store, option, out, print_json, scale_out_options, status, trust,
 )  # fmt: skip
-from xneuron_cli.config import DissectConfig, EditConfig, InterpretView, InterveneConfig, LocateConfig, ReportView, RolloutConfig, default
+from xneuron_cli.config import DissectConfig, EditConfig, FeaturesConfig, InterpretView, InterveneConfig, LocateConfig, ReportView, RolloutConfig, default
 from xneuron_cli.errors import XNeuronError
 
 
@@ -77,6 +77,38 @@ def rollout(
 
 
 @app.command()
+def features(
+    store: StoreOpt = DEFAULT_STORE,
+    layers: Annotated[Optional[list[int]], option(FeaturesConfig, "layers", "--layers")] = default(FeaturesConfig, "layers"),
+    expansion: Annotated[int, option(FeaturesConfig, "expansion")] = default(FeaturesConfig, "expansion"),
+    k: Annotated[int, option(FeaturesConfig, "k", "--k")] = default(FeaturesConfig, "k"),
+    epochs: Annotated[int, option(FeaturesConfig, "epochs")] = default(FeaturesConfig, "epochs"),
+    batch: Annotated[int, option(FeaturesConfig, "batch")] = default(FeaturesConfig, "batch"),
+    lr: Annotated[float, option(FeaturesConfig, "lr")] = default(FeaturesConfig, "lr"),
+    seed: Annotated[int, option(FeaturesConfig, "seed")] = default(FeaturesConfig, "seed"),
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Train a sparse autoencoder on each layer's recorded activations: its features are units to intervene on."""
+    from xneuron_cli.config import validated
+    from xneuron_cli.method.features import features as run
+    from xneuron_cli.sim.units import Runtime
+
+    config = validated(FeaturesConfig, layers=layers or None, expansion=expansion, k=k, epochs=epochs, batch=batch, lr=lr, seed=seed)
+    st = open_store(store)
+    info = run(st, config, Runtime(force=force))
+    if as_json:
+        print_json({"status": info.ran, "store": str(store), **info.to_json(), "notes": st.notes})  # the record: FeaturesInfo
+        return
+    notes(st)
+    status("features", info.ran, store)
+    for layer, q in info.layers.items():
+        out.print(f"layer {layer}: {q['features']} features, explained variance {q['explained_variance']:.3f}, mean L0 "
+                  f"{q['mean_l0']:.1f}, {q['dead']} dead", highlight=False)  # fmt: skip
+    out.print(f"{len(info.unit_names)} live features are units: `intervene --units features` works on them", highlight=False)
+
+
+@app.command()
 @scale_out_options
 def intervene(
     store: StoreOpt = DEFAULT_STORE,
@@ -92,6 +124,7 @@ def intervene(
         "--screen-target", metavar="TARGET", help="With a screen: a target to be located later (file or bundled name; "
         "repeat for more), whose first --screen-per-target candidates by the screen are branched too.")] = None,
     screen_per_target: Annotated[int, option(InterveneConfig, "screen_per_target")] = default(InterveneConfig, "screen_per_target"),
+    units: Annotated[Units, option(InterveneConfig, "units")] = Units(default(InterveneConfig, "units")),
     force: ForceOpt = False,
     policy: PolicyOverride = None,
     scale_out: ScaleOut = ScaleOut(),
@@ -106,7 +139,7 @@ def intervene(
 
     config = validated(InterveneConfig, magnitude=magnitude, window=window, repeats=repeats, seed=seed, normalize=normalize.value,
                        screen=screen, screen_per_direction=screen_per_direction, screen_check=screen_check,
-                       screen_targets=screen_target or [], screen_per_target=screen_per_target)  # fmt: skip
+                       screen_targets=screen_target or [], screen_per_target=screen_per_target, units=units.value)  # fmt: skip
     st = open_store(store)
     with bar("intervene (episode-moments)", unit="episode-moments") as progress:
         runtime = scale_out.runtime(RolloutInfo.read(st).env, force=force, policy=policy, progress=progress, on_start=progress.start)

@@ -153,9 +153,16 @@ def assign_keys(names: Sequence[str], keys: dict[str, str]) -> dict[str, str]:
     return chosen
 
 
+def _edit_text(result: EditResult) -> str:
+    """``0:87 += 7.6`` per neuron edited; a feature's edit (a direction over its layer) by the feature's name."""
+    if result.neuron in result.edits or "," in result.neuron:
+        return ", ".join(f"{n} += {v:.4g}" for n, v in result.edits.items())
+    return f"{result.neuron} x {result.value:.4g} (over {len(result.edits)} neurons)"
+
+
 def commands_from_store(store, names: Sequence[str], keys: dict[str, str] | None = None) -> CommandsFile:
     """A commands file from the fine-tuned edits ``edit/<name>`` in ``store``: one command each, with the edit's
-    neurons and values (one neuron, or a located set).
+    neurons and values (one neuron, a located set, or a feature's direction over its layer's neurons).
 
     The hold is the edit's own duration: that is the window its value was tuned for. An edit tuned to stay on
     to the end of the episodes (``edit --duration end``) becomes a sustained command.
@@ -180,7 +187,7 @@ def commands_from_store(store, names: Sequence[str], keys: dict[str, str] | None
             "edits": [{"neuron": neuron, "value": value} for neuron, value in result.edits.items()],
             "hold": result.duration,
             "sustained": sustained,
-            "description": f"{edit_step(name)} of {Path(store.path).name}: " + ", ".join(f"{n} += {v:.4g}" for n, v in result.edits.items()),
+            "description": f"{edit_step(name)} of {Path(store.path).name}: " + _edit_text(result),
         }
     try:
         return CommandsFile(

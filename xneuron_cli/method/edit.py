@@ -21,12 +21,12 @@ import numpy as np
 from xneuron_cli.config import EditConfig, LocateConfig, Target, as_target, edit_timing, validated
 from xneuron_cli.envs import Env
 from xneuron_cli.errors import XNeuronError, setting, step_call
+from xneuron_cli.method.directions import unit_activations, unit_direction, unit_index, unit_names
 from xneuron_cli.method.effects import target_vector
 from xneuron_cli.method.interpret import note_screened, scale_of
 from xneuron_cli.method.locate import locate, ranking
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
 from xneuron_cli.method.search import Evaluation, SearchResult, bound_of, estimate, projected_estimate, search, share
-from xneuron_cli.neurons import flat_index
 from xneuron_cli.policies import Policy
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.units import Runtime, upstream_runtime
@@ -65,12 +65,11 @@ class Candidate:
 
 def neuron_candidate(store: Store, index: int, vector: np.ndarray, sign: int | None, rank: int = 1, estimator: str = "paper",
                      bound: float | None = None) -> Candidate:  # fmt: skip
-    """One neuron: its estimates in the units interpret used, its bound, and the sign to search (``sign``; None:
-    the sign of its measured effect along the target)."""
-    rollout = store.group(ROLLOUT)
-    names = RolloutInfo.of(rollout).neuron_names
-    direction = np.zeros(len(names))
-    direction[index] = 1.0
+    """One unit (a neuron, or a feature where the store intervened on features): its direction, its estimates in the
+    units interpret used, its bound, and the sign to search (``sign``; None: the sign of its measured effect along
+    the target)."""
+    names = unit_names(store)
+    direction = unit_direction(store, index)
     if INTERVENE not in store.root or INTERPRET not in store.root:  # a given edit on a store with no effects yet
         return Candidate(names[index], index, direction, 1, float(bound or np.inf), {}, rank, estimator)
     magnitude = InterveneInfo.read(store).magnitude
@@ -83,8 +82,7 @@ def neuron_candidate(store: Store, index: int, vector: np.ndarray, sign: int | N
         sign = -1 if projected < 0 else 1
     if "paper" in estimates:
         estimates["paper"] *= sign
-    activations = store.read(ROLLOUT, "activations")[:, :, index]
-    limit = float(bound) if bound else bound_of(magnitude, activations)
+    limit = float(bound) if bound else bound_of(magnitude, unit_activations(store, index))
     return Candidate(names[index], index, direction, int(sign), limit, estimates, rank, estimator)
 
 
@@ -140,7 +138,7 @@ def edit(store: Store, target: Target | str | None, config: EditConfig | None = 
     lengths = rollout["length"][:]
     config = resolved(config, info, len(lengths))
     if config.neuron is not None:
-        flat_index(config.neuron, info.layer_sizes)  # a one-line error for a neuron the policy does not have
+        unit_index(store, config.neuron)  # a one-line error for a unit the store does not have
     usable = [s for s in range(len(lengths)) if lengths[s] >= config.start + config.duration]
     if not usable:
         raise XNeuronError(f"no recorded episode lasts {config.start + config.duration} steps; use an earlier {setting('start')} or shorter {setting('duration')}")
@@ -188,9 +186,8 @@ def after_window(edited: np.ndarray, baseline: np.ndarray, off: int, names: list
 def candidates(store: Store, target: Target | None, vector, config: EditConfig) -> list[Candidate]:
     """What ``edit`` tries, in order: the given neuron, or ``locate``'s set, or its top ``config.candidates`` neurons
     (a one-line error naming ``locate`` where the target has not been located)."""
-    info = RolloutInfo.read(store)
     if config.neuron is not None:
-        index = flat_index(config.neuron, info.layer_sizes)
+        index = unit_index(store, config.neuron)
         return [neuron_candidate(store, index, vector, None, 1, config.estimator, config.bound)]
     if not store.has(locate_step(target.name)):
         raise XNeuronError(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from xneuron_cli.method.directions import unit_names
 from xneuron_cli.method.effects import attribute_scale, effect, impact, preference, preference_factor
 from xneuron_cli.method.intervene import intervene
 from xneuron_cli.sim.units import Runtime, upstream_runtime
@@ -60,9 +61,9 @@ def note_screened(store: Store) -> None:
 
 
 def table(store: Store) -> list[dict]:
-    """One row per neuron, most impactful first: name, index, I_n, P_n and its preferred attribute."""
+    """One row per unit (neuron or feature), most impactful first: name, index, I_n, P_n and its preferred attribute."""
     group, info = store.group(INTERPRET), RolloutInfo.read(store)
-    names, attrs = info.neuron_names, info.attribute_names
+    names, attrs = unit_names(store), info.attribute_names
     imp, pf, pref = group["impact"][:], group["preference_factor"][:], group["preference"][:]
     rows = []
     for n in np.argsort(-imp, kind="stable"):

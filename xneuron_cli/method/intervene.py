@@ -24,7 +24,7 @@ import numpy as np
 from xneuron_cli.config import InterveneConfig, Target
 from xneuron_cli.envs import Env
 from xneuron_cli.envs.base import attribute_change
-from xneuron_cli.errors import Interrupted, XNeuronError, setting
+from xneuron_cli.errors import Interrupted, XNeuronError, setting, step_call
 from xneuron_cli.method.effects import attribute_scale, effect, impact, target_vector
 from xneuron_cli.method.screen import choose, quality, screen_moment
 from xneuron_cli.policies import Policy
@@ -33,7 +33,7 @@ from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.snapshots import MomentSnapshots, moment_snapshot
 from xneuron_cli.sim.units import Runtime, check_scheduler, current, keep_opened, open_cached, run_units
 from xneuron_cli.store import Store
-from xneuron_cli.store.records import INTERVENE, ROLLOUT, InterveneInfo, RolloutInfo
+from xneuron_cli.store.records import FEATURES, INTERVENE, ROLLOUT, FeaturesInfo, InterveneInfo, RolloutInfo
 from xneuron_cli.store.steps import Step, run_step
 
 #: The default intervention is this many times the mean |activation| of the rollout (the paper: "an order
@@ -54,28 +54,34 @@ def default_magnitude(rollout: RolloutInfo) -> float:
 
 
 def intervene_moment(env: Env, policy: Policy, rollout, s: int, t0: int, magnitude: float, window: int, lockstep: bool = True,
-                     snapshot: tuple | None = None, lanes: Lanes | None = None, neurons: list[int] | None = None) -> np.ndarray:  # fmt: skip
-    """``delta[s, r]`` for one moment: the ``(N, M)`` window sums of attribute deviations, one branch per neuron
-    (``neurons``: only those, the other rows NaN: a screened run).
+                     snapshot: tuple | None = None, lanes: Lanes | None = None, neurons: list[int] | None = None,
+                     directions: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """``delta[s, r]`` for one moment: the ``(K, M)`` window sums of attribute deviations, one branch per unit: the
+    N neurons, or the rows of ``directions`` (K, N) (``method/directions.py``); ``neurons``: only those units, the
+    other rows NaN (a screened run).
 
     ``snapshot`` is the moment's ``(state, obs)`` if the caller has it (else it is read or replayed)."""
     snapshot = snapshot if snapshot is not None else moment_snapshot(env, rollout, s, t0)
     baseline = rollout["attributes"][s, t0 : t0 + window + 1]
     n = policy.n_neurons
-    rows = np.arange(n) if neurons is None else np.asarray(neurons, np.int64)
-    delta = np.full((n, len(env.attribute_names)), np.nan)
+    k = n if directions is None else len(directions)
+    rows = np.arange(k) if neurons is None else np.asarray(neurons, np.int64)
+    delta = np.full((k, len(env.attribute_names)), np.nan)
+
+    def offsets_of(units: np.ndarray) -> np.ndarray:
+        if directions is not None:
+            return (np.float32(magnitude) * directions[units]).astype(np.float32)
+        offsets = np.zeros((len(units), n), np.float32)
+        offsets[np.arange(len(units)), units] = magnitude
+        return offsets
+
     if lockstep and env.lockstep:
-        offsets = np.zeros((len(rows), n), np.float32)
-        offsets[np.arange(len(rows)), rows] = magnitude
-        attributes = branches(env, policy, snapshot, Edit(offsets), window + 1, lanes).attributes
+        attributes = branches(env, policy, snapshot, Edit(offsets_of(rows)), window + 1, lanes).attributes
         delta[rows] = attribute_change(attributes, baseline, env.attribute_names).sum(axis=1)
         return delta
-    offset = np.zeros(n, np.float32)
     for j in rows:
-        offset[j] = magnitude
-        attributes = branch(env, policy, snapshot, Edit(offset), window + 1).attributes
+        attributes = branch(env, policy, snapshot, Edit(offsets_of(np.array([j]))[0]), window + 1).attributes
         delta[j] = attribute_change(attributes, baseline, env.attribute_names).sum(axis=0)
-        offset[j] = 0.0
     return delta
 
 
@@ -97,7 +103,7 @@ def intervene_unit(store_path: str, unit: tuple[int, int]) -> tuple[int, int]:
     run, env, pol, episode, t0, snapshot = _moment(store_path, s, r)
     info = run.info
     run.delta[s, r] = intervene_moment(env, pol, episode, 0, t0, info.magnitude, info.window, info.lockstep, snapshot, run.lanes,
-                                       info.branched)  # fmt: skip
+                                       info.branched, run.directions)  # fmt: skip
     run.t0[s, r] = t0
     Store.sync(run.delta, (s, r))
     Store.sync(run.t0, (s, r))
@@ -134,6 +140,7 @@ class InterveneRun:
         self.key = (store_path, json.dumps(self.rollout_info.config, sort_keys=True))  # + the episode: a snapshot's key
         self.snapshots = MomentSnapshots()
         self.lanes = Lanes()
+        self.directions = store.root[FEATURES]["directions"][...] if self.info.config.get("units") == "features" else None
 
     @classmethod
     def current(cls, store_path: str) -> InterveneRun:
@@ -175,6 +182,14 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
     usable = lengths > window
     if not usable.any():
         raise XNeuronError(f"every episode ends within {window} steps; use a smaller {setting('window')} or longer episodes")
+    key = config.stored()
+    if config.units == "features":
+        if not store.has(FEATURES):
+            raise XNeuronError(f"{store.path} has no features to intervene on; run the features step first "
+                               f"(`{step_call('features', store=store.path)}`), or intervene on the neurons")  # fmt: skip
+        if config.screen:
+            raise XNeuronError(f"the screen works on neurons only; drop {setting('screen')} to intervene on features")
+        key["features"] = FeaturesInfo.read(store).config
     check_scheduler(rt.scheduler, rt.tls)
     env, pol = open_from_store(store, rt.policy)  # fail early on a moved or changed policy
     keep_opened(made.env, made.env_kwargs, pol, (env, pol))
@@ -186,7 +201,8 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
         if status == "new":
             group.attrs["lockstep"] = bool(rt.lockstep)
         group.attrs.update({"magnitude": float(resolved), "policy_path": pol.source})
-        s_count, n, m = len(lengths), pol.n_neurons, len(made.attribute_names)
+        s_count, m = len(lengths), len(made.attribute_names)
+        n = len(FeaturesInfo.read(store).unit_names) if config.units == "features" else pol.n_neurons
         store.array(group, "delta", (s_count, repeats, n, m), (1, 1, n, m), "float64", np.nan)
         store.array(group, "t0", (s_count, repeats), (1, 1), "int64", -1)
         done = store.array(group, "done", (s_count, repeats), (1, 1), "bool", False)
@@ -207,7 +223,7 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
             extra["screen_quality"] = _screen_quality(group, scale, InterveneInfo.of(group))
         return {"magnitude": float(resolved), "episodes_used": int(usable.sum()), **extra}
 
-    ran = run_step(store, Step(INTERVENE, config.stored(), compute, units=("done", 2)), rt.force)
+    ran = run_step(store, Step(INTERVENE, key, compute, units=("done", 2)), rt.force)
     return InterveneInfo.read(store).as_ran(ran)
 
 

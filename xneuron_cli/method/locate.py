@@ -11,6 +11,7 @@ import numpy as np
 
 from xneuron_cli.config import LocateConfig, Target, as_target
 from xneuron_cli.errors import XNeuronError, setting
+from xneuron_cli.method.directions import unit_names, units_of
 from xneuron_cli.method.effects import distances, eq5_alpha, rank, signed_distances, target_vector
 from xneuron_cli.method.interpret import interpret, note_screened, scale_of
 from xneuron_cli.sim.units import Runtime, upstream_runtime
@@ -80,6 +81,8 @@ def locate(store: Store, target: Target | str, config: LocateConfig | None = Non
     """
     config, target = config or LocateConfig(), as_target(target)
     ensure_upstream(store, LOCATE, lambda: interpret(store, upstream_runtime(runtime)))
+    if config.neurons > 1 and units_of(store) != "neurons":
+        raise XNeuronError(f"sets of units ({setting('neurons')} > 1) are for neurons only; this store intervened on {units_of(store)}")
     interp, info = store.group(INTERPRET), RolloutInfo.read(store)
     vector = target_vector(target, info.attribute_names, info.env)
     _warn_unmoved(target, info.attribute_names, interp["effect"][:])
@@ -130,7 +133,7 @@ def ranking(store: Store, name: str, top: int) -> Ranking:
     """The stored ranking for target ``name``, best first, as ``locate --json`` prints it."""
     located, interp = LocateInfo.read(store, name), store.group(INTERPRET)
     group = store.group(locate_step(name))
-    names = RolloutInfo.read(store).neuron_names
+    names = unit_names(store)
     ranked, dist = group["ranking"][:top], group["distance"][:]
     imp, pf = interp["impact"][:], interp["preference_factor"][:]
     sign = group["sign"][:]

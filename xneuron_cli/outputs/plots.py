@@ -20,6 +20,7 @@ from matplotlib.figure import Figure
 
 from xneuron_cli.config import InterpretView, default
 from xneuron_cli.errors import XNeuronError
+from xneuron_cli.method.directions import unit_names
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import INTERPRET, EditResult, RolloutInfo
 
@@ -128,7 +129,7 @@ def interpret_plots(store: Store, out_dir: str | Path, top: int = default(Interp
     """Write ``radar_<rank>_<neuron>.png`` for the ``top`` neurons by I_n and ``heatmap.png`` into ``out_dir``."""
     out_dir = Path(out_dir)
     group, info = store.group(INTERPRET), RolloutInfo.read(store)
-    neurons, attrs = info.neuron_names, info.attribute_names
+    neurons, attrs = unit_names(store), info.attribute_names
     imp, pf, pref = group["impact"][:], group["preference_factor"][:], group["preference"][:]
     paths = []
     for rank, n in enumerate(np.argsort(-imp, kind="stable")[:top], 1):

@@ -17,6 +17,7 @@ import numpy as np
 
 from xneuron_cli.config import ReportView, default
 from xneuron_cli.errors import XNeuronError
+from xneuron_cli.method.directions import unit_names
 from xneuron_cli.method.interpret import table
 from xneuron_cli.method.locate import ranking
 from xneuron_cli.outputs.plots import DPI, edit_figure, edit_traces, heatmap, plt, radar, radar_title
@@ -156,7 +157,7 @@ def interpret_section(store: Store, top: int) -> str:
         _img(png_uri(radar(pref[r["index"]], attrs, radar_title(r["neuron"], k, r["impact"], r["preference_factor"]))), f"radar {r['neuron']}")
         for k, r in enumerate(rows[:top], 1)
     )
-    heat = heatmap(group["effect"][:], group["impact"][:], info.neuron_names, attrs, info.attribute_units)
+    heat = heatmap(group["effect"][:], group["impact"][:], unit_names(store), attrs, info.attribute_units)
     return (
         f"<h2>Neurons</h2><p>All {len(rows)} neurons; click a header to sort (again to reverse).</p>{neuron_table(rows)}"
         f"<h2>Preference Vectors of the top {min(top, len(rows))} neurons by Impact Factor</h2><div class=\"grid\">{charts}</div>"

@@ -25,11 +25,11 @@ class Store(Protocol):
 # -- the steps -------------------------------------------------------------------------------------------
 
 ROLLOUT, INTERVENE, INTERPRET, DISSECT = "rollout", "intervene", "interpret", "dissect"
-LOCATE, EDIT = "locate", "edit"
+LOCATE, EDIT, FEATURES = "locate", "edit", "features"
 #: The step graph: each step and the one it is made from (its key holds that step's config). ``locate`` and ``edit``
 #: are one step per target (``locate/<t>``, ``edit/<t>``), and ``edit/<t>`` is made from ``locate/<t>`` alone.
-UPSTREAM: dict[str, str | None] = {ROLLOUT: None, INTERVENE: ROLLOUT, INTERPRET: INTERVENE, LOCATE: INTERPRET, EDIT: LOCATE,
-                                   DISSECT: ROLLOUT}  # fmt: skip
+UPSTREAM: dict[str, str | None] = {ROLLOUT: None, FEATURES: ROLLOUT, INTERVENE: ROLLOUT, INTERPRET: INTERVENE, LOCATE: INTERPRET,
+                                   EDIT: LOCATE, DISSECT: ROLLOUT}  # fmt: skip
 #: Steps with one group per target.
 PER_TARGET = (LOCATE, EDIT)
 
@@ -44,8 +44,8 @@ def _below(step: str | None) -> list[str]:
 
 #: Every step, in the order the steps run (each after the one it is made from).
 STEPS = tuple(_below(None))
-#: The method's steps in order, rollout to edit (each is made from the one before it).
-PIPELINE = tuple(s for s in STEPS if s != DISSECT)
+#: The method's steps in order, rollout to edit (each is made from the one before it; ``features`` is optional).
+PIPELINE = tuple(s for s in STEPS if s not in (DISSECT, FEATURES))
 
 
 def dependents(step: str) -> list[str]:
@@ -251,6 +251,34 @@ class InterveneInfo(Record):
     @classmethod
     def read(cls, store: Store) -> InterveneInfo:
         return cls.of(store.group(INTERVENE))
+
+
+# -- features --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FeaturesInfo(Record):
+    """The sparse autoencoders: their stored config, each layer's quality (``explained_variance``, ``mean_l0``,
+    ``dead``, ``features``), the units' names (``fL:k``, live features only) and the rollout's mean |activation| their
+    directions are scaled by (``method/features.py``)."""
+
+    config: dict[str, Any]
+    layers: dict[str, dict[str, Any]]
+    unit_names: list[str]
+    mean_abs_activation: float
+
+    @classmethod
+    def of(cls, group: zarr.Group) -> FeaturesInfo:
+        a = group.attrs
+        return cls(dict(a["config"]), dict(a["layers"]), list(a["unit_names"]), float(a["mean_abs_activation"]))
+
+    @classmethod
+    def read(cls, store: Store) -> FeaturesInfo:
+        return cls.of(store.group(FEATURES))
+
+    def __repr__(self) -> str:
+        per = ", ".join(f"layer {k}: EV {v['explained_variance']:.2f}, L0 {v['mean_l0']:.1f}, {v['dead']} dead" for k, v in self.layers.items())
+        return f"FeaturesInfo({len(self.unit_names)} units; {per})"
 
 
 # -- interpret -------------------------------------------------------------------------------------------

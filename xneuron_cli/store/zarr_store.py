@@ -33,7 +33,7 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
 from xneuron_cli.errors import StaleStepError, XNeuronError, setting, step_call
-from xneuron_cli.store.records import PER_TARGET, ROLLOUT, STEPS, RolloutInfo, dependents
+from xneuron_cli.store.records import FEATURES, INTERPRET, INTERVENE, LOCATE, PER_TARGET, ROLLOUT, STEPS, RolloutInfo, dependents
 from xneuron_cli.version import __version__
 
 FORMAT_VERSION = 1
@@ -130,7 +130,10 @@ DIMENSIONS = {
     "course/paths_*": ("course_episode", "course_step", "xy"),
 }
 #: Coordinate arrays written beside the data in every group that has the dimension, each with its dimension.
-COORDINATES = {"neuron": "neuron", "layer": "neuron", "attribute": "attribute", "unit": "attribute"}
+COORDINATES = {"neuron": "neuron", "layer": "neuron", "attribute": "attribute", "unit": "attribute", "feature": "feature",
+               "feature_layer": "feature"}  # fmt: skip
+#: Steps whose ``neuron`` axis is the intervention's units: ``feature`` where it intervened on features.
+ON_UNITS = (INTERVENE, INTERPRET, LOCATE)
 
 
 def dimensions(path: str, ndim: int) -> tuple[str, ...]:
@@ -577,6 +580,8 @@ class Store:
         """Create an array in a fresh step group (with its dimension names, and the coordinates of the
         neuron and attribute dimensions it uses), or reopen it when resuming."""
         dims = dimensions(f"{group.path}/{name}", len(shape))
+        if "neuron" in dims and group.path.split("/")[0] in ON_UNITS and self._on_features():
+            dims = tuple("feature" if d == "neuron" else d for d in dims)
         if name in group:
             array = group[name]
         else:
@@ -584,6 +589,10 @@ class Store:
                                        dimension_names=dims)  # fmt: skip
         self._coordinates(group, dims)  # also when resuming: a kill may have come before they were all written
         return array
+
+    def _on_features(self) -> bool:
+        """Whether the store's intervention works on sparse-autoencoder features (``method/directions.py``)."""
+        return INTERVENE in self.root and self.root[INTERVENE].attrs.get("config", {}).get("units") == "features"
 
     def _coordinates(self, group: zarr.Group, dims: tuple[str, ...]) -> None:
         """``neuron`` (the L:i names) with ``layer``, and ``attribute`` with its ``unit``, as 1-D arrays beside the
@@ -596,6 +605,10 @@ class Store:
             names = info.neuron_names
             values["neuron"] = (np.array(names, dtype=np.dtypes.StringDType()), ("neuron",))
             values["layer"] = (np.array([int(n.split(":")[0]) for n in names], np.int64), ("neuron",))
+        if "feature" in dims:
+            names = list(self.root[FEATURES].attrs["unit_names"])
+            values["feature"] = (np.array(names, dtype=np.dtypes.StringDType()), ("feature",))
+            values["feature_layer"] = (np.array([int(n[1:].split(":")[0]) for n in names], np.int64), ("feature",))
         if "attribute" in dims:
             names, units = info.attribute_names, info.attribute_units
             values["attribute"] = (np.array(names, dtype=np.dtypes.StringDType()), ("attribute",))
