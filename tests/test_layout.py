@@ -233,7 +233,8 @@ def config_models() -> dict[str, tuple]:
 
     return {"rollout": (c.RolloutConfig,), "intervene": (c.InterveneConfig,), "interpret": (c.InterpretView,),
             "locate": (c.LocateConfig,), "edit": (c.EditConfig,), "report": (c.ReportView,), "dissect": (c.DissectConfig,),
-            "evaluate": (c.EvaluateRun,), "train": (c.TrainConfig,), "play": (c.PlayConfig,), "features": (c.FeaturesConfig,)}  # fmt: skip
+            "evaluate": (c.EvaluateRun,), "train": (c.TrainConfig,), "play": (c.PlayConfig,), "features": (c.FeaturesConfig,),
+            "directions": (c.DirectionsConfig,)}  # fmt: skip
 
 
 #: Flags that are the command line's own: where a command keeps its store when no --store is given (the library

@@ -58,8 +58,9 @@ class InterveneConfig(_Config):
                                                         "names) to be located later, whose first candidates by the "
                                                         "screen are branched too")  # fmt: skip
     screen_per_target: int = Field(default=16, ge=0, description="with screen targets: the candidates kept for each")
-    units: Literal["neurons", "features"] = Field(default="neurons", description="what to intervene on: the neurons, or "
-                                                  "the store's sparse-autoencoder features (made by the features step)")  # fmt: skip
+    units: Literal["neurons", "features", "directions"] = Field(default="neurons", description="what to intervene on: the "
+                                                                "neurons, the store's sparse-autoencoder features (the "
+                                                                "features step) or its directions (the directions step)")  # fmt: skip
 
     @field_validator("screen_targets", mode="before")
     @classmethod
@@ -89,6 +90,34 @@ class FeaturesConfig(_Config):
     batch: int = Field(default=256, gt=0, description="steps per Adam step")
     lr: float = Field(default=1e-3, gt=0, description="Adam's learning rate")
     seed: int = Field(default=0, ge=0, description="seed of the initial dictionary and the batches")
+
+
+class DirectionsConfig(_Config):
+    """``directions``: units that are neither neurons nor learned features (method/directions.py): steering vectors,
+    one per target and layer (the mean activation where the target's attributes run high minus where they run low),
+    or random directions of a given norm (their control)."""
+
+    kind: Literal["steering", "random"] = Field(description="steering vectors for the targets, or random directions")
+    targets: dict[str, dict[str, float]] = Field(default={}, description="steering: the targets (files or bundled names)")
+    layers: list[int] | None = Field(default=None, description="layers to make directions in (default: each)")
+    share: float = Field(default=0.25, gt=0, le=0.5, description="steering: the share of recorded steps counted high, and low")
+    count: int = Field(default=64, gt=0, description="random: directions per layer")
+    norm: float = Field(default=1.0, gt=0, description="random: each direction's norm (1: a neuron's)")
+    seed: int = Field(default=0, ge=0, description="random: seed of the directions")
+
+    @field_validator("targets", mode="before")
+    @classmethod
+    def _resolve_targets(cls, value: Any) -> Any:
+        """A list of targets becomes {name: delta}, as ``InterveneConfig.screen_targets``."""
+        if isinstance(value, (list, tuple)):
+            return {t.name: dict(t.delta) for t in map(as_target, value)}
+        return value
+
+    @model_validator(mode="after")
+    def _steering_has_targets(self) -> DirectionsConfig:
+        if self.kind == "steering" and not self.targets:
+            raise ValueError("steering directions need at least one target")
+        return self
 
 
 class LocateConfig(_Config):

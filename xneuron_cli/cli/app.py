@@ -75,6 +75,12 @@ class Normalize(str, Enum):
 class Units(str, Enum):
     neurons = "neurons"
     features = "features"
+    directions = "directions"
+
+
+class DirectionKind(str, Enum):
+    steering = "steering"
+    random = "random"
 
 
 class Estimator(str, Enum):

@@ -11,10 +11,10 @@ import typer
 
 from xneuron_cli.cli import tables
 from xneuron_cli.cli.app import (
-    DEFAULT_STORE, Estimator, ForceOpt, JsonOpt, Normalize, PlotDirOpt, PolicyOverride, ScaleOut, StoreOpt, TrustOpt, Units, VideoOpt,
+    DEFAULT_STORE, Estimator, ForceOpt, JsonOpt, Normalize, PlotDirOpt, PolicyOverride, ScaleOut, StoreOpt, TrustOpt, Units, VideoOpt, DirectionKind,
     app, bar, err, notes, open_store, option, out, print_json, scale_out_options, status, trust,
 )  # fmt: skip
-from xneuron_cli.config import DissectConfig, EditConfig, FeaturesConfig, InterpretView, InterveneConfig, LocateConfig, ReportView, RolloutConfig, default
+from xneuron_cli.config import DirectionsConfig, DissectConfig, EditConfig, FeaturesConfig, InterpretView, InterveneConfig, LocateConfig, ReportView, RolloutConfig, default
 from xneuron_cli.errors import XNeuronError
 
 
@@ -106,6 +106,38 @@ def features(
         out.print(f"layer {layer}: {q['features']} features, explained variance {q['explained_variance']:.3f}, mean L0 "
                   f"{q['mean_l0']:.1f}, {q['dead']} dead", highlight=False)  # fmt: skip
     out.print(f"{len(info.unit_names)} live features are units: `intervene --units features` works on them", highlight=False)
+
+
+@app.command()
+def directions(
+    kind: Annotated[DirectionKind, typer.Option(help="Steering vectors for the targets, or random directions (their control).")],
+    store: StoreOpt = DEFAULT_STORE,
+    target: Annotated[Optional[list[str]], typer.Option(
+        "--target", metavar="TARGET", help="Steering: a target (file or bundled name; repeat for more).")] = None,
+    layers: Annotated[Optional[list[int]], option(DirectionsConfig, "layers", "--layers")] = default(DirectionsConfig, "layers"),
+    share: Annotated[float, option(DirectionsConfig, "share")] = default(DirectionsConfig, "share"),
+    count: Annotated[int, option(DirectionsConfig, "count")] = default(DirectionsConfig, "count"),
+    norm: Annotated[float, option(DirectionsConfig, "norm")] = default(DirectionsConfig, "norm"),
+    seed: Annotated[int, option(DirectionsConfig, "seed")] = default(DirectionsConfig, "seed"),
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Make steering vectors (one per target and layer) or random directions: units to intervene on."""
+    from xneuron_cli.config import validated
+    from xneuron_cli.method.directions import directions as run
+    from xneuron_cli.sim.units import Runtime
+
+    config = validated(DirectionsConfig, kind=kind.value, targets=target or [], layers=layers or None, share=share, count=count,
+                       norm=norm, seed=seed)  # fmt: skip
+    st = open_store(store)
+    info = run(st, config, Runtime(force=force))
+    if as_json:
+        print_json({"status": info.ran, "store": str(store), **info.to_json(), "notes": st.notes})  # the record: DirectionsInfo
+        return
+    notes(st)
+    status("directions", info.ran, store)
+    out.print(f"{len(info.unit_names)} {kind.value} directions, norms {min(info.norms):.3g}-{max(info.norms):.3g}: "
+              "`intervene --units directions` works on them", highlight=False)  # fmt: skip
 
 
 @app.command()

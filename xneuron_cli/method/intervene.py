@@ -25,6 +25,7 @@ from xneuron_cli.config import InterveneConfig, Target
 from xneuron_cli.envs import Env
 from xneuron_cli.envs.base import attribute_change
 from xneuron_cli.errors import Interrupted, XNeuronError, setting, step_call
+from xneuron_cli.method.directions import UNIT_STEPS
 from xneuron_cli.method.effects import attribute_scale, effect, impact, target_vector
 from xneuron_cli.method.screen import choose, quality, screen_moment
 from xneuron_cli.policies import Policy
@@ -33,7 +34,7 @@ from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.snapshots import MomentSnapshots, moment_snapshot
 from xneuron_cli.sim.units import Runtime, check_scheduler, current, keep_opened, open_cached, run_units
 from xneuron_cli.store import Store
-from xneuron_cli.store.records import FEATURES, INTERVENE, ROLLOUT, FeaturesInfo, InterveneInfo, RolloutInfo
+from xneuron_cli.store.records import INTERVENE, ROLLOUT, InterveneInfo, RolloutInfo
 from xneuron_cli.store.steps import Step, run_step
 
 #: The default intervention is this many times the mean |activation| of the rollout (the paper: "an order
@@ -140,7 +141,8 @@ class InterveneRun:
         self.key = (store_path, json.dumps(self.rollout_info.config, sort_keys=True))  # + the episode: a snapshot's key
         self.snapshots = MomentSnapshots()
         self.lanes = Lanes()
-        self.directions = store.root[FEATURES]["directions"][...] if self.info.config.get("units") == "features" else None
+        units_step = UNIT_STEPS[self.info.config.get("units", "neurons")]
+        self.directions = store.root[units_step]["directions"][...] if units_step else None
 
     @classmethod
     def current(cls, store_path: str) -> InterveneRun:
@@ -182,14 +184,14 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
     usable = lengths > window
     if not usable.any():
         raise XNeuronError(f"every episode ends within {window} steps; use a smaller {setting('window')} or longer episodes")
-    key = config.stored()
-    if config.units == "features":
-        if not store.has(FEATURES):
-            raise XNeuronError(f"{store.path} has no features to intervene on; run the features step first "
-                               f"(`{step_call('features', store=store.path)}`), or intervene on the neurons")  # fmt: skip
+    key, units_step = config.stored(), UNIT_STEPS[config.units]
+    if units_step:
+        if not store.has(units_step):
+            raise XNeuronError(f"{store.path} has no {units_step} to intervene on; run the {units_step} step first "
+                               f"(`{step_call(units_step, store=store.path)}`), or intervene on the neurons")  # fmt: skip
         if config.screen:
-            raise XNeuronError(f"the screen works on neurons only; drop {setting('screen')} to intervene on features")
-        key["features"] = FeaturesInfo.read(store).config
+            raise XNeuronError(f"the screen works on neurons only; drop {setting('screen')} to intervene on {config.units}")
+        key[units_step] = store.group(units_step).attrs["config"]  # another dictionary makes this intervention stale
     check_scheduler(rt.scheduler, rt.tls)
     env, pol = open_from_store(store, rt.policy)  # fail early on a moved or changed policy
     keep_opened(made.env, made.env_kwargs, pol, (env, pol))
@@ -202,7 +204,7 @@ def intervene(store: Store, config: InterveneConfig | None = None, runtime: Runt
             group.attrs["lockstep"] = bool(rt.lockstep)
         group.attrs.update({"magnitude": float(resolved), "policy_path": pol.source})
         s_count, m = len(lengths), len(made.attribute_names)
-        n = len(FeaturesInfo.read(store).unit_names) if config.units == "features" else pol.n_neurons
+        n = len(store.group(units_step).attrs["unit_names"]) if units_step else pol.n_neurons
         store.array(group, "delta", (s_count, repeats, n, m), (1, 1, n, m), "float64", np.nan)
         store.array(group, "t0", (s_count, repeats), (1, 1), "int64", -1)
         done = store.array(group, "done", (s_count, repeats), (1, 1), "bool", False)

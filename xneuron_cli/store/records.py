@@ -25,10 +25,10 @@ class Store(Protocol):
 # -- the steps -------------------------------------------------------------------------------------------
 
 ROLLOUT, INTERVENE, INTERPRET, DISSECT = "rollout", "intervene", "interpret", "dissect"
-LOCATE, EDIT, FEATURES = "locate", "edit", "features"
+LOCATE, EDIT, FEATURES, DIRECTIONS = "locate", "edit", "features", "directions"
 #: The step graph: each step and the one it is made from (its key holds that step's config). ``locate`` and ``edit``
 #: are one step per target (``locate/<t>``, ``edit/<t>``), and ``edit/<t>`` is made from ``locate/<t>`` alone.
-UPSTREAM: dict[str, str | None] = {ROLLOUT: None, FEATURES: ROLLOUT, INTERVENE: ROLLOUT, INTERPRET: INTERVENE, LOCATE: INTERPRET,
+UPSTREAM: dict[str, str | None] = {ROLLOUT: None, FEATURES: ROLLOUT, DIRECTIONS: ROLLOUT, INTERVENE: ROLLOUT, INTERPRET: INTERVENE, LOCATE: INTERPRET,
                                    EDIT: LOCATE, DISSECT: ROLLOUT}  # fmt: skip
 #: Steps with one group per target.
 PER_TARGET = (LOCATE, EDIT)
@@ -44,8 +44,9 @@ def _below(step: str | None) -> list[str]:
 
 #: Every step, in the order the steps run (each after the one it is made from).
 STEPS = tuple(_below(None))
-#: The method's steps in order, rollout to edit (each is made from the one before it; ``features`` is optional).
-PIPELINE = tuple(s for s in STEPS if s not in (DISSECT, FEATURES))
+#: The method's steps in order, rollout to edit (each is made from the one before it; ``features`` and ``directions``,
+#: other units than neurons to intervene on, are optional).
+PIPELINE = tuple(s for s in STEPS if s not in (DISSECT, FEATURES, DIRECTIONS))
 
 
 def dependents(step: str) -> list[str]:
@@ -279,6 +280,25 @@ class FeaturesInfo(Record):
     def __repr__(self) -> str:
         per = ", ".join(f"layer {k}: EV {v['explained_variance']:.2f}, L0 {v['mean_l0']:.1f}, {v['dead']} dead" for k, v in self.layers.items())
         return f"FeaturesInfo({len(self.unit_names)} units; {per})"
+
+
+@dataclass(frozen=True)
+class DirectionsInfo(Record):
+    """Steering vectors or random directions as units: their stored config, the units' names (``sL:<target>`` or
+    ``rL:j``) and their norms (``method/directions.py``)."""
+
+    config: dict[str, Any]
+    unit_names: list[str]
+    norms: list[float]
+
+    @classmethod
+    def of(cls, group: zarr.Group) -> DirectionsInfo:
+        a = group.attrs
+        return cls(dict(a["config"]), list(a["unit_names"]), list(a["norms"]))
+
+    @classmethod
+    def read(cls, store: Store) -> DirectionsInfo:
+        return cls.of(store.group(DIRECTIONS))
 
 
 # -- interpret -------------------------------------------------------------------------------------------

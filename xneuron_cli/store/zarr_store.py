@@ -33,7 +33,7 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
 from xneuron_cli.errors import StaleStepError, XNeuronError, setting, step_call
-from xneuron_cli.store.records import FEATURES, INTERPRET, INTERVENE, LOCATE, PER_TARGET, ROLLOUT, STEPS, RolloutInfo, dependents
+from xneuron_cli.store.records import INTERPRET, INTERVENE, LOCATE, PER_TARGET, ROLLOUT, STEPS, RolloutInfo, dependents
 from xneuron_cli.version import __version__
 
 FORMAT_VERSION = 1
@@ -131,8 +131,11 @@ DIMENSIONS = {
 }
 #: Coordinate arrays written beside the data in every group that has the dimension, each with its dimension.
 COORDINATES = {"neuron": "neuron", "layer": "neuron", "attribute": "attribute", "unit": "attribute", "feature": "feature",
-               "feature_layer": "feature"}  # fmt: skip
-#: Steps whose ``neuron`` axis is the intervention's units: ``feature`` where it intervened on features.
+               "feature_layer": "feature", "direction": "direction", "direction_layer": "direction"}  # fmt: skip
+#: The unit axis' name where the intervention worked on another kind of unit than neurons (by the step holding them).
+UNIT_DIMENSION = {"features": "feature", "directions": "direction"}
+#: Steps whose ``neuron`` axis is the intervention's units: ``feature`` where it intervened on other units than neurons
+#: (features, steering vectors or random directions).
 ON_UNITS = (INTERVENE, INTERPRET, LOCATE)
 
 
@@ -580,8 +583,8 @@ class Store:
         """Create an array in a fresh step group (with its dimension names, and the coordinates of the
         neuron and attribute dimensions it uses), or reopen it when resuming."""
         dims = dimensions(f"{group.path}/{name}", len(shape))
-        if "neuron" in dims and group.path.split("/")[0] in ON_UNITS and self._on_features():
-            dims = tuple("feature" if d == "neuron" else d for d in dims)
+        if "neuron" in dims and group.path.split("/")[0] in ON_UNITS and self._units_step():
+            dims = tuple(UNIT_DIMENSION[self._units_step()] if d == "neuron" else d for d in dims)
         if name in group:
             array = group[name]
         else:
@@ -590,9 +593,11 @@ class Store:
         self._coordinates(group, dims)  # also when resuming: a kill may have come before they were all written
         return array
 
-    def _on_features(self) -> bool:
-        """Whether the store's intervention works on sparse-autoencoder features (``method/directions.py``)."""
-        return INTERVENE in self.root and self.root[INTERVENE].attrs.get("config", {}).get("units") == "features"
+    def _units_step(self) -> str | None:
+        """The step holding the units the store's intervention works on where they are not its neurons
+        (``features`` or ``directions``: ``method/directions.py``), else None."""
+        units = self.root[INTERVENE].attrs.get("config", {}).get("units", "neurons") if INTERVENE in self.root else "neurons"
+        return None if units == "neurons" else units
 
     def _coordinates(self, group: zarr.Group, dims: tuple[str, ...]) -> None:
         """``neuron`` (the L:i names) with ``layer``, and ``attribute`` with its ``unit``, as 1-D arrays beside the
@@ -605,10 +610,10 @@ class Store:
             names = info.neuron_names
             values["neuron"] = (np.array(names, dtype=np.dtypes.StringDType()), ("neuron",))
             values["layer"] = (np.array([int(n.split(":")[0]) for n in names], np.int64), ("neuron",))
-        if "feature" in dims:
-            names = list(self.root[FEATURES].attrs["unit_names"])
-            values["feature"] = (np.array(names, dtype=np.dtypes.StringDType()), ("feature",))
-            values["feature_layer"] = (np.array([int(n[1:].split(":")[0]) for n in names], np.int64), ("feature",))
+        for dim in {"feature", "direction"} & set(dims):  # the units' ``fL:k``, ``sL:target`` or ``rL:j`` names
+            names = list(self.root[self._units_step()].attrs["unit_names"])
+            values[dim] = (np.array(names, dtype=np.dtypes.StringDType()), (dim,))
+            values[f"{dim}_layer"] = (np.array([int(n[1:].split(":")[0]) for n in names], np.int64), (dim,))
         if "attribute" in dims:
             names, units = info.attribute_names, info.attribute_units
             values["attribute"] = (np.array(names, dtype=np.dtypes.StringDType()), ("attribute",))
