@@ -309,9 +309,9 @@ def test_the_step_graph_is_declared_once_and_everything_reads_it(tmp_path):
     from xneuron_cli.store.records import PIPELINE, STEPS, dependents
     from xneuron_cli.store.steps import upstream_of
 
-    assert STEPS == ("rollout", "features", "intervene", "interpret", "locate", "edit", "dissect")
+    assert STEPS == ("rollout", "features", "directions", "intervene", "interpret", "locate", "edit", "dissect")
     assert PIPELINE == ("rollout", "intervene", "interpret", "locate", "edit")
-    assert dependents("rollout") == ["features", "intervene", "interpret", "locate", "edit", "dissect"]
+    assert dependents("rollout") == ["features", "directions", "intervene", "interpret", "locate", "edit", "dissect"]
     assert dependents("intervene") == ["interpret", "locate", "edit"] and dependents("dissect") == []
     assert dependents("locate/turn_left") == ["edit/turn_left"] and dependents("edit/turn_left") == []
     assert [upstream_of(s) for s in ("rollout", "interpret", "edit/x", "locate/x", "dissect")] == [None, "intervene", "locate/x", "interpret", "rollout"]

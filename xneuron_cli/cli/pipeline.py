@@ -110,7 +110,7 @@ def features(
 
 @app.command()
 def directions(
-    kind: Annotated[DirectionKind, typer.Option(help="Steering vectors for the targets, or random directions (their control).")],
+    kind: Annotated[DirectionKind, option(DirectionsConfig, "kind")],
     store: StoreOpt = DEFAULT_STORE,
     target: Annotated[Optional[list[str]], typer.Option(
         "--target", metavar="TARGET", help="Steering: a target (file or bundled name; repeat for more).")] = None,
