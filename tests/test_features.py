@@ -146,7 +146,7 @@ def test_bad_unit_requests_are_one_line_errors(stores, tmp_path):
         intervene(bare, InterveneConfig(units="features"))
     with pytest.raises(XNeuronError, match="the screen works on neurons only"):
         intervene(stores, InterveneConfig(window=1, repeats=2, units="features", screen=4))
-    with pytest.raises(XNeuronError, match="not one of this store's .* feature units"):
+    with pytest.raises(XNeuronError, match="not one of this store's .* units .*: it intervened on features"):
         edit(stores, SPEED_UP, EditConfig(neuron="0:3", value=1.0, episodes=1))
     done = cli("features", "--store", tmp_path / "bare", "--layers", "7")
     assert done.returncode != 0 and "no layer 7" in done.stderr and "Traceback" not in done.stderr
