@@ -72,6 +72,17 @@ class Normalize(str, Enum):
     std = "std"
 
 
+class Units(str, Enum):
+    neurons = "neurons"
+    features = "features"
+    directions = "directions"
+
+
+class DirectionKind(str, Enum):
+    steering = "steering"
+    random = "random"
+
+
 class Estimator(str, Enum):
     paper = "paper"
     projected = "projected"
