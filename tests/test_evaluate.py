@@ -381,3 +381,23 @@ def test_suites_run_at_once_give_what_each_gives_alone(small, tmp_path):
     with pytest.raises(XNeuronError, match="missing.yaml"):
         evaluate_suites([suite_file(tmp_path / "a", name="small-new"), bad], tmp_path / "out", jobs=2)
     assert not (tmp_path / "out" / "small-new").exists()  # a bad suite is refused before any runs
+
+
+def test_units_rows_edit_features_steering_vectors_and_random_directions(tmp_path):
+    """X-feature, steering-vector and random-direction rows: each has its own store of its units, its candidates are
+    its units (a steering row's, the behaviour's own vectors), and each is contrasted with the random directions."""
+    methods = [{"name": "X-neuron w=1", "window": 1}, {"name": "X-feature", "window": 1, "units": "features"},
+               {"name": "steering", "window": 1, "units": "steering"}, {"name": "random direction", "kind": "random", "units": "random", "draws": 1}]  # fmt: skip
+    out = tmp_path / "out"
+    result = evaluate(suite_file(tmp_path, methods=methods, rollout={"episodes": 2, "steps": 80, "seeds": [0]}), out)
+    stores = {m: Store(out / "stores" / "s0" / v, create=False) for m, v in
+              (("X-feature", "w1-features"), ("steering", "w1-steering"), ("random direction", "w1-random"))}  # fmt: skip
+    assert InterveneInfo.read(stores["X-feature"]).config["units"] == "features"
+    for method, prefix in (("X-feature", "f"), ("steering", "s"), ("random direction", "r")):
+        for behaviour, cell in result["locating"][method].items():
+            units = [n for c in cell["candidates"] for n in c["neurons"]]
+            assert units and all(u[0] == prefix for u in units)  # the row's own units, by name
+            if method == "steering":
+                assert sorted(units) == [f"s0:{behaviour}", f"s1:{behaviour}"]
+    pairs = {(d["minuend"], d["subtrahend"]) for d in result["contrasts"]}
+    assert {("X-feature", "random direction"), ("steering", "random direction"), ("X-neuron w=1", "random direction")} <= pairs

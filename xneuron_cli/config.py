@@ -340,11 +340,17 @@ class Method(_Config):
     seeds: Literal["all", "first"] = Field(default="all", description="the suite's rollout seeds this row runs on")
     screen: PositiveInt | None = Field(default=None, description="X-neuron: intervene with a screen of K, aimed at the "
                                        "suite's behaviours (its own run store)")  # fmt: skip
+    units: Literal["neurons", "features", "steering", "random"] = Field(
+        default="neurons", description="what the row edits (docs/method.md, 'Units'): X-neuron on neurons, features "
+        "(X-feature) or the behaviour's own steering vectors; random on neurons or random directions")  # fmt: skip
 
     @model_validator(mode="after")
-    def _screen_is_xneurons(self) -> Method:
-        if self.screen is not None and self.kind != "xneuron":
-            raise ValueError(f"method {self.name!r}: screen is an X-neuron option, not one for kind {self.kind}")
+    def _options_fit_the_kind(self) -> Method:
+        if self.screen is not None and (self.kind != "xneuron" or self.units != "neurons"):
+            raise ValueError(f"method {self.name!r}: screen is an option of X-neuron rows on neurons")
+        allowed = {"xneuron": ("neurons", "features", "steering"), "random": ("neurons", "random"), "dissect": ("neurons",)}[self.kind]
+        if self.units not in allowed:
+            raise ValueError(f"method {self.name!r}: a {self.kind} row's units are {' or '.join(allowed)}, not {self.units}")
         return self
 
 

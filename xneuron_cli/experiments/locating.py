@@ -16,7 +16,9 @@ from xneuron_cli.errors import XNeuronError
 from xneuron_cli.experiments.judging import check_criteria, passes
 from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
 from xneuron_cli.method.edit import Candidate, neuron_candidate, set_candidate
-from xneuron_cli.method.effects import attribute_scale, eq5_alpha, eq5_pool, target_vector
+from xneuron_cli.method.directions import unit_names
+from xneuron_cli.method.effects import attribute_scale, distances, eq5_alpha, eq5_pool, target_vector
+from xneuron_cli.method.interpret import scale_of
 from xneuron_cli.method.intervene import default_magnitude
 from xneuron_cli.method.locate import locate
 from xneuron_cli.method.runner import EditRunner, heldout_seeds
@@ -33,7 +35,8 @@ def variant(method: Method) -> str:
     if method.kind == "dissect":
         return "dissect-faithful" if method.faithful else "dissect"
     window = 1 if method.kind == "random" else method.window
-    return f"w{window}" + ("-std" if method.normalize == "std" else "") + (f"-screen{method.screen}" if method.screen else "")
+    units = "" if method.units == "neurons" else f"-{method.units}"
+    return f"w{window}" + ("-std" if method.normalize == "std" else "") + (f"-screen{method.screen}" if method.screen else "") + units
 
 
 def located_name(behaviour: str, method: Method) -> str:
@@ -63,6 +66,12 @@ def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: 
     if method.kind == "random":
         draws = [pick for draw in random_draws(store, method, top, seed) for pick in draw]
         return [neuron_candidate(store, j, vector, s, rank, bound=bound) for rank, (j, s) in enumerate(draws, start=1)]
+    if method.units == "steering":  # the behaviour's own steering vector in each layer, nearest in preference first
+        names = unit_names(store)
+        own = [names.index(n) for n in names if n.split(":", 1)[1] == behaviour.name]
+        dist = distances(store.read(INTERPRET, "preference")[own], vector / scale_of(store))
+        order = [own[k] for k in np.argsort(dist, kind="stable")]
+        return [neuron_candidate(store, j, vector, None, rank, bound=bound) for rank, j in enumerate(order, start=1)]
     named = behaviour.model_copy(update={"name": located_name(behaviour.name, method)})
     ranked = locate(store, named, LocateConfig(top=top, signed=method.signed, neurons=method.neurons))
     if method.neurons > 1:
@@ -298,15 +307,18 @@ def pool_cell(per_seed: list[dict], share: float | None = None) -> dict:
 
 
 def contrasts(suite: Suite, table: dict, behaviours: list[str]) -> list[dict]:
-    """X-neuron (the first unscreened X-neuron row) minus every Policy Dissection, random, secant and screened row,
-    per behaviour, paired by seed, with bootstrap intervals."""
-    xs = [m for m in suite.methods if m.kind == "xneuron" and m.search == "bounded" and m.screen is None]
-    if not xs:
-        return []
-    x = xs[0]
-    others = [m for m in suite.methods if m.kind in ("dissect", "random") or (m.kind == "xneuron" and (m.search == "secant" or m.screen))]
+    """X-neuron (the first unscreened X-neuron row on neurons) minus every Policy Dissection, random, secant and
+    screened row; and each row on other units (X-feature, steering) minus every random-direction row, the control
+    of its kind: per behaviour, paired by seed, with bootstrap intervals."""
+    pairs = []
+    xs = [m for m in suite.methods if m.kind == "xneuron" and m.search == "bounded" and m.screen is None and m.units == "neurons"]
+    if xs:
+        others = [m for m in suite.methods if m.kind in ("dissect", "random") or (m.kind == "xneuron" and (m.search == "secant" or m.screen))]
+        pairs += [(xs[0], other) for other in others]
+    directions = [m for m in suite.methods if m.kind == "random" and m.units == "random"]
+    pairs += [(m, control) for m in suite.methods if m.kind == "xneuron" and m.units != "neurons" for control in directions]
     rows = []
-    for other in others:
+    for x, other in pairs:
         for b in behaviours:
             a_cell, b_cell = table[x.name][b], table[other.name][b]
             common = [s for s in a_cell["seeds"] if s in b_cell["seeds"]]

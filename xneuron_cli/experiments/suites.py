@@ -18,11 +18,16 @@ import time
 from pathlib import Path
 
 from xneuron_cli.baselines.dissect import dissect
-from xneuron_cli.config import DissectConfig, EvaluateRun, InterveneConfig, RolloutConfig, Suite, Target, default, load_target, read_model
+from xneuron_cli.config import (
+    DirectionsConfig, DissectConfig, EvaluateRun, FeaturesConfig, InterveneConfig, Method, RolloutConfig, Suite, Target, default, load_target,
+    read_model,
+)  # fmt: skip
 from xneuron_cli.errors import StaleStepError, XNeuronError, setting
 from xneuron_cli.experiments.control import KINDS, course_paths, evaluate_control
 from xneuron_cli.experiments.locating import contrasts, evaluate_locating, method_seeds, variant
 from xneuron_cli.experiments.tables import control_markdown, markdown, plot_results
+from xneuron_cli.method.directions import directions
+from xneuron_cli.method.features import features
 from xneuron_cli.method.interpret import interpret
 from xneuron_cli.method.intervene import intervene
 from xneuron_cli.method.rollout import rollout
@@ -78,11 +83,29 @@ def prepare(suite: Suite, behaviours: list[Target], out: Path, progress: Progres
             else:
                 window = 1 if method.kind == "random" else method.window
                 screen = {"screen": method.screen, "screen_targets": behaviours} if method.screen else {}
-                intervene(store, InterveneConfig(window=window, repeats=suite.repeats, seed=seed, normalize=method.normalize, **screen))
+                units = make_units(store, method, behaviours)
+                intervene(store, InterveneConfig(window=window, repeats=suite.repeats, seed=seed, normalize=method.normalize, units=units,
+                                                 **screen))  # fmt: skip
                 interpret(store)
             if progress:
                 progress(1)
     return stores
+
+
+def make_units(store: Store, method: Method, behaviours: list[Target]) -> str:
+    """The units a method's row edits, made in its store with their defaults; returns ``InterveneConfig.units``.
+    X-feature: the store's sparse-autoencoder features; steering: the behaviours' steering vectors; random
+    directions: ``DirectionsConfig``'s default count and norm per layer."""
+    if method.units == "features":
+        features(store, FeaturesConfig())
+        return "features"
+    if method.units == "steering":
+        directions(store, DirectionsConfig(kind="steering", targets=behaviours))
+        return "directions"
+    if method.units == "random":
+        directions(store, DirectionsConfig(kind="random", seed=method.random_seed))
+        return "directions"
+    return "neurons"
 
 
 # -- the whole suite -----------------------------------------------------------------------------------
