@@ -302,6 +302,11 @@ def test_suite_errors_are_one_line(tmp_path):
         load_suite(suite_file(tmp_path, methods=twice))
     with pytest.raises(XNeuronError, match="target file .* does not exist"):
         load_suite(suite_file(tmp_path, behaviours=["missing.yaml"]))
+    with pytest.raises(XNeuronError, match="a dissect row's units are neurons, not features"):
+        load_suite(suite_file(tmp_path, methods=[{"name": "A", "kind": "dissect", "units": "features"}]))
+    with pytest.raises(XNeuronError, match="method 'F' edits features, but the control experiments steer with neuron rows only"):
+        load_suite(suite_file(tmp_path, methods=[{"name": "F", "units": "features"}],
+                              shared_control={"methods": ["F"], "commands": {"turn_left": "turn_left"}}))  # fmt: skip
     proc = cli("evaluate", suite_file(tmp_path, methods=[{"name": "A", "kind": "pca"}]), "--out-dir", tmp_path / "o")
     assert proc.returncode == 1 and "methods.0.kind" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "o").exists()

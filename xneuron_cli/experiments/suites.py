@@ -50,6 +50,12 @@ def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
     names = [m.name for m in suite.methods]
     if len(set(names)) != len(names):
         raise XNeuronError(f"{path}: two methods are both named {next(n for n in names if names.count(n) > 1)!r}; name each once")
+    on_units = {m.name: m.units for m in suite.methods if m.units != "neurons"}
+    for block in (suite.shared_control, suite.course):
+        used = sorted(set(block.methods if block else []) & set(on_units))
+        if used:
+            raise XNeuronError(f"{path}: method {used[0]!r} edits {on_units[used[0]]}, but the control experiments steer with "
+                               "neuron rows only; name another method in them")  # fmt: skip
     behaviours = [load_target(path.parent / b) for b in suite.behaviours]
     for b in behaviours:
         if b.success is None:
