@@ -120,6 +120,7 @@ def test_the_features_store_locates_and_edits_features_and_play_replays_the_edit
     assert ranked.candidates[0]["neuron"] in names
     result = edit(store, SPEED_UP, EditConfig(episodes=2, max_iterations=4, start=30, duration=10, heldout=2))
     assert result.neuron in names and len(result.edits) == 256  # a feature's direction over its layer's neurons
+    assert result.label() == f"unit {result.neuron} + {result.value:.3g}" and f"unit {result.neuron} +=" in result.sentence()
     k = names.index(result.neuron)
     v = store.read("features", "directions")[k]
     layer = int(result.neuron[1:].split(":")[0])

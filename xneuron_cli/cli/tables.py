@@ -8,9 +8,11 @@ from xneuron_cli.store.records import EditResult
 
 
 def interpret_table(rows: list[dict], top: int) -> Table:
-    """The ``top`` neurons by Impact Factor, with their Preference Factor and preferred attribute."""
-    t = Table(title=f"top {min(top, len(rows))} of {len(rows)} neurons by Impact Factor")
-    for col in ("neuron", "I_n", "P_n", "preferred attribute", "share"):
+    """The ``top`` neurons (or other units: ``fL:k``, ...) by Impact Factor, with their Preference Factor and preferred
+    attribute."""
+    unit = "neuron" if not rows or rows[0]["neuron"][0].isdigit() else "unit"
+    t = Table(title=f"top {min(top, len(rows))} of {len(rows)} {unit}s by Impact Factor")
+    for col in (unit, "I_n", "P_n", "preferred attribute", "share"):
         t.add_column(col, justify="right" if col != "preferred attribute" else "left")
     for r in rows[:top]:
         t.add_row(r["neuron"], f"{r['impact']:.4g}", f"{r['preference_factor']:.3f}", r["preferred"], f"{r['preferred_share']:+.2f}")

@@ -451,10 +451,16 @@ class EditResult(Record):
     SHARE_MEANING: ClassVar[str] = ("share: the achieved change projected on the asked one, as a fraction of it (100% = the asked "
                                     "change along its direction); what moved across it, the unasked attributes included, is in the table")  # fmt: skip
 
+    @property
+    def on_neurons(self) -> bool:
+        """Whether the edited unit is a neuron (or a set of them), not a feature or a direction (``fL:k``, ...)."""
+        return all(n in self.edits for n in self.neuron.split(","))
+
     def sentence(self) -> str:
         """What the edit found, in plain words: reached or not, with which neuron, value and share, and held out."""
         window = f"steps {self.start}-{self.start + self.duration - 1}"
-        edit_text = f"neuron {self.neuron} += {self.value:.4g}" + (f" (|e| <= {self.bound:.3g})" if self.bound else "")
+        unit = "neuron" if self.on_neurons else "unit"
+        edit_text = f"{unit} {self.neuron} += {self.value:.4g}" + (f" (|e| <= {self.bound:.3g})" if self.bound else "")
         if self.status == "applied":
             text = f"applied {edit_text} on {window} of {self.episodes} episodes"
         else:
@@ -500,9 +506,12 @@ class EditResult(Record):
         return edit_step(self.name)
 
     def label(self) -> str:
-        """The edit in words: ``neuron 0:87 + 7.63``, or each member of a set with its own value."""
+        """The edit in words: ``neuron 0:87 + 7.63``, each member of a set with its own value, or ``unit f0:12 + 1.1``
+        (a feature's or a direction's edit, over its layer's neurons)."""
         if len(self.edits) == 1 and self.neuron in self.edits:
             return f"neuron {self.neuron} + {self.value:.3g}"
+        if not self.on_neurons:
+            return f"unit {self.neuron} + {self.value:.3g}"
         return "neurons " + ", ".join(f"{n} + {v:.3g}" for n, v in self.edits.items())
 
     def with_context(self, before: int, after: int, after_change: dict[str, float] | None = None,
