@@ -40,6 +40,14 @@ class RolloutConfig(_Config):
                 "episodes": self.episodes, "steps": self.steps, "seed": self.seed}  # fmt: skip
 
 
+def _targets_by_name(value: Any) -> Any:
+    """A list of targets (Target objects, files or bundled names) as {name: delta}, for a config that keeps targets:
+    its key keeps what each asks, not where it was read from."""
+    if isinstance(value, (list, tuple)):
+        return {t.name: dict(t.delta) for t in map(as_target, value)}
+    return value
+
+
 class InterveneConfig(_Config):
     magnitude: float | None = Field(default=None, description="intervention i (default: 10 x mean |activation|)")
     window: int = Field(default=1, ge=0, description="w: steps after t0 summed into the effect")
@@ -62,14 +70,7 @@ class InterveneConfig(_Config):
                                                                 "neurons, the store's sparse-autoencoder features (the "
                                                                 "features step) or its directions (the directions step)")  # fmt: skip
 
-    @field_validator("screen_targets", mode="before")
-    @classmethod
-    def _resolve_targets(cls, value: Any) -> Any:
-        """A list of targets (Target objects, files or bundled names) becomes {name: delta}: the key keeps what each
-        asks, not where it was read from."""
-        if isinstance(value, (list, tuple)):
-            return {t.name: dict(t.delta) for t in map(as_target, value)}
-        return value
+    _resolve_targets = field_validator("screen_targets", mode="before")(_targets_by_name)
 
     def stored(self) -> dict[str, Any]:
         """The config the intervene group keeps: the screen's settings only when it screens, its targets only when it
@@ -105,13 +106,7 @@ class DirectionsConfig(_Config):
     norm: float = Field(default=1.0, gt=0, description="random: each direction's norm (1: a neuron's)")
     seed: int = Field(default=0, ge=0, description="random: seed of the directions")
 
-    @field_validator("targets", mode="before")
-    @classmethod
-    def _resolve_targets(cls, value: Any) -> Any:
-        """A list of targets becomes {name: delta}, as ``InterveneConfig.screen_targets``."""
-        if isinstance(value, (list, tuple)):
-            return {t.name: dict(t.delta) for t in map(as_target, value)}
-        return value
+    _resolve_targets = field_validator("targets", mode="before")(_targets_by_name)
 
     @model_validator(mode="after")
     def _steering_has_targets(self) -> DirectionsConfig:

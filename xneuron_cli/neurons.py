@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import XNeuronError, setting
 
 
 def neuron_names(layer_sizes: Sequence[int]) -> list[str]:
@@ -28,3 +28,17 @@ def flat_index(name: str, layer_sizes: Sequence[int]) -> int:
         raise XNeuronError(f"neuron {name!r} does not exist; this policy has {shape}")
     return sum(layer_sizes[:layer]) + unit
 
+
+def layer_slice(layer_sizes: Sequence[int], layer: int) -> slice:
+    """Layer ``layer``'s flat indices."""
+    lo = sum(layer_sizes[:layer])
+    return slice(lo, lo + layer_sizes[layer])
+
+
+def chosen_layers(layers: Sequence[int] | None, layer_sizes: Sequence[int], field: str = "layers") -> list[int]:
+    """The layers a step asks for (None: each), with a one-line error naming ``field`` for one the policy lacks."""
+    chosen = list(range(len(layer_sizes))) if layers is None else list(layers)
+    bad = [layer for layer in chosen if not 0 <= layer < len(layer_sizes)]
+    if bad:
+        raise XNeuronError(f"{setting(field)}: the policy has no layer {bad[0]} (its layers are 0..{len(layer_sizes) - 1})")
+    return chosen

@@ -155,7 +155,7 @@ def assign_keys(names: Sequence[str], keys: dict[str, str]) -> dict[str, str]:
 
 def _edit_text(result: EditResult) -> str:
     """``0:87 += 7.6`` per neuron edited; a feature's edit (a direction over its layer) by the feature's name."""
-    if result.neuron in result.edits or "," in result.neuron:
+    if result.on_neurons:
         return ", ".join(f"{n} += {v:.4g}" for n, v in result.edits.items())
     return f"{result.neuron} x {result.value:.4g} (over {len(result.edits)} neurons)"
 

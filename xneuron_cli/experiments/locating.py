@@ -67,8 +67,7 @@ def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: 
         draws = [pick for draw in random_draws(store, method, top, seed) for pick in draw]
         return [neuron_candidate(store, j, vector, s, rank, bound=bound) for rank, (j, s) in enumerate(draws, start=1)]
     if method.units == "steering":  # the behaviour's own steering vector in each layer, nearest in preference first
-        names = unit_names(store)
-        own = [names.index(n) for n in names if n.split(":", 1)[1] == behaviour.name]
+        own = [j for j, n in enumerate(unit_names(store)) if n.split(":", 1)[1] == behaviour.name]
         dist = distances(store.read(INTERPRET, "preference")[own], vector / scale_of(store))
         order = [own[k] for k in np.argsort(dist, kind="stable")]
         return [neuron_candidate(store, j, vector, None, rank, bound=bound) for rank, j in enumerate(order, start=1)]

@@ -1,5 +1,6 @@
-"""The units a store's intervention works on: its neurons (basis directions, the paper's), the features of a sparse
-autoencoder (``features``: learned directions), or the ``directions`` step's steering vectors or random directions.
+"""The units a store's intervention works on (``records.UNIT_STEPS``): its neurons (basis directions, the paper's), the
+features of a sparse autoencoder (``features``: learned directions), or the ``directions`` step's steering vectors or
+random directions.
 A unit is a direction ``v`` (N,) in the policy's activations, zero outside one layer. Intervening on it adds ``i v``
 for one step, and an edit of ``e`` adds ``e v``. That is the policy's offset vector, so the branching engine,
 commands and play are the same for every kind of unit (docs/method.md, "Units").
@@ -18,33 +19,30 @@ from __future__ import annotations
 import numpy as np
 
 from xneuron_cli.config import DirectionsConfig, Target
-from xneuron_cli.errors import XNeuronError, setting
+from xneuron_cli.errors import XNeuronError
 from xneuron_cli.method.effects import target_vector
-from xneuron_cli.neurons import flat_index
+from xneuron_cli.neurons import chosen_layers, flat_index, layer_slice
 from xneuron_cli.sim.units import Runtime
 from xneuron_cli.store import Store
-from xneuron_cli.store.records import DIRECTIONS, FEATURES, INTERVENE, ROLLOUT, DirectionsInfo, RolloutInfo
+from xneuron_cli.store.records import DIRECTIONS, ROLLOUT, UNIT_STEPS, DirectionsInfo, RolloutInfo
 from xneuron_cli.store.steps import Step, new_or_cached, run_step
-
-#: What ``InterveneConfig.units`` may name, and the step that holds each kind's ``directions`` (None: the neurons).
-UNIT_STEPS = {"neurons": None, "features": FEATURES, "directions": DIRECTIONS}
-
 
 def units_of(store: Store) -> str:
     """The kind of unit the store's intervention worked on: ``"neurons"`` where it has none, or none yet."""
-    return store.root[INTERVENE].attrs["config"].get("units", "neurons") if INTERVENE in store.root else "neurons"
+    step = store.units_step()
+    return next(kind for kind, holder in UNIT_STEPS.items() if holder == step)
 
 
 def unit_names(store: Store) -> list[str]:
     """The names of the store's units, in the order of the intervention's unit axis: ``L:i``, ``fL:k``, ``sL:target``
     or ``rL:j``."""
-    step = UNIT_STEPS[units_of(store)]
+    step = store.units_step()
     return list(store.group(step).attrs["unit_names"]) if step else RolloutInfo.read(store).neuron_names
 
 
 def unit_directions(store: Store) -> np.ndarray | None:
     """The units' directions (K, N) float32; None for neurons (the identity, never built)."""
-    step = UNIT_STEPS[units_of(store)]
+    step = store.units_step()
     return store.read(step, "directions") if step else None
 
 
@@ -106,10 +104,7 @@ def directions(store: Store, config: DirectionsConfig, runtime: Runtime | None =
     ``store/directions``, as units ``intervene`` can work on (``units="directions"``); returns the record."""
     info = RolloutInfo.read(store)
     sizes = info.layer_sizes
-    layers = list(range(len(sizes))) if config.layers is None else list(config.layers)
-    bad = [layer for layer in layers if not 0 <= layer < len(sizes)]
-    if bad:
-        raise XNeuronError(f"{setting('layers')}: the policy has no layer {bad[0]} (its layers are 0..{len(sizes) - 1})")
+    layers = chosen_layers(config.layers, sizes)
     vectors = {name: target_vector(Target(name=name, delta=delta), info.attribute_names, info.env) for name, delta in config.targets.items()}
 
     def compute(group, status: str) -> dict:
@@ -120,14 +115,14 @@ def directions(store: Store, config: DirectionsConfig, runtime: Runtime | None =
         mean_abs, rng = float(np.abs(acts).mean()), np.random.default_rng([config.seed, 0xD1EC7])
         names, rows = [], []
         for layer in layers:
-            lo, hi = sum(sizes[:layer]), sum(sizes[: layer + 1])
+            part_of = layer_slice(sizes, layer)
             if config.kind == "steering":
-                made = [(f"s{layer}:{name}", steering_direction(acts[:, lo:hi], attrs, t, config.share) / mean_abs) for name, t in vectors.items()]
+                made = [(f"s{layer}:{name}", steering_direction(acts[:, part_of], attrs, t, config.share) / mean_abs) for name, t in vectors.items()]
             else:
-                made = [(f"r{layer}:{j}", random_direction(rng, hi - lo, config.norm)) for j in range(config.count)]
+                made = [(f"r{layer}:{j}", random_direction(rng, sizes[layer], config.norm)) for j in range(config.count)]
             for name, part in made:
                 v = np.zeros(acts.shape[1], np.float32)
-                v[lo:hi] = part
+                v[part_of] = part
                 names.append(name)
                 rows.append(v)
         d = np.stack(rows)

@@ -26,6 +26,7 @@ import torch
 
 from xneuron_cli.config import FeaturesConfig
 from xneuron_cli.errors import XNeuronError, setting
+from xneuron_cli.neurons import chosen_layers, layer_slice
 from xneuron_cli.sim.units import Runtime
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import FEATURES, ROLLOUT, FeaturesInfo, RolloutInfo
@@ -91,27 +92,21 @@ def train_sae(x: np.ndarray, width: int, k: int, epochs: int, batch: int = 256, 
     return SAE(detach(w_enc), detach(b_enc), detach(w_dec), detach(b_dec), k)
 
 
-def quality(sae: SAE, x: np.ndarray) -> dict:
-    """Explained variance, mean L0 and dead features of ``sae`` on the rows of ``x``."""
+def quality(sae: SAE, x: np.ndarray) -> tuple[dict, np.ndarray]:
+    """Explained variance, mean L0 and dead features of ``sae`` on the rows of ``x``; and each feature's typical
+    activation, its mean where it is active (0 for a dead one). One encoding serves both."""
     z = sae.encode(x)
     residual = ((x - sae.decode(z)) ** 2).sum()
     total = ((x - x.mean(axis=0)) ** 2).sum()
-    return {"explained_variance": float(1 - residual / total) if total > 0 else float("nan"),
-            "mean_l0": float((z > 0).sum(axis=1).mean()), "dead": int(((z > 0).sum(axis=0) == 0).sum()),
-            "features": int(z.shape[1])}  # fmt: skip
-
-
-def typical_activation(sae: SAE, x: np.ndarray) -> np.ndarray:
-    """Each feature's mean activation where it is active (0 for a dead one)."""
-    z = sae.encode(x)
     active = (z > 0).sum(axis=0)
-    return np.where(active > 0, z.sum(axis=0) / np.maximum(active, 1), 0.0)
+    typical = np.where(active > 0, z.sum(axis=0) / np.maximum(active, 1), 0.0)
+    return {"explained_variance": float(1 - residual / total) if total > 0 else float("nan"),
+            "mean_l0": float((z > 0).sum(axis=1).mean()), "dead": int((active == 0).sum()), "features": int(z.shape[1])}, typical  # fmt: skip
 
 
 def layer_rows(activations: np.ndarray, layer_sizes: list[int], layer: int) -> np.ndarray:
     """The recorded steps of one layer as rows (B, D): NaN steps (after an episode ended) left out."""
-    lo = sum(layer_sizes[:layer])
-    rows = activations[..., lo : lo + layer_sizes[layer]].reshape(-1, layer_sizes[layer])
+    rows = activations[..., layer_slice(layer_sizes, layer)].reshape(-1, layer_sizes[layer])
     return rows[~np.isnan(rows).any(axis=1)]
 
 
@@ -121,10 +116,7 @@ def features(store: Store, config: FeaturesConfig | None = None, runtime: Runtim
     returns the record (per-layer quality, the unit names; ``ran`` set)."""
     config = config or FeaturesConfig()
     info = RolloutInfo.read(store)
-    layers = list(range(len(info.layer_sizes))) if config.layers is None else list(config.layers)
-    bad = [layer for layer in layers if not 0 <= layer < len(info.layer_sizes)]
-    if bad:
-        raise XNeuronError(f"{setting('layers')}: the policy has no layer {bad[0]} (its layers are 0..{len(info.layer_sizes) - 1})")
+    layers = chosen_layers(config.layers, info.layer_sizes)
 
     def compute(group, status: str) -> dict:
         activations = store.group(ROLLOUT)["activations"][:]
@@ -136,12 +128,10 @@ def features(store: Store, config: FeaturesConfig | None = None, runtime: Runtim
             for name, values in (("encoder", sae.encoder), ("encoder_bias", sae.encoder_bias), ("decoder", sae.decoder),
                                  ("decoder_bias", sae.decoder_bias)):  # fmt: skip
                 store.array(group, f"{name}_{layer}", values.shape, values.shape, "float32", np.nan)[...] = values
-            typical = typical_activation(sae, x)
-            per_layer[str(layer)] = quality(sae, x)
-            lo = sum(info.layer_sizes[:layer])
+            per_layer[str(layer)], typical = quality(sae, x)
             for j in np.flatnonzero(typical > 0):
                 d = np.zeros(n, np.float32)
-                d[lo : lo + info.layer_sizes[layer]] = sae.decoder[j] * np.float32(typical[j] / mean_abs)
+                d[layer_slice(info.layer_sizes, layer)] = sae.decoder[j] * np.float32(typical[j] / mean_abs)
                 names.append(f"f{layer}:{j}")
                 directions.append(d)
                 typicals.append(float(typical[j]))

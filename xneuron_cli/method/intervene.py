@@ -25,7 +25,6 @@ from xneuron_cli.config import InterveneConfig, Target
 from xneuron_cli.envs import Env
 from xneuron_cli.envs.base import attribute_change
 from xneuron_cli.errors import Interrupted, XNeuronError, setting, step_call
-from xneuron_cli.method.directions import UNIT_STEPS
 from xneuron_cli.method.effects import attribute_scale, effect, impact, target_vector
 from xneuron_cli.method.screen import choose, quality, screen_moment
 from xneuron_cli.policies import Policy
@@ -34,7 +33,7 @@ from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.sim.snapshots import MomentSnapshots, moment_snapshot
 from xneuron_cli.sim.units import Runtime, check_scheduler, current, keep_opened, open_cached, run_units
 from xneuron_cli.store import Store
-from xneuron_cli.store.records import INTERVENE, ROLLOUT, InterveneInfo, RolloutInfo
+from xneuron_cli.store.records import INTERVENE, ROLLOUT, UNIT_STEPS, InterveneInfo, RolloutInfo
 from xneuron_cli.store.steps import Step, run_step
 
 #: The default intervention is this many times the mean |activation| of the rollout (the paper: "an order
@@ -141,7 +140,7 @@ class InterveneRun:
         self.key = (store_path, json.dumps(self.rollout_info.config, sort_keys=True))  # + the episode: a snapshot's key
         self.snapshots = MomentSnapshots()
         self.lanes = Lanes()
-        units_step = UNIT_STEPS[self.info.config.get("units", "neurons")]
+        units_step = store.units_step()
         self.directions = store.root[units_step]["directions"][...] if units_step else None
 
     @classmethod

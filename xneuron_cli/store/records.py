@@ -32,6 +32,9 @@ UPSTREAM: dict[str, str | None] = {ROLLOUT: None, FEATURES: ROLLOUT, DIRECTIONS:
                                    EDIT: LOCATE, DISSECT: ROLLOUT}  # fmt: skip
 #: Steps with one group per target.
 PER_TARGET = (LOCATE, EDIT)
+#: What an intervention may work on (``InterveneConfig.units``), and the step that holds each kind's directions
+#: (None: the neurons themselves).
+UNIT_STEPS: dict[str, str | None] = {"neurons": None, "features": FEATURES, "directions": DIRECTIONS}
 
 
 def _below(step: str | None) -> list[str]:

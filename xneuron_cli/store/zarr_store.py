@@ -33,7 +33,7 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
 from xneuron_cli.errors import StaleStepError, XNeuronError, setting, step_call
-from xneuron_cli.store.records import INTERPRET, INTERVENE, LOCATE, PER_TARGET, ROLLOUT, STEPS, RolloutInfo, dependents
+from xneuron_cli.store.records import INTERPRET, INTERVENE, LOCATE, PER_TARGET, ROLLOUT, STEPS, UNIT_STEPS, RolloutInfo, dependents
 from xneuron_cli.version import __version__
 
 FORMAT_VERSION = 1
@@ -583,8 +583,8 @@ class Store:
         """Create an array in a fresh step group (with its dimension names, and the coordinates of the
         neuron and attribute dimensions it uses), or reopen it when resuming."""
         dims = dimensions(f"{group.path}/{name}", len(shape))
-        if "neuron" in dims and group.path.split("/")[0] in ON_UNITS and self._units_step():
-            dims = tuple(UNIT_DIMENSION[self._units_step()] if d == "neuron" else d for d in dims)
+        if "neuron" in dims and group.path.split("/")[0] in ON_UNITS and self.units_step():
+            dims = tuple(UNIT_DIMENSION[self.units_step()] if d == "neuron" else d for d in dims)
         if name in group:
             array = group[name]
         else:
@@ -593,11 +593,12 @@ class Store:
         self._coordinates(group, dims)  # also when resuming: a kill may have come before they were all written
         return array
 
-    def _units_step(self) -> str | None:
+    def units_step(self) -> str | None:
         """The step holding the units the store's intervention works on where they are not its neurons
-        (``features`` or ``directions``: ``method/directions.py``), else None."""
+        (``features`` or ``directions``: ``method/directions.py``), else None (no intervention yet, or on neurons).
+        Read from the intervention's stored config, so it holds while the intervention is still being written."""
         units = self.root[INTERVENE].attrs.get("config", {}).get("units", "neurons") if INTERVENE in self.root else "neurons"
-        return None if units == "neurons" else units
+        return UNIT_STEPS[units]
 
     def _coordinates(self, group: zarr.Group, dims: tuple[str, ...]) -> None:
         """``neuron`` (the L:i names) with ``layer``, and ``attribute`` with its ``unit``, as 1-D arrays beside the
@@ -611,7 +612,7 @@ class Store:
             values["neuron"] = (np.array(names, dtype=np.dtypes.StringDType()), ("neuron",))
             values["layer"] = (np.array([int(n.split(":")[0]) for n in names], np.int64), ("neuron",))
         for dim in {"feature", "direction"} & set(dims):  # the units' ``fL:k``, ``sL:target`` or ``rL:j`` names
-            names = list(self.root[self._units_step()].attrs["unit_names"])
+            names = list(self.root[self.units_step()].attrs["unit_names"])
             values[dim] = (np.array(names, dtype=np.dtypes.StringDType()), (dim,))
             values[f"{dim}_layer"] = (np.array([int(n[1:].split(":")[0]) for n in names], np.int64), (dim,))
         if "attribute" in dims:
