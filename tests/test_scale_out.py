@@ -189,13 +189,34 @@ def test_ctrl_c_stops_the_workers_and_says_how_to_resume(tmp_path, walker_npz, r
     code, seconds, err = interrupt_as_a_terminal(args, tmp_path / "never", 0.0, done=store / "intervene" / "done")
     assert code == 130 and seconds < 10, (code, seconds, err)
     last = err.strip().splitlines()[-1]
-    assert INTERRUPTED.match(last) and "Traceback" not in err, err  # no worker tracebacks
+    assert INTERRUPTED.match(last) and "Traceback" not in err and err.count("interrupted") == 1, err  # no worker tracebacks
     done = int(INTERRUPTED.match(last).group(1))
     assert 1 <= done == zarr.open_array(str(store / "intervene" / "done"), mode="r")[:].sum() < 6
     again = cli(*args, check=True)
     assert f"resuming: {done} of 6 episode-moments already done" in again.stdout
     for name, values in _arrays(Store(store)).items():
         np.testing.assert_array_equal(values, reference[name], err_msg=name)
+
+
+GLFW_LOADED = """
+import subprocess, sys
+started = []
+subprocess.Popen.__init__ = lambda self, args, *a, _real=subprocess.Popen.__init__, **k: (started.append(args), _real(self, args, *a, **k))[1]
+from xneuron_cli.cli.app import _glfw_without_a_subprocess
+if sys.argv[1] == "command":
+    _glfw_without_a_subprocess()
+import glfw
+print(glfw.library.glfw._name, len(started))
+"""
+
+
+def test_the_command_imports_glfw_without_a_subprocess_a_ctrl_c_could_break(tmp_path):
+    """glfw's import runs a Python child to read its library's version; Ctrl-C during it broke the child's pipe and put
+    its traceback in the command's stderr (CI, 1 run in 20). The command loads the same library directly."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYGLFW_LIBRARY", "MUJOCO_GL")}
+    outs = {how: subprocess.run([sys.executable, "-c", GLFW_LOADED, how], capture_output=True, text=True, env=env, check=True,
+                                cwd=tmp_path).stdout.split() for how in ("library", "command")}  # fmt: skip
+    assert outs["command"] == [outs["library"][0], "0"] and int(outs["library"][1]) >= 1, outs
 
 
 def test_sigterm_ends_the_workers_too(tmp_path, walker_npz):
@@ -218,7 +239,7 @@ def test_twenty_interrupts_at_random_moments_each_end_within_ten_seconds_and_the
     for k in range(20):
         code, seconds, err = interrupt_as_a_terminal(args, tmp_path / "never", rng.uniform(0.0, 3.0))
         assert code == 130 and seconds < 10, (k, code, seconds, err)
-        assert INTERRUPTED.match(err.strip().splitlines()[-1]) and "Traceback" not in err, (k, err)
+        assert INTERRUPTED.match(err.strip().splitlines()[-1]) and "Traceback" not in err and err.count("interrupted") == 1, (k, err)
     cli(*args, check=True)
     for name, values in _arrays(Store(stormy.path)).items():
         np.testing.assert_array_equal(values, _arrays(calm)[name], err_msg=name)

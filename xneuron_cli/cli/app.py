@@ -332,6 +332,7 @@ def main() -> None:
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # no pygame banner on stdout (--json stays parseable)
     if not os.environ.get("DISPLAY"):
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    _glfw_without_a_subprocess()
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     warnings.showwarning = _show_warning
     signal.signal(signal.SIGTERM, _on_sigterm)
@@ -342,9 +343,6 @@ def main() -> None:
     os.environ[INVOKED_AS] = shlex.join(["xneuron", *sys.argv[1:]])  # every step it writes records it (the report shows it)
     try:
         code = app(standalone_mode=False)  # usage errors come back here, to be printed on one line
-        if code == 130:  # typer's answer to a KeyboardInterrupt (Ctrl-C, or SIGTERM here), which it leaves silent
-            _interrupted(None)
-        sys.exit(code if isinstance(code, int) else 0)
     except _UsageError as exc:
         if type(exc).__name__ == "NoArgsIsHelpError":  # a bare `xneuron`: the help, as click prints it
             exc.show()
@@ -384,3 +382,23 @@ def main() -> None:
             markup=False, highlight=False, soft_wrap=True,
         )  # fmt: skip
         sys.exit(1)
+    if code == 130:  # typer's answer to a KeyboardInterrupt (Ctrl-C, or SIGTERM here), which it leaves silent
+        _interrupted(None)  # outside the try: its own exit must not reach the SystemExit handler (said twice)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+def _glfw_without_a_subprocess() -> None:
+    """Point ``glfw`` (imported by every gymnasium MuJoCo env) at the library it bundles, unless GLFW renders.
+
+    Unset, its import runs a Python subprocess to read the library's version; a Ctrl-C that lands then breaks that
+    child's pipe and it prints a traceback into the command's stderr. Headless (``osmesa``, ``egl``) GLFW is never used."""
+    import importlib.util
+
+    if os.environ.get("PYGLFW_LIBRARY") or os.environ.get("MUJOCO_GL") == "glfw":
+        return
+    spec = importlib.util.find_spec("glfw")  # found, not imported
+    if spec is None or not spec.submodule_search_locations:
+        return
+    bundled = Path(next(iter(spec.submodule_search_locations))) / os.environ.get("PYGLFW_LIBRARY_VARIANT", "x11") / "libglfw.so"
+    if bundled.is_file():
+        os.environ["PYGLFW_LIBRARY"] = str(bundled)
