@@ -75,6 +75,30 @@ def test_steering_vectors_are_units_that_locate_and_edit_work_on(recorded, tmp_p
     assert unit_index(store, "s1:stop") == 3
 
 
+def test_an_edit_bound_holds_the_offset_in_activation_space_whatever_the_units_length(recorded, tmp_path):
+    """A unit's bound on |e| scales as 1 / |v|, so |e v| is bounded alike for long and short units; a neuron's is
+    search.bound_of on its own activations."""
+    from xneuron_cli.method.edit import neuron_candidate
+    from xneuron_cli.method.search import bound_of
+    from xneuron_cli.store.records import InterveneInfo
+
+    bounds = {}
+    for norm in (1.0, 3.0):
+        store = Store(tmp_path / f"norm{norm}")
+        store.copy_step(recorded, "rollout")
+        directions(store, DirectionsConfig(kind="random", count=2, norm=norm, layers=[1], seed=3))
+        intervene(store, InterveneConfig(window=1, repeats=1, units="directions"))
+        interpret(store)
+        bounds[norm] = [neuron_candidate(store, j, None, 1).bound for j in range(2)]
+    np.testing.assert_allclose(np.multiply(bounds[3.0], 3.0), bounds[1.0], rtol=1e-6)
+    neurons = Store(tmp_path / "neurons")
+    neurons.copy_step(recorded, "rollout")
+    intervene(neurons, InterveneConfig(window=1, repeats=1))
+    interpret(neurons)
+    i = InterveneInfo.read(neurons).magnitude
+    assert neuron_candidate(neurons, 300, None, 1).bound == bound_of(i, neurons.read("rollout", "activations")[:, :, 300])
+
+
 def test_directions_cli_and_bad_input(recorded, tmp_path):
     store = tmp_path / "c"
     Store(store).copy_step(recorded, "rollout")

@@ -21,6 +21,11 @@ methods:
   - {name: X-neuron w=1 secant, window: 1, search: secant}
   # Screening (docs/method.md): the w = 1 row again, from `intervene --screen 32` aimed at these behaviours
   - {name: X-neuron w=1 screened, window: 1, screen: 32}
+  # Units beyond neurons (docs/method.md, "Units"): sparse-autoencoder features, the behaviour's own steering
+  # vectors, and their control, random directions; the same search and held-out judging
+  - {name: X-feature w=1, window: 1, units: features}
+  - {name: steering vector w=1, window: 1, units: steering}
+  - {name: random direction, kind: random, draws: 3, units: random}
 top: 10
 edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 8}
 # Table I: 3 checkpoints (8 m ahead, then 10 m at 53 deg to the right, then 8 m straight on), 10 episodes.

@@ -19,9 +19,11 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field
 
-from xneuron_cli.config import EditConfig, InterveneConfig, LocateConfig, RolloutConfig, _Config, load_target, read_model
+from xneuron_cli.config import EditConfig, FeaturesConfig, InterveneConfig, LocateConfig, RolloutConfig, _Config, load_target, read_model
 from xneuron_cli.errors import XNeuronError
+from xneuron_cli.method.directions import unit_direction, unit_index
 from xneuron_cli.method.edit import edit
+from xneuron_cli.method.features import features
 from xneuron_cli.method.interpret import interpret
 from xneuron_cli.method.intervene import intervene
 from xneuron_cli.method.locate import locate
@@ -43,6 +45,8 @@ class PrecisionCase(_Config):
     duration: int | Literal["end"] = 10
     steps: int | None = Field(default=None, gt=1, description="the rollout's steps for this policy (default: the file's)")
     requires: str | None = Field(default=None, description="a path that must exist (../shared): the case is skipped without it")
+    units: list[Literal["neurons", "features"]] = Field(default=["neurons"], min_length=1, description="what is edited: "
+                                                        "neurons, and the features of a sparse autoencoder (its own store)")  # fmt: skip
 
 
 class PrecisionFile(_Config):
@@ -70,23 +74,42 @@ def run(path: str | Path, out: str | Path, require_shared: bool = False) -> dict
         store = Store(out / name.replace(":", "-"))
         rollout(store, RolloutConfig(env=case.env, env_kwargs=case.env_kwargs, episodes=spec.episodes, steps=steps, seed=spec.seed),
                 case.policy)  # fmt: skip
-        intervene(store, InterveneConfig(window=spec.window, repeats=spec.repeats, seed=spec.seed))
-        interpret(store)
-        for target_file in case.targets:
-            target = load_target(path.parent / target_file)
-            suffix = "" if case.duration != "end" else ".sustained"
-            named = target.model_copy(update={"name": target.name + suffix})
-            locate(store, named, LocateConfig(top=3))
-            result = edit(store, named, EditConfig(start=case.start, duration=case.duration))
-            rows.append(_row(case, target, result))
+        for units in case.units:
+            run_store = store if units == "neurons" else _units_store(store, units)
+            intervene(run_store, InterveneConfig(window=spec.window, repeats=spec.repeats, seed=spec.seed, units=units))
+            interpret(run_store)
+            for target_file in case.targets:
+                target = load_target(path.parent / target_file)
+                suffix = "" if case.duration != "end" else ".sustained"
+                named = target.model_copy(update={"name": target.name + suffix})
+                locate(run_store, named, LocateConfig(top=3))
+                result = edit(run_store, named, EditConfig(start=case.start, duration=case.duration))
+                rows.append(_row(case, target, result, units, _offset_norm(run_store, result)))
     seconds = round(time.perf_counter() - started, 1)
-    return to_jsonable({"rows": rows, "summary": summarise(rows), "skipped": skipped, "seconds": seconds, "episodes": spec.episodes})
+    summary = summarise([r for r in rows if r["units"] == "neurons"])
+    return to_jsonable({"rows": rows, "summary": summary, "units": compare_units(rows), "skipped": skipped, "seconds": seconds,
+                        "episodes": spec.episodes})  # fmt: skip
 
 
-def _row(case: PrecisionCase, target, result: dict) -> dict:
+def _units_store(store: Store, units: str) -> Store:
+    """``<store>-features``: the policy's rollout (copied, the same arrays) and its sparse autoencoder's features."""
+    other = Store(store.path.with_name(f"{store.path.name}-{units}"))
+    if "rollout" not in other.root:
+        other.copy_step(store, "rollout")
+    features(other, FeaturesConfig())
+    return other
+
+
+def _offset_norm(store: Store, result: dict) -> float:
+    """|e v|: how far the returned edit moves the activations (|e| for a neuron), to compare edits of any unit."""
+    return abs(result["value"]) * float(np.linalg.norm(unit_direction(store, unit_index(store, result["neuron"]))))
+
+
+def _row(case: PrecisionCase, target, result: dict, units: str = "neurons", offset: float | None = None) -> dict:
     fall_ok = bool(target.success and not target.success.no_failure)
     return {
-        "policy": case.policy, "env": case.env, "target": target.name, "start": result["start"], "duration": result["duration"],
+        "policy": case.policy, "env": case.env, "target": target.name, "units": units, "offset": offset,
+        "start": result["start"], "duration": result["duration"],
         "sustained": case.duration == "end", "status": result["status"], "rank": result["rank"], "tried": len(result["tried"]),
         "neuron": result["neuron"], "value": result["value"], "bound": result["bound"], "share": result["share"],
         "heldout_share": result["heldout_share"], "heldout_ended": result["heldout_ended"], "heldout_episodes": result["heldout_episodes"],
@@ -124,6 +147,21 @@ def summarise(rows: list[dict]) -> dict:
     }
 
 
+def compare_units(rows: list[dict]) -> dict | None:
+    """Feature edits against neuron edits on the pairs (policy, window, target) edited both ways: how many each
+    reaches and holds out in the band, and for the pairs both reach, the median ratio of their offsets |e v|."""
+    key = lambda r: (r["policy"], r["env"], r["start"], r["duration"], r["target"])  # noqa: E731
+    by = {u: {key(r): r for r in rows if r["units"] == u} for u in ("neurons", "features")}
+    both = sorted(set(by["neurons"]) & set(by["features"]))
+    if not both:
+        return None
+    counts = {u: {"reached": sum(by[u][k]["status"] == "reached" for k in both), "heldout_in_band": sum(meets_bar(by[u][k]) for k in both)}
+              for u in by}  # fmt: skip
+    ratios = [by["features"][k]["offset"] / by["neurons"][k]["offset"] for k in both
+              if by["features"][k]["status"] == by["neurons"][k]["status"] == "reached" and by["neurons"][k]["offset"]]  # fmt: skip
+    return {"pairs": len(both), **counts, "both_reached": len(ratios), "median_offset_ratio": float(np.median(ratios)) if ratios else None}
+
+
 def markdown(result: dict, command: str) -> str:
     rows, s = result["rows"], result["summary"]
     lo, hi = HELDOUT_BAND
@@ -146,17 +184,30 @@ def markdown(result: dict, command: str) -> str:
     ]
     if result["skipped"]:
         lines.append(f"- skipped (their files are absent): {', '.join(result['skipped'])}")
+    u = result.get("units")
+    if u:
+        f, n = u["features"], u["neurons"]
+        ratio = "—" if u["median_offset_ratio"] is None else f"{u['median_offset_ratio']:.2f}"
+        lines += [
+            f"- features against neurons (the counts above are the neurons'), on the {u['pairs']} pairs edited both ways: "
+            f"reached **{f['reached']}** against {n['reached']}; held out in the band **{f['heldout_in_band']}** against "
+            f"{n['heldout_in_band']}; on the {u['both_reached']} pairs both reach, the feature edit's offset |e v| is a median "
+            f"{ratio} x the neuron edit's"
+        ]
     lines += [
         "",
-        "| policy | env | target | window | status | candidate | neuron | e | bound | share (tuning) | share (held-out) | held-out falls |",
-        "| --- | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |",
+        "The rows of neurons first, then those of features (a feature's `e` moves the activations by |e v|, column offset).",
+        "",
+        "| policy | env | target | window | status | candidate | unit | e | bound | offset | share (tuning) | share (held-out) | held-out falls |",
+        "| --- | --- | --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for r in rows:
+    for r in sorted(rows, key=lambda r: r["units"] != "neurons"):  # stable: each kind in the file's order
         held = "—" if r["heldout_share"] is None else f"{r['heldout_share']:.2f}"
         window = f"{r['start']}-{r['start'] + r['duration'] - 1}"
         lines.append(
             f"| `{Path(r['policy']).name}` | `{r['env']}` | {r['target']} | {window} | {r['status']} | {r['rank']} of {r['tried']} | "
-            f"{r['neuron']} | {r['value']:+.3g} | {r['bound']:.3g} | {r['share']:.2f} | {held} | {r['heldout_ended']}/{r['heldout_episodes']} |"
+            f"{r['neuron']} | {r['value']:+.3g} | {r['bound']:.3g} | {r['offset']:.3g} | {r['share']:.2f} | {held} | "
+            f"{r['heldout_ended']}/{r['heldout_episodes']} |"
         )
     e = s["estimates"]
     lines += [

@@ -112,7 +112,7 @@ def directions(store: Store, config: DirectionsConfig, runtime: Runtime | None =
         attrs = store.group(ROLLOUT)["attributes"][:]
         keep = ~(np.isnan(acts).any(axis=-1) | np.isnan(attrs).any(axis=-1))
         acts, attrs = acts[keep], attrs[keep]  # (B, N), (B, M): the recorded steps
-        mean_abs, rng = float(np.abs(acts).mean()), np.random.default_rng([config.seed, 0xD1EC7])
+        mean_abs, rng = info.mean_abs_activation, np.random.default_rng([config.seed, 0xD1EC7])  # a, as in i = 10 a
         names, rows = [], []
         for layer in layers:
             part_of = layer_slice(sizes, layer)

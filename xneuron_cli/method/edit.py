@@ -82,7 +82,8 @@ def neuron_candidate(store: Store, index: int, vector: np.ndarray, sign: int | N
         sign = -1 if projected < 0 else 1
     if "paper" in estimates:
         estimates["paper"] *= sign
-    limit = float(bound) if bound else bound_of(magnitude, unit_activations(store, index))
+    # the bound on |e v| in activation space, whatever the unit's length: i / |v| in its own scale (1 for a neuron)
+    limit = float(bound) if bound else bound_of(magnitude / float(np.linalg.norm(direction)), unit_activations(store, index))
     return Candidate(names[index], index, direction, int(sign), limit, estimates, rank, estimator)
 
 

@@ -120,7 +120,7 @@ def features(store: Store, config: FeaturesConfig | None = None, runtime: Runtim
 
     def compute(group, status: str) -> dict:
         activations = store.group(ROLLOUT)["activations"][:]
-        mean_abs = float(np.nanmean(np.abs(activations)))
+        mean_abs = info.mean_abs_activation  # the a of the intervention magnitude i = 10 a
         n, names, directions, typicals, per_layer = activations.shape[-1], [], [], [], {}
         for layer in layers:
             x = layer_rows(activations, info.layer_sizes, layer)
