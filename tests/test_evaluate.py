@@ -406,3 +406,17 @@ def test_units_rows_edit_features_steering_vectors_and_random_directions(tmp_pat
                 assert sorted(units) == [f"s0:{behaviour}", f"s1:{behaviour}"]
     pairs = {(d["minuend"], d["subtrahend"]) for d in result["contrasts"]}
     assert {("X-feature", "random direction"), ("steering", "random direction"), ("X-neuron w=1", "random direction")} <= pairs
+    # the units comparison, checked against the stores and cells by hand
+    summary = {r["method"]: r for r in result["units"]}
+    assert list(summary) == ["X-neuron w=1", "X-feature", "steering", "random direction"]
+    for method, store in stores.items():
+        pf = store.read("interpret", "preference_factor")
+        assert summary[method]["per_seed"] == [len(pf)] and summary[method]["preference_factor"] == pytest.approx(np.percentile(pf, [25, 50, 75]))
+    names = list(stores["X-feature"].group("features").attrs["unit_names"])
+    d, a = stores["X-feature"].read("features", "directions").astype(np.float64), RolloutInfo.read(stores["X-feature"]).mean_abs_activation
+    offsets = [abs(c["value"]) * np.linalg.norm(d[names.index(c["neurons"][0])]) / a for cell in result["locating"]["X-feature"].values()
+               for c in cell["candidates"] if c["evoked"]]  # fmt: skip (one seed: the cells hold all its candidates)
+    assert summary["X-feature"]["evoking"] == len(offsets)
+    if offsets:
+        assert summary["X-feature"]["offset"] == pytest.approx(np.percentile(offsets, [25, 50, 75]))
+    assert "the units compared" in (out / "results.md").read_text()

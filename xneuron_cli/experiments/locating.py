@@ -16,7 +16,7 @@ from xneuron_cli.errors import XNeuronError
 from xneuron_cli.experiments.judging import check_criteria, passes
 from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
 from xneuron_cli.method.edit import Candidate, neuron_candidate, set_candidate
-from xneuron_cli.method.directions import unit_names
+from xneuron_cli.method.directions import unit_directions, unit_names
 from xneuron_cli.method.effects import attribute_scale, distances, eq5_alpha, eq5_pool, target_vector
 from xneuron_cli.method.interpret import scale_of
 from xneuron_cli.method.intervene import default_magnitude
@@ -326,6 +326,38 @@ def contrasts(suite: Suite, table: dict, behaviours: list[str]) -> list[dict]:
             ea, eb = (_passes_of(cell, common) for cell in (a_cell, b_cell))
             rows.append({"minuend": x.name, "subtrahend": other.name, "behaviour": b, "seeds": len(common)}
                         | bootstrap_difference(ga, gb, episodes_a=ea, episodes_b=eb))  # fmt: skip
+    return rows
+
+
+def unit_rows(suite: Suite) -> list[Method]:
+    """The rows the units comparison reads: each unit kind's own w = 1 row on every seed (X-neuron, X-feature,
+    steering vector) and its random control; none where the suite has no row on other units."""
+    plain = [m for m in suite.methods if m.kind in ("xneuron", "random") and m.window == 1 and m.seeds == "all" and m.neurons == 1
+             and m.search == "bounded" and not m.signed and m.normalize == "none" and m.screen is None]  # fmt: skip
+    return plain if any(m.units != "neurons" for m in plain) else []
+
+
+def units_summary(suite: Suite, behaviours: list[Target], stores: dict[tuple[int, str], Store], results: Store) -> list[dict]:
+    """Per unit row (:func:`unit_rows`): its store's units and their Preference Factors (quartiles, pooled over the
+    seeds), and how far its edits that evoke the behaviour on held-out episodes move the activations, ``|e| |v| / a``
+    (``a`` the rollout's mean |activation|; a neuron's ``|v|`` is 1), pooled over behaviours and seeds."""
+    rows = []
+    for method in unit_rows(suite):
+        factors, offsets, units = [], [], []
+        for seed in method_seeds(suite, method):
+            store = stores[(seed, variant(method))]
+            names, d = unit_names(store), unit_directions(store)
+            length = dict(zip(names, np.ones(len(names)) if d is None else np.linalg.norm(d.astype(np.float64), axis=1)))
+            factors.append(store.read(INTERPRET, "preference_factor"))
+            units.append(len(names))
+            a = RolloutInfo.read(store).mean_abs_activation
+            for b in behaviours:
+                for c in results.group(locating_step(method, b, seed)).attrs["result"]["candidates"]:
+                    if c["evoked"]:
+                        offsets.append(abs(c["value"]) * length[c["neurons"][0]] / a)
+        pf = np.concatenate(factors)
+        rows.append({"method": method.name, "units": method.units, "per_seed": units, "preference_factor": np.percentile(pf, [25, 50, 75]).tolist(),
+                     "evoking": len(offsets), "offset": np.percentile(offsets, [25, 50, 75]).tolist() if offsets else None})  # fmt: skip
     return rows
 
 

@@ -24,8 +24,8 @@ from xneuron_cli.config import (
 )  # fmt: skip
 from xneuron_cli.errors import StaleStepError, XNeuronError, setting
 from xneuron_cli.experiments.control import KINDS, course_paths, evaluate_control
-from xneuron_cli.experiments.locating import contrasts, evaluate_locating, method_seeds, variant
-from xneuron_cli.experiments.tables import control_markdown, markdown, plot_results
+from xneuron_cli.experiments.locating import contrasts, evaluate_locating, method_seeds, units_summary, variant
+from xneuron_cli.experiments.tables import control_markdown, markdown, plot_results, units_markdown
 from xneuron_cli.method.directions import directions
 from xneuron_cli.method.features import features
 from xneuron_cli.method.interpret import interpret
@@ -158,12 +158,13 @@ def _evaluate(suite_path: str | Path, out: Path, force: bool, progress: Progress
     paths = course_paths(results, control["course"]) if control["course"] else None
     images = plot_results(suite, behaviours, table, out / "img", control["shared_control"], control["course"], paths)
     seconds = time.perf_counter() - started
-    text = markdown(suite, behaviours, table, neurons, images, out, diffs) + control_markdown(suite, control)
+    units = units_summary(suite, behaviours, stores, results)
+    text = markdown(suite, behaviours, table, neurons, images, out, diffs) + units_markdown(suite, units) + control_markdown(suite, control)
     videos = [video] if control["course"] and video.exists() and suite.course and suite.course.video else []
     for v in videos:
         text += f"A course episode of {suite.course.video}, filmed: [{v.name}]({v.relative_to(out).as_posix()}).\n"
     (out / "results.md").write_text(text)
-    summary = {"suite": suite.name, "neurons": neurons, "locating": table, "contrasts": diffs, "images": [str(p) for p in images],
+    summary = {"suite": suite.name, "neurons": neurons, "locating": table, "contrasts": diffs, "units": units, "images": [str(p) for p in images],
                "videos": [str(v) for v in videos], "out": str(out), "seconds": round(seconds, 1),
                "replaced": results.replaced}  # fmt: skip
     return to_jsonable(summary | {k: v for k, v in control.items() if v is not None})

@@ -146,6 +146,32 @@ def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, 
     return "\n".join(lines)
 
 
+def units_markdown(suite: Suite, rows: list[dict]) -> str:
+    """The units comparison (``locating.units_summary``): how selective each kind of unit is, and how large its
+    working edits are; empty where the suite has no row on other units."""
+    if not rows:
+        return ""
+    lines = [
+        f"### {suite.name}: the units compared",
+        "",
+        "Each w = 1 row's units (neurons, sparse-autoencoder features, the behaviours' steering vectors, random "
+        "directions): how many per rollout seed, the quartiles of their Preference Factor (interpret's PF, pooled over "
+        "the seeds; Eq. 4: 1 when one attribute takes all of a unit's effect, 0 when every attribute shares it alike, "
+        "so higher is more selective), and, for its candidates that evoke the behaviour "
+        "on the held-out episodes, how far the edit moves the activations, |e| |v| / a (a: the rollout's mean "
+        "|activation|; |v| = 1 for a neuron), quartiles over behaviours and seeds.",
+        "",
+        "| row | units | units per seed | Preference Factor, median [q25, q75] | evoking edits | offset \|e v\| / a, median [q25, q75] |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        q = r["preference_factor"]
+        offset = "—" if r["offset"] is None else f"{r['offset'][1]:.3g} [{r['offset'][0]:.3g}, {r['offset'][2]:.3g}]"
+        per_seed = f"{min(r['per_seed'])}" + (f"-{max(r['per_seed'])}" if max(r["per_seed"]) != min(r["per_seed"]) else "")
+        lines.append(f"| {r['method']} | {r['units']} | {per_seed} | {q[1]:.2f} [{q[0]:.2f}, {q[2]:.2f}] | {r['evoking']} | {offset} |")
+    return "\n".join(lines) + "\n\n"
+
+
 def _flipped(row: dict, names: list[str]) -> str:
     """The share of a row's successes (over behaviours) whose edit has the sign opposite to the located one."""
     shares = [(row[b]["flipped_share"], sum(sum(g) for g in row[b]["groups"])) for b in names]
