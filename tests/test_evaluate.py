@@ -405,7 +405,8 @@ def test_units_rows_edit_features_steering_vectors_and_random_directions(tmp_pat
             if method == "steering":
                 assert sorted(units) == [f"s0:{behaviour}", f"s1:{behaviour}"]
     pairs = {(d["minuend"], d["subtrahend"]) for d in result["contrasts"]}
-    assert {("X-feature", "random direction"), ("steering", "random direction"), ("X-neuron w=1", "random direction")} <= pairs
+    assert {("X-feature", "random direction"), ("steering", "random direction"), ("X-neuron w=1", "random direction"),
+            ("X-feature", "X-neuron w=1"), ("steering", "X-neuron w=1")} <= pairs
     # the units comparison, checked against the stores and cells by hand
     summary = {r["method"]: r for r in result["units"]}
     assert list(summary) == ["X-neuron w=1", "X-feature", "steering", "random direction"]

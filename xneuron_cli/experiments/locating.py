@@ -308,14 +308,16 @@ def pool_cell(per_seed: list[dict], share: float | None = None) -> dict:
 def contrasts(suite: Suite, table: dict, behaviours: list[str]) -> list[dict]:
     """X-neuron (the first unscreened X-neuron row on neurons) minus every Policy Dissection, random, secant and
     screened row; and each row on other units (X-feature, steering) minus every random-direction row, the control
-    of its kind: per behaviour, paired by seed, with bootstrap intervals."""
+    of its kind, and minus that X-neuron row: per behaviour, paired by seed, with bootstrap intervals."""
     pairs = []
     xs = [m for m in suite.methods if m.kind == "xneuron" and m.search == "bounded" and m.screen is None and m.units == "neurons"]
     if xs:
         others = [m for m in suite.methods if m.kind in ("dissect", "random") or (m.kind == "xneuron" and (m.search == "secant" or m.screen))]
         pairs += [(xs[0], other) for other in others]
     directions = [m for m in suite.methods if m.kind == "random" and m.units == "random"]
-    pairs += [(m, control) for m in suite.methods if m.kind == "xneuron" and m.units != "neurons" for control in directions]
+    on_units = [m for m in suite.methods if m.kind == "xneuron" and m.units != "neurons"]
+    pairs += [(m, control) for m in on_units for control in directions]
+    pairs += [(m, xs[0]) for m in on_units if xs]  # do other units locate better than the neurons themselves?
     rows = []
     for x, other in pairs:
         for b in behaviours:

@@ -100,9 +100,11 @@ def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, 
     if diffs:
         lines += [
             "",
-            "Differences of success rate, the first X-neuron row minus each control (paired by rollout seed and held-out "
-            "episode draw; mean and 95% "
-            "bootstrap interval; an interval above 0 means the X-neuron row is better):",
+            "Differences of success rate, the first X-neuron row minus each control"
+            + (", and each row on other units minus the random directions and minus that X-neuron row"
+               if any(m.units != "neurons" and m.kind == "xneuron" for m in suite.methods) else "")
+            + " (paired by rollout seed and held-out episode draw; mean and 95% bootstrap interval; an interval above 0 "
+            "means the first row named is better):",
             "",
             "| difference | " + " | ".join(names) + " |",
             "| --- | " + " | ".join("---:" for _ in names) + " |",
