@@ -3,7 +3,8 @@
 For every (policy, target) pair of a precision file (``examples/precision.yaml``): the ordinary pipeline
 (rollout, intervene, interpret, locate) on one run store per policy, then ``edit`` with its defaults (the
 bounded search, candidates down the ranking, held-out judging) and the pair's edit window, short (10
-steps) or sustained (to the episodes' end). Each row reports the status, the value against its bound, the
+steps) or sustained (to the episodes' end). A case with ``units: [neurons, features]`` is run again on a
+copy of its rollout whose units are a sparse autoencoder's features. Each row reports the status, the value against its bound, the
 share of the target on the tuning episodes and on the held-out ones, and held-out falls or crashes; the
 summary counts the pairs that meet the precise-edits bar, and compares the two estimates of e*.
 
