@@ -16,7 +16,7 @@ from xneuron_cli.errors import XNeuronError
 from xneuron_cli.experiments.judging import check_criteria, passes
 from xneuron_cli.experiments.stats import bootstrap_difference, bootstrap_mean
 from xneuron_cli.method.edit import Candidate, neuron_candidate, set_candidate
-from xneuron_cli.method.directions import unit_directions, unit_names
+from xneuron_cli.method.directions import unit_lengths, unit_names
 from xneuron_cli.method.effects import attribute_scale, distances, eq5_alpha, eq5_pool, target_vector
 from xneuron_cli.method.interpret import scale_of
 from xneuron_cli.method.intervene import default_magnitude
@@ -348,8 +348,8 @@ def units_summary(suite: Suite, behaviours: list[Target], stores: dict[tuple[int
         factors, offsets, units = [], [], []
         for seed in method_seeds(suite, method):
             store = stores[(seed, variant(method))]
-            names, d = unit_names(store), unit_directions(store)
-            length = dict(zip(names, np.ones(len(names)) if d is None else np.linalg.norm(d.astype(np.float64), axis=1)))
+            names = unit_names(store)
+            length = dict(zip(names, unit_lengths(store)))
             factors.append(store.read(INTERPRET, "preference_factor"))
             units.append(len(names))
             a = RolloutInfo.read(store).mean_abs_activation

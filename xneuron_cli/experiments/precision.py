@@ -22,7 +22,7 @@ from pydantic import Field
 
 from xneuron_cli.config import EditConfig, FeaturesConfig, InterveneConfig, LocateConfig, RolloutConfig, _Config, load_target, read_model
 from xneuron_cli.errors import XNeuronError
-from xneuron_cli.method.directions import unit_direction, unit_index
+from xneuron_cli.method.directions import unit_index, unit_lengths
 from xneuron_cli.method.edit import edit
 from xneuron_cli.method.features import features
 from xneuron_cli.method.interpret import interpret
@@ -103,7 +103,7 @@ def _units_store(store: Store, units: str) -> Store:
 
 def _offset_norm(store: Store, result: dict) -> float:
     """|e v|: how far the returned edit moves the activations (|e| for a neuron), to compare edits of any unit."""
-    return abs(result["value"]) * float(np.linalg.norm(unit_direction(store, unit_index(store, result["neuron"]))))
+    return abs(result["value"]) * float(unit_lengths(store)[unit_index(store, result["neuron"])])
 
 
 def _row(case: PrecisionCase, target, result: dict, units: str = "neurons", offset: float | None = None) -> dict:

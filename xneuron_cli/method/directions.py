@@ -46,6 +46,15 @@ def unit_directions(store: Store) -> np.ndarray | None:
     return store.read(step, "directions") if step else None
 
 
+def unit_lengths(store: Store) -> np.ndarray:
+    """Each unit's length ``|v|`` (K,) float64, in the order of :func:`unit_names`: 1 for a neuron. An edit of ``e``
+    moves the activations by ``|e| |v|``, which compares edits of any kind of unit."""
+    directions = unit_directions(store)
+    if directions is None:
+        return np.ones(len(RolloutInfo.read(store).neuron_names))
+    return np.linalg.norm(directions.astype(np.float64), axis=1)
+
+
 def unit_direction(store: Store, index: int) -> np.ndarray:
     """Unit ``index``'s direction (N,), float64: a one-hot vector for a neuron."""
     directions = unit_directions(store)

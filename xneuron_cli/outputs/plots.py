@@ -215,16 +215,16 @@ def locating_plot(methods: list[str], behaviours: list[str], table: dict, path: 
     fig, ax = plt.subplots(figsize=(1.6 + 1.5 * len(behaviours), 3.4 + 0.22 * ((len(methods) + 3) // 4)))
     width = 0.8 / len(methods)
     x = np.arange(len(behaviours))
-    # beyond the default cycle's 10 colours, 20 distinct ones (then hatches), so that no two rows share a look
-    look = (lambda k: {}) if len(methods) <= 10 else (lambda k: {"color": plt.get_cmap("tab20")(k % 20), "hatch": "//" if k >= 20 else None})  # noqa: E731
     for k, method in enumerate(methods):
+        # beyond the default cycle's 10 colours, 20 distinct ones (then hatches), so that no two rows share a look
+        look = {} if len(methods) <= 10 else {"color": plt.get_cmap("tab20")(k % 20), "hatch": "//" if k >= 20 else None}
         cells = [table[method][b] for b in behaviours]
         rates = [c["success_rate"] for c in cells]
         err = None
         if all("interval" in c for c in cells):
             err = np.array([[max(c["success_rate"] - c["interval"]["low"], 0), max(c["interval"]["high"] - c["success_rate"], 0)] for c in cells]).T
         ax.bar(x + (k - (len(methods) - 1) / 2) * width, rates, width, label=method, yerr=err, capsize=2, error_kw={"elinewidth": 0.8},
-               **look(k))  # fmt: skip
+               **look)  # fmt: skip
     ax.set_xticks(x, behaviours)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("locating success rate")
