@@ -390,14 +390,20 @@ def test_suites_run_at_once_give_what_each_gives_alone(small, tmp_path):
 
 def test_units_rows_edit_features_steering_vectors_and_random_directions(tmp_path):
     """X-feature, steering-vector and random-direction rows: each has its own store of its units, its candidates are
-    its units (a steering row's, the behaviour's own vectors), and each is contrasted with the random directions."""
+    its units (a steering row's, the behaviour's own vectors), and each is contrasted with the random directions.
+    The suite's ``features`` block sets the X-feature row's autoencoders."""
     methods = [{"name": "X-neuron w=1", "window": 1}, {"name": "X-feature", "window": 1, "units": "features"},
                {"name": "steering", "window": 1, "units": "steering"}, {"name": "random direction", "kind": "random", "units": "random", "draws": 1}]  # fmt: skip
     out = tmp_path / "out"
-    result = evaluate(suite_file(tmp_path, methods=methods, rollout={"episodes": 2, "steps": 80, "seeds": [0]}), out)
+    sae = {"expansion": 2, "epochs": 20}
+    result = evaluate(suite_file(tmp_path, methods=methods, rollout={"episodes": 2, "steps": 80, "seeds": [0]}, features=sae), out)
     stores = {m: Store(out / "stores" / "s0" / v, create=False) for m, v in
               (("X-feature", "w1-features"), ("steering", "w1-steering"), ("random direction", "w1-random"))}  # fmt: skip
     assert InterveneInfo.read(stores["X-feature"]).config["units"] == "features"
+    made = stores["X-feature"].group("features")
+    assert {k: made.attrs["config"][k] for k in sae} == sae
+    sizes = RolloutInfo.read(stores["X-feature"]).layer_sizes
+    assert [made["decoder_0"].shape[0], made["decoder_1"].shape[0]] == [2 * sizes[0], 2 * sizes[1]]
     for method, prefix in (("X-feature", "f"), ("steering", "s"), ("random direction", "r")):
         for behaviour, cell in result["locating"][method].items():
             units = [n for c in cell["candidates"] for n in c["neurons"]]

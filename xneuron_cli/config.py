@@ -446,6 +446,7 @@ class Suite(_Config):
     edit: SuiteEdit = Field(default_factory=SuiteEdit, validate_default=True)
     shared_control: SharedControl | None = Field(default=None, description="the drive experiment (Fig. 3)")
     course: Course | None = Field(default=None, description="the checkpoint course (Table I)")
+    features: FeaturesConfig = Field(default_factory=FeaturesConfig, description="the sparse autoencoders of the rows on features")
     paper: dict[str, dict[str, float]] | None = Field(default=None, description="the paper's success rates, by method and behaviour")
 
     @field_validator("edit")

@@ -28,6 +28,9 @@ methods:
   - {name: random direction, kind: random, draws: 3, units: random}
 top: 10
 edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 8}
+# the X-feature rows' sparse autoencoders: 2 features per neuron (the `features` command's default is 4, of which
+# over half die on these rollouts; 2 keeps the explained variance within 0.02 at two thirds of the time: docs/results-notes.md)
+features: {expansion: 2}
 # Table I: 3 checkpoints (8 m ahead, then 10 m at 53 deg to the right, then 8 m straight on), 10 episodes.
 # Each method's five commands (gentle and sharp turns each way, stop) are re-tuned as sustained edits from
 # step 50 to the rollout's end; the commander holds a turn while the bearing error asks for it. PD also runs

@@ -89,7 +89,7 @@ def prepare(suite: Suite, behaviours: list[Target], out: Path, progress: Progres
             else:
                 window = 1 if method.kind == "random" else method.window
                 screen = {"screen": method.screen, "screen_targets": behaviours} if method.screen else {}
-                units = make_units(store, method, behaviours)
+                units = make_units(store, method, behaviours, suite.features)
                 intervene(store, InterveneConfig(window=window, repeats=suite.repeats, seed=seed, normalize=method.normalize, units=units,
                                                  **screen))  # fmt: skip
                 interpret(store)
@@ -98,12 +98,12 @@ def prepare(suite: Suite, behaviours: list[Target], out: Path, progress: Progres
     return stores
 
 
-def make_units(store: Store, method: Method, behaviours: list[Target]) -> str:
-    """The units a method's row edits, made in its store with their defaults; returns ``InterveneConfig.units``.
-    X-feature: the store's sparse-autoencoder features; steering: the behaviours' steering vectors; random
-    directions: ``DirectionsConfig``'s default count and norm per layer."""
+def make_units(store: Store, method: Method, behaviours: list[Target], sae: FeaturesConfig | None = None) -> str:
+    """The units a method's row edits, made in its store; returns ``InterveneConfig.units``. X-feature: the
+    store's sparse-autoencoder features (``sae``: the suite's settings, else the defaults); steering: the
+    behaviours' steering vectors; random directions: ``DirectionsConfig``'s default count and norm per layer."""
     if method.units == "features":
-        features(store, FeaturesConfig())
+        features(store, sae or FeaturesConfig())
         return "features"
     if method.units == "steering":
         directions(store, DirectionsConfig(kind="steering", targets=behaviours))
