@@ -42,14 +42,35 @@ ENV = "gym:xneuron/AntBodyFrame-v0"
 
 
 class FinetuneSAC(SAC):
-    """SAC whose actor has its own learning rate (SB3 resets every optimiser to one schedule in each ``train``)."""
+    """SAC whose actor has its own learning rate (SB3 resets every optimiser to one schedule in each ``train``) and,
+    with ``bc_weight`` > 0, an anchor: after every SAC gradient step, one actor step on ``bc_weight`` times the
+    squared distance of its deterministic action to the student's, on the same number of replay states."""
 
     actor_lr = 3e-4
+    bc_weight = 0.0
+    anchor = None  # the student's deterministic action, a function of an observation batch (torch)
 
     def _update_learning_rate(self, optimizers) -> None:
         super()._update_learning_rate(optimizers)
         for group in self.actor.optimizer.param_groups:
             group["lr"] = self.actor_lr
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "anchor", "bc_losses"]  # a loaded Policy does not pickle
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        super().train(gradient_steps, batch_size)
+        if not self.bc_weight or self.anchor is None or not next(self.actor.parameters()).requires_grad:
+            return
+        for _ in range(gradient_steps):
+            obs = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env).observations
+            with torch.no_grad():
+                target = self.anchor(obs)
+            loss = self.bc_weight * torch.mean((self.actor(obs, deterministic=True) - target) ** 2)
+            self.actor.optimizer.zero_grad()
+            loss.backward()
+            self.actor.optimizer.step()
+            self.bc_losses.append(loss.item())
 
 
 def configure(model: SAC, args: argparse.Namespace) -> SAC:
@@ -59,6 +80,10 @@ def configure(model: SAC, args: argparse.Namespace) -> SAC:
     model.ent_coef, model.ent_coef_optimizer, model.log_ent_coef = args.ent_coef, None, None
     model.ent_coef_tensor = torch.tensor(args.ent_coef)
     model.learning_starts = 0
+    model.bc_weight, model.bc_losses = args.bc_weight, []
+    if args.bc_weight:  # the anchor: the student as saved, a frozen copy of the weights it starts from
+        student = load_policy(str(args.student), -np.ones(8), np.ones(8))
+        model.anchor = lambda obs: torch.as_tensor(student.act(obs.numpy())[0])
     return model
 
 
@@ -103,6 +128,8 @@ def measure(model: SAC, args: argparse.Namespace, start: float) -> dict:
     ev = evaluate(str(args.out), ENV, episodes=args.eval_episodes)
     row = {"steps": step, "wall_seconds": round(time.perf_counter() - start, 1), "speed": ev["mean_forward_speed"],
            "falls": ev["falls"], "episodes": args.eval_episodes, "mean_return": ev["mean_return"]}  # fmt: skip
+    if getattr(model, "bc_losses", None):
+        row["bc_loss"] = round(float(np.mean(model.bc_losses[-1000:])), 5)
     if args.course_episodes:
         c = course(str(args.out), {"original": None}, CourseRun(episodes=args.course_episodes), env=ENV)[0]
         row["course"] = {"first_checkpoint": sum(e["checkpoints"] >= 1 for e in c["per_episode"]),
@@ -127,6 +154,9 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--course-episodes", type=int, default=10, help="0: skip the course")
     parser.add_argument("--checkpoint-every", type=int, default=20_000)
+    parser.add_argument("--bc-weight", type=float, default=0.0,
+                        help="anchor the actor to the student: an extra actor step on this times the squared action "
+                        "distance after each SAC step (0: plain SAC)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/ant-mirror-finetune.zip"))
     parser.add_argument("--checkpoints", type=Path, default=Path("runs/checkpoints/ant-mirror-finetune"))
