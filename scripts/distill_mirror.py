@@ -118,22 +118,6 @@ def nearest_index(obs: np.ndarray, reference: np.ndarray, scale: np.ndarray, chu
     return np.concatenate(states), np.concatenate(index)
 
 
-class held:
-    """A policy whose yaw rate (observation index 9) is held by neurons 0:181 (turns left) and 0:53 (its twin, right):
-    an equivariant rule of the observation alone, so an equivariant student can fit it exactly."""
-
-    def __init__(self, policy, gain: float, left: int = 181, right: int = 53, yaw_rate: int = 9) -> None:
-        self.policy, self.gain, self.left, self.right, self.yaw_rate = policy, gain, left, right, yaw_rate
-
-    def act(self, obs: np.ndarray):
-        obs = np.asarray(obs, np.float32)
-        u = np.atleast_2d(obs)[:, self.yaw_rate]
-        offset = np.zeros((len(u), len(self.policy.neuron_names)), np.float32)
-        offset[:, self.left], offset[:, self.right] = self.gain * np.maximum(-u, 0), self.gain * np.maximum(u, 0)
-        actions, acts = self.policy.act(np.atleast_2d(obs), offset)
-        return (actions[0], acts[0]) if obs.ndim == 1 else (actions, acts)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rounds", type=int, default=3, help="DAgger rounds; round 0 is the teacher's rollout")
@@ -155,19 +139,13 @@ def main() -> None:
                              "mirror-averaged teacher (t(o) + M t(M o)) / 2 instead")
     parser.add_argument("--startup-episodes", type=int, default=150)
     parser.add_argument("--startup-steps", type=int, default=100)
-    parser.add_argument("--teacher", default="ant-bodyframe", help="the policy imitated (a bundled name or a file)")
-    parser.add_argument("--hold-gain", type=float, default=0.0, metavar="G",
-                        help="the teacher holds its yaw rate u by its twin turn neurons (scripts/heading_hold.py): "
-                        "G relu(-u) added to 0:181 and G relu(u) to 0:53 (for checkpoints/ant-mirror-distilled.zip)")
     parser.add_argument("--out", type=Path, default=Path("runs/ant-mirror-distilled.zip"))
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
 
-    teacher = load_policy(args.teacher, -np.ones(8), np.ones(8))
-    if args.hold_gain:
-        teacher = held(teacher, args.hold_gain)
+    teacher = load_policy("ant-bodyframe", -np.ones(8), np.ones(8))
     model = build_model("sac", ENV, {}, args.seed, args.steps_per_round, mirror=True)
     actor = model.policy.actor  # the tied (mirror-equivariant) actor; only it is trained
     optimiser = torch.optim.Adam(actor.parameters(), lr=args.lr)
