@@ -49,6 +49,7 @@ class FinetuneSAC(SAC):
     actor_lr = 3e-4
     bc_weight = 0.0
     anchor = None  # the student's deterministic action, a function of an observation batch (torch)
+    bc_optimizer = None  # the anchor's own Adam (``--bc-lr``), else it shares the actor's
 
     def _update_learning_rate(self, optimizers) -> None:
         super()._update_learning_rate(optimizers)
@@ -56,7 +57,7 @@ class FinetuneSAC(SAC):
             group["lr"] = self.actor_lr
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "anchor", "bc_losses"]  # a loaded Policy does not pickle
+        return [*super()._excluded_save_params(), "anchor", "bc_losses", "bc_optimizer"]  # a loaded Policy does not pickle
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         super().train(gradient_steps, batch_size)
@@ -67,9 +68,10 @@ class FinetuneSAC(SAC):
             with torch.no_grad():
                 target = self.anchor(obs)
             loss = self.bc_weight * torch.mean((self.actor(obs, deterministic=True) - target) ** 2)
-            self.actor.optimizer.zero_grad()
+            optimiser = self.bc_optimizer or self.actor.optimizer
+            optimiser.zero_grad()
             loss.backward()
-            self.actor.optimizer.step()
+            optimiser.step()
             self.bc_losses.append(loss.item())
 
 
@@ -84,6 +86,8 @@ def configure(model: SAC, args: argparse.Namespace) -> SAC:
     if args.bc_weight:  # the anchor: the student as saved, a frozen copy of the weights it starts from
         student = load_policy(str(args.student), -np.ones(8), np.ones(8))
         model.anchor = lambda obs: torch.as_tensor(student.act(obs.numpy())[0])
+        if args.bc_lr:  # its own Adam: the anchor pulls back at its own rate, whatever SAC's gradient scale
+            model.bc_optimizer = torch.optim.Adam(model.actor.parameters(), lr=args.bc_lr)
     return model
 
 
@@ -157,6 +161,8 @@ def main() -> None:
     parser.add_argument("--bc-weight", type=float, default=0.0,
                         help="anchor the actor to the student: an extra actor step on this times the squared action "
                         "distance after each SAC step (0: plain SAC)")
+    parser.add_argument("--bc-lr", type=float, default=None,
+                        help="the anchor's own Adam learning rate (default: its steps share the actor's optimiser)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/ant-mirror-finetune.zip"))
     parser.add_argument("--checkpoints", type=Path, default=Path("runs/checkpoints/ant-mirror-finetune"))
