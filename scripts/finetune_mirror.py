@@ -132,7 +132,7 @@ def measure(model: SAC, args: argparse.Namespace, start: float) -> dict:
     ev = evaluate(str(args.out), ENV, episodes=args.eval_episodes)
     row = {"steps": step, "wall_seconds": round(time.perf_counter() - start, 1), "speed": ev["mean_forward_speed"],
            "falls": ev["falls"], "episodes": args.eval_episodes, "mean_return": ev["mean_return"]}  # fmt: skip
-    if getattr(model, "bc_losses", None):
+    if model.bc_losses:  # set by configure
         row["bc_loss"] = round(float(np.mean(model.bc_losses[-1000:])), 5)
     if args.course_episodes:
         c = course(str(args.out), {"original": None}, CourseRun(episodes=args.course_episodes), env=ENV)[0]

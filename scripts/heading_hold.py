@@ -11,9 +11,8 @@ controller adds ``g * relu(-u)`` to 0:181 and ``g * relu(u)`` to 0:53 at every s
   (privileged);
 - ``crab``: u = the angle of the torso-frame velocity off the torso's axis (observable).
 
-Per gain, over the course's episode seeds (CourseRun(), 1000 steps at most, one far checkpoint so the walk goes
-on): episodes whose torso passes within 1.5 m of (8, 0), falls, mean forward speed over steps 0-400, and the
-bearing of the displacement at step 100.
+Per gain, over the course's episode seeds (CourseRun()), 400 steps each: episodes whose torso passes within 1.5 m
+of (8, 0), falls, the x displacement over the time walked (m/s), and the bearing of the displacement at step 100.
 """
 
 import sys
@@ -51,7 +50,7 @@ def episode(env, policy, seed: int, mode: str, gain: float, steps: int = 400) ->
     path, fell = [start], False
     for _ in range(steps):
         u = signal(mode, obs, env, path, yaw0)
-        offset = np.zeros(512, np.float32)
+        offset = np.zeros(len(policy.neuron_names), np.float32)
         offset[LEFT], offset[RIGHT] = gain * max(-u, 0.0), gain * max(u, 0.0)
         obs, _, done, _ = env.step(policy.act(obs, offset)[0])
         path.append(env.root_position())

@@ -28,9 +28,7 @@ methods:
   - {name: random direction, kind: random, draws: 3, units: random}
 top: 10
 edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 8}
-# the X-feature rows' sparse autoencoders: 2 features per neuron (the `features` command's default is 4, of which
-# over half die on these rollouts; 2 keeps the explained variance within 0.02 in about half the training time:
-# docs/method.md, "Units")
+# the X-feature rows' autoencoders at 2x, not the `features` command's 4x (why: docs/method.md, "Units")
 features: {expansion: 2}
 # Table I: 3 checkpoints (8 m ahead, then 10 m at 53 deg to the right, then 8 m straight on), 10 episodes.
 # Each method's five commands (gentle and sharp turns each way, stop) are re-tuned as sustained edits from

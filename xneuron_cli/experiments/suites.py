@@ -98,12 +98,12 @@ def prepare(suite: Suite, behaviours: list[Target], out: Path, progress: Progres
     return stores
 
 
-def make_units(store: Store, method: Method, behaviours: list[Target], sae: FeaturesConfig | None = None) -> str:
+def make_units(store: Store, method: Method, behaviours: list[Target], sae: FeaturesConfig) -> str:
     """The units a method's row edits, made in its store; returns ``InterveneConfig.units``. X-feature: the
-    store's sparse-autoencoder features (``sae``: the suite's settings, else the defaults); steering: the
-    behaviours' steering vectors; random directions: ``DirectionsConfig``'s default count and norm per layer."""
+    store's sparse-autoencoder features (``sae``: the suite's settings); steering: the behaviours' steering
+    vectors; random directions: ``DirectionsConfig``'s default count and norm per layer."""
     if method.units == "features":
-        features(store, sae or FeaturesConfig())
+        features(store, sae)
         return "features"
     if method.units == "steering":
         directions(store, DirectionsConfig(kind="steering", targets=behaviours))
