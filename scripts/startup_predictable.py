@@ -1,0 +1,92 @@
+"""Can a memoryless policy know the planner's correction? Held-out R^2 of the planned twin offset from the observation.
+
+Run as PYTHONPATH=. .venv/bin/python scripts/startup_predictable.py [--episodes E] (docs/distill-notes.md).
+
+``scripts/straight_startup.py`` steers the mirror student straight with a planner that sees where the torso is
+against its start's line. ``scripts/distill_straight.py`` fits the student to that steered teacher and does not
+get straighter. This asks why: over ``--episodes`` teacher start-ups (the planner steering, as in the distillation's
+round 0), record each observation of the first ``--startup`` steps with the offset planned at it (every ``--hold``
+steps), then fit an MLP from the observation to the offset on the first 2/3 of the episodes (each also mirrored,
+with the offset's sign flipped: the planner is mirror-symmetric) and measure R^2 on the rest. Near 1: the
+observation says which way and how much to correct, and the failure is the distillation's; near 0: it does not,
+and no memoryless body-frame policy can learn this start-up.
+"""
+
+import argparse
+
+import numpy as np
+import torch
+
+from scripts.straight_startup import offset, plan
+from xneuron_cli.envs import make_env
+from xneuron_cli.envs.mujoco.ant_bodyframe import MIRROR_OBSERVATION
+from xneuron_cli.sim.pair import fit_policy
+from xneuron_cli.training.mirror import apply
+
+ENV, STUDENT = "gym:xneuron/AntBodyFrame-v0", "checkpoints/ant-mirror-distilled.zip"
+
+
+def startup(env, teacher, seed: int, steps: int, hold: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    obs = env.reset(seed)
+    start, yaw0 = env.root_position(), env.root_yaw()
+    observations, values = [], []
+    for t in range(steps):
+        if t % hold == 0:
+            value = plan(env, teacher, obs, hold, horizon, start, yaw0)
+            observations.append(obs)
+            values.append(value)
+        obs, _, done, _ = env.step(teacher.act(obs, offset(len(teacher.neuron_names), value))[0])
+        if done:
+            break
+    return np.asarray(observations, np.float32), np.asarray(values, np.float32)
+
+
+def r2(model, x: np.ndarray, y: np.ndarray) -> float:
+    with torch.no_grad():
+        pred = model(torch.as_tensor(x))[:, 0].numpy()
+    return float(1 - ((pred - y) ** 2).sum() / ((y - y.mean()) ** 2).sum())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=60)
+    parser.add_argument("--startup", type=int, default=100)
+    parser.add_argument("--hold", type=int, default=5)
+    parser.add_argument("--horizon", type=int, default=40)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    env = make_env(ENV, {})
+    teacher = fit_policy(env, STUDENT)
+    runs = [startup(env, teacher, 2_000_000 + e, args.startup, args.hold, args.horizon) for e in range(args.episodes)]
+    split = 2 * args.episodes // 3
+    x_fit = np.concatenate([r[0] for r in runs[:split]])
+    y_fit = np.concatenate([r[1] for r in runs[:split]])
+    x_fit, y_fit = np.concatenate([x_fit, apply(MIRROR_OBSERVATION, x_fit)]), np.concatenate([y_fit, -y_fit])
+    x_test, y_test = np.concatenate([r[0] for r in runs[split:]]), np.concatenate([r[1] for r in runs[split:]])
+    mean, std = x_fit.mean(0), x_fit.std(0) + 1e-6
+    model = torch.nn.Sequential(torch.nn.Linear(x_fit.shape[1], 128), torch.nn.Tanh(), torch.nn.Linear(128, 128),
+                                torch.nn.Tanh(), torch.nn.Linear(128, 1))  # fmt: skip
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-4)
+    xf, yf = torch.as_tensor((x_fit - mean) / std), torch.as_tensor(y_fit)
+    xt = ((x_test - mean) / std).astype(np.float32)
+    best = -np.inf
+    for epoch in range(300):
+        order = torch.randperm(len(xf))
+        for i in range(0, len(xf), 128):
+            idx = order[i:i + 128]
+            loss = torch.mean((model(xf[idx])[:, 0] - yf[idx]) ** 2)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        if epoch % 50 == 49:
+            fit_r2, test_r2 = r2(model, xf.numpy(), y_fit), r2(model, xt, y_test)
+            best = max(best, test_r2)
+            print(f"epoch {epoch + 1}: R^2 fit {fit_r2:.3f}, held-out {test_r2:.3f}", flush=True)
+    sign = float(np.mean(np.sign(model(torch.as_tensor(xt))[:, 0].detach().numpy()) == np.sign(y_test)))
+    print(f"{args.episodes} start-ups ({len(x_test)} held-out plans): offsets mean |v| {np.abs(y_test).mean():.2f}, "
+          f"share zero {np.mean(y_test == 0):.2f}; best held-out R^2 {best:.3f}; sign agreement {sign:.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
