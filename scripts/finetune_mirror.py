@@ -173,6 +173,12 @@ def main() -> None:
     buffer_steps = args.fill + args.steps
     model = configure(_load_or_build("sac", ENV, args.env_kwargs, args.seed, buffer_steps,
                                      args.checkpoints if args.resume else None, mirror=True), args)  # fmt: skip
+    run(model, args, start)
+
+
+def run(model: SAC, args: argparse.Namespace, start: float) -> None:
+    """Steps 1-4 of the module docstring on a configured model (the first two skipped with ``args.resume``), then a
+    last checkpoint; SIGTERM stops it there."""
     (args.checkpoints / "actors").mkdir(parents=True, exist_ok=True)
     print(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}}), flush=True)
     signal.signal(signal.SIGTERM, _interrupt)  # raises KeyboardInterrupt: caught below, then a checkpoint
