@@ -14,8 +14,15 @@ from xneuron_cli.experiments.course import course
 
 ENV = "gym:xneuron/AntBodyFrame-v0"
 
-for path in sys.argv[1:]:
-    for seed, n in [(0, 10), (7, 10), (1, 20)]:
-        c = course(path, {"original": None}, CourseRun(episodes=n, seed=seed), env=ENV)[0]
-        reached = sum(e["checkpoints"] >= 1 for e in c["per_episode"])
-        print(f"{path} course seed {seed}: first checkpoint {reached}/{n}, falls {c['falls']}", flush=True)
+
+def first_checkpoint(path: str, run: CourseRun) -> tuple[int, int]:
+    """The course's original row of a policy file: episodes that reach the first checkpoint, and falls."""
+    row = course(path, {"original": None}, run, env=ENV)[0]
+    return sum(e["checkpoints"] >= 1 for e in row["per_episode"]), row["falls"]
+
+
+if __name__ == "__main__":
+    for path in sys.argv[1:]:
+        for seed, n in [(0, 10), (7, 10), (1, 20)]:
+            reached, falls = first_checkpoint(path, CourseRun(episodes=n, seed=seed))
+            print(f"{path} course seed {seed}: first checkpoint {reached}/{n}, falls {falls}", flush=True)

@@ -24,12 +24,12 @@ import numpy as np
 import torch
 from torch.nn.utils import parametrize
 
+from scripts.course_first_checkpoint import first_checkpoint
 from scripts.distill_mirror import fit
 from scripts.finetune_mirror import load_student
 from scripts.straight_startup import offset, plan
 from xneuron_cli.config import CourseRun
 from xneuron_cli.envs import make_env
-from xneuron_cli.experiments.course import course
 from xneuron_cli.sim.pair import fit_policy
 from xneuron_cli.training.locomotion import build_model, evaluate, save_actor
 
@@ -55,9 +55,9 @@ def episode(env, teacher, act, seed: int, steps: int, startup: int, hold: int, h
 
 def measure(path: Path, course_episodes: int) -> dict:
     ev = evaluate(str(path), ENV, episodes=10)
-    c = course(str(path), {"original": None}, CourseRun(episodes=course_episodes), env=ENV)[0]
+    reached, falls = first_checkpoint(str(path), CourseRun(episodes=course_episodes))
     return {"speed": ev["mean_forward_speed"], "falls": ev["falls"], "mean_return": ev["mean_return"],
-            "first_checkpoint": sum(e["checkpoints"] >= 1 for e in c["per_episode"]), "course_falls": c["falls"]}
+            "first_checkpoint": reached, "course_falls": falls}
 
 
 def main() -> None:

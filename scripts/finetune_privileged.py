@@ -3,9 +3,9 @@
 Run as PYTHONPATH=. .venv/bin/python scripts/finetune_privileged.py --steps 50000 --bc-weight 1000 (docs/distill-notes.md).
 
 Why: the student's miss of the first checkpoint is set in its first 30 steps, and a planner that sees how far the
-walk is off its start's line straightens it with small edits, but what it corrects cannot be read from the
-body-frame observation (scripts/startup_predictable.py). A cost on that offset is then no function of what the
-actor sees, nor, in ``finetune_mirror.py``, of what its critics see, which is why a heading cost there could not be
+walk is off its start's line straightens it with small edits, and an MLP on the body-frame observation does not
+predict its corrections (scripts/startup_predictable.py). A cost on that offset is no function of what the actor
+sees, nor, in ``finetune_mirror.py``, of what its critics see, which may be why a heading cost there was not
 learned. Here the critics also see :data:`PRIVILEGED` (Pinto et al. 2018): the torso's lateral offset from the line
 along its initial heading, the sine and cosine of its turn since reset, and the step count up to ``--cost-steps``.
 The actor still sees the 26 body-frame floats only (its features extractor drops the rest), so the saved actor is
@@ -60,8 +60,7 @@ class StartFrame(gym.Wrapper):
         now = heading(data.qpos[3:7])
         return lateral, float(np.arctan2(self.axis[0] * now[1] - self.axis[1] * now[0], self.axis @ now))
 
-    def _observe(self, obs: np.ndarray) -> np.ndarray:
-        lateral, turn = self._frame()
+    def _observe(self, obs: np.ndarray, lateral: float, turn: float) -> np.ndarray:
         clock = min(self.t, self.cost_steps) / self.cost_steps
         return np.concatenate([obs, [lateral / 5.0, np.sin(turn), np.cos(turn), clock]])
 
@@ -69,14 +68,15 @@ class StartFrame(gym.Wrapper):
         obs, info = self.env.reset(**kwargs)
         data = self.env.unwrapped.data
         self.start, self.axis, self.t = data.qpos[:2].copy(), heading(data.qpos[3:7]), 0
-        return self._observe(obs), info
+        return self._observe(obs, *self._frame()), info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self.t += 1
+        lateral, turn = self._frame()
         if self.t <= self.cost_steps:
-            reward -= min(self.lateral_cost * abs(self._frame()[0]), 1.0)
-        return self._observe(obs), reward, terminated, truncated, info
+            reward -= min(self.lateral_cost * abs(lateral), 1.0)
+        return self._observe(obs, lateral, turn), reward, terminated, truncated, info
 
 
 class BodyOnly(BaseFeaturesExtractor):

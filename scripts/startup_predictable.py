@@ -8,8 +8,9 @@ get straighter. This asks why: over ``--episodes`` teacher start-ups (the planne
 round 0), record each observation of the first ``--startup`` steps with the offset planned at it (every ``--hold``
 steps), then fit an MLP from the observation to the offset on the first 2/3 of the episodes (each also mirrored,
 with the offset's sign flipped: the planner is mirror-symmetric) and measure R^2 on the rest. Near 1: the
-observation says which way and how much to correct, and the failure is the distillation's; near 0: it does not,
-and no memoryless body-frame policy can learn this start-up.
+observation says which way and how much to correct, and the failure is the distillation's; near 0: the planner's
+labels cannot be learned as they are. ``--reckon`` adds what memory of the observations could give (:func:`reckon`),
+to tell an observation that lacks the start's frame from labels that are no smooth function of the state.
 """
 
 import argparse
@@ -29,6 +30,14 @@ DT, YAW_RATE = 0.05, 9  # the env's step (s) and the yaw rate's place in the obs
 RECKON_MIRROR = (tuple(MIRROR_OBSERVATION[0]) + (26, 27), tuple(MIRROR_OBSERVATION[1]) + (-1.0, -1.0))
 
 
+def reckon(turn: float, xy: np.ndarray, obs: np.ndarray) -> tuple[float, np.ndarray]:
+    """One step of dead reckoning from the observation alone: the turn since reset (the yaw rate summed) and the
+    position in the start's frame (the body-frame velocity turned by that turn, summed)."""
+    turn += DT * float(obs[YAW_RATE])
+    c, s = np.cos(turn), np.sin(turn)
+    return turn, xy + DT * np.array([c * obs[4] - s * obs[5], s * obs[4] + c * obs[5]])
+
+
 def startup(env, teacher, seed: int, steps: int, hold: int, horizon: int, reckon: bool) -> tuple[np.ndarray, np.ndarray]:
     """One planner-steered start-up: the observation at each plan (with ``reckon``, and what a policy with memory of
     its observations could integrate since the reset: its turn, from the yaw rate, and its lateral offset, from the
@@ -42,9 +51,7 @@ def startup(env, teacher, seed: int, steps: int, hold: int, horizon: int, reckon
             observations.append(np.concatenate([obs, [turn, xy[1]]]) if reckon else obs)
             values.append(value)
         obs, _, done, _ = env.step(teacher.act(obs, offset(len(teacher.neuron_names), value))[0])
-        turn += DT * float(obs[YAW_RATE])  # dead reckoning from the observation alone
-        c, s = np.cos(turn), np.sin(turn)
-        xy += DT * np.array([c * obs[4] - s * obs[5], s * obs[4] + c * obs[5]])
+        turn, xy = reckon(turn, xy, obs)
         if done:
             break
     return np.asarray(observations, np.float32), np.asarray(values, np.float32)
@@ -57,9 +64,7 @@ def check_reckoning(env, policy, seeds=(2_000_000, 2_000_001), marks=(10, 30, 60
         start, yaw0, turn, xy = env.root_position(), env.root_yaw(), 0.0, np.zeros(2)
         for t in range(1, max(marks) + 1):
             obs, _, _, _ = env.step(policy.act(obs)[0])
-            turn += DT * float(obs[YAW_RATE])
-            c, s = np.cos(turn), np.sin(turn)
-            xy += DT * np.array([c * obs[4] - s * obs[5], s * obs[4] + c * obs[5]])
+            turn, xy = reckon(turn, xy, obs)
             if t in marks:
                 d, cy, sy = env.root_position() - start, np.cos(yaw0), np.sin(yaw0)
                 true_turn = float(np.angle(np.exp(1j * (env.root_yaw() - yaw0))))

@@ -2,8 +2,8 @@
 
 Run as PYTHONPATH=. .venv/bin/python scripts/straight_startup.py [--until T] [--hold H] [--horizon P] (docs/distill-notes.md).
 
-The student (checkpoints/ant-mirror-distilled.zip) takes a 10-40 deg bearing in its first ~50 steps and walks on at
-it; feedback rules on its twin turn neurons (0:181 left, 0:53 right; scripts/heading_hold.py) did not straighten
+The student (checkpoints/ant-mirror-distilled.zip) takes a bearing of up to 40 deg in its first ~30 steps and
+mostly walks on at it; feedback rules on its twin turn neurons (0:181 left, 0:53 right; scripts/heading_hold.py) did not straighten
 it at speed. This asks the stronger question, with the simulator as a model: every ``hold`` steps up to step
 ``until``, try each offset of :data:`VALUES` on one twin (positive: 0:181, negative: 0:53) for ``hold`` steps, then
 the student alone up to ``horizon`` steps, from a snapshot of the real state; keep the offset whose branch ends
