@@ -124,6 +124,8 @@ class LocateConfig(_Config):
     top: int = Field(default=10, gt=0, description="candidates returned and shown (the whole ranking is stored)")
     signed: bool = Field(default=False, description="also match the negated target (edited with a negative value)")
     neurons: int = Field(default=1, ge=1, le=4, description="also find a set of up to K (<= 4) neurons edited together")
+    twins: bool = Field(default=False, description="a mirror-equivariant policy: alternate the ranking with the twins of "
+                        "the neurons ranked for the target's mirror image")  # fmt: skip
 
     def stored(self, target: Target) -> dict[str, Any]:
         """The config the locate group keeps (``top`` only trims what is returned)."""
@@ -338,11 +340,14 @@ class Method(_Config):
     units: Literal["neurons", "features", "steering", "random"] = Field(
         default="neurons", description="what the row edits (docs/method.md, 'Units'): X-neuron on neurons, features "
         "(X-feature) or the behaviour's own steering vectors; random on neurons or random directions")  # fmt: skip
+    twins: bool = Field(default=False, description="X-neuron on neurons: locate with twins (a mirror-equivariant policy)")
 
     @model_validator(mode="after")
     def _options_fit_the_kind(self) -> Method:
         if self.screen is not None and (self.kind != "xneuron" or self.units != "neurons"):
             raise ValueError(f"method {self.name!r}: screen is an option of X-neuron rows on neurons")
+        if self.twins and (self.kind != "xneuron" or self.units != "neurons" or self.neurons > 1):
+            raise ValueError(f"method {self.name!r}: twins is an option of X-neuron rows on single neurons")
         allowed = {"xneuron": ("neurons", "features", "steering"), "random": ("neurons", "random"), "dissect": ("neurons",)}[self.kind]
         if self.units not in allowed:
             raise ValueError(f"method {self.name!r}: a {self.kind} row's units are {' or '.join(allowed)}, not {self.units}")

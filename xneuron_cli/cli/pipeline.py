@@ -228,6 +228,7 @@ def locate(
     top: Annotated[int, option(LocateConfig, "top")] = default(LocateConfig, "top"),
     signed: Annotated[bool, option(LocateConfig, "signed", "--signed")] = default(LocateConfig, "signed"),
     neurons: Annotated[int, option(LocateConfig, "neurons")] = default(LocateConfig, "neurons"),
+    twins: Annotated[bool, option(LocateConfig, "twins", "--twins")] = default(LocateConfig, "twins"),
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -237,7 +238,7 @@ def locate(
     from xneuron_cli.sim.units import Runtime
 
     goal = load_target(target)
-    config = validated(LocateConfig, alpha=alpha, beta=beta, top=top, signed=signed, neurons=neurons)
+    config = validated(LocateConfig, alpha=alpha, beta=beta, top=top, signed=signed, neurons=neurons, twins=twins)
     st = open_store(store)
     result = run(st, goal, config, Runtime(force=force))
     if as_json:

@@ -48,6 +48,16 @@ class Env:
         self.action_high = np.asarray(space.high, np.float32)
         self.observation_size = int(np.prod(gym_env.observation_space.shape))
 
+    @property
+    def observation_mirror(self) -> tuple[tuple[int, ...], tuple[float, ...]] | None:
+        """The left-right reflection of the observation (a signed permutation) the gymnasium env declares, if any."""
+        return getattr(self.env.unwrapped, "observation_mirror", None)
+
+    @property
+    def attribute_mirror(self) -> tuple[tuple[int, ...], tuple[float, ...]] | None:
+        """The same reflection on the attributes, where the env knows it (None: it does not)."""
+        return None
+
     def reset(self, seed: int) -> np.ndarray:
         obs, _ = self.env.reset(seed=int(seed))
         return np.asarray(obs, np.float32).ravel()

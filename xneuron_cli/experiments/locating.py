@@ -42,7 +42,7 @@ def variant(method: Method) -> str:
 def located_name(behaviour: str, method: Method) -> str:
     """The name a behaviour is located under for a method (its matching options in the name: each is its own ranking)."""
     suffix = (".signed" if method.signed else "") + (f".k{method.neurons}" if method.neurons > 1 else "")
-    return behaviour + suffix
+    return behaviour + suffix + (".twins" if method.twins else "")
 
 
 def method_seeds(suite: Suite, method: Method) -> list[int]:
@@ -72,7 +72,7 @@ def candidates(store: Store, method: Method, behaviour: Target, top: int, seed: 
         order = [own[k] for k in np.argsort(dist, kind="stable")]
         return [neuron_candidate(store, j, vector, None, rank, bound=bound) for rank, j in enumerate(order, start=1)]
     named = behaviour.model_copy(update={"name": located_name(behaviour.name, method)})
-    ranked = locate(store, named, LocateConfig(top=top, signed=method.signed, neurons=method.neurons))
+    ranked = locate(store, named, LocateConfig(top=top, signed=method.signed, neurons=method.neurons, twins=method.twins))
     if method.neurons > 1:
         members = ranked["set"]["neurons"]
         located = LocatedSet([m["index"] for m in members], [m["coefficient"] for m in members], 0.0)

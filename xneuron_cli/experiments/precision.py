@@ -48,6 +48,7 @@ class PrecisionCase(_Config):
     requires: str | None = Field(default=None, description="a path that must exist (../shared): the case is skipped without it")
     units: list[Literal["neurons", "features"]] = Field(default=["neurons"], min_length=1, description="what is edited: "
                                                         "neurons, and the features of a sparse autoencoder (its own store)")  # fmt: skip
+    twins: bool = Field(default=False, description="locate with twins (a mirror-equivariant policy: docs/method.md, 'Twins')")
 
 
 class PrecisionFile(_Config):
@@ -83,7 +84,7 @@ def run(path: str | Path, out: str | Path, require_shared: bool = False) -> dict
                 target = load_target(path.parent / target_file)
                 suffix = "" if case.duration != "end" else ".sustained"
                 named = target.model_copy(update={"name": target.name + suffix})
-                locate(run_store, named, LocateConfig(top=3))
+                locate(run_store, named, LocateConfig(top=3, twins=case.twins and units == "neurons"))
                 result = edit(run_store, named, EditConfig(start=case.start, duration=case.duration))
                 rows.append(_row(case, target, result, units, _offset_norm(run_store, result)))
     seconds = round(time.perf_counter() - started, 1)

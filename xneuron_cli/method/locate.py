@@ -14,6 +14,7 @@ from xneuron_cli.errors import XNeuronError, setting
 from xneuron_cli.method.directions import unit_names, units_of
 from xneuron_cli.method.effects import distances, eq5_alpha, rank, signed_distances, target_vector
 from xneuron_cli.method.interpret import interpret, note_screened, scale_of
+from xneuron_cli.method.twins import alternate, twins_and_image
 from xneuron_cli.sim.units import Runtime, upstream_runtime
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import INTERPRET, LOCATE, LocatedSet, LocateInfo, Ranking, RolloutInfo, locate_step
@@ -81,6 +82,8 @@ def locate(store: Store, target: Target | str, config: LocateConfig | None = Non
     """
     config, target = config or LocateConfig(), as_target(target)
     ensure_upstream(store, LOCATE, lambda: interpret(store, upstream_runtime(runtime)))
+    if config.twins and units_of(store) != "neurons":
+        raise XNeuronError(f"twins are neurons' ({setting('twins')}); this store intervened on {units_of(store)}")
     if config.neurons > 1 and units_of(store) != "neurons":
         raise XNeuronError(f"sets of units ({setting('neurons')} > 1) are for neurons only; this store intervened on {units_of(store)}")
     interp, info = store.group(INTERPRET), RolloutInfo.read(store)
@@ -113,6 +116,8 @@ def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarra
     alpha, beta = eq5_alpha(imp, config.alpha), config.beta
     dist, sign = signed_distances(pref, vector) if config.signed else (distances(pref, vector), np.ones(len(pref), np.int8))
     ranked = rank(imp, pf, dist, alpha, beta)
+    if config.twins and ranked.size:
+        ranked, sign = _with_twins(store, target, config, ranked, sign, (imp, pf, pref, alpha, beta))
     if ranked.size == 0:
         store.remove(step)
         raise XNeuronError(
@@ -127,6 +132,22 @@ def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarra
         index, coef, residual = select_set(interp["effect"][:], ranked[:SET_POOL], vector, config.neurons, config.signed)
         chosen = LocatedSet(index, coef.tolist(), residual / float(np.linalg.norm(vector)))
     return LocateInfo({}, alpha, beta, int(ranked.size), dict(target.delta), config.signed, chosen).attrs()
+
+
+def _with_twins(store: Store, target: Target, config: LocateConfig, ranked: np.ndarray, sign: np.ndarray, stats: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """The ranking alternating with the twins of the neurons ranked for the target's mirror image (``twins``), and
+    the sign each is edited with (a twin's: its partner's)."""
+    imp, pf, pref, alpha, beta = stats
+    twin, image = twins_and_image(store, target)
+    info = RolloutInfo.read(store)
+    vector = target_vector(image, info.attribute_names, info.env) / scale_of(store)
+    dist, image_sign = signed_distances(pref, vector) if config.signed else (distances(pref, vector), np.ones(len(pref), np.int8))
+    mirrored = rank(imp, pf, dist, alpha, beta)
+    picks = alternate([(int(n), int(sign[n])) for n in ranked], [(int(twin[n]), int(image_sign[n])) for n in mirrored])
+    out = sign.copy()
+    for n, s in picks:
+        out[n] = s
+    return np.array([n for n, _ in picks], np.int64), out
 
 
 def ranking(store: Store, name: str, top: int) -> Ranking:

@@ -156,6 +156,21 @@ class MujocoEnv(Env):
         self._decided = False  # whether the path is settled (the C path's first step checked against the other)
         self._first = threading.Lock()
 
+    @property
+    def attribute_mirror(self) -> tuple[tuple[int, ...], tuple[float, ...]] | None:
+        """The attributes' reflection in the body's own x-z plane (y -> -y), for a body whose gymnasium env declares
+        ``action_mirror`` (the joints' reflection, in actuator order, as ``self.joints`` is): lateral velocity,
+        roll, the x and z angular velocities, yaw rate and heading change sign; each joint's angle becomes its
+        mirror joint's, with the action's sign. A test checks it on reflected simulator states."""
+        action = getattr(self.env.unwrapped, "action_mirror", None)
+        if action is None or len(action[0]) != len(self.joints):
+            return None
+        body = (1, -1, 1, -1, 1, -1, 1, -1, 1)  # vel_x..z, ang_vel_x..z, height, roll, pitch
+        world = {"speed": 1, "vel_forward": 1, "vel_lateral": -1, "yaw_rate": -1, "heading": -1}
+        fixed = len(body) + len(WORLD_ATTRIBUTES)
+        index = [*range(fixed), *(fixed + j for j in action[0])]
+        return tuple(index), (*map(float, body), *(float(world[n]) for n in WORLD_ATTRIBUTES), *map(float, action[1]))
+
     # -- where the walker is: the course's commanders and camera ------------------------------------------------
 
     def root_position(self) -> np.ndarray:
