@@ -1,0 +1,184 @@
+"""Evolution strategies on the mirror student's whole actor, for a start-up that goes straight on its own.
+
+Run as PYTHONPATH=. .venv/bin/python scripts/es_straight.py [--generations G] [--resume] (docs/distill-notes.md).
+
+Why: behaviour cloning and the anchored SAC fine-tunes kept the student's gait and its start-up turn; the planner
+that straightens it (scripts/straight_startup.py) makes choices no smooth function of the state predicts. This
+searches the policy itself, closed loop, on the very outcome: antithetic evolution strategies (Salimans et al.
+2017) on every actor weight, each perturbation projected onto the mirror-equivariant weights (so every candidate
+keeps the twins), scored by how near each episode's torso comes to the course's first checkpoint (8, 0) in world
+coordinates (capped at 5 m; a fall scores the cap plus 2). All candidates of a generation share its reset seeds
+(common random numbers); every generation draws new ones, none of them the course's. The episodes run in
+lockstep (``step_many``) with the candidates' networks batched.
+
+Every ``--check-every`` generations the centre is scored on 40 fixed validation seeds (neither the training seeds
+nor the course's) and saved; the best by validation is written to ``--out`` as an SB3 actor the loaders read.
+"""
+
+import argparse
+import io
+import json
+import shutil
+import signal
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from xneuron_cli.envs import make_env
+from xneuron_cli.envs.mujoco.ant_bodyframe import MIRROR_ACTION, MIRROR_OBSERVATION
+from xneuron_cli.method.rollout import episode_seed
+from xneuron_cli.training.mirror import apply, hidden_mirror
+
+ENV, STUDENT = "gym:xneuron/AntBodyFrame-v0", "checkpoints/ant-mirror-distilled.zip"
+KEYS = ("latent_pi.0", "latent_pi.2", "mu")
+GOAL, CAP = np.array([8.0, 0.0]), 5.0
+
+
+def load(path: str) -> list[np.ndarray]:
+    """The actor's weights and biases (W0, b0, W1, b1, W2, b2) as float64 arrays."""
+    state = torch.load(io.BytesIO(zipfile.ZipFile(path).read("policy.pth")), map_location="cpu")
+    return [state[f"actor.{k}.{p}"].double().numpy() for k in KEYS for p in ("weight", "bias")]
+
+
+def save(params: list[np.ndarray], path: str) -> None:
+    """The student's zip with these actor weights (log-std head unchanged)."""
+    tmp = Path(path).with_suffix(".tmp.zip")
+    shutil.copy(STUDENT, tmp)
+    src = zipfile.ZipFile(STUDENT)
+    state = torch.load(io.BytesIO(src.read("policy.pth")), map_location="cpu")
+    for i, (k, p) in enumerate((k, p) for k in KEYS for p in ("weight", "bias")):
+        state[f"actor.{k}.{p}"] = torch.tensor(params[i], dtype=torch.float32)
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    with zipfile.ZipFile(tmp, "w") as out:
+        for name in src.namelist():
+            out.writestr(name, buf.getvalue() if name == "policy.pth" else src.read(name))
+    tmp.replace(path)
+
+
+def mirrors(obs_mirror, act_mirror, width: int = 256) -> list[tuple]:
+    """(out, in) mirrors of each parameter (a bias has no in mirror)."""
+    h = hidden_mirror(width)
+    return [(h, obs_mirror), (h, None), (h, h), (h, None), (act_mirror, h), (act_mirror, None)]
+
+
+def project(noise: np.ndarray, out_m, in_m) -> np.ndarray:
+    """Onto the equivariant subspace: (V + P_out V P_in) / 2, as xneuron_cli.training.mirror does for the weights."""
+    o_idx, o_sgn = np.asarray(out_m[0]), np.asarray(out_m[1])
+    if in_m is None:
+        return (noise + o_sgn * noise[o_idx]) / 2
+    i_idx, i_sgn = np.asarray(in_m[0]), np.asarray(in_m[1])
+    return (noise + (o_sgn[:, None] * noise[o_idx])[:, i_idx] * i_sgn) / 2
+
+
+def act(params: list[np.ndarray], obs: np.ndarray) -> np.ndarray:
+    """Deterministic actions of K candidates on their (K, S, 26) observations: tanh MLP, tanh-squashed mean."""
+    w0, b0, w1, b1, w2, b2 = params
+    h = np.tanh(np.einsum("kij,ksj->ksi", w0, obs) + b0[:, None])
+    h = np.tanh(np.einsum("kij,ksj->ksi", w1, h) + b1[:, None])
+    return np.tanh(np.einsum("kij,ksj->ksi", w2, h) + b2[:, None])
+
+
+def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, S) scores (minus each episode's nearest approach to (8, 0), capped; a fall 2 worse), whether it came within
+    1.5 m, and whether it fell."""
+    k, s = len(candidates), len(seeds)
+    starts, first = [], []
+    for seed in seeds:
+        first.append(env.reset(seed))
+        starts.append(env.snapshot())
+    stacked = [np.stack([c[i] for c in candidates]) for i in range(6)]
+    env.restore_many([starts[j] for _ in range(k) for j in range(s)])
+    obs = np.tile(np.stack(first), (k, 1, 1)).astype(np.float64)
+    best = np.full(k * s, np.inf)
+    alive = np.ones(k * s, bool)
+    for _ in range(steps):
+        rows = np.flatnonzero(alive)
+        if not len(rows):
+            break
+        actions = act(stacked, obs).reshape(k * s, -1)
+        o, done, _, _ = env.step_many(rows, actions[rows])
+        flat = obs.reshape(k * s, -1)
+        flat[rows] = o
+        xy = env._states[rows, 1:3]
+        best[rows] = np.minimum(best[rows], np.linalg.norm(xy - GOAL, axis=1))
+        alive[rows[done]] = False
+    out = -np.minimum(best, CAP)
+    out[~alive] -= 2.0
+    return out.reshape(k, s), (best < 1.5).reshape(k, s), (~alive).reshape(k, s)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--generations", type=int, default=100)
+    p.add_argument("--pairs", type=int, default=16)
+    p.add_argument("--seeds", type=int, default=16)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--sigma", type=float, default=0.02, help="noise, relative to each parameter's RMS")
+    p.add_argument("--lr", type=float, default=0.002, help="Adam step, relative to each parameter's RMS")
+    p.add_argument("--check-every", type=int, default=5)
+    p.add_argument("--out", default="runs/ant-mirror-es.zip")
+    p.add_argument("--state", default="runs/checkpoints/ant-mirror-es.npz")
+    p.add_argument("--resume", action="store_true")
+    a = p.parse_args()
+    env = make_env(ENV, {})
+    maps = mirrors(MIRROR_OBSERVATION, MIRROR_ACTION)
+    theta = load(STUDENT)
+    rms = [float(np.sqrt(np.mean(t**2))) for t in theta]
+    m = [np.zeros_like(t) for t in theta]
+    v = [np.zeros_like(t) for t in theta]
+    start, best_val = 0, -np.inf
+    if a.resume and Path(a.state).exists():
+        z = np.load(a.state)
+        theta = [z[f"t{i}"] for i in range(6)]
+        m, v = [z[f"m{i}"] for i in range(6)], [z[f"v{i}"] for i in range(6)]
+        start, best_val = int(z["generation"]), float(z["best_val"])
+    validation = [episode_seed(424242, e) for e in range(40)]
+    stop = {"now": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    if start == 0:
+        val, reached, fell = score(env, [theta], validation, a.steps)
+        print(json.dumps({"generation": 0, "validation": round(float(val.mean()), 3),
+                          "validation_reached": int(reached.sum()), "validation_falls": int(fell.sum())}), flush=True)
+    for g in range(start, a.generations):
+        gen_rng = np.random.default_rng([7, g])  # a generation's noise from its number: a resume draws the same
+        noise = [[project(gen_rng.standard_normal(t.shape), *maps[i]) * a.sigma * rms[i] for i, t in enumerate(theta)]
+                 for _ in range(a.pairs)]  # fmt: skip
+        cands = [theta]
+        for e in noise:
+            cands += [[t + d for t, d in zip(theta, e)], [t - d for t, d in zip(theta, e)]]
+        seeds = [episode_seed(1000 + g, j) for j in range(a.seeds)]
+        scores, hits, _ = score(env, cands, seeds, a.steps)
+        fit = scores.mean(axis=1)
+        ranks = np.empty(len(fit) - 1)
+        ranks[np.argsort(fit[1:])] = np.linspace(-0.5, 0.5, len(fit) - 1)
+        plus, minus = ranks[0::2], ranks[1::2]
+        for i in range(6):
+            grad = sum((pl - mi) * e[i] for pl, mi, e in zip(plus, minus, noise)) / (a.pairs * a.sigma * rms[i])
+            m[i] = 0.9 * m[i] + 0.1 * grad
+            v[i] = 0.999 * v[i] + 0.001 * grad**2
+            mh, vh = m[i] / (1 - 0.9 ** (g + 1)), v[i] / (1 - 0.999 ** (g + 1))
+            theta[i] = theta[i] + a.lr * rms[i] * project(mh / (np.sqrt(vh) + 1e-8), *maps[i])
+        line = {"generation": g + 1, "centre": round(float(fit[0]), 3), "centre_reached": int(hits[0].sum()),
+                "mean": round(float(fit[1:].mean()), 3), "best": round(float(fit[1:].max()), 3)}  # fmt: skip
+        if (g + 1) % a.check_every == 0 or stop["now"] or g + 1 == a.generations:
+            val, reached, fell = score(env, [theta], validation, a.steps)
+            line.update(validation=round(float(val.mean()), 3), validation_reached=int(reached.sum()),
+                        validation_falls=int(fell.sum()))  # fmt: skip
+            if val.mean() > best_val:
+                best_val = float(val.mean())
+                save(theta, a.out)
+                line["saved"] = a.out
+            Path(a.state).parent.mkdir(parents=True, exist_ok=True)
+            np.savez(a.state, generation=g + 1, best_val=best_val, **{f"t{i}": t for i, t in enumerate(theta)},
+                     **{f"m{i}": x for i, x in enumerate(m)}, **{f"v{i}": x for i, x in enumerate(v)})  # fmt: skip
+        print(json.dumps(line), flush=True)
+        if stop["now"]:
+            print(json.dumps({"interrupted_at": g + 1}), flush=True)
+            break
+
+
+if __name__ == "__main__":
+    main()
