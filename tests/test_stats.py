@@ -74,3 +74,22 @@ def test_episode_level_keeps_the_mean_and_the_pairing():
     assert bootstrap_mean([[1.0], [1.0]], episodes=([np.ones((1, 4))] * 2, 0.75)) == {"mean": 1.0, "low": 1.0, "high": 1.0}
     with pytest.raises(ValueError, match="same held-out episodes"):
         bootstrap_difference(groups, groups, episodes_a=(passes, 0.75), episodes_b=([p[:, :3] for p in passes], 0.75))
+
+
+def test_course_intervals_pair_each_episode_with_the_original_on_its_seed():
+    from xneuron_cli.experiments.tables import course_intervals
+
+    def row(method, checkpoints):  # per-episode results in a shuffled seed order: the pairing must go by seed
+        seeds = [5, 3, 9, 1]
+        return {"method": method, "per_episode": [{"seed": s, "checkpoints": c, "success": c == 3} for s, c in zip(seeds, checkpoints)]}
+
+    original = row("original", [0, 1, 0, 2])
+    steered = row("X-neuron", [2, 2, 1, 3])
+    steered["per_episode"] = steered["per_episode"][::-1]
+    passed, success, versus = course_intervals(steered, original)
+    # by hand: mean (2+2+1+3)/4 = 2.0; success 1 of 4; the differences by seed are 2-0, 2-1, 1-0, 3-2 = 2, 1, 1, 1
+    assert passed.startswith("2.0 [") and success.startswith("0.25 [")
+    assert versus.startswith("+1.2 [+1.0, ")  # mean 1.25; no resample of (2, 1, 1, 1) goes below 1
+    assert course_intervals(original, original)[2] == "-"
+    same = course_intervals(row("copy", [0, 1, 0, 2]), original)[2]
+    assert same == "+0.0 [+0.0, +0.0]"

@@ -10,6 +10,7 @@ import numpy as np
 from xneuron_cli.config import Course, Method, Suite, Target
 from xneuron_cli.errors import XNeuronError, setting
 from xneuron_cli.experiments.locating import edit_text
+from xneuron_cli.experiments.stats import bootstrap_mean
 
 
 def check_filled(summary: dict) -> None:
@@ -199,6 +200,22 @@ def plot_results(suite: Suite, behaviours: list[Target], table: dict, out_dir: P
     return paths
 
 
+def course_intervals(row: dict, original: dict | None) -> tuple[str, str, str]:
+    """A course row's checkpoints passed and success rate with their bootstrap intervals over its episodes, and its
+    checkpoints minus the original's, paired by episode (the same seeds): why a paired difference is the test, the
+    episodes' courses vary more between seeds than between the methods on one seed."""
+    episodes = row["per_episode"]
+    passed = bootstrap_mean([[e["checkpoints"] for e in episodes]])
+    success = bootstrap_mean([[float(e["success"]) for e in episodes]])
+    versus = "-"
+    if original is not None and row is not original:
+        base = {e["seed"]: e["checkpoints"] for e in original["per_episode"]}
+        diff = bootstrap_mean([[e["checkpoints"] - base[e["seed"]] for e in episodes]])
+        versus = f"{diff['mean']:+.1f} [{diff['low']:+.1f}, {diff['high']:+.1f}]"
+    return (f"{passed['mean']:.1f} [{passed['low']:.1f}, {passed['high']:.1f}]",
+            f"{success['mean']:.2f} [{success['low']:.2f}, {success['high']:.2f}]", versus)  # fmt: skip
+
+
 def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
@@ -244,14 +261,18 @@ def control_markdown(suite: Suite, control: dict) -> str:
             + (held if held else "pulsed for their hold")
             + "; a PID row overwrites the method's turning neuron with a heading-error PID every step, as Policy "
             "Dissection's tracking experiment does; the original policy gets no commands. Means over "
-            f"{_count(rows[0]['episodes'], 'episode')} (the same seeds for every method); distance is the torso's path length.",
+            f"{_count(rows[0]['episodes'], 'episode')} (the same seeds for every method), with 95% bootstrap intervals "
+            "over the episodes; against the original: each episode's checkpoints minus the original's on the same seed "
+            "(an interval above 0: the row passes more); distance is the torso's path length.",
             "",
-            "| method | checkpoints passed | success rate | falls | distance (m) | episode reward | commands issued |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+            "| method | checkpoints passed | against the original | success rate | falls | distance (m) | episode reward | commands issued |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
+        original = next((r for r in rows if r["method"] == "original"), None)
         for r in rows:
+            passed, success, versus = course_intervals(r, original)
             lines.append(
-                f"| {r['method']} | {r['checkpoints']:.1f} / {r['checkpoints_total']} | {r['success_rate']:.2f} | {r['falls']}/{r['episodes']} | "
+                f"| {r['method']} | {passed} / {r['checkpoints_total']} | {versus} | {success} | {r['falls']}/{r['episodes']} | "
                 f"{r['distance']:.2f} | {r['reward']:.1f} | {r['commands']:.1f} |"
             )
         lines.append("")
