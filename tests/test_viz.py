@@ -265,3 +265,13 @@ def test_the_report_says_which_edit_worked_and_what_else_moved(two_edits, tmp_pa
         shot = page.screenshot(Path(os.environ.get("XNEURON_SHOT_DIR", tmp_path)) / "report-edits.png")
         assert not page.problems, page.problems
     assert_picture(shot, (1280, 1000))
+
+
+def test_course_view_frames_the_course_not_the_furthest_walker():
+    from xneuron_cli.outputs.plots import course_view
+
+    # checkpoints (8, 0), (14, -8), (6, -12): the box with the start is x 0..14, y -12..0; margin max(8, 14 / 2) = 8
+    low, high = course_view([(8.0, 0.0), (14.0, -8.0), (6.0, -12.0)])
+    assert np.allclose(low, [-8.0, -20.0]) and np.allclose(high, [22.0, 8.0])
+    low, high = course_view([(40.0, 0.0)])  # a longer course: half its side, 20 m
+    assert np.allclose(low, [-20.0, -20.0]) and np.allclose(high, [60.0, 20.0])

@@ -265,10 +265,22 @@ def shared_control_plot(rows: list[dict], path: str | Path) -> Path:
     return _save(fig, Path(path))
 
 
+def course_view(checkpoints) -> tuple[np.ndarray, np.ndarray]:
+    """The (x, y) lower and upper corners of the course plot's view: the start and the checkpoints, with a margin
+    of half the course's larger side (at least 8 m)."""
+    corners = np.vstack([[0.0, 0.0], np.asarray(checkpoints, np.float64)])
+    margin = max(8.0, 0.5 * float(np.ptp(corners, axis=0).max()))
+    return corners.min(axis=0) - margin, corners.max(axis=0) + margin
+
+
 def course_plot(rows: list[dict], paths: list[np.ndarray], checkpoints, radius: float, path: str | Path) -> Path:
     """Table I from above: every episode's torso path, one panel per method, the checkpoints as circles
-    (numbered), each path ending in a cross where the walker fell."""
-    fig, axes = plt.subplots(1, len(rows), figsize=(3.3 * len(rows), 2.6), squeeze=False, sharex=True, sharey=True)
+    (numbered), each path ending in a cross where the walker fell. The view is the course and a margin around it
+    (paths leaving it are cut at its edge): a walker that wanders 100 m away would otherwise shrink the course
+    to a dot in every panel."""
+    low, high = course_view(checkpoints)
+    height = 1.2 + 3.0 * float((high[1] - low[1]) / (high[0] - low[0]))  # the panel's aspect, and room for the titles
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.3 * len(rows), height), squeeze=False, sharex=True, sharey=True)
     for ax, row, runs in zip(axes[0], rows, paths):
         for e, xy in enumerate(runs):
             xy = xy[~np.isnan(xy).any(axis=1)]
@@ -280,6 +292,8 @@ def course_plot(rows: list[dict], paths: list[np.ndarray], checkpoints, radius: 
             ax.annotate(str(k + 1), (x, y), ha="center", va="center", fontsize=8, color="crimson")
         ax.plot(0, 0, "k^", ms=5)
         ax.set_title(f"{row['method']}\n{row['checkpoints']:.1f}/{row['checkpoints_total']} checkpoints, {row['success_rate']:.0%}", fontsize=8)
+        ax.set_xlim(low[0], high[0])
+        ax.set_ylim(low[1], high[1])
         ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("x (m)")
     axes[0][0].set_ylabel("y (m)")
