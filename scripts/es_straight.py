@@ -29,7 +29,7 @@ import torch
 from xneuron_cli.envs import make_env
 from xneuron_cli.envs.mujoco.ant_bodyframe import MIRROR_ACTION, MIRROR_OBSERVATION
 from xneuron_cli.method.rollout import episode_seed
-from xneuron_cli.training.mirror import apply, hidden_mirror
+from xneuron_cli.training.mirror import hidden_mirror
 
 ENV, STUDENT = "gym:xneuron/AntBodyFrame-v0", "checkpoints/ant-mirror-distilled.zip"
 KEYS = ("latent_pi.0", "latent_pi.2", "mu")
