@@ -52,7 +52,7 @@ demo: $(STAMP)
 # The paper's comparisons (docs/evaluate.md) regenerated into docs/results.md, with plots in docs/img/results.
 # pd-sac-ant.yaml needs ../shared (the Policy Dissection policies). A rerun is a cache hit; --update recomputes
 # just the results whose settings changed.
-SUITES := examples/evaluate/metadrive-like.yaml examples/evaluate/ant-forward.yaml examples/evaluate/ant-bodyframe.yaml examples/evaluate/pd-sac-ant.yaml
+SUITES := examples/evaluate/metadrive-like.yaml examples/evaluate/ant-forward.yaml examples/evaluate/ant-bodyframe.yaml examples/evaluate/ant-mirror.yaml examples/evaluate/pd-sac-ant.yaml
 # JOBS suites run at once, each in its own process (the tables are the same; docs/performance.md has the times).
 JOBS ?= 2
 reproduce: $(STAMP)

@@ -14,7 +14,7 @@ import argparse
 import re
 from pathlib import Path
 
-SUITES = ("ant-forward", "ant-bodyframe", "pd-sac-ant")
+SUITES = ("ant-forward", "ant-bodyframe", "ant-mirror", "pd-sac-ant")
 CELL = re.compile(r"([-+]?\d\.\d\d) \[([-+]?\d\.\d\d), ([-+]?\d\.\d\d)\]")
 
 
@@ -47,7 +47,7 @@ def verdict(cell: str) -> str:
 
 def compare(a: str, b: str, row: str, against: list[str]) -> str:
     out = []
-    for suite in SUITES:
+    for suite in (s for s in SUITES if f"## {s}: locating" in a and f"## {s}: locating" in b):
         la, lb = section(a, suite), section(b, suite)
         names, cells_a = table_rows(la, "method")
         _, cells_b = table_rows(lb, "method")

@@ -35,7 +35,7 @@ features: {expansion: 2}
 # step 50 to the rollout's end; the commander holds a turn while the bearing error asks for it. PD also runs
 # in its tracking mode: a heading PID overwriting its turn-left neuron.
 course:
-  methods: [X-neuron w=1, Policy Dissection]
+  methods: [X-neuron w=1, Policy Dissection, random]  # random: the control (a re-tuned random neuron)
   commands: {turn_left: turn_left_gentle, turn_left_sharp: locomotion_turn_left, turn_right: turn_right_gentle,
              turn_right_sharp: locomotion_turn_right, stop: stop}
   tune: {start: 50, duration: end}

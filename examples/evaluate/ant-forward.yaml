@@ -44,7 +44,7 @@ features: {expansion: 2}
 # Table I, as on ant-bodyframe (examples/evaluate/ant-bodyframe.yaml), for comparison: this walker sees its
 # absolute orientation and was rewarded for +x speed.
 course:
-  methods: [X-neuron w=1, Policy Dissection]
+  methods: [X-neuron w=1, Policy Dissection, random]  # random: the control (a re-tuned random neuron)
   commands: {turn_left: turn_left_gentle, turn_left_sharp: locomotion_turn_left, turn_right: turn_right_gentle,
              turn_right_sharp: locomotion_turn_right, stop: stop}
   tune: {start: 50, duration: end}
