@@ -86,16 +86,18 @@ def test_locate_with_twins_alternates_own_and_mirrored_twins(student_store):
     """The ranking is the target's own alternating with the twins of its mirror image's, each neuron once; a suite's
     twins row gets the same candidates; the CLI prints them."""
     right = Target(name="right", delta={"yaw_rate": -0.25})
-    own = [c["index"] for c in locate(student_store, right, LocateConfig(top=6))["candidates"]]
+    own = [c["index"] for c in locate(student_store, right, LocateConfig(top=12))["candidates"]]
     image = Target(name="right.mirrored", delta={"yaw_rate": 0.25})
-    other = [_half_swap(c["index"]) for c in locate(student_store, image, LocateConfig(top=6))["candidates"]]
+    other = [_half_swap(c["index"]) for c in locate(student_store, image, LocateConfig(top=12))["candidates"]]
     expected = []
     for pair in zip(own, other):
-        expected += [j for j in pair if j not in expected]
+        for j in pair:  # one at a time: a pair can be one neuron twice (own[k] the twin of other[k])
+            if j not in expected:
+                expected.append(j)
     twinned = right.model_copy(update={"name": "right.twins"})
     picks = [c["index"] for c in locate(student_store, twinned, LocateConfig(top=6, twins=True))["candidates"]]
     assert picks == expected[:6] and len(set(picks)) == 6
-    assert set(other[:2]) - set(own)  # the twins add neurons the ranking did not: the test can fail
+    assert set(picks) - set(own[:6])  # the twins add neurons the plain top 6 did not have: the test can fail
     rows = candidates(student_store, Method(name="X-neuron w=1 twins", twins=True), right, 6)
     assert [c.index for c in rows] == picks
 
