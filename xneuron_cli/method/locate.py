@@ -114,8 +114,7 @@ def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarra
     interp = store.group(INTERPRET)
     imp, pf, pref = interp["impact"][:], interp["preference_factor"][:], interp["preference"][:]
     alpha, beta = eq5_alpha(imp, config.alpha), config.beta
-    dist, sign = signed_distances(pref, vector) if config.signed else (distances(pref, vector), np.ones(len(pref), np.int8))
-    ranked = rank(imp, pf, dist, alpha, beta)
+    ranked, dist, sign = _ranked(imp, pf, pref, vector, alpha, beta, config.signed)
     if config.twins and ranked.size:
         ranked, sign = _with_twins(store, target, config, ranked, sign, (imp, pf, pref, alpha, beta))
     if ranked.size == 0:
@@ -134,6 +133,14 @@ def _rank_into(store: Store, step: str, group, target: Target, vector: np.ndarra
     return LocateInfo({}, alpha, beta, int(ranked.size), dict(target.delta), config.signed, chosen).attrs()
 
 
+def _ranked(imp: np.ndarray, pf: np.ndarray, pref: np.ndarray, vector: np.ndarray, alpha: float, beta: float,
+            signed: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Eq. 5's ranking for ``vector``, each neuron's distance to it and the sign it is edited with (``signed``: the
+    nearer of the target and its negation)."""
+    dist, sign = signed_distances(pref, vector) if signed else (distances(pref, vector), np.ones(len(pref), np.int8))
+    return rank(imp, pf, dist, alpha, beta), dist, sign
+
+
 def _with_twins(store: Store, target: Target, config: LocateConfig, ranked: np.ndarray, sign: np.ndarray, stats: tuple) -> tuple[np.ndarray, np.ndarray]:
     """The ranking alternating with the twins of the neurons ranked for the target's mirror image (``twins``), and
     the sign each is edited with (a twin's: its partner's)."""
@@ -141,8 +148,7 @@ def _with_twins(store: Store, target: Target, config: LocateConfig, ranked: np.n
     twin, image = twins_and_image(store, target)
     info = RolloutInfo.read(store)
     vector = target_vector(image, info.attribute_names, info.env) / scale_of(store)
-    dist, image_sign = signed_distances(pref, vector) if config.signed else (distances(pref, vector), np.ones(len(pref), np.int8))
-    mirrored = rank(imp, pf, dist, alpha, beta)
+    mirrored, _, image_sign = _ranked(imp, pf, pref, vector, alpha, beta, config.signed)
     picks = alternate([(int(n), int(sign[n])) for n in ranked], [(int(twin[n]), int(image_sign[n])) for n in mirrored])
     out = sign.copy()
     for n, s in picks:
