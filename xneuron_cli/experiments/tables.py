@@ -55,10 +55,14 @@ def write_markdown(summaries: list[dict], path: str | Path, preamble: str | Path
     return path
 
 
+def _interval_text(mean: float, interval: dict, spec: str) -> str:
+    """``mean [low, high]``, each in the format ``spec``."""
+    return f"{mean:{spec}} [{interval['low']:{spec}}, {interval['high']:{spec}}]"
+
+
 def _cell(result: dict, paper: float | None) -> str:
     """``mean [low, high]``, the paper's figure in parentheses where the suite gives it."""
-    i = result["interval"]
-    text = f"{result['success_rate']:.2f} [{i['low']:.2f}, {i['high']:.2f}]"
+    text = _interval_text(result["success_rate"], result["interval"], ".2f")
     return text + (f" ({paper:.1f})" if paper is not None else "")
 
 
@@ -113,7 +117,7 @@ def markdown(suite: Suite, behaviours: list[Target], table: dict, neurons: int, 
         for pair in dict.fromkeys((d["minuend"], d["subtrahend"]) for d in diffs):
             cells = {d["behaviour"]: d for d in diffs if (d["minuend"], d["subtrahend"]) == pair}
             lines.append(f"| {pair[0]} − {pair[1]} | " + " | ".join(
-                f"{cells[b]['mean']:+.2f} [{cells[b]['low']:+.2f}, {cells[b]['high']:+.2f}]" for b in names) + " |")  # fmt: skip
+                _interval_text(cells[b]["mean"], cells[b], "+.2f") for b in names) + " |")  # fmt: skip
     lines += [
         "",
         "Per method, over the behaviours: the mean success rate judged on held-out episodes and, for comparison, on the "
@@ -211,9 +215,8 @@ def course_intervals(row: dict, original: dict | None) -> tuple[str, str, str]:
     if original is not None and row is not original:
         base = {e["seed"]: e["checkpoints"] for e in original["per_episode"]}
         diff = bootstrap_mean([[e["checkpoints"] - base[e["seed"]] for e in episodes]])
-        versus = f"{diff['mean']:+.1f} [{diff['low']:+.1f}, {diff['high']:+.1f}]"
-    return (f"{passed['mean']:.1f} [{passed['low']:.1f}, {passed['high']:.1f}]",
-            f"{success['mean']:.2f} [{success['low']:.2f}, {success['high']:.2f}]", versus)  # fmt: skip
+        versus = _interval_text(diff["mean"], diff, "+.1f")
+    return _interval_text(passed["mean"], passed, ".1f"), _interval_text(success["mean"], success, ".2f"), versus
 
 
 def _count(n: int, noun: str) -> str:
