@@ -13,7 +13,7 @@ import sys
 from xneuron_cli.config import load_target
 from xneuron_cli.method.effects import distances, eq5_alpha, impact, preference, preference_factor, rank, target_vector
 from xneuron_cli.method.interpret import scale_of
-from xneuron_cli.method.twins import twins_and_image
+from xneuron_cli.method.twins import store_twins
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import RolloutInfo
@@ -26,14 +26,13 @@ def main() -> None:
     store = Store(sys.argv[1], create=False)
     info = RolloutInfo.read(store)
     effect = store.group("interpret")["effect"][:]
-    env, _ = open_from_store(store)
-    mirror = env.attribute_mirror
+    env, policy = open_from_store(store)
+    mirror, twin = env.attribute_mirror, store_twins(store, policy, env.observation_mirror)
     env.close()
     half = info.layer_sizes[0]
+    pooled = (effect + apply(mirror, effect[twin])) / 2
     for name in TARGETS:
         target = load_target(f"examples/targets/{name}.yaml")
-        twin, _ = twins_and_image(store, target)
-        pooled = (effect + apply(mirror, effect[twin])) / 2
         vector = target_vector(target, info.attribute_names, info.env) / scale_of(store)
         shown = []
         for e in (effect, pooled):
