@@ -29,7 +29,7 @@ import torch
 from xneuron_cli.envs import make_env
 from xneuron_cli.envs.mujoco.ant_bodyframe import MIRROR_ACTION, MIRROR_OBSERVATION
 from xneuron_cli.method.rollout import episode_seed
-from xneuron_cli.training.mirror import hidden_mirror
+from xneuron_cli.training.mirror import hidden_mirror, project
 
 ENV, STUDENT = "gym:xneuron/AntBodyFrame-v0", "checkpoints/ant-mirror-distilled.zip"
 KEYS = ("latent_pi.0", "latent_pi.2", "mu")
@@ -64,13 +64,11 @@ def mirrors(obs_mirror, act_mirror, width: int = 256) -> list[tuple]:
     return [(h, obs_mirror), (h, None), (h, h), (h, None), (act_mirror, h), (act_mirror, None)]
 
 
-def project(noise: np.ndarray, out_m, in_m) -> np.ndarray:
-    """Onto the equivariant subspace: (V + P_out V P_in) / 2, as xneuron_cli.training.mirror does for the weights."""
-    o_idx, o_sgn = np.asarray(out_m[0]), np.asarray(out_m[1])
+def project_noise(noise: np.ndarray, out_m, in_m) -> np.ndarray:
+    """Onto the equivariant subspace, as the trained actor's weights are (xneuron_cli.training.mirror.project)."""
     if in_m is None:
-        return (noise + o_sgn * noise[o_idx]) / 2
-    i_idx, i_sgn = np.asarray(in_m[0]), np.asarray(in_m[1])
-    return (noise + (o_sgn[:, None] * noise[o_idx])[:, i_idx] * i_sgn) / 2
+        return project(noise, np.asarray(out_m[0]), np.asarray(out_m[1]))
+    return project(noise, np.asarray(out_m[0]), np.asarray(out_m[1]), np.asarray(in_m[0]), np.asarray(in_m[1]))
 
 
 def act(params: list[np.ndarray], obs: np.ndarray) -> np.ndarray:
@@ -129,12 +127,13 @@ def main() -> None:
     rms = [float(np.sqrt(np.mean(t**2))) for t in theta]
     m = [np.zeros_like(t) for t in theta]
     v = [np.zeros_like(t) for t in theta]
-    start, best_val = 0, -np.inf
+    start, best_val, best_reached = 0, -np.inf, -1
     if a.resume and Path(a.state).exists():
         z = np.load(a.state)
         theta = [z[f"t{i}"] for i in range(6)]
         m, v = [z[f"m{i}"] for i in range(6)], [z[f"v{i}"] for i in range(6)]
         start, best_val = int(z["generation"]), float(z["best_val"])
+        best_reached = int(z["best_reached"]) if "best_reached" in z else -1
     validation = [episode_seed(424242, e) for e in range(40)]
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
@@ -144,7 +143,7 @@ def main() -> None:
                           "validation_reached": int(reached.sum()), "validation_falls": int(fell.sum())}), flush=True)
     for g in range(start, a.generations):
         gen_rng = np.random.default_rng([7, g])  # a generation's noise from its number: a resume draws the same
-        noise = [[project(gen_rng.standard_normal(t.shape), *maps[i]) * a.sigma * rms[i] for i, t in enumerate(theta)]
+        noise = [[project_noise(gen_rng.standard_normal(t.shape), *maps[i]) * a.sigma * rms[i] for i, t in enumerate(theta)]
                  for _ in range(a.pairs)]  # fmt: skip
         cands = [theta]
         for e in noise:
@@ -160,7 +159,7 @@ def main() -> None:
             m[i] = 0.9 * m[i] + 0.1 * grad
             v[i] = 0.999 * v[i] + 0.001 * grad**2
             mh, vh = m[i] / (1 - 0.9 ** (g + 1)), v[i] / (1 - 0.999 ** (g + 1))
-            theta[i] = theta[i] + a.lr * rms[i] * project(mh / (np.sqrt(vh) + 1e-8), *maps[i])
+            theta[i] = theta[i] + a.lr * rms[i] * project_noise(mh / (np.sqrt(vh) + 1e-8), *maps[i])
         line = {"generation": g + 1, "centre": round(float(fit[0]), 3), "centre_reached": int(hits[0].sum()),
                 "mean": round(float(fit[1:].mean()), 3), "best": round(float(fit[1:].max()), 3)}  # fmt: skip
         if (g + 1) % a.check_every == 0 or stop["now"] or g + 1 == a.generations:
@@ -171,8 +170,12 @@ def main() -> None:
                 best_val = float(val.mean())
                 save(theta, a.out)
                 line["saved"] = a.out
+            if reached.sum() > best_reached:  # the target counts episodes that reach, so keep that best too
+                best_reached = int(reached.sum())
+                save(theta, a.out.replace(".zip", "-reached.zip"))
+                line["saved_reached"] = best_reached
             Path(a.state).parent.mkdir(parents=True, exist_ok=True)
-            np.savez(a.state, generation=g + 1, best_val=best_val, **{f"t{i}": t for i, t in enumerate(theta)},
+            np.savez(a.state, generation=g + 1, best_val=best_val, best_reached=best_reached, **{f"t{i}": t for i, t in enumerate(theta)},
                      **{f"m{i}": x for i, x in enumerate(m)}, **{f"v{i}": x for i, x in enumerate(v)})  # fmt: skip
         print(json.dumps(line), flush=True)
         if stop["now"]:

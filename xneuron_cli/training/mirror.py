@@ -58,6 +58,15 @@ def unsigned(mirror: Mirror) -> Mirror:
     return mirror[0], (1.0,) * len(mirror[0])
 
 
+def project(value, out_index, out_sign, in_index=None, in_sign=None):
+    """``(V + P_out V P_in) / 2`` for a weight (``out x in``), ``(c + P_out c) / 2`` for a bias: the nearest
+    equivariant parameter. Works on numpy arrays and torch tensors alike (indices and signs of the same kind)."""
+    if value.ndim == 1:  # a bias: (P_out c)_i = s_i c_{p(i)}
+        return (value + out_sign * value[out_index]) / 2
+    # (P_out V P_in)_ij = s_out_i V_{p_out(i), p_in(j)} s_in_j
+    return (value + (out_sign[:, None] * value[out_index])[:, in_index] * in_sign) / 2
+
+
 class _Equivariant(nn.Module):
     """Projects a weight (``out x in``) or bias (``out``) onto those that commute with the two mirrors."""
 
@@ -70,12 +79,8 @@ class _Equivariant(nn.Module):
         self.register_buffer("in_sign", torch.tensor(mirror[1]), persistent=False)
 
     def forward(self, value: torch.Tensor) -> torch.Tensor:
-        out_sign = self.out_sign.to(value.dtype)
-        if value.dim() == 1:  # a bias: (P_out c)_i = s_i c_{p(i)}
-            return (value + out_sign * value[self.out_index]) / 2
-        # (P_out V P_in)_ij = s_out_i V_{p_out(i), p_in(j)} s_in_j
-        mirrored = (out_sign[:, None] * value[self.out_index])[:, self.in_index] * self.in_sign.to(value.dtype)
-        return (value + mirrored) / 2
+        return project(value, self.out_index, self.out_sign.to(value.dtype), self.in_index,
+                       self.in_sign.to(value.dtype))  # fmt: skip
 
 
 def make_equivariant(layer: nn.Linear, out_mirror: Mirror, in_mirror: Mirror) -> None:
