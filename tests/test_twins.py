@@ -9,13 +9,14 @@ import pytest
 from helpers import cli
 from test_mirror import ENV, reflect_state
 
-from xneuron_cli.config import InterveneConfig, LocateConfig, Method, RolloutConfig, Target
+from xneuron_cli.config import CourseTune, InterveneConfig, LocateConfig, Method, RolloutConfig, Target
 from xneuron_cli.envs import make_env
 from xneuron_cli.errors import XNeuronError
+from xneuron_cli.experiments.control import course_located
 from xneuron_cli.experiments.locating import candidates
 from xneuron_cli.method.interpret import interpret
 from xneuron_cli.method.intervene import intervene
-from xneuron_cli.method.locate import locate
+from xneuron_cli.method.locate import locate, ranking
 from xneuron_cli.method.rollout import rollout
 from xneuron_cli.method.twins import alternate, find_twins, mirrored_target
 from xneuron_cli.policies import load_policy
@@ -100,6 +101,21 @@ def test_locate_with_twins_alternates_own_and_mirrored_twins(student_store):
     assert set(picks) - set(own[:6])  # the twins add neurons the plain top 6 did not have: the test can fail
     rows = candidates(student_store, Method(name="X-neuron w=1 twins", twins=True), right, 6)
     assert [c.index for c in rows] == picks
+
+
+def test_the_course_retune_of_a_twins_row_locates_with_twins(student_store):
+    """The course re-tunes a twins row's commands on the twins ranking (it once used the plain one, so the twins
+    and plain rows of a suite's course were the same), down ``tune.candidates`` of it."""
+    right = Target(name="right", delta={"yaw_rate": -0.25})
+    twinned = right.model_copy(update={"name": "right.twins"})
+    picks = [c["index"] for c in locate(student_store, twinned, LocateConfig(top=5, twins=True))["candidates"]]
+    plain = [c["index"] for c in locate(student_store, right, LocateConfig(top=5))["candidates"]]
+    assert picks != plain  # the two rankings differ: the test can fail
+    for method, expected in ((Method(name="X-neuron w=1 twins", twins=True), picks), (Method(name="X-neuron w=1"), plain)):
+        located = course_located(student_store, right, method, CourseTune(start=50, candidates=5))
+        assert located.name == ("right.twins.course" if method.twins else "right.course")
+        got = [c["index"] for c in ranking(student_store, located.name, 5)["candidates"]]
+        assert got == expected
 
 
 def test_the_cli_locates_with_twins(student_store):

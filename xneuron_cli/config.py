@@ -416,6 +416,7 @@ class CourseTune(_Config):
 
     start: int = Field(ge=0)
     duration: PositiveInt | Literal["end"] = "end"
+    candidates: PositiveInt = Field(default=3, description="X-neuron rows: located candidates edit tries down the ranking")
 
 
 class CoursePid(_Config):

@@ -125,9 +125,8 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
         target = next(b for b in behaviours if b.name == behaviour)
         c = chosen(table[method.name][behaviour])
         if method.kind == "xneuron" and method.neurons == 1:
-            located = target.model_copy(update={"name": f"{located_name(target.name, method)}.course"})
-            locate(store, located, LocateConfig(top=3, signed=method.signed))
-            result = edit(store, located, EditConfig(start=tune.start, duration=tune.duration))
+            located = course_located(store, target, method, tune)
+            result = edit(store, located, EditConfig(start=tune.start, duration=tune.duration, candidates=tune.candidates))
             edits, status = [{"neuron": n, "value": v} for n, v in result.edits.items()], result.status
             text = ", ".join(f"{n} += {v:.3g}" for n, v in result.edits.items()) + f" ({status})"
         else:
@@ -140,6 +139,14 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
     # turn), unless none reached: then all are kept, so the row still runs
     usable = {k: v for k, v in commands.items() if reached[k]}
     return CommandsFile(env=info.env, policy_fingerprint=info.policy_fingerprint, commands=usable or commands)
+
+
+def course_located(store: Store, target: Target, method: Method, tune: CourseTune) -> Target:
+    """An X-neuron row's course target (``<behaviour>[.twins].course``), located as the row locates (its sign
+    option and twins), its top ``tune.candidates`` kept for the sustained re-tune."""
+    located = target.model_copy(update={"name": f"{located_name(target.name, method)}.course"})
+    locate(store, located, LocateConfig(top=tune.candidates, signed=method.signed, twins=method.twins))
+    return located
 
 
 def _tuned_value(suite: Suite, method: Method, store: Store, target: Target, c: dict, tune: CourseTune, results: Store | None,
