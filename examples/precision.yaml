@@ -10,6 +10,7 @@ steps: 200
 seed: 0
 window: 1
 repeats: 4
+candidates: 5
 cases:
   - {policy: metadrive-like, env: metadrive-like, targets: [targets/turn_left.yaml, targets/turn_right.yaml, targets/accelerate.yaml, targets/decelerate.yaml], units: [neurons, features]}
   - {policy: metadrive-like, env: metadrive-like, duration: end, targets: [targets/cruise_faster.yaml, targets/cruise_slower.yaml, targets/drift_left.yaml], units: [neurons, features]}
