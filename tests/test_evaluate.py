@@ -13,7 +13,8 @@ import yaml
 from helpers import cli, messages, tree_digest
 from xneuron_cli.config import RolloutConfig, SharedControl, Success, load_target
 from xneuron_cli.baselines.dissect import spectra
-from xneuron_cli.errors import XNeuronError
+from xneuron_cli.errors import StaleStepError, XNeuronError
+from xneuron_cli.experiments.control import is_course_step
 from xneuron_cli.method.rollout import rollout
 from xneuron_cli.method.runner import EditRunner
 from xneuron_cli.experiments.judging import passes
@@ -22,6 +23,7 @@ from xneuron_cli.experiments.suites import evaluate, load_suite
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import InterveneInfo, RolloutInfo
+from xneuron_cli.store.steps import Step, run_step
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = ROOT / "examples" / "targets"
@@ -290,6 +292,21 @@ def test_a_changed_setting_is_refused_and_update_recomputes_just_its_results(sma
     assert all(name.startswith("locating/random/") for name in redone)
     assert all(len(cell["candidates"]) == 3 for cell in again["locating"]["random"].values())  # one draw of top 3
     assert {m: r for m, r in again["locating"].items() if m != "random"} == {m: r for m, r in result["locating"].items() if m != "random"}
+
+
+def test_update_replaces_a_course_retune_made_with_other_settings_and_nothing_else(tmp_path):
+    """Under ``evaluate --update`` a suite's store replaces its course re-tunes (``*.course``) made with other
+    settings, and still refuses any other step whose settings changed (a stale rollout is the user's to delete)."""
+    store = Store(tmp_path / "s")
+    for name in ("locate/turn.course", "locate/turn"):
+        assert run_step(store, Step(name, {"candidates": 3}, lambda group, status: {})) == "new"
+    updating = Store(tmp_path / "s", replace_stale=is_course_step)
+    assert run_step(updating, Step("locate/turn.course", {"candidates": 5}, lambda group, status: {})) == "new"
+    assert updating.replaced == ["locate/turn.course"]
+    assert updating.group("locate/turn.course").attrs["config"] == {"candidates": 5}
+    with pytest.raises(StaleStepError, match="candidates: 3 stored, 5 now"):
+        run_step(updating, Step("locate/turn", {"candidates": 5}, lambda group, status: {}))
+    assert updating.group("locate/turn").attrs["config"] == {"candidates": 3}  # refused: kept as it was
 
 
 def test_suite_errors_are_one_line(tmp_path):

@@ -47,7 +47,7 @@ course:
   methods: [X-neuron w=1, Policy Dissection, random]  # random: the control (a re-tuned random neuron)
   commands: {turn_left: turn_left_gentle, turn_left_sharp: locomotion_turn_left, turn_right: turn_right_gentle,
              turn_right_sharp: locomotion_turn_right, stop: stop}
-  tune: {start: 50, duration: end}
+  tune: {start: 50, duration: end, candidates: 5}
   pid: {method: Policy Dissection}
   episodes: 10
   seed: 7

@@ -23,7 +23,7 @@ from xneuron_cli.config import (
     read_model,
 )  # fmt: skip
 from xneuron_cli.errors import StaleStepError, XNeuronError, setting
-from xneuron_cli.experiments.control import KINDS, course_paths, evaluate_control
+from xneuron_cli.experiments.control import KINDS, course_paths, evaluate_control, is_course_step
 from xneuron_cli.experiments.locating import contrasts, evaluate_locating, method_seeds, units_summary, variant
 from xneuron_cli.experiments.tables import control_markdown, markdown, plot_results, units_markdown
 from xneuron_cli.method.directions import directions
@@ -64,9 +64,10 @@ def load_suite(path: str | Path) -> tuple[Suite, list[Target]]:
 
 
 def prepare(suite: Suite, behaviours: list[Target], out: Path, progress: Progress | None = None,
-            stores: dict | None = None) -> dict[tuple[int, str], Store]:  # fmt: skip
+            stores: dict | None = None, update: bool = False) -> dict[tuple[int, str], Store]:  # fmt: skip
     """Every (rollout seed, variant) store the methods need, made (or found cached) by the ordinary pipeline steps.
     A screened X-neuron row's intervention is aimed at the ``behaviours`` (``InterveneConfig.screen_targets``).
+    With ``update`` a store replaces the course's re-tunes made with other settings (results, not the stores' data).
 
     A seed's variant stores share one rollout: the first store records it, and each other store gets a copy of
     its rollout step (the same config gives the same arrays bit for bit), which ``rollout`` then finds cached."""
@@ -77,7 +78,8 @@ def prepare(suite: Suite, behaviours: list[Target], out: Path, progress: Progres
             key = (seed, variant(method))
             if key in stores:
                 continue
-            store = stores[key] = Store(out / "stores" / f"s{seed}" / key[1], consolidate_every=CONSOLIDATE_EVERY)
+            store = stores[key] = Store(out / "stores" / f"s{seed}" / key[1], replace_stale=is_course_step if update else False,
+                                        consolidate_every=CONSOLIDATE_EVERY)  # fmt: skip
             if seed in recorded and not (store.path / ROLLOUT).exists():
                 store.copy_step(recorded[seed], ROLLOUT)
             recorded.setdefault(seed, store)
@@ -145,7 +147,7 @@ def _evaluate(suite_path: str | Path, out: Path, force: bool, progress: Progress
     stores: dict[tuple[int, str], Store] = {}
     results = Store(out / "results", replace_stale=update, consolidate_every=CONSOLIDATE_EVERY)
     try:
-        prepare(suite, behaviours, out, progress, stores)
+        prepare(suite, behaviours, out, progress, stores, update)
         table = evaluate_locating(suite, behaviours, stores, results, force, progress)
         first = {variant: store for (seed, variant), store in stores.items() if seed == suite.rollout.all_seeds[0]}
         video = out / "img" / f"{suite.name}-course.mp4"

@@ -22,7 +22,7 @@ import shutil
 import socket
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -174,9 +174,11 @@ def _leftovers_only(path: Path) -> bool:
 class Store:
     """A run store on disk. ``Store(path)`` opens or creates it; a foreign or newer store is refused."""
 
-    def __init__(self, path: str | Path, create: bool = True, replace_stale: bool = False, consolidate_every: float = 0.0) -> None:
+    def __init__(self, path: str | Path, create: bool = True, replace_stale: bool | Callable[[str], bool] = False,
+                 consolidate_every: float = 0.0) -> None:  # fmt: skip
         """``replace_stale``: a step stored with another config is replaced rather than refused (``evaluate
-        --update``: its results are derived, so a changed setting recomputes just the results it changes).
+        --update``: its results are derived, so a changed setting recomputes just the results it changes); a
+        function of the step's name says it for some steps only.
         ``consolidate_every``: seconds between refreshes of the root's consolidated metadata (0: after every
         step). A store that completes hundreds of small steps (evaluate's results) refreshes it every few
         seconds and once more when its writer calls :meth:`consolidate_pending` at the end; each refresh reads
@@ -499,7 +501,8 @@ class Store:
             stored = group.attrs.get("config")
             if stored == config and not force:
                 return "cached" if group.attrs.get("complete") else "resume"
-            if not force and not self.replace_stale:
+            replace = self.replace_stale(step) if callable(self.replace_stale) else self.replace_stale
+            if not force and not replace:
                 raise StaleStepError(step, self.path, _diff(stored or {}, config))
             if not force:
                 self.replaced.append(step)
