@@ -33,7 +33,7 @@ from xneuron_cli.training.mirror import hidden_mirror, project
 
 ENV, STUDENT = "gym:xneuron/AntBodyFrame-v0", "checkpoints/ant-mirror-distilled.zip"
 KEYS = ("latent_pi.0", "latent_pi.2", "mu")
-GOAL, CAP = np.array([8.0, 0.0]), 5.0
+CAP = 5.0
 
 
 def load(path: str) -> list[np.ndarray]:
@@ -79,9 +79,12 @@ def act(params: list[np.ndarray], obs: np.ndarray) -> np.ndarray:
     return np.tanh(np.einsum("kij,ksj->ksi", w2, h) + b2[:, None])
 
 
-def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(K, S) scores (minus each episode's nearest approach to (8, 0), capped; a fall 2 worse), whether it came within
-    1.5 m, and whether it fell."""
+def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int, goals: tuple[float, ...] = (8.0,)
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """(K, S) scores (minus each episode's nearest approach to each goal (x, 0), capped, averaged over the goals; a
+    fall 2 worse), whether it came within 1.5 m of the first goal (the course's first checkpoint), and whether it
+    fell."""
+    points = np.array([[x, 0.0] for x in goals])
     k, s = len(candidates), len(seeds)
     starts, first = [], []
     for seed in seeds:
@@ -90,7 +93,7 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int)
     stacked = [np.stack([c[i] for c in candidates]) for i in range(6)]
     env.restore_many([starts[j] for _ in range(k) for j in range(s)])
     obs = np.tile(np.stack(first), (k, 1, 1)).astype(np.float64)
-    best = np.full(k * s, np.inf)
+    best = np.full((k * s, len(goals)), np.inf)
     alive = np.ones(k * s, bool)
     for _ in range(steps):
         rows = np.flatnonzero(alive)
@@ -101,11 +104,11 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int)
         flat = obs.reshape(k * s, -1)
         flat[rows] = o
         xy = env._states[rows, 1:3]
-        best[rows] = np.minimum(best[rows], np.linalg.norm(xy - GOAL, axis=1))
+        best[rows] = np.minimum(best[rows], np.linalg.norm(xy[:, None] - points[None], axis=2))
         alive[rows[done]] = False
-    out = -np.minimum(best, CAP)
+    out = -np.minimum(best, CAP).mean(axis=1)
     out[~alive] -= 2.0
-    return out.reshape(k, s), (best < 1.5).reshape(k, s), (~alive).reshape(k, s)
+    return out.reshape(k, s), (best[:, 0] < 1.5).reshape(k, s), (~alive).reshape(k, s)
 
 
 def main() -> None:
@@ -120,7 +123,9 @@ def main() -> None:
     p.add_argument("--out", default="runs/ant-mirror-es.zip")
     p.add_argument("--state", default="runs/checkpoints/ant-mirror-es.npz")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--goals", default="8", help="x of the points on the line y = 0 an episode is scored on, e.g. 8,16")
     a = p.parse_args()
+    goals = tuple(float(x) for x in a.goals.split(","))
     env = make_env(ENV, {})
     maps = mirrors(MIRROR_OBSERVATION, MIRROR_ACTION)
     theta = load(STUDENT)
@@ -138,7 +143,7 @@ def main() -> None:
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     if start == 0:
-        val, reached, fell = score(env, [theta], validation, a.steps)
+        val, reached, fell = score(env, [theta], validation, a.steps, goals)
         print(json.dumps({"generation": 0, "validation": round(float(val.mean()), 3),
                           "validation_reached": int(reached.sum()), "validation_falls": int(fell.sum())}), flush=True)
     for g in range(start, a.generations):
@@ -149,7 +154,7 @@ def main() -> None:
         for e in noise:
             cands += [[t + d for t, d in zip(theta, e)], [t - d for t, d in zip(theta, e)]]
         seeds = [episode_seed(1000 + g, j) for j in range(a.seeds)]
-        scores, hits, _ = score(env, cands, seeds, a.steps)
+        scores, hits, _ = score(env, cands, seeds, a.steps, goals)
         fit = scores.mean(axis=1)
         ranks = np.empty(len(fit) - 1)
         ranks[np.argsort(fit[1:])] = np.linspace(-0.5, 0.5, len(fit) - 1)
@@ -163,7 +168,7 @@ def main() -> None:
         line = {"generation": g + 1, "centre": round(float(fit[0]), 3), "centre_reached": int(hits[0].sum()),
                 "mean": round(float(fit[1:].mean()), 3), "best": round(float(fit[1:].max()), 3)}  # fmt: skip
         if (g + 1) % a.check_every == 0 or stop["now"] or g + 1 == a.generations:
-            val, reached, fell = score(env, [theta], validation, a.steps)
+            val, reached, fell = score(env, [theta], validation, a.steps, goals)
             line.update(validation=round(float(val.mean()), 3), validation_reached=int(reached.sum()),
                         validation_falls=int(fell.sum()))  # fmt: skip
             if val.mean() > best_val:
