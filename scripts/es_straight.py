@@ -123,12 +123,13 @@ def main() -> None:
     p.add_argument("--out", default="runs/ant-mirror-es.zip")
     p.add_argument("--state", default="runs/checkpoints/ant-mirror-es.npz")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--init", default=STUDENT, help="the actor to start from (an earlier run's saved zip: a fresh Adam)")
     p.add_argument("--goals", default="8", help="x of the points on the line y = 0 an episode is scored on, e.g. 8,16")
     a = p.parse_args()
     goals = tuple(float(x) for x in a.goals.split(","))
     env = make_env(ENV, {})
     maps = mirrors(MIRROR_OBSERVATION, MIRROR_ACTION)
-    theta = load(STUDENT)
+    theta = load(a.init)
     rms = [float(np.sqrt(np.mean(t**2))) for t in theta]
     m = [np.zeros_like(t) for t in theta]
     v = [np.zeros_like(t) for t in theta]
