@@ -9,7 +9,7 @@ DEMO   := runs/demo
 TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: install test test-slow test-all test-other-cpu demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe train-ant-mirror train-ant-mirror-buffer train-halfcheetah-wide clean
+.PHONY: install test test-slow test-all test-other-cpu demo reproduce reproduce-smoke precise-edits train-driver train-halfcheetah train-walker2d train-ant train-ant-bodyframe train-ant-mirror train-ant-mirror-buffer train-ant-mirror-es train-halfcheetah-wide clean
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
@@ -108,6 +108,13 @@ train-ant-mirror: $(STAMP)
 
 train-ant-mirror-buffer: $(STAMP)
 	$(TRAIN_AB) --mirror-buffer --steps 1000000 --checkpoint-every 20000 $(call resume_of,ant-mirror-buffer) --out xneuron_cli/policies/data/ant-mirror-buffer.zip --checkpoints runs/checkpoints/ant-mirror-buffer
+
+# The mirror student straightened by evolution strategies (scripts/es_straight.py, docs/distill-notes.md): 60
+# generations of 48 seeds from checkpoints/ant-mirror-distilled.zip, about 40 min alone; the best centre by
+# validation is written to checkpoints/ant-mirror-es.zip. SIGTERM stops it at the end of a generation; rerunning
+# the target resumes from its state in runs/checkpoints.
+train-ant-mirror-es: $(STAMP)
+	PYTHONPATH=. OMP_NUM_THREADS=1 $(BIN)/python scripts/es_straight.py --generations 60 --seeds 48 --lr 0.004 --resume --out checkpoints/ant-mirror-es.zip --state runs/checkpoints/ant-mirror-es.npz
 
 # A wide walker (2x1024 actor, 2048 neurons; critics 2x256) for screening neurons before branching them
 # (docs/performance.md). Resumes like the mirror Ants. checkpoints/halfcheetah-wide.zip is its best actor when it was
