@@ -1,0 +1,34 @@
+# An experiment, not in `make reproduce`: the ant-mirror suite on the ES-straightened student
+# (checkpoints/ant-mirror-es.zip, docs/distill-notes.md, "Evolution strategies, longer"), to see whether a walker
+# that goes straighter at the start is steered through the course. Not its Table I: that policy's quality target
+# is not met yet.
+#   xneuron evaluate examples/evaluate/ant-mirror-es.yaml --out-dir runs/es-suite --markdown runs/es-suite/table.md
+name: ant-mirror-es
+env: gym:xneuron/AntBodyFrame-v0
+policy: checkpoints/ant-mirror-es.zip
+rollout: {episodes: 6, steps: 200, seeds: [0, 1, 2, 3]}
+repeats: 4
+behaviours:
+  - ../targets/turn_left_gentle.yaml
+  - ../targets/locomotion_turn_left.yaml
+  - ../targets/turn_right_gentle.yaml
+  - ../targets/locomotion_turn_right.yaml
+  - ../targets/stop.yaml
+methods:
+  - {name: X-neuron w=1, window: 1}
+  - {name: X-neuron w=1 twins, window: 1, twins: true}
+  - {name: Policy Dissection, kind: dissect}
+  - {name: random, kind: random, draws: 3}
+top: 10
+edit: {start: 50, duration: 10, episodes: 4, max_iterations: 8, tolerance: 0.1, heldout: 8}
+# Table I as on ant-bodyframe (examples/evaluate/ant-bodyframe.yaml): 3 checkpoints, 10 episodes, each method's five
+# commands re-tuned as sustained edits from step 50; PD also in its tracking mode (a heading PID on its turn neuron).
+course:
+  methods: [X-neuron w=1 twins, X-neuron w=1, Policy Dissection, random]  # random: the control (a re-tuned random neuron)
+  commands: {turn_left: turn_left_gentle, turn_left_sharp: locomotion_turn_left, turn_right: turn_right_gentle,
+             turn_right_sharp: locomotion_turn_right, stop: stop}
+  tune: {start: 50, duration: end, candidates: 5}
+  pid: {method: Policy Dissection}
+  episodes: 10
+  seed: 7
+  video: X-neuron w=1 twins
