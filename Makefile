@@ -110,9 +110,10 @@ train-ant-mirror-buffer: $(STAMP)
 	$(TRAIN_AB) --mirror-buffer --steps 1000000 --checkpoint-every 20000 $(call resume_of,ant-mirror-buffer) --out xneuron_cli/policies/data/ant-mirror-buffer.zip --checkpoints runs/checkpoints/ant-mirror-buffer
 
 # The mirror student straightened by evolution strategies (scripts/es_straight.py, docs/distill-notes.md): 60
-# generations of 48 seeds from checkpoints/ant-mirror-distilled.zip, about 40 min alone; the best centre by
-# validation is written to checkpoints/ant-mirror-es.zip. SIGTERM stops it at the end of a generation; rerunning
-# the target resumes from its state in runs/checkpoints.
+# generations of 48 seeds from checkpoints/ant-mirror-distilled.zip (75-110 s a generation here beside another
+# job); the best centre by validation score is written to checkpoints/ant-mirror-es.zip (by episodes reached, to
+# checkpoints/ant-mirror-es-reached.zip). SIGTERM stops it at the end of a generation; rerunning the target
+# resumes from its state in runs/checkpoints.
 train-ant-mirror-es: $(STAMP)
 	PYTHONPATH=. OMP_NUM_THREADS=1 $(BIN)/python scripts/es_straight.py --generations 60 --seeds 48 --lr 0.004 --resume --out checkpoints/ant-mirror-es.zip --state runs/checkpoints/ant-mirror-es.npz
 
