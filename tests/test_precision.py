@@ -41,6 +41,8 @@ def test_a_small_precision_file_fills_every_row(tmp_path):
     text = markdown(result, "python -m xneuron_cli.cli.precise_edits precision.yaml")
     assert "| `metadrive-like` | `metadrive-like` | turn_left | 20-29 |" in text and "## The estimate of e*" in text
     assert f"| {feature['neuron']} |" in text and "on the 1 pairs edited both ways" in text
+    assert "a rollout of 2 episodes (seed 0), intervene w = 1 with 2 moments per episode" in text  # the file's, not defaults
+    assert "judged on 4 fresh held-out episodes" in text
     with pytest.raises(Exception, match="absent"):
         run(path, tmp_path / "out", require_shared=True)
 
