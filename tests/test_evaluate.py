@@ -298,11 +298,14 @@ def test_update_replaces_a_course_retune_made_with_other_settings_and_nothing_el
     """Under ``evaluate --update`` a suite's store replaces its course re-tunes (``*.course``) made with other
     settings, and still refuses any other step whose settings changed (a stale rollout is the user's to delete)."""
     store = Store(tmp_path / "s")
-    for name in ("locate/turn.course", "locate/turn"):
+    for name in ("locate/turn.course", "edit/turn.course", "locate/turn"):
         assert run_step(store, Step(name, {"candidates": 3}, lambda group, status: {})) == "new"
     updating = Store(tmp_path / "s", replace_stale=is_course_step)
     assert run_step(updating, Step("locate/turn.course", {"candidates": 5}, lambda group, status: {})) == "new"
     assert updating.replaced == ["locate/turn.course"]
+    # the edit made from the old ranking went with it: the re-tune searches the new ranking, not a cached edit
+    assert not updating.has("edit/turn.course")
+    assert run_step(updating, Step("edit/turn.course", {"candidates": 3}, lambda group, status: {})) == "new"
     assert updating.group("locate/turn.course").attrs["config"] == {"candidates": 5}
     with pytest.raises(StaleStepError, match="candidates: 3 stored, 5 now"):
         run_step(updating, Step("locate/turn", {"candidates": 5}, lambda group, status: {}))

@@ -112,7 +112,7 @@ def test_the_course_retune_of_a_twins_row_locates_with_twins(student_store):
     plain = [c["index"] for c in locate(student_store, right, LocateConfig(top=5))["candidates"]]
     assert picks != plain  # the two rankings differ: the test can fail
     for method, expected in ((Method(name="X-neuron w=1 twins", twins=True), picks), (Method(name="X-neuron w=1"), plain)):
-        located, _ = course_located(student_store, right, method, CourseTune(start=50, candidates=5))
+        located = course_located(student_store, right, method, CourseTune(start=50, candidates=5))
         assert located.name == ("right.twins.course" if method.twins else "right.course")
         got = [c["index"] for c in ranking(student_store, located.name, 5)["candidates"]]
         assert got == expected

@@ -26,7 +26,7 @@ from xneuron_cli.method.runner import EditRunner
 from xneuron_cli.method.search import drive_many, searcher
 from xneuron_cli.neurons import flat_index
 from xneuron_cli.sim.pair import open_from_store
-from xneuron_cli.sim.units import Runtime, default_workers
+from xneuron_cli.sim.units import default_workers
 from xneuron_cli.store import Store, to_jsonable
 from xneuron_cli.store.records import DISSECT, ROLLOUT, InterveneInfo, LocateInfo, RolloutInfo
 from xneuron_cli.store.steps import Step, run_step
@@ -125,10 +125,9 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
         target = next(b for b in behaviours if b.name == behaviour)
         c = chosen(table[method.name][behaviour])
         if method.kind == "xneuron" and method.neurons == 1:
-            located, ran = course_located(store, target, method, tune)
-            # a ranking made anew (first, or replaced by evaluate --update) is searched anew, whatever edit has stored
-            result = edit(store, located, EditConfig(start=tune.start, duration=tune.duration, candidates=tune.candidates),
-                          Runtime(force=ran == "new"))  # fmt: skip
+            # a ranking replaced (evaluate --update) takes its edit with it (Store.remove: dependents), so this searches anew
+            located = course_located(store, target, method, tune)
+            result = edit(store, located, EditConfig(start=tune.start, duration=tune.duration, candidates=tune.candidates))
             edits, status = [{"neuron": n, "value": v} for n, v in result.edits.items()], result.status
             text = ", ".join(f"{n} += {v:.3g}" for n, v in result.edits.items()) + f" ({status})"
         else:
@@ -143,12 +142,12 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
     return CommandsFile(env=info.env, policy_fingerprint=info.policy_fingerprint, commands=usable or commands)
 
 
-def course_located(store: Store, target: Target, method: Method, tune: CourseTune) -> tuple[Target, str]:
+def course_located(store: Store, target: Target, method: Method, tune: CourseTune) -> Target:
     """An X-neuron row's course target (``<behaviour>[.twins].course``), located as the row locates (its sign
-    option and twins), its top ``tune.candidates`` kept for the sustained re-tune; and how locate ran."""
+    option and twins), its top ``tune.candidates`` kept for the sustained re-tune."""
     located = target.model_copy(update={"name": f"{located_name(target.name, method)}.course"})
-    ranked = locate(store, located, LocateConfig(top=tune.candidates, signed=method.signed, twins=method.twins))
-    return located, ranked.ran
+    locate(store, located, LocateConfig(top=tune.candidates, signed=method.signed, twins=method.twins))
+    return located
 
 
 def is_course_step(step: str) -> bool:
