@@ -18,7 +18,8 @@ def test_a_small_precision_file_fills_every_row(tmp_path):
         "cases": [
             {"policy": "metadrive-like", "env": "metadrive-like", "start": 20, "targets": [str(TARGETS / "turn_left.yaml")],
              "units": ["neurons", "features"]},
-            {"policy": "metadrive-like", "env": "metadrive-like", "start": 20, "duration": "end", "targets": [str(TARGETS / "cruise_faster.yaml")]},
+            {"policy": "metadrive-like", "env": "metadrive-like", "start": 20, "duration": "end", "targets": [str(TARGETS / "cruise_faster.yaml")],
+             "candidates": 2},
             {"policy": "x.npz", "env": "gym:Ant-v4", "requires": str(tmp_path / "absent.npz"), "targets": [str(TARGETS / "stop.yaml")]},
         ],
     }  # fmt: skip
@@ -30,6 +31,7 @@ def test_a_small_precision_file_fills_every_row(tmp_path):
         ("turn_left", 10, False, "neurons"), ("turn_left", 10, False, "features"), ("cruise_faster", 40, True, "neurons")]
     assert all(abs(r["value"]) <= r["bound"] and r["status"] in ("reached", "not_reached") for r in rows)
     assert all(r["heldout_episodes"] == 4 and r["heldout_share"] is not None for r in rows)
+    assert [r["candidates"] for r in rows] == [3, 3, 2] and rows[2]["tried"] <= 2  # the case's own budget
     assert result["skipped"] == ["x.npz"] and result["summary"]["pairs"] == 2  # the neurons' pairs
     feature = rows[1]
     assert rows[0]["offset"] == abs(rows[0]["value"]) and feature["neuron"].startswith(("f0:", "f1:"))
@@ -42,7 +44,7 @@ def test_a_small_precision_file_fills_every_row(tmp_path):
     assert "| `metadrive-like` | `metadrive-like` | turn_left | 20-29 |" in text and "## The estimate of e*" in text
     assert f"| {feature['neuron']} |" in text and "on the 1 pairs edited both ways" in text
     assert "a rollout of 2 episodes (seed 0), intervene w = 1 with 2 moments per episode" in text  # the file's, not defaults
-    assert "judged on 4 fresh held-out episodes" in text
+    assert "judged on 4 fresh held-out episodes" in text and "up to 3 candidates down the ranking (2 for `metadrive-like`)" in text
     with pytest.raises(Exception, match="absent"):
         run(path, tmp_path / "out", require_shared=True)
 

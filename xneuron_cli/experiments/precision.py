@@ -49,6 +49,7 @@ class PrecisionCase(_Config):
     units: list[Literal["neurons", "features"]] = Field(default=["neurons"], min_length=1, description="what is edited: "
                                                         "neurons, and the features of a sparse autoencoder (its own store)")  # fmt: skip
     twins: bool = Field(default=False, description="locate with twins (a mirror-equivariant policy: docs/method.md, 'Twins')")
+    candidates: int | None = Field(default=None, gt=0, description="this case's located candidates (default: the file's)")
 
 
 class PrecisionFile(_Config):
@@ -85,9 +86,10 @@ def run(path: str | Path, out: str | Path, require_shared: bool = False) -> dict
                 target = load_target(path.parent / target_file)
                 suffix = "" if case.duration != "end" else ".sustained"
                 named = target.model_copy(update={"name": target.name + suffix})
-                locate(run_store, named, LocateConfig(top=spec.candidates, twins=case.twins and units == "neurons"))
-                result = edit(run_store, named, EditConfig(start=case.start, duration=case.duration, candidates=spec.candidates))
-                rows.append(_row(case, target, result, units, _offset_norm(run_store, result)))
+                budget = case.candidates or spec.candidates
+                locate(run_store, named, LocateConfig(top=budget, twins=case.twins and units == "neurons"))
+                result = edit(run_store, named, EditConfig(start=case.start, duration=case.duration, candidates=budget))
+                rows.append(_row(case, target, result, units, _offset_norm(run_store, result)) | {"candidates": budget})
     seconds = round(time.perf_counter() - started, 1)
     summary = summarise([r for r in rows if r["units"] == "neurons"])
     return to_jsonable({"rows": rows, "summary": summary, "units": compare_units(rows), "skipped": skipped, "seconds": seconds,
@@ -107,6 +109,12 @@ def _units_store(store: Store, units: str) -> Store:
 def _offset_norm(store: Store, result: dict) -> float:
     """|e v|: how far the returned edit moves the activations (|e| for a neuron), to compare edits of any unit."""
     return abs(result["value"]) * float(unit_lengths(store)[unit_index(store, result["neuron"])])
+
+
+def _own_budgets(rows: list[dict], default: int) -> str:
+    """The text naming the cases that search another number of candidates than the file's."""
+    own = sorted({(Path(r["policy"]).name, r["candidates"]) for r in rows if r.get("candidates", default) != default})
+    return "".join(f" ({n} for `{p}`)" for p, n in own)
 
 
 def _row(case: PrecisionCase, target, result: dict, units: str = "neurons", offset: float | None = None) -> dict:
@@ -177,7 +185,7 @@ def markdown(result: dict, command: str) -> str:
         f"{result.get('repeats', 4)} moments per episode, interpret, locate (top {result.get('candidates', 3)}); "
         "then `xneuron edit` with its defaults: the search bounded by 10 x max(i, q99 |h_n|) (for a feature, its offset "
         "|e v| bounded alike) on the located sign, up to "
-        f"{result.get('candidates', 3)} candidates down the ranking, tuned on the {result['episodes']} recorded episodes and judged on "
+        f"{result.get('candidates', 3)} candidates down the ranking{_own_budgets(rows, result.get('candidates', 3))}, tuned on the {result['episodes']} recorded episodes and judged on "
         f"{max((r['heldout_episodes'] for r in rows), default=4)} fresh held-out episodes. Short edits last about half a second of simulated time (10 steps of the Ants, HalfCheetah "
         "and the car, 50 of Walker2d, 25 of BipedalWalker); sustained ones (`.sustained`) run from the edit's start to "
         "the episodes' end. The window column gives the steps. Share: the achieved change along the target, "
