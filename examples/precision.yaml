@@ -26,5 +26,6 @@ cases:
   - {policy: ../shared/external-policies/pd_sac_ant.npz, requires: ../shared/external-policies/pd_sac_ant.npz, env: "gym:Ant-v4", env_kwargs: {use_contact_forces: true}, duration: end, targets: *ant_held, units: [neurons, features]}
   - {policy: ../shared/external-policies/pd_sac_bipedal_walker.npz, requires: ../shared/external-policies/pd_sac_bipedal_walker.npz, env: "gym:BipedalWalker-v3", steps: 300, start: 75, duration: 25, targets: [targets/speed_up.yaml, targets/stop.yaml]}
   - {policy: ../shared/external-policies/pd_sac_bipedal_walker.npz, requires: ../shared/external-policies/pd_sac_bipedal_walker.npz, env: "gym:BipedalWalker-v3", steps: 300, start: 75, duration: end, targets: *planar_held}
-  # The mirror-equivariant Ant (docs/policies.md, `ant-mirror`): located with its twins (docs/method.md, "Twins").
-  - {policy: checkpoints/ant-mirror-distilled.zip, env: "gym:xneuron/AntBodyFrame-v0", duration: end, twins: true, targets: [targets/turn_left_gentle.yaml, targets/locomotion_turn_left.yaml, targets/turn_right_gentle.yaml, targets/locomotion_turn_right.yaml, targets/stop.yaml]}
+  # The mirror-equivariant Ant (docs/policies.md, `ant-mirror`): located with its twins (docs/method.md, "Twins"),
+  # 12 candidates: its sustained turn pair (0:181, 0:53) ranks 4th to 11th on the roundings measured (precise-edits).
+  - {policy: checkpoints/ant-mirror-distilled.zip, env: "gym:xneuron/AntBodyFrame-v0", duration: end, twins: true, candidates: 12, targets: [targets/turn_left_gentle.yaml, targets/locomotion_turn_left.yaml, targets/turn_right_gentle.yaml, targets/locomotion_turn_right.yaml, targets/stop.yaml]}
