@@ -11,14 +11,14 @@ import pytest
 import yaml
 
 from helpers import cli, messages, tree_digest
-from xneuron_cli.config import RolloutConfig, SharedControl, Success, load_target
+from xneuron_cli.config import CourseTune, RolloutConfig, SharedControl, Success, load_target
 from xneuron_cli.baselines.dissect import spectra
 from xneuron_cli.errors import StaleStepError, XNeuronError
-from xneuron_cli.experiments.control import is_course_step
+from xneuron_cli.experiments.control import _search_one, _tuned_value, is_course_step
 from xneuron_cli.method.rollout import rollout
 from xneuron_cli.method.runner import EditRunner
 from xneuron_cli.experiments.judging import passes
-from xneuron_cli.experiments.locating import random_draws, random_pool
+from xneuron_cli.experiments.locating import random_draws, random_pool, variant
 from xneuron_cli.experiments.suites import evaluate, load_suite
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.store import Store
@@ -310,6 +310,31 @@ def test_update_replaces_a_course_retune_made_with_other_settings_and_nothing_el
     with pytest.raises(StaleStepError, match="candidates: 3 stored, 5 now"):
         run_step(updating, Step("locate/turn", {"candidates": 5}, lambda group, status: {}))
     assert updating.group("locate/turn").attrs["config"] == {"candidates": 3}  # refused: kept as it was
+
+
+@pytest.mark.parametrize("row", ["random", "Policy Dissection"])
+def test_a_control_rows_course_retune_goes_down_its_own_candidates(small, tmp_path, row):
+    """The controls get an X-neuron row's budget on the course: their candidates (evoked first) are searched in
+    turn, at most ``tune.candidates``, and the first that reaches is kept. Its first one is crippled (a bound
+    of 1e-9 cannot move the car), so a budget of 1 misses and a budget of 3 passes over it; each candidate is
+    checked against its search alone."""
+    out, result = small
+    suite, behaviours = load_suite(suite_file(tmp_path))
+    method = next(m for m in suite.methods if m.name == row)
+    store = Store(out / "stores" / "s0" / variant(method), create=False)
+    target = next(b for b in behaviours if b.name == "decelerate")
+    cands = result["locating"][row]["decelerate"]["candidates"]
+    ordered = [c for c in cands if c["evoked"]] + [c for c in cands if not c["evoked"]]
+    crippled = ordered[0] | {"bound": 1e-9, "value": 1e-9 * ordered[0]["sign"]}
+    cell = {"candidates": [crippled] + [c | {"evoked": False} for c in ordered[1:]]}
+    alone = [_search_one(suite, method, store, target, c, 40, 10) for c in cell["candidates"][:3]]
+    assert alone[0][1] != "reached"
+    one = _tuned_value(suite, method, store, target, cell, CourseTune(start=40, duration=10, candidates=1), None, False)
+    assert one == (crippled, *alone[0])
+    k = next((i for i, (_, status) in enumerate(alone) if status == "reached"), 0)
+    assert k > 0, "neither of the next two candidates reaches: the test shows nothing"
+    three = _tuned_value(suite, method, store, target, cell, CourseTune(start=40, duration=10, candidates=3), None, False)
+    assert three == (cell["candidates"][k], *alone[k])
 
 
 def test_suite_errors_are_one_line(tmp_path):

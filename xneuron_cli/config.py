@@ -416,7 +416,7 @@ class CourseTune(_Config):
 
     start: int = Field(ge=0)
     duration: PositiveInt | Literal["end"] = "end"
-    candidates: PositiveInt = Field(default=3, description="X-neuron rows: located candidates edit tries down the ranking")
+    candidates: PositiveInt = Field(default=3, description="candidates each row tries until one reaches: X-neuron down its located ranking, the others down their own (evoked first)")
 
 
 class CoursePid(_Config):

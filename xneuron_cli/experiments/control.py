@@ -123,7 +123,6 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
     commands, reached = {}, {}
     for command, behaviour in _evaluated(suite, method, table, names):
         target = next(b for b in behaviours if b.name == behaviour)
-        c = chosen(table[method.name][behaviour])
         if method.kind == "xneuron" and method.neurons == 1:
             # a ranking replaced (evaluate --update) takes its edit with it (Store.remove: dependents), so this searches anew
             located = course_located(store, target, method, tune)
@@ -131,7 +130,7 @@ def sustained_commands(suite: Suite, method: Method, store: Store, table: dict, 
             edits, status = [{"neuron": n, "value": v} for n, v in result.edits.items()], result.status
             text = ", ".join(f"{n} += {v:.3g}" for n, v in result.edits.items()) + f" ({status})"
         else:
-            value, status = _tuned_value(suite, method, store, target, c, tune, results, force)
+            c, value, status = _tuned_value(suite, method, store, target, table[method.name][behaviour], tune, results, force)
             c = c | {"value": value}
             edits, text = _edits(store, method, behaviour, c), f"{', '.join(c['neurons'])}, {edit_text(c)} ({status})"
         commands[command] = {"key": keys[command], "sustained": True, "edits": edits, "description": f"{method.name}: {behaviour}, {text}"}
@@ -155,25 +154,36 @@ def is_course_step(step: str) -> bool:
     return step.endswith(".course")
 
 
-def _tuned_value(suite: Suite, method: Method, store: Store, target: Target, c: dict, tune: CourseTune, results: Store | None,
-                 force: bool) -> tuple[float, str]:  # fmt: skip
-    """The bounded search of one chosen candidate (Policy Dissection's overwrite, or a set's scale) on the
-    sustained window ``tune``, cached in ``results``."""
+def _tuned_value(suite: Suite, method: Method, store: Store, target: Target, cell: dict, tune: CourseTune, results: Store | None,
+                 force: bool) -> tuple[dict, float, str]:  # fmt: skip
+    """The bounded search on the sustained window ``tune`` of a row's own candidates (Policy Dissection's
+    overwrites, random's draws, a set's scale), in :func:`chosen`'s order (the evoked ones first), until one
+    reaches: at most ``tune.candidates``, the budget an X-neuron row's ``edit`` has down its ranking, so the
+    controls are not searched less. Cached in ``results``; returns (candidate, value, status)."""
     info = RolloutInfo.read(store)
     start = tune.start
     duration = info.steps - start if tune.duration == "end" else int(tune.duration)
-    step = course_tuning_step(method, target)
-    config = {"candidate": c, "tune": {"start": start, "duration": duration}, "rollout": info.config}
+    ordered = [c for c in cell["candidates"] if c["evoked"]] + [c for c in cell["candidates"] if not c["evoked"]]
+    tried = ordered[: tune.candidates]
+
+    def search() -> dict:
+        found = {}
+        for k, c in enumerate(tried):
+            value, status = _search_one(suite, method, store, target, c, start, duration)
+            if k == 0 or status == "reached":
+                found = {"index": k, "value": value, "status": status}
+            if status == "reached":
+                break
+        return found
+
     if results is None:
-        return _search_one(suite, method, store, target, c, start, duration)
-
-    def compute(group, status: str) -> dict:
-        value, found = _search_one(suite, method, store, target, c, start, duration)
-        return {"result": {"value": value, "status": found}}
-
-    run_step(results, Step(step, to_jsonable(config), compute), force)
-    got = results.group(step).attrs["result"]
-    return got["value"], got["status"]
+        got = search()
+    else:
+        step = course_tuning_step(method, target)
+        config = {"candidates": tried, "tune": {"start": start, "duration": duration}, "rollout": info.config}
+        run_step(results, Step(step, to_jsonable(config), lambda group, status: {"result": search()}), force)
+        got = results.group(step).attrs["result"]
+    return tried[got["index"]], got["value"], got["status"]
 
 
 def _search_one(suite: Suite, method: Method, store: Store, target: Target, c: dict, start: int, duration: int) -> tuple[float, str]:
