@@ -78,10 +78,10 @@ def _control_methods(suite: Suite, block: SharedControl | Course, stores: dict[s
                      results: Store | None = None, force: bool = False) -> dict[str, Any]:  # fmt: skip
     """The methods of a shared-control or course block, the original policy first.
 
-    A course block may ask for ``tune: {start, duration}``: each method's commands are then re-tuned on that
-    window as sustained edits (X-neuron: the pipeline's ``edit`` of the located neuron into its store; Policy
-    Dissection: the same bounded search of its chosen neuron's overwrite), held while the commander wants
-    them. ``pid: {method, kp, ki, kd}`` adds that method's heading-PID row (Policy Dissection's tracking mode).
+    A course block may ask for ``tune: {start, duration, candidates}``: each method's commands are then re-tuned
+    on that window as sustained edits (X-neuron: the pipeline's ``edit`` down the located ranking into its store;
+    Policy Dissection and random: the same bounded search down their own candidates), held while the commander
+    wants them. ``pid: {method, kp, ki, kd}`` adds that method's heading-PID row (Policy Dissection's tracking mode).
     """
     tune = block.tune if isinstance(block, Course) else None
     pid = block.pid if isinstance(block, Course) else None
