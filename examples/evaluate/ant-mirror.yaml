@@ -26,7 +26,7 @@ course:
   methods: [X-neuron w=1 twins, X-neuron w=1, Policy Dissection, random]  # random: the control (a re-tuned random neuron)
   commands: {turn_left: turn_left_gentle, turn_left_sharp: locomotion_turn_left, turn_right: turn_right_gentle,
              turn_right_sharp: locomotion_turn_right, stop: stop}
-  tune: {start: 50, duration: end, candidates: 5}
+  tune: {start: 50, duration: end, candidates: 12}  # its sustained turn pair ranks 4th to 11th on three roundings (docs/precise-edits.md)
   pid: {method: Policy Dissection}
   episodes: 10
   seed: 7
