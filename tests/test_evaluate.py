@@ -19,7 +19,7 @@ from xneuron_cli.method.rollout import rollout
 from xneuron_cli.method.runner import EditRunner
 from xneuron_cli.experiments.judging import passes
 from xneuron_cli.experiments.locating import random_draws, random_pool, variant
-from xneuron_cli.experiments.suites import evaluate, load_suite
+from xneuron_cli.experiments.suites import evaluate, load_suite, reduced
 from xneuron_cli.sim.pair import open_from_store
 from xneuron_cli.store import Store
 from xneuron_cli.store.records import InterveneInfo, RolloutInfo
@@ -335,6 +335,14 @@ def test_a_control_rows_course_retune_goes_down_its_own_candidates(small, tmp_pa
     assert k > 0, "neither of the next two candidates reaches: the test shows nothing"
     three = _tuned_value(suite, method, store, target, cell, CourseTune(start=40, duration=10, candidates=3), None, False)
     assert three == (cell["candidates"][k], *alone[k])
+
+
+def test_the_smoke_course_retunes_down_two_candidates_and_keeps_its_window():
+    suite, _ = load_suite(ROOT / "examples" / "evaluate" / "ant-mirror.yaml")
+    assert suite.course.tune.candidates == 12
+    smoke = reduced(suite).course
+    assert smoke.tune.candidates == 2 and (smoke.tune.start, smoke.tune.duration) == (suite.course.tune.start, suite.course.tune.duration)
+    assert (smoke.episodes, smoke.max_steps) == (1, 150)
 
 
 def test_suite_errors_are_one_line(tmp_path):

@@ -200,7 +200,7 @@ def _suite_unit(out: str, unit: tuple) -> tuple[int, dict]:
 def reduced(suite: Suite) -> Suite:
     """The suite at smoke-test sizes: 2 short episodes, 1 moment each, 2 candidates on 1 episode judged on 1
     held-out one, 4 search rounds, 2 rollout seeds (so every interval fills); shared control at densities 0 and 6
-    and the course, 1 episode of 150 steps each."""
+    and the course, 1 episode of 150 steps each, its re-tunes down 2 candidates."""
     steps = min(suite.rollout.steps, 100)
     edit = suite.edit.model_copy(
         update={"start": min(suite.edit.start, steps // 2), "episodes": 1, "heldout": 1, "max_iterations": min(suite.edit.max_iterations, 4)}
@@ -212,6 +212,7 @@ def reduced(suite: Suite) -> Suite:
     if suite.shared_control:
         control["shared_control"] = suite.shared_control.model_copy(update={"densities": [0, 6], "episodes": 1, "max_steps": 150})
     if suite.course:
-        control["course"] = suite.course.model_copy(update={"episodes": 1, "max_steps": 150})
+        tune = suite.course.tune and suite.course.tune.model_copy(update={"candidates": min(suite.course.tune.candidates, 2)})
+        control["course"] = suite.course.model_copy(update={"episodes": 1, "max_steps": 150, "tune": tune})
     sizes = {"name": suite.name + "-smoke", "rollout": rollout_, "repeats": 1, "top": min(suite.top, 2), "edit": edit, "methods": methods}
     return suite.model_copy(update=sizes | control)
