@@ -35,9 +35,15 @@ from xneuron_cli.store.steps import Step, run_step
 KINDS = ("shared_control", "course")
 
 
+def by_preference(cell: dict) -> list[dict]:
+    """A cell's candidates in the order a method would use them: those that evoked the behaviour first, each
+    group by rank."""
+    return [c for c in cell["candidates"] if c["evoked"]] + [c for c in cell["candidates"] if not c["evoked"]]
+
+
 def chosen(cell: dict) -> dict:
     """The candidate a method uses for a command: its best-ranked one that evoked the behaviour, else its top one."""
-    return next((c for c in cell["candidates"] if c["evoked"]), cell["candidates"][0])
+    return by_preference(cell)[0]
 
 
 def _evaluated(suite: Suite, method: Method, table: dict, names: dict[str, str]) -> list[tuple[str, str]]:
@@ -157,14 +163,13 @@ def is_course_step(step: str) -> bool:
 def _tuned_value(suite: Suite, method: Method, store: Store, target: Target, cell: dict, tune: CourseTune, results: Store | None,
                  force: bool) -> tuple[dict, float, str]:  # fmt: skip
     """The bounded search on the sustained window ``tune`` of a row's own candidates (Policy Dissection's
-    overwrites, random's draws, a set's scale), in :func:`chosen`'s order (the evoked ones first), until one
+    overwrites, random's draws, a set's scale), in :func:`by_preference`'s order (the evoked ones first), until one
     reaches: at most ``tune.candidates``, the budget an X-neuron row's ``edit`` has down its ranking, so the
     controls are not searched less. Cached in ``results``; returns (candidate, value, status)."""
     info = RolloutInfo.read(store)
     start = tune.start
     duration = info.steps - start if tune.duration == "end" else int(tune.duration)
-    ordered = [c for c in cell["candidates"] if c["evoked"]] + [c for c in cell["candidates"] if not c["evoked"]]
-    tried = ordered[: tune.candidates]
+    tried = by_preference(cell)[: tune.candidates]
 
     def search() -> dict:
         found = {}
