@@ -124,9 +124,12 @@ def main() -> None:
     p.add_argument("--state", default="runs/checkpoints/ant-mirror-es.npz")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--init", default=STUDENT, help="the actor to start from (an earlier run's saved zip: a fresh Adam)")
+    p.add_argument("--only", default="0,1,2,3,4,5",
+                   help="which of W0, b0, W1, b1, W2, b2 (0-5) to search, e.g. 4,5 for the output layer alone")
     p.add_argument("--goals", default="8", help="x of the points on the line y = 0 an episode is scored on, e.g. 8,16")
     a = p.parse_args()
     goals = tuple(float(x) for x in a.goals.split(","))
+    only = {int(i) for i in a.only.split(",")}
     env = make_env(ENV, {})
     maps = mirrors(MIRROR_OBSERVATION, MIRROR_ACTION)
     theta = load(a.init)
@@ -149,8 +152,8 @@ def main() -> None:
                           "validation_reached": int(reached.sum()), "validation_falls": int(fell.sum())}), flush=True)
     for g in range(start, a.generations):
         gen_rng = np.random.default_rng([7, g])  # a generation's noise from its number: a resume draws the same
-        noise = [[project_noise(gen_rng.standard_normal(t.shape), *maps[i]) * a.sigma * rms[i] for i, t in enumerate(theta)]
-                 for _ in range(a.pairs)]  # fmt: skip
+        noise = [[project_noise(gen_rng.standard_normal(t.shape), *maps[i]) * a.sigma * rms[i] * (i in only)
+                  for i, t in enumerate(theta)] for _ in range(a.pairs)]  # fmt: skip
         cands = [theta]
         for e in noise:
             cands += [[t + d for t, d in zip(theta, e)], [t - d for t, d in zip(theta, e)]]
@@ -160,7 +163,7 @@ def main() -> None:
         ranks = np.empty(len(fit) - 1)
         ranks[np.argsort(fit[1:])] = np.linspace(-0.5, 0.5, len(fit) - 1)
         plus, minus = ranks[0::2], ranks[1::2]
-        for i in range(6):
+        for i in sorted(only):
             grad = sum((pl - mi) * e[i] for pl, mi, e in zip(plus, minus, noise)) / (a.pairs * a.sigma * rms[i])
             m[i] = 0.9 * m[i] + 0.1 * grad
             v[i] = 0.999 * v[i] + 0.001 * grad**2
