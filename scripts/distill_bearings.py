@@ -1,12 +1,60 @@
-"""Diagnostics for docs/distill-notes.md: run as PYTHONPATH=. .venv/bin/python scripts/<this file> POLICY..."""
-import sys, numpy as np, torch
-torch.set_num_threads(1)
+"""Where a body-frame Ant walks, unedited (docs/distill-notes.md, "Heading drift" and "On the way out").
+
+Run as PYTHONPATH=. .venv/bin/python scripts/distill_bearings.py POLICY [POLICY ...] [--fresh N]
+
+Without ``--fresh``: the course's 10 default episodes with one far checkpoint (so each runs on), each episode's
+bearing of the torso's displacement from its start at steps 50 to 1000, and its lateral y when 8 m away.
+With ``--fresh N``: N episodes from seed 100, the spread of the bearing at steps 30 and 70 (the first checkpoint,
+8 m ahead, is reached at steps 52-73 when it is) and of the direction walked in steps 70-150 (after it), each as
+mean, standard deviation, the share within 10 deg and a histogram in 10-deg bins from -90 to 90.
+"""
+
+import argparse
+
+import numpy as np
+import torch
+
 from xneuron_cli.config import CourseRun
 from xneuron_cli.experiments.course import course
-for p in sys.argv[1:]:
-    row = course(p, {"original": None}, CourseRun(episodes=10, checkpoints=[(1000.0, 0.0)]), env="gym:xneuron/AntBodyFrame-v0")[0]
-    print(p)
-    for path in row["paths"]:
-        ang = lambda t: round(float(np.degrees(np.arctan2(*(path[min(t, len(path)-1)] - path[0])[::-1]))))
-        d = np.linalg.norm(path - path[0], axis=1); k = int(np.argmax(d > 8)) if (d > 8).any() else -1
-        print("  bearing of displacement at step 50/100/200/400/1000:", [ang(t) for t in (50, 100, 200, 400, 1000)], "lateral y when 8 m away: %.1f" % path[k, 1], "step", k)
+
+ENV = "gym:xneuron/AntBodyFrame-v0"
+
+
+def paths(policy: str, episodes: int, seed: int, steps: int) -> list[np.ndarray]:
+    """The torso's xy, per episode of the course's original row, heading for a checkpoint it never reaches."""
+    run = CourseRun(episodes=episodes, seed=seed, checkpoints=[(1000.0, 0.0)], max_steps=steps)
+    return course(policy, {"original": None}, run, env=ENV)[0]["paths"]
+
+
+def bearing(step: np.ndarray) -> float:
+    """The direction (deg, counter-clockwise from +x) of a planar displacement."""
+    return float(np.degrees(np.arctan2(step[1], step[0])))
+
+
+def per_episode(policy: str) -> None:
+    print(policy)
+    for path in paths(policy, 10, 0, 1000):
+        at = [round(bearing(path[min(t, len(path) - 1)] - path[0])) for t in (50, 100, 200, 400, 1000)]
+        d = np.linalg.norm(path - path[0], axis=1)
+        k = int(np.argmax(d > 8)) if (d > 8).any() else -1
+        print(f"  bearing of displacement at step 50/100/200/400/1000: {at} lateral y when 8 m away: {path[k, 1]:.1f} step {k}")
+
+
+def spread(policy: str, episodes: int) -> None:
+    walked = [p for p in paths(policy, episodes, 100, 150) if len(p) > 150]  # the falls left out
+    for name, of in [("bearing at step 30", lambda p: p[30] - p[0]), ("bearing at step 70", lambda p: p[70] - p[0]),
+                     ("direction of steps 70-150", lambda p: p[150] - p[70])]:  # fmt: skip
+        b = np.array([bearing(of(p)) for p in walked])
+        hist = np.histogram(b, bins=np.arange(-90, 91, 10))[0]
+        print(f"{policy} {name}: n {len(b)} mean {b.mean():+.1f} sd {b.std():.1f} within 10 deg {np.mean(np.abs(b) < 10):.2f}"
+              f" hist {' '.join(map(str, hist))}", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    p = argparse.ArgumentParser()
+    p.add_argument("policies", nargs="+")
+    p.add_argument("--fresh", type=int, default=0)
+    args = p.parse_args()
+    for path in args.policies:
+        spread(path, args.fresh) if args.fresh else per_episode(path)
