@@ -34,6 +34,7 @@ from xneuron_cli.training.mirror import hidden_mirror, project
 ENV, STUDENT = "gym:xneuron/AntBodyFrame-v0", "checkpoints/ant-mirror-distilled.zip"
 KEYS = ("latent_pi.0", "latent_pi.2", "mu")
 CAP = 5.0
+OUT_BY = 200  # steps: the first checkpoint counts as reached on the way out (docs/distill-notes.md, "On the way out")
 
 
 def load(path: str) -> list[np.ndarray]:
@@ -79,11 +80,12 @@ def act(params: list[np.ndarray], obs: np.ndarray) -> np.ndarray:
     return np.tanh(np.einsum("kij,ksj->ksi", w2, h) + b2[:, None])
 
 
-def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int, goals: tuple[float, ...] = (8.0,)
-          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int, goals: tuple[float, ...] = (8.0,),
+          drift: float = 0.0, window: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """(K, S) scores (minus each episode's nearest approach to each goal (x, 0), capped, averaged over the goals; a
-    fall 2 worse), whether it came within 1.5 m of the first goal (the course's first checkpoint), and whether it
-    fell."""
+    fall 2 worse; with ``drift``, less ``drift`` times the mean |turn| of the torso's heading over each ``window``
+    steps, in rad, so that a walk that veers after the first goal pays too), whether it came within 1.5 m of the
+    first goal in the first ``OUT_BY`` steps (the course's first checkpoint, on the way out), and whether it fell."""
     points = np.array([[x, 0.0] for x in goals])
     k, s = len(candidates), len(seeds)
     starts, first = [], []
@@ -95,7 +97,10 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int,
     obs = np.tile(np.stack(first), (k, 1, 1)).astype(np.float64)
     best = np.full((k * s, len(goals)), np.inf)
     alive = np.ones(k * s, bool)
-    for _ in range(steps):
+    headings = np.full((k * s, steps + 1), np.nan)
+    headings[:, 0] = yaw(env._states[: k * s])
+    out_by = best[:, 0].copy()
+    for t in range(steps):
         rows = np.flatnonzero(alive)
         if not len(rows):
             break
@@ -105,10 +110,33 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int,
         flat[rows] = o
         xy = env._states[rows, 1:3]
         best[rows] = np.minimum(best[rows], np.linalg.norm(xy[:, None] - points[None], axis=2))
+        headings[rows, t + 1] = yaw(env._states[rows])
+        if t + 1 == OUT_BY:
+            out_by = best[:, 0].copy()
         alive[rows[done]] = False
+    if steps < OUT_BY:
+        out_by = best[:, 0]
     out = -np.minimum(best, CAP).mean(axis=1)
     out[~alive] -= 2.0
-    return out.reshape(k, s), (best[:, 0] < 1.5).reshape(k, s), (~alive).reshape(k, s)
+    if drift:
+        out -= drift * turns(headings, window)
+    return out.reshape(k, s), (out_by < 1.5).reshape(k, s), (~alive).reshape(k, s)
+
+
+def yaw(states: np.ndarray) -> np.ndarray:
+    """The torso's heading (rad) from physics states (time, qpos ...): the free joint's quaternion is qpos[3:7]."""
+    w, x, y, z = states[:, 4], states[:, 5], states[:, 6], states[:, 7]
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def turns(headings: np.ndarray, window: int) -> np.ndarray:
+    """Per row, the mean |change of heading| (rad) over ``window`` steps, on the steps it lived (NaN after a fall)."""
+    out = np.zeros(len(headings))
+    for i, h in enumerate(headings):
+        h = np.unwrap(h[~np.isnan(h)])
+        if len(h) > window:
+            out[i] = np.abs(h[window:] - h[:-window]).mean()
+    return out
 
 
 def main() -> None:
@@ -124,6 +152,8 @@ def main() -> None:
     p.add_argument("--state", default="runs/checkpoints/ant-mirror-es.npz")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--init", default=STUDENT, help="the actor to start from (an earlier run's saved zip: a fresh Adam)")
+    p.add_argument("--drift", type=float, default=0.0, help="weight of the heading's mean |turn| over --window steps (rad)")
+    p.add_argument("--window", type=int, default=20)
     p.add_argument("--only", default="0,1,2,3,4,5",
                    help="which of W0, b0, W1, b1, W2, b2 (0-5) to search, e.g. 4,5 for the output layer alone")
     p.add_argument("--goals", default="8", help="x of the points on the line y = 0 an episode is scored on, e.g. 8,16")
@@ -147,7 +177,7 @@ def main() -> None:
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     if start == 0:
-        val, reached, fell = score(env, [theta], validation, a.steps, goals)
+        val, reached, fell = score(env, [theta], validation, a.steps, goals, a.drift, a.window)
         print(json.dumps({"generation": 0, "validation": round(float(val.mean()), 3),
                           "validation_reached": int(reached.sum()), "validation_falls": int(fell.sum())}), flush=True)
     for g in range(start, a.generations):
@@ -158,7 +188,7 @@ def main() -> None:
         for e in noise:
             cands += [[t + d for t, d in zip(theta, e)], [t - d for t, d in zip(theta, e)]]
         seeds = [episode_seed(1000 + g, j) for j in range(a.seeds)]
-        scores, hits, _ = score(env, cands, seeds, a.steps, goals)
+        scores, hits, _ = score(env, cands, seeds, a.steps, goals, a.drift, a.window)
         fit = scores.mean(axis=1)
         ranks = np.empty(len(fit) - 1)
         ranks[np.argsort(fit[1:])] = np.linspace(-0.5, 0.5, len(fit) - 1)
@@ -172,7 +202,7 @@ def main() -> None:
         line = {"generation": g + 1, "centre": round(float(fit[0]), 3), "centre_reached": int(hits[0].sum()),
                 "mean": round(float(fit[1:].mean()), 3), "best": round(float(fit[1:].max()), 3)}  # fmt: skip
         if (g + 1) % a.check_every == 0 or stop["now"] or g + 1 == a.generations:
-            val, reached, fell = score(env, [theta], validation, a.steps, goals)
+            val, reached, fell = score(env, [theta], validation, a.steps, goals, a.drift, a.window)
             line.update(validation=round(float(val.mean()), 3), validation_reached=int(reached.sum()),
                         validation_falls=int(fell.sum()))  # fmt: skip
             if val.mean() > best_val:
