@@ -6,7 +6,9 @@ Without ``--fresh``: the course's 10 default episodes with one far checkpoint (s
 bearing of the torso's displacement from its start at steps 50 to 1000, and its lateral y when 8 m away.
 With ``--fresh N``: N episodes from seed 100, the spread of the bearing at steps 30 and 70 (the first checkpoint,
 8 m ahead, is reached at steps 52-73 when it is) and of the direction walked in steps 70-150 (after it), each as
-mean, standard deviation, the share within 10 deg and a histogram in 10-deg bins from -90 to 90.
+mean, standard deviation, the share within 10 deg and a histogram in 10-deg bins from -90 to 90; and on the first
+100 of those episodes the torso's own turn rate over steps 50-300 (its yaw, not its path): a walker that circles
+can still pass 8 m ahead, on an arc begun at an angle.
 """
 
 import argparse
@@ -15,7 +17,10 @@ import numpy as np
 import torch
 
 from xneuron_cli.config import CourseRun
+from xneuron_cli.envs import make_env
 from xneuron_cli.experiments.course import course
+from xneuron_cli.method.rollout import episode_seed
+from xneuron_cli.sim.pair import fit_policy
 
 ENV = "gym:xneuron/AntBodyFrame-v0"
 
@@ -50,6 +55,24 @@ def spread(policy: str, episodes: int) -> None:
               f" hist {' '.join(map(str, hist))}", flush=True)  # fmt: skip
 
 
+def turn_rates(policy: str, episodes: int) -> np.ndarray:
+    """Per episode that stands for 300 steps, the torso's mean turn rate (deg/s) over steps 50-300."""
+    env = make_env(ENV, {})
+    pol, rates = fit_policy(env, policy), []
+    for e in range(episodes):
+        obs, yaws = env.reset(episode_seed(100, e)), [env.root_yaw()]
+        for _ in range(300):
+            obs, _, done, _ = env.step(pol.act(obs)[0])
+            yaws.append(env.root_yaw())
+            if done:
+                break
+        if len(yaws) == 301:
+            turned = np.degrees(np.unwrap(yaws))
+            rates.append((turned[300] - turned[50]) * env.real_time_fps() / 250)
+    env.close()
+    return np.array(rates)
+
+
 if __name__ == "__main__":
     torch.set_num_threads(1)
     p = argparse.ArgumentParser()
@@ -57,4 +80,10 @@ if __name__ == "__main__":
     p.add_argument("--fresh", type=int, default=0)
     args = p.parse_args()
     for path in args.policies:
-        spread(path, args.fresh) if args.fresh else per_episode(path)
+        if not args.fresh:
+            per_episode(path)
+            continue
+        spread(path, args.fresh)
+        r = turn_rates(path, min(args.fresh, 100))
+        print(f"{path} turn rate, steps 50-300 (deg/s): n {len(r)} mean |.| {np.abs(r).mean():.1f} sd {r.std():.1f}"
+              f" over 5 deg/s {np.mean(np.abs(r) > 5):.2f}", flush=True)  # fmt: skip

@@ -1,7 +1,8 @@
 # An experiment, not in `make reproduce`: the ant-mirror suite on the ES-straightened student
 # (checkpoints/ant-mirror-es.zip, docs/distill-notes.md, "Evolution strategies, longer"), to see whether a walker
-# that goes straighter at the start is steered through the course. Not its Table I: that policy's quality target
-# is not met yet.
+# that reaches the first checkpoint more often alone is steered through the course. It does so on an arc (it turns
+# at about 16 deg/s; "How the walks spread" there), so it is not a straighter walker. Not its Table I: that
+# policy's quality target is not met.
 #   xneuron evaluate examples/evaluate/ant-mirror-es.yaml --out-dir runs/es-suite --markdown runs/es-suite/table.md
 name: ant-mirror-es
 env: gym:xneuron/AntBodyFrame-v0
