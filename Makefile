@@ -109,7 +109,8 @@ train-ant-mirror: $(STAMP)
 train-ant-mirror-buffer: $(STAMP)
 	$(TRAIN_AB) --mirror-buffer --steps 1000000 --checkpoint-every 20000 $(call resume_of,ant-mirror-buffer) --out xneuron_cli/policies/data/ant-mirror-buffer.zip --checkpoints runs/checkpoints/ant-mirror-buffer
 
-# The mirror student straightened by evolution strategies (scripts/es_straight.py, docs/distill-notes.md): 60
+# The mirror student searched by evolution strategies for the first checkpoint (scripts/es_straight.py; it finds an
+# arc through it, not a straight walk: docs/distill-notes.md, "How the walks spread"): 60
 # generations of 48 seeds from checkpoints/ant-mirror-distilled.zip (75-110 s a generation here beside another
 # job); the best centre by validation score is written to checkpoints/ant-mirror-es.zip (by episodes reached, to
 # checkpoints/ant-mirror-es-reached.zip). SIGTERM stops it at the end of a generation; rerunning the target
