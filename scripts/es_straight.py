@@ -7,7 +7,8 @@ that straightens it (scripts/straight_startup.py) makes choices no smooth functi
 searches the policy itself, closed loop, on the very outcome: antithetic evolution strategies (Salimans et al.
 2017) on every actor weight, each perturbation projected onto the mirror-equivariant weights (so every candidate
 keeps the twins), scored by how near each episode's torso comes to the course's first checkpoint (8, 0) in world
-coordinates (capped at 5 m; a fall scores the cap plus 2). All candidates of a generation share its reset seeds
+coordinates (capped at 5 m; a fall scores the cap plus 2). That score alone is met by a walker that circles through
+the point; ``--drift`` also charges each episode for its torso's turn (docs/distill-notes.md, "G and H"). All candidates of a generation share its reset seeds
 (common random numbers); every generation draws new ones, none of them the course's. The episodes run in
 lockstep (``step_many``) with the candidates' networks batched.
 
@@ -111,11 +112,9 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int,
         xy = env._states[rows, 1:3]
         best[rows] = np.minimum(best[rows], np.linalg.norm(xy[:, None] - points[None], axis=2))
         headings[rows, t + 1] = yaw(env._states[rows])
-        if t + 1 == OUT_BY:
+        if t < OUT_BY:
             out_by = best[:, 0].copy()
         alive[rows[done]] = False
-    if steps < OUT_BY:
-        out_by = best[:, 0]
     out = -np.minimum(best, CAP).mean(axis=1)
     out[~alive] -= 2.0
     if drift:
