@@ -21,6 +21,7 @@ from xneuron_cli.experiments.stats import bootstrap_mean
 
 ENV = "gym:xneuron/AntBodyFrame-v0"
 OUT_BY = 200
+SETS = [(0, 10), (7, 10), (1, 20)]  # (CourseRun seed, episodes): the three sets of episodes
 
 
 def first_checkpoint(path: str, run: CourseRun, env_kwargs: dict | None = None) -> tuple[np.ndarray, np.ndarray, int]:
@@ -38,7 +39,7 @@ if __name__ == "__main__":
     args = p.parse_args()
     kwargs = {} if args.reset_noise is None else {"reset_noise_scale": args.reset_noise}
     for path in args.policies:
-        for seed, n in [(0, 10), (7, 10), (1, 20)]:
+        for seed, n in SETS:
             out, ever, falls = first_checkpoint(path, CourseRun(episodes=n, seed=seed), kwargs)
             print(f"{path} course seed {seed}: first checkpoint on the way out {out.sum()}/{n}, "
                   f"at any time {ever.sum()}/{n}, falls {falls}", flush=True)  # fmt: skip

@@ -45,32 +45,40 @@ def per_episode(policy: str) -> None:
         print(f"  bearing of displacement at step 50/100/200/400/1000: {at} lateral y when 8 m away: {path[k, 1]:.1f} step {k}")
 
 
+def walks(policy: str, episodes: int, steps: int = 300) -> tuple[list[tuple[np.ndarray, np.ndarray]], float]:
+    """Per fresh episode (seed 100), the torso's xy and yaw (rad) after reset and after each step, to a fall or
+    ``steps``; and the env's steps per second."""
+    env = make_env(ENV, {})
+    pol, out = fit_policy(env, policy), []
+    for e in range(episodes):
+        obs = env.reset(episode_seed(100, e))
+        xy, yaws = [env.root_position()], [env.root_yaw()]
+        for _ in range(steps):
+            obs, _, done, _ = env.step(pol.act(obs)[0])
+            xy.append(env.root_position())
+            yaws.append(env.root_yaw())
+            if done:
+                break
+        out.append((np.array(xy), np.array(yaws)))
+    fps = env.real_time_fps()
+    env.close()
+    return out, fps
+
+
 def spread(policy: str, episodes: int) -> None:
-    walked = [p for p in paths(policy, episodes, 100, 150) if len(p) > 150]  # the falls left out
+    runs, fps = walks(policy, episodes)
+    walked = [xy for xy, _ in runs if len(xy) > 150]  # the falls before step 150 left out
     for name, of in [("bearing at step 30", lambda p: p[30] - p[0]), ("bearing at step 70", lambda p: p[70] - p[0]),
                      ("direction of steps 70-150", lambda p: p[150] - p[70])]:  # fmt: skip
         b = np.array([bearing(of(p)) for p in walked])
         hist = np.histogram(b, bins=np.arange(-90, 91, 10))[0]
         print(f"{policy} {name}: n {len(b)} mean {b.mean():+.1f} sd {b.std():.1f} within 10 deg {np.mean(np.abs(b) < 10):.2f}"
               f" hist {' '.join(map(str, hist))}", flush=True)  # fmt: skip
-
-
-def turn_rates(policy: str, episodes: int) -> np.ndarray:
-    """Per episode that stands for 300 steps, the torso's mean turn rate (deg/s) over steps 50-300."""
-    env = make_env(ENV, {})
-    pol, rates = fit_policy(env, policy), []
-    for e in range(episodes):
-        obs, yaws = env.reset(episode_seed(100, e)), [env.root_yaw()]
-        for _ in range(300):
-            obs, _, done, _ = env.step(pol.act(obs)[0])
-            yaws.append(env.root_yaw())
-            if done:
-                break
-        if len(yaws) == 301:
-            turned = np.degrees(np.unwrap(yaws))
-            rates.append((turned[300] - turned[50]) * env.real_time_fps() / 250)
-    env.close()
-    return np.array(rates)
+    # the torso's mean turn rate (deg/s) over steps 50-300, on the first 100 episodes that stand for 300 steps
+    turned = [np.degrees(np.unwrap(y)) for _, y in runs[:100] if len(y) == 301]
+    r = np.array([(t[300] - t[50]) * fps / 250 for t in turned])
+    print(f"{policy} turn rate, steps 50-300 (deg/s): n {len(r)} mean |.| {np.abs(r).mean():.1f} sd {r.std():.1f}"
+          f" over 5 deg/s {np.mean(np.abs(r) > 5):.2f}", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":
@@ -84,6 +92,3 @@ if __name__ == "__main__":
             per_episode(path)
             continue
         spread(path, args.fresh)
-        r = turn_rates(path, min(args.fresh, 100))
-        print(f"{path} turn rate, steps 50-300 (deg/s): n {len(r)} mean |.| {np.abs(r).mean():.1f} sd {r.std():.1f}"
-              f" over 5 deg/s {np.mean(np.abs(r) > 5):.2f}", flush=True)  # fmt: skip

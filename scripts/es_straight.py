@@ -98,8 +98,9 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int,
     obs = np.tile(np.stack(first), (k, 1, 1)).astype(np.float64)
     best = np.full((k * s, len(goals)), np.inf)
     alive = np.ones(k * s, bool)
-    headings = np.full((k * s, steps + 1), np.nan)
-    headings[:, 0] = yaw(env._states[: k * s])
+    headings = np.full((k * s, steps + 1), np.nan) if drift else None  # only the turn term needs them
+    if drift:
+        headings[:, 0] = yaw(env._states[: k * s])
     out_by = best[:, 0].copy()
     for t in range(steps):
         rows = np.flatnonzero(alive)
@@ -111,7 +112,8 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int,
         flat[rows] = o
         xy = env._states[rows, 1:3]
         best[rows] = np.minimum(best[rows], np.linalg.norm(xy[:, None] - points[None], axis=2))
-        headings[rows, t + 1] = yaw(env._states[rows])
+        if drift:
+            headings[rows, t + 1] = yaw(env._states[rows])
         if t < OUT_BY:
             out_by = best[:, 0].copy()
         alive[rows[done]] = False

@@ -11,6 +11,7 @@ cannot see). Also prints the reset yaws' range.
 import sys
 
 import numpy as np
+from course_first_checkpoint import ENV, SETS
 
 from xneuron_cli.config import CourseRun
 from xneuron_cli.envs import make_env
@@ -18,15 +19,13 @@ from xneuron_cli.experiments.course import course_episode
 from xneuron_cli.method.rollout import episode_seed
 from xneuron_cli.sim.pair import fit_policy
 
-ENV = "gym:xneuron/AntBodyFrame-v0"
-
 if __name__ == "__main__":
     for path in sys.argv[1:]:
         sim = make_env(ENV, {})
         pol = fit_policy(sim, path)
         world = start = 0
         yaws = []
-        for seed, n in [(0, 10), (7, 10), (1, 20)]:
+        for seed, n in SETS:
             run = CourseRun(episodes=n, seed=seed, checkpoints=[(8.0, 0.0), (1000.0, 0.0)])
             for e in range(n):
                 s = episode_seed(seed, e)
