@@ -29,6 +29,7 @@ import torch
 
 from xneuron_cli.envs import make_env
 from xneuron_cli.envs.mujoco.ant_bodyframe import MIRROR_ACTION, MIRROR_OBSERVATION
+from xneuron_cli.envs.mujoco.quaternion import yaw as quaternion_yaw
 from xneuron_cli.method.rollout import episode_seed
 from xneuron_cli.training.mirror import hidden_mirror, project
 
@@ -126,8 +127,7 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int,
 
 def yaw(states: np.ndarray) -> np.ndarray:
     """The torso's heading (rad) from physics states (time, qpos ...): the free joint's quaternion is qpos[3:7]."""
-    w, x, y, z = states[:, 4], states[:, 5], states[:, 6], states[:, 7]
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return quaternion_yaw(states[:, 4:8])
 
 
 def turns(headings: np.ndarray, window: int) -> np.ndarray:

@@ -38,6 +38,8 @@ import numpy as np
 from gymnasium.envs.mujoco.ant_v5 import AntEnv
 from gymnasium.spaces import Box
 
+from xneuron_cli.envs.mujoco.quaternion import rotations
+
 OBSERVATION_SIZE = 26
 
 
@@ -59,13 +61,10 @@ MIRROR_ACTION = _signed((2, -1), (3, 1), (0, -1), (1, 1), (6, -1), (7, 1), (4, -
 
 
 def rotation(quat: np.ndarray) -> np.ndarray:
-    """The 3x3 rotation matrix (body to world) of a quaternion (w, x, y, z), normalised first."""
-    w, x, y, z = np.asarray(quat, np.float64) / np.linalg.norm(quat)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
+    """The 3x3 rotation matrix (body to world) of a quaternion (w, x, y, z), normalised first (a reset's noise
+    leaves it off unit length until the first step)."""
+    quat = np.asarray(quat, np.float64)
+    return rotations(quat / np.linalg.norm(quat))
 
 
 def heading(quat: np.ndarray) -> np.ndarray:

@@ -38,34 +38,17 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from xneuron_cli.envs.mujoco import batch as mujoco_batch
 from xneuron_cli.envs.base import Env
+from xneuron_cli.envs.mujoco import batch as mujoco_batch
+from xneuron_cli.envs.mujoco.quaternion import roll_pitch, rotations
 
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 #: Branches a lockstep thread takes at a time.
 BRANCH_CHUNK = 16
 
 
-def roll_pitch(quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Roll (about x) and pitch (about y) of unit quaternions (w, x, y, z) ``(..., 4)``, ZYX convention."""
-    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
-    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    return roll, pitch
-
-
 #: The world-frame attributes, after the nine body-frame ones (module docstring).
 WORLD_ATTRIBUTES = ("speed", "vel_forward", "vel_lateral", "yaw_rate", "heading")
-
-
-def rotations(quat: np.ndarray) -> np.ndarray:
-    """Rotation matrices (body to world) ``(..., 3, 3)`` of unit quaternions (w, x, y, z) ``(..., 4)``."""
-    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
-    out = np.empty((*quat.shape[:-1], 3, 3))
-    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
-    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
-    out[..., 2, 0], out[..., 2, 1], out[..., 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
-    return out
 
 
 def world_attributes(velocity: np.ndarray, quat: np.ndarray) -> np.ndarray:
@@ -178,7 +161,10 @@ class MujocoEnv(Env):
         return np.array(self.data.qpos[:2], np.float64)
 
     def root_yaw(self) -> float:
-        """The root body's yaw (rad, counter-clockwise from +x) from its free joint's quaternion (w, x, y, z)."""
+        """The root body's yaw (rad, counter-clockwise from +x) from its free joint's quaternion (w, x, y, z).
+
+        ``quaternion.yaw``'s formula on one quaternion, with ``math.atan2``: numpy's ``arctan2`` rounds 1 in 20 of
+        these a bit apart, and the course's commanders read this yaw, so changing it would move recorded runs."""
         w, x, y, z = self.data.qpos[3:7]
         return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
