@@ -8,7 +8,8 @@ With ``--fresh N``: N episodes from seed 100, the spread of the bearing at steps
 8 m ahead, is reached at steps 52-73 when it is) and of the direction walked in steps 70-150 (after it), each as
 mean, standard deviation, the share within 10 deg and a histogram in 10-deg bins from -90 to 90; and on the first
 100 of those episodes the torso's own turn rate over steps 50-300 (its yaw, not its path): a walker that circles
-can still pass 8 m ahead, on an arc begun at an angle.
+can still pass 8 m ahead, on an arc begun at an angle. ``--reset-noise S`` runs those fresh episodes with Ant's
+``reset_noise_scale`` S (default 0.1); at 0 every episode starts from the same, mirror-symmetric pose.
 """
 
 import argparse
@@ -45,10 +46,11 @@ def per_episode(policy: str) -> None:
         print(f"  bearing of displacement at step 50/100/200/400/1000: {at} lateral y when 8 m away: {path[k, 1]:.1f} step {k}")
 
 
-def walks(policy: str, episodes: int, steps: int = 300) -> tuple[list[tuple[np.ndarray, np.ndarray]], float]:
+def walks(policy: str, episodes: int, steps: int = 300,
+          env_kwargs: dict | None = None) -> tuple[list[tuple[np.ndarray, np.ndarray]], float]:  # fmt: skip
     """Per fresh episode (seed 100), the torso's xy and yaw (rad) after reset and after each step, to a fall or
     ``steps``; and the env's steps per second."""
-    env = make_env(ENV, {})
+    env = make_env(ENV, env_kwargs or {})
     pol, out = fit_policy(env, policy), []
     for e in range(episodes):
         obs = env.reset(episode_seed(100, e))
@@ -65,8 +67,8 @@ def walks(policy: str, episodes: int, steps: int = 300) -> tuple[list[tuple[np.n
     return out, fps
 
 
-def spread(policy: str, episodes: int) -> None:
-    runs, fps = walks(policy, episodes)
+def spread(policy: str, episodes: int, env_kwargs: dict | None = None) -> None:
+    runs, fps = walks(policy, episodes, env_kwargs=env_kwargs)
     walked = [xy for xy, _ in runs if len(xy) > 150]  # the falls before step 150 left out
     for name, of in [("bearing at step 30", lambda p: p[30] - p[0]), ("bearing at step 70", lambda p: p[70] - p[0]),
                      ("direction of steps 70-150", lambda p: p[150] - p[70])]:  # fmt: skip
@@ -86,9 +88,11 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser()
     p.add_argument("policies", nargs="+")
     p.add_argument("--fresh", type=int, default=0)
+    p.add_argument("--reset-noise", type=float, default=None, help="with --fresh: the env's reset_noise_scale (Ant's 0.1)")
     args = p.parse_args()
+    kwargs = {} if args.reset_noise is None else {"reset_noise_scale": args.reset_noise}
     for path in args.policies:
         if not args.fresh:
             per_episode(path)
             continue
-        spread(path, args.fresh)
+        spread(path, args.fresh, kwargs)

@@ -8,12 +8,16 @@ searches the policy itself, closed loop, on the very outcome: antithetic evoluti
 2017) on every actor weight, each perturbation projected onto the mirror-equivariant weights (so every candidate
 keeps the twins), scored by how near each episode's torso comes to the course's first checkpoint (8, 0) in world
 coordinates (capped at 5 m; a fall scores the cap plus 2). That score alone is met by a walker that circles through
-the point; ``--drift`` also charges each episode for its torso's turn (docs/distill-notes.md, "G and H"). All candidates of a generation share its reset seeds
-(common random numbers); every generation draws new ones, none of them the course's. The episodes run in
-lockstep (``step_many``) with the candidates' networks batched.
+the point; ``--drift`` also charges each episode for its torso's turn (docs/distill-notes.md, "G and H"). All
+candidates of a generation share its reset seeds (common random numbers); every generation draws new ones, none of
+them the course's. The episodes run in lockstep (``step_many``) with the candidates' networks batched.
 
 Every ``--check-every`` generations the centre is scored on 40 fixed validation seeds (neither the training seeds
 nor the course's) and saved; the best by validation is written to ``--out`` as an SB3 actor the loaders read.
+
+``--reset-noise S`` trains on episodes reset with Ant's ``reset_noise_scale`` S; at 1e-4 the start-up splits into
+its two mirror-image branches, each about 15 deg off by step 30 (docs/distill-notes.md, "Two start-ups"), so every
+episode scores one of them instead of a blur. Validation stays on the default 0.1.
 """
 
 import argparse
@@ -157,11 +161,14 @@ def main() -> None:
     p.add_argument("--window", type=int, default=20)
     p.add_argument("--only", default="0,1,2,3,4,5",
                    help="which of W0, b0, W1, b1, W2, b2 (0-5) to search, e.g. 4,5 for the output layer alone")
+    p.add_argument("--reset-noise", type=float, default=None,
+                   help="Ant's reset_noise_scale for the training episodes (validation keeps the default 0.1)")
     p.add_argument("--goals", default="8", help="x of the points on the line y = 0 an episode is scored on, e.g. 8,16")
     a = p.parse_args()
     goals = tuple(float(x) for x in a.goals.split(","))
     only = {int(i) for i in a.only.split(",")}
     env = make_env(ENV, {})
+    train_env = env if a.reset_noise is None else make_env(ENV, {"reset_noise_scale": a.reset_noise})
     maps = mirrors(MIRROR_OBSERVATION, MIRROR_ACTION)
     theta = load(a.init)
     rms = [float(np.sqrt(np.mean(t**2))) for t in theta]
@@ -189,7 +196,7 @@ def main() -> None:
         for e in noise:
             cands += [[t + d for t, d in zip(theta, e)], [t - d for t, d in zip(theta, e)]]
         seeds = [episode_seed(1000 + g, j) for j in range(a.seeds)]
-        scores, hits, _ = score(env, cands, seeds, a.steps, goals, a.drift, a.window)
+        scores, hits, _ = score(train_env, cands, seeds, a.steps, goals, a.drift, a.window)
         fit = scores.mean(axis=1)
         ranks = np.empty(len(fit) - 1)
         ranks[np.argsort(fit[1:])] = np.linspace(-0.5, 0.5, len(fit) - 1)
