@@ -119,10 +119,10 @@ train-ant-mirror-es: $(STAMP)
 	PYTHONPATH=. OMP_NUM_THREADS=1 $(BIN)/python scripts/es_straight.py --generations 60 --seeds 48 --lr 0.004 --resume --out checkpoints/ant-mirror-es.zip --state runs/checkpoints/ant-mirror-es.npz
 
 # The same search paying for the turn as well (--drift 2 over 60 steps, 300-step episodes; docs/distill-notes.md,
-# "G and H"): 45 generations from checkpoints/ant-mirror-distilled.zip (about 1 min a generation here, alone); the
+# "G and H"): 80 generations from checkpoints/ant-mirror-distilled.zip (about 1 min a generation here, alone); the
 # best centre by validation score goes to checkpoints/ant-mirror-es-drift.zip. Resumes like train-ant-mirror-es.
 train-ant-mirror-es-drift: $(STAMP)
-	PYTHONPATH=. OMP_NUM_THREADS=1 $(BIN)/python scripts/es_straight.py --init checkpoints/ant-mirror-distilled.zip --drift 2 --window 60 --steps 300 --generations 45 --seeds 48 --lr 0.004 --resume --out checkpoints/ant-mirror-es-drift.zip --state runs/checkpoints/ant-mirror-es-drift.npz
+	PYTHONPATH=. OMP_NUM_THREADS=1 $(BIN)/python scripts/es_straight.py --init checkpoints/ant-mirror-distilled.zip --drift 2 --window 60 --steps 300 --generations 80 --seeds 48 --lr 0.004 --resume --out checkpoints/ant-mirror-es-drift.zip --state runs/checkpoints/ant-mirror-es-drift.npz
 
 # A wide walker (2x1024 actor, 2048 neurons; critics 2x256) for screening neurons before branching them
 # (docs/performance.md). Resumes like the mirror Ants. checkpoints/halfcheetah-wide.zip is its best actor when it was
