@@ -1,9 +1,9 @@
 # An experiment, not in `make reproduce`: the ant-mirror suite on H (checkpoints/ant-mirror-es-drift.zip,
 # docs/distill-notes.md, "G and H"), the ES search that pays for the turn. At generation 80 it turns at 1.8 deg/s
 # (the student 3.1) and reaches the first checkpoint alone in 0.68 of fresh episodes; the target is 0.8, so this
-# is not its Table I. The same settings as the student's suite (ant-mirror.yaml). Three draws on generation 45
-# (distill-notes, "The suite on H"): X-neuron w=1 3.0 / 3, success 1.0 on this machine's rounding, 2.9 / 0.9
-# under XNEURON_NUDGE=1e-12, 1.8 / 0.2 under MKL_CBWR=COMPATIBLE (where random passes 2.7 / 0.8).
+# is not its Table I. The same settings as the student's suite (ant-mirror.yaml). Three draws (distill-notes, "The
+# suite on generation 80"): X-neuron w=1 2.6 / 3, success 0.8 on this machine's rounding (Policy Dissection 2.8),
+# 3.0 / 1.0 under MKL_CBWR=COMPATIBLE and 2.9 / 0.9 under XNEURON_NUDGE=1e-12, with no fall.
 #   xneuron evaluate examples/evaluate/ant-mirror-es-drift.yaml --out-dir runs/h-suite --markdown runs/h-suite/table.md
 name: ant-mirror-es-drift
 env: gym:xneuron/AntBodyFrame-v0
