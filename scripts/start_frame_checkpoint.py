@@ -15,7 +15,7 @@ from course_first_checkpoint import ENV, SETS
 
 from xneuron_cli.config import CourseRun
 from xneuron_cli.envs import make_env
-from xneuron_cli.experiments.course import course_episode
+from xneuron_cli.experiments.course import course_episode, passed_checkpoints
 from xneuron_cli.method.rollout import episode_seed
 from xneuron_cli.sim.pair import fit_policy
 
@@ -34,9 +34,10 @@ if __name__ == "__main__":
                 xy = course_episode(sim, pol, None, s, run)["path"]
                 c, si = np.cos(y0), np.sin(y0)
                 own = (xy - p0) @ np.array([[c, -si], [si, c]])  # row vectors turned by -y0
-                world += np.min(np.linalg.norm(xy - [8.0, 0.0], axis=1)) < 1.5
-                start += np.min(np.linalg.norm(own - [8.0, 0.0], axis=1)) < 1.5
+                world += bool(passed_checkpoints(xy, run.checkpoints[:1], run.radius))  # the course scorer's rule
+                start += bool(passed_checkpoints(own, run.checkpoints[:1], run.radius))
                 yaws.append(np.degrees(y0))
         sim.close()
-        print(f"{path}: world frame {world}/40, start frame {start}/40; reset yaw {min(yaws):.1f} to {max(yaws):.1f} deg,"
+        total = sum(n for _, n in SETS)
+        print(f"{path}: world frame {world}/{total}, start frame {start}/{total}; reset yaw {min(yaws):.1f} to {max(yaws):.1f} deg,"
               f" mean |.| {np.mean(np.abs(yaws)):.1f}", flush=True)  # fmt: skip
