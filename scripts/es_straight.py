@@ -87,17 +87,20 @@ def act(params: list[np.ndarray], obs: np.ndarray) -> np.ndarray:
 
 
 def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int, goals: tuple[float, ...] = (8.0,),
-          drift: float = 0.0, window: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+          drift: float = 0.0, window: int = 20, ahead: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """(K, S) scores (minus each episode's nearest approach to each goal (x, 0), capped, averaged over the goals; a
     fall 2 worse; with ``drift``, less ``drift`` times the mean |turn| of the torso's heading over each ``window``
     steps, in rad, so that a walk that veers after the first goal pays too), whether it came within 1.5 m of the
-    first goal in the first ``OUT_BY`` steps (the course's first checkpoint, on the way out), and whether it fell."""
-    points = np.array([[x, 0.0] for x in goals])
+    first goal in the first ``OUT_BY`` steps (the course's first checkpoint, on the way out), and whether it fell.
+    With ``ahead`` the goals lie along each episode's initial heading from its start instead of on the world's
+    x axis: the reset's random yaw (sd 7 deg) is one the walker cannot see, so it only adds noise to the score."""
     k, s = len(candidates), len(seeds)
-    starts, first = [], []
+    starts, first, points = [], [], []
     for seed in seeds:
         first.append(env.reset(seed))
         starts.append(env.snapshot())
+        points.append(_goals(starts[-1], goals, ahead))
+    points = np.tile(np.stack(points), (k, 1, 1))  # (K * S, goals, 2)
     stacked = [np.stack([c[i] for c in candidates]) for i in range(6)]
     env.restore_many([starts[j] for _ in range(k) for j in range(s)])
     obs = np.tile(np.stack(first), (k, 1, 1)).astype(np.float64)
@@ -116,7 +119,7 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int,
         flat = obs.reshape(k * s, -1)
         flat[rows] = o
         xy = env._states[rows, 1:3]
-        best[rows] = np.minimum(best[rows], np.linalg.norm(xy[:, None] - points[None], axis=2))
+        best[rows] = np.minimum(best[rows], np.linalg.norm(xy[:, None] - points[rows], axis=2))
         if drift:
             headings[rows, t + 1] = yaw(env._states[rows])
         if t < OUT_BY:
@@ -127,6 +130,14 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int,
     if drift:
         out -= drift * turns(headings, window)
     return out.reshape(k, s), (out_by < 1.5).reshape(k, s), (~alive).reshape(k, s)
+
+
+def _goals(state: np.ndarray, goals: tuple[float, ...], ahead: bool) -> np.ndarray:
+    """(goals, 2) points: (x, 0) in the world, or x m along the torso's heading from where it stands (``ahead``)."""
+    if not ahead:
+        return np.array([[x, 0.0] for x in goals])
+    h = yaw(state[None])[0]
+    return state[1:3] + np.outer(goals, [np.cos(h), np.sin(h)])
 
 
 def yaw(states: np.ndarray) -> np.ndarray:
@@ -163,6 +174,8 @@ def main() -> None:
                    help="which of W0, b0, W1, b1, W2, b2 (0-5) to search, e.g. 4,5 for the output layer alone")
     p.add_argument("--reset-noise", type=float, default=None,
                    help="Ant's reset_noise_scale for the training episodes (validation keeps the default 0.1)")
+    p.add_argument("--ahead", action="store_true",
+                   help="score training episodes on goals along each one's initial heading (validation: the world's)")
     p.add_argument("--goals", default="8", help="x of the points on the line y = 0 an episode is scored on, e.g. 8,16")
     a = p.parse_args()
     goals = tuple(float(x) for x in a.goals.split(","))
@@ -196,7 +209,7 @@ def main() -> None:
         for e in noise:
             cands += [[t + d for t, d in zip(theta, e)], [t - d for t, d in zip(theta, e)]]
         seeds = [episode_seed(1000 + g, j) for j in range(a.seeds)]
-        scores, hits, _ = score(train_env, cands, seeds, a.steps, goals, a.drift, a.window)
+        scores, hits, _ = score(train_env, cands, seeds, a.steps, goals, a.drift, a.window, a.ahead)
         fit = scores.mean(axis=1)
         ranks = np.empty(len(fit) - 1)
         ranks[np.argsort(fit[1:])] = np.linspace(-0.5, 0.5, len(fit) - 1)
