@@ -12,8 +12,9 @@ the point; ``--drift`` also charges each episode for its torso's turn (docs/dist
 candidates of a generation share its reset seeds (common random numbers); every generation draws new ones, none of
 them the course's. The episodes run in lockstep (``step_many``) with the candidates' networks batched.
 
-Every ``--check-every`` generations the centre is scored on 40 fixed validation seeds (neither the training seeds
-nor the course's) and saved; the best by validation is written to ``--out`` as an SB3 actor the loaders read.
+Every ``--check-every`` generations the centre is scored on ``--validation`` (40) fixed validation seeds (neither the training seeds
+nor the course's) and saved; the best by validation is written to ``--out`` as an SB3 actor the loaders read, and
+with ``--last`` the final centre too (40 seeds cannot rank walkers 0.05 apart: scripts/es_screen.py can).
 
 ``--reset-noise S`` trains on episodes reset with Ant's ``reset_noise_scale`` S; at 1e-4 the start-up splits into
 its two mirror-image branches, each about 15 deg off by step 30 (docs/distill-notes.md, "Two start-ups"), so every
@@ -164,9 +165,11 @@ def main() -> None:
     p.add_argument("--sigma", type=float, default=0.02, help="noise, relative to each parameter's RMS")
     p.add_argument("--lr", type=float, default=0.002, help="Adam step, relative to each parameter's RMS")
     p.add_argument("--check-every", type=int, default=5)
+    p.add_argument("--validation", type=int, default=40, help="validation episodes (40 cannot tell 0.6 from 0.65)")
     p.add_argument("--out", default="runs/ant-mirror-es.zip")
     p.add_argument("--state", default="runs/checkpoints/ant-mirror-es.npz")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--last", default=None, help="also write the centre at the last generation run here (an SB3 zip)")
     p.add_argument("--init", default=STUDENT, help="the actor to start from (an earlier run's saved zip: a fresh Adam)")
     p.add_argument("--drift", type=float, default=0.0, help="weight of the heading's mean |turn| over --window steps (rad)")
     p.add_argument("--window", type=int, default=20)
@@ -194,7 +197,7 @@ def main() -> None:
         m, v = [z[f"m{i}"] for i in range(6)], [z[f"v{i}"] for i in range(6)]
         start, best_val = int(z["generation"]), float(z["best_val"])
         best_reached = int(z["best_reached"]) if "best_reached" in z else -1
-    validation = [episode_seed(424242, e) for e in range(40)]
+    validation = [episode_seed(424242, e) for e in range(a.validation)]
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     if start == 0:
@@ -237,6 +240,9 @@ def main() -> None:
             Path(a.state).parent.mkdir(parents=True, exist_ok=True)
             np.savez(a.state, generation=g + 1, best_val=best_val, best_reached=best_reached, **{f"t{i}": t for i, t in enumerate(theta)},
                      **{f"m{i}": x for i, x in enumerate(m)}, **{f"v{i}": x for i, x in enumerate(v)})  # fmt: skip
+        if a.last and g + 1 == a.generations:
+            save(theta, a.last)
+            line["last"] = a.last
         print(json.dumps(line), flush=True)
         if stop["now"]:
             print(json.dumps({"interrupted_at": g + 1}), flush=True)
