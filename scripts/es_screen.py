@@ -1,4 +1,4 @@
-"""How often body-frame Ant actors reach the first checkpoint alone, on many fresh episodes, fast (docs/distill-notes.md).
+"""How often body-frame Ant actors reach the first checkpoint alone, on many fresh episodes (docs/distill-notes.md).
 
 Run as PYTHONPATH=. .venv/bin/python scripts/es_screen.py ACTOR [ACTOR ...] [--episodes N] [--base B]
 
@@ -60,7 +60,8 @@ def spread(path: str, seeds: list[int], env, steps: int = 70) -> None:
     reset = np.degrees(yaws[0])[alive]
     bearing = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
     turned = np.degrees(np.unwrap(np.stack(yaws), axis=0)[30] - yaws[0])[alive]
-    print(f"  {alive.sum()} that did not fall by step {steps}: reset yaw sd {reset.std():.1f} deg (max |.| {abs(reset).max():.1f}; within 10.8 deg, where walking "
+    print(f"  {alive.sum()} that did not fall by step {steps}: reset yaw sd {reset.std():.1f} deg (max |.| "
+          f"{abs(reset).max():.1f}; within 10.8 deg, where walking "
           f"straight along it passes (8, 0): {np.mean(abs(reset) < 10.8):.2f}); bearing at step {steps} sd "
           f"{bearing.std():.1f}, correlation with the reset yaw {np.corrcoef(bearing, reset)[0, 1]:.2f}, bearing minus "
           f"reset yaw sd {(bearing - reset).std():.1f}; the torso's turn by step 30 in 10-deg bins from -40 to 40: "

@@ -12,9 +12,11 @@ the point; ``--drift`` also charges each episode for its torso's turn (docs/dist
 candidates of a generation share its reset seeds (common random numbers); every generation draws new ones, none of
 them the course's. The episodes run in lockstep (``step_many``) with the candidates' networks batched.
 
-Every ``--check-every`` generations the centre is scored on ``--validation`` (40) fixed validation seeds (neither the training seeds
-nor the course's) and saved; the best by validation is written to ``--out`` as an SB3 actor the loaders read, and
-with ``--last`` the final centre too (40 seeds cannot rank walkers 0.05 apart: scripts/es_screen.py can).
+Every ``--check-every`` generations the centre is scored on ``--validation`` (40) fixed validation seeds (neither
+the training seeds nor the course's) and saved; the best by validation is written to ``--out`` as an SB3 actor the
+loaders read, and with ``--last`` the final centre too (40 seeds cannot rank walkers 0.05 apart: scripts/es_screen.py
+can). With ``--ahead`` the training episodes (and the log's ``centre_reached``) are scored on goals along each
+episode's own initial heading; validation stays on the world's x axis.
 
 ``--reset-noise S`` trains on episodes reset with Ant's ``reset_noise_scale`` S; at 1e-4 the start-up splits into
 its two mirror-image branches, each about 15 deg off by step 30 (docs/distill-notes.md, "Two start-ups"), so every
@@ -88,7 +90,8 @@ def act(params: list[np.ndarray], obs: np.ndarray) -> np.ndarray:
 
 
 def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int, goals: tuple[float, ...] = (8.0,),
-          drift: float = 0.0, window: int = 20, ahead: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+          drift: float = 0.0, window: int = 20,
+          ahead: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """(K, S) scores (minus each episode's nearest approach to each goal (x, 0), capped, averaged over the goals; a
     fall 2 worse; with ``drift``, less ``drift`` times the mean |turn| of the torso's heading over each ``window``
     steps, in rad, so that a walk that veers after the first goal pays too), whether it came within 1.5 m of the
