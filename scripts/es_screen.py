@@ -17,7 +17,7 @@ displacement at step 70 with and without it, and the torso's own turn by step 30
 import argparse
 
 import numpy as np
-from es_straight import ENV, act, load, score, yaw
+from es_straight import ENV, act, load, resets, score, yaw
 
 from xneuron_cli.envs import make_env
 from xneuron_cli.experiments.stats import bootstrap_mean
@@ -44,15 +44,12 @@ def spread(path: str, seeds: list[int], env, steps: int = 70) -> None:
     """Print the reset yaw's spread, the bearing at ``steps`` with and without it, and the turn by step 30 (over
     the episodes that did not fall by ``steps``)."""
     params = [t[None] for t in actor(path)]
-    first, starts = [], []
-    for seed in seeds:
-        first.append(env.reset(seed))
-        starts.append(env.snapshot())
+    first, starts = resets(env, seeds)
     env.restore_many(starts)
     n, obs = len(seeds), np.stack(first)[None].astype(np.float64)
     start, yaws, alive = env._states[:n, 1:3].copy(), [yaw(env._states[:n])], np.ones(n, bool)
+    rows = np.arange(n)
     for _ in range(steps):
-        rows = np.arange(n)
         o, done, _, _ = env.step_many(rows, act(params, obs).reshape(n, -1))
         obs[0], alive = o, alive & ~done
         yaws.append(yaw(env._states[:n]))

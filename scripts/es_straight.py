@@ -99,12 +99,8 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int,
     With ``ahead`` the goals lie along each episode's initial heading from its start instead of on the world's
     x axis: the reset's random yaw (sd 7 deg) is one the walker cannot see, so it only adds noise to the score."""
     k, s = len(candidates), len(seeds)
-    starts, first, points = [], [], []
-    for seed in seeds:
-        first.append(env.reset(seed))
-        starts.append(env.snapshot())
-        points.append(_goals(starts[-1], goals, ahead))
-    points = np.tile(np.stack(points), (k, 1, 1))  # (K * S, goals, 2)
+    first, starts = resets(env, seeds)
+    points = np.tile(np.stack([_goals(start, goals, ahead) for start in starts]), (k, 1, 1))  # (K * S, goals, 2)
     stacked = [np.stack([c[i] for c in candidates]) for i in range(6)]
     env.restore_many([starts[j] for _ in range(k) for j in range(s)])
     obs = np.tile(np.stack(first), (k, 1, 1)).astype(np.float64)
@@ -134,6 +130,15 @@ def score(env, candidates: list[list[np.ndarray]], seeds: list[int], steps: int,
     if drift:
         out -= drift * turns(headings, window)
     return out.reshape(k, s), (out_by < 1.5).reshape(k, s), (~alive).reshape(k, s)
+
+
+def resets(env, seeds: list[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Each seed's first observation and its physics state right after the reset."""
+    first, starts = [], []
+    for seed in seeds:
+        first.append(env.reset(seed))
+        starts.append(env.snapshot())
+    return first, starts
 
 
 def _goals(state: np.ndarray, goals: tuple[float, ...], ahead: bool) -> np.ndarray:
